@@ -1,0 +1,352 @@
+"""Per-triangle geometry: fourth vertices, frames, deformation gradients and their sparse operators.
+
+Everything here is vectorised over all triangles and, where it makes sense, over a leading batch axis
+of poses (T, n, 3). Conventions follow libigl: ``V`` (n, 3) float64, ``F`` (m, 3) int64.
+
+References
+----------
+.. [1] R. W. Sumner and J. Popović, "Deformation Transfer for Triangle Meshes",
+   ACM Transactions on Graphics 23(3) (SIGGRAPH 2004), §3, eq. 1-4.
+.. [2] M. Botsch, R. Sumner, M. Pauly and M. Gross, "Deformation Transfer for Detail-Preserving
+   Surface Editing", Vision, Modeling & Visualization 2006.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+__all__ = [
+    "DEGENERATE_TOL",
+    "fourth_vertex_offsets",
+    "fourth_vertices",
+    "frames",
+    "deformation_gradients",
+    "face_normals",
+    "double_areas",
+    "degenerate_faces",
+    "inverse_frames",
+    "frame_operator",
+    "gradient_operator",
+    "face_adjacency",
+    "face_components",
+    "bounding_box_diagonal",
+]
+
+#: A triangle counts as degenerate when twice its area is below this fraction of its longest edge
+#: squared (roughly: its smallest angle is below 1e-8 rad). Its frame V is then (nearly) singular.
+DEGENERATE_TOL = 1e-8
+
+# D maps the four frame vertices (v1, v2, v3, v4) to the frame's edge vectors (v2-v1, v3-v1, v4-v1).
+_D = np.array([[-1.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 1.0]])
+
+
+def _edges(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Edge vectors e1 = v2 - v1 and e2 = v3 - v1 of every face; V may carry a leading batch axis."""
+    v1 = V[..., F[:, 0], :]
+    return V[..., F[:, 1], :] - v1, V[..., F[:, 2], :] - v1
+
+
+def fourth_vertex_offsets(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Offsets v4 - v1 of the paper's fourth vertex, for every face (and every pose of a batch).
+
+    Parameters
+    ----------
+    V : (n, 3) or (T, n, 3) float64
+        Vertex positions; a leading axis holds a batch of poses.
+    F : (m, 3) int64
+        Triangles.
+
+    Returns
+    -------
+    (m, 3) or (T, m, 3) float64
+        ``(v2 - v1) × (v3 - v1) / sqrt(|(v2 - v1) × (v3 - v1)|)``; zero for a face of zero area
+        (instead of 0/0), so that the result is always finite.
+
+    Notes
+    -----
+    The fourth vertex (eq. 1 of [1]_) is ``v4 = v1 + (v2−v1)×(v3−v1) / sqrt(|(v2−v1)×(v3−v1)|)``: it
+    sits over the triangle at a distance proportional to the square root of its area, so that the
+    frame scales uniformly with the triangle.
+
+    References
+    ----------
+    .. [1] Sumner & Popović 2004, eq. 1.
+    """
+    e1, e2 = _edges(V, F)
+    c = np.cross(e1, e2)
+    norm = np.sqrt(np.einsum("...i,...i->...", c, c))
+    scale = np.zeros_like(norm)
+    np.divide(1.0, np.sqrt(norm), out=scale, where=norm > 0)
+    return c * scale[..., None]
+
+
+def fourth_vertices(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Positions v4 of the fourth vertex of each face; see :func:`fourth_vertex_offsets`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> V = np.array([[0.0, 0, 0], [2, 0, 0], [0, 2, 0]]); F = np.array([[0, 1, 2]])
+    >>> fourth_vertices(V, F)   # |e1 x e2| = 4, so v4 = v1 + (0, 0, 4) / 2
+    array([[0., 0., 2.]])
+    """
+    return V[..., F[:, 0], :] + fourth_vertex_offsets(V, F)
+
+
+def frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Frame matrices ``V_j = [v2 − v1, v3 − v1, v4 − v1]`` (edge vectors as columns).
+
+    Parameters
+    ----------
+    V : (n, 3) or (T, n, 3) float64
+    F : (m, 3) int64
+
+    Returns
+    -------
+    (m, 3, 3) or (T, m, 3, 3) float64
+        ``out[..., j, :, k]`` is the k-th edge vector of face j.
+    """
+    e1, e2 = _edges(V, F)
+    return np.stack([e1, e2, fourth_vertex_offsets(V, F)], axis=-1)
+
+
+def double_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Twice the area of each face, ``|(v2 − v1) × (v3 − v1)|``, shape (m,) (or (T, m))."""
+    e1, e2 = _edges(V, F)
+    return np.linalg.norm(np.cross(e1, e2), axis=-1)
+
+
+def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Unit face normals (m, 3) (or (T, m, 3)); zero for faces of zero area."""
+    e1, e2 = _edges(V, F)
+    c = np.cross(e1, e2)
+    norm = np.linalg.norm(c, axis=-1, keepdims=True)
+    out = np.zeros_like(c)
+    np.divide(c, norm, out=out, where=norm > 0)
+    return out
+
+
+def degenerate_faces(V: np.ndarray, F: np.ndarray, tol: float = DEGENERATE_TOL) -> np.ndarray:
+    """Boolean mask (m,) of faces whose frame is (nearly) singular.
+
+    A face is degenerate when ``|e1 × e2| <= tol * max_edge²``: zero area, collinear or coincident
+    vertices. Such a face has no well-defined deformation gradient; the solvers leave it out of the
+    energy and report how many there were.
+    """
+    e1, e2 = _edges(V, F)
+    e3 = e2 - e1
+    longest = np.max(np.stack([np.einsum("ij,ij->i", e, e) for e in (e1, e2, e3)]), axis=0)
+    da = np.linalg.norm(np.cross(e1, e2), axis=-1)
+    return ~(da > tol * longest)
+
+
+def inverse_frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Inverses ``V_j⁻¹`` of the rest frames, (m, 3, 3); identity for degenerate faces.
+
+    The caller decides what a degenerate face means (see :func:`degenerate_faces`); returning the
+    identity there keeps every later product finite.
+    """
+    Fr = frames(V, F)
+    bad = degenerate_faces(V, F)
+    Fr[bad] = np.eye(3)
+    return np.linalg.inv(Fr)
+
+
+def deformation_gradients(V: np.ndarray, V_def: np.ndarray, F: np.ndarray, V_inv: np.ndarray | None = None):
+    """Per-triangle deformation gradients ``S_j = Ṽ_j V_j⁻¹`` of a pose (or a batch of poses).
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Rest pose.
+    V_def : (n, 3) or (T, n, 3) float64
+        Deformed pose(s) with the same faces.
+    F : (m, 3) int64
+        Triangles.
+    V_inv : (m, 3, 3) float64, optional
+        Precomputed :func:`inverse_frames` of the rest pose.
+
+    Returns
+    -------
+    (m, 3, 3) or (T, m, 3, 3) float64
+        ``S[..., j]`` maps rest edge vectors of face j to deformed ones: ``S_j V_j = Ṽ_j``.
+
+    Notes
+    -----
+    With the frame ``V = [v2 − v1, v3 − v1, v4 − v1]`` of the rest triangle and ``Ṽ`` of the deformed
+    one, the affine map that takes the rest frame to the deformed frame has linear part
+    ``S = Ṽ V⁻¹`` (eq. 3 of Sumner & Popović 2004). It is the identity on an undeformed mesh and equals
+    ``R`` under a rigid motion ``V Rᵀ + t``; under a uniform scale s it is ``s I`` (the fourth vertex
+    scales with the square root of the area, i.e. like the edges).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]); F = np.array([[0, 1, 2]])
+    >>> np.allclose(deformation_gradients(V, 2.0 * V, F), 2.0 * np.eye(3))
+    True
+    """
+    if V_inv is None:
+        V_inv = inverse_frames(V, F)
+    return frames(V_def, F) @ V_inv
+
+
+def _local_frame_coefficients(V_inv: np.ndarray) -> np.ndarray:
+    """Per-face 3×4 blocks ``C_j = V_j⁻ᵀ D``: row k of ``S_j`` (for coordinate c) is ``C_j x_c``.
+
+    For unknown positions (x1, x2, x3, x4) of one coordinate c, the c-th row of ``T_j = Ṽ V⁻¹`` is
+    ``(D x)ᵀ V⁻¹``, i.e. ``T_j[c, :]ᵀ = V⁻ᵀ D x``.
+    """
+    return np.einsum("mlk,la->mka", V_inv, _D)  # (m, 3 (k: column of S), 4 (local vertex))
+
+
+def frame_operator(V: np.ndarray, F: np.ndarray, faces: np.ndarray | None = None, V_inv=None) -> sp.csr_matrix:
+    """Sparse operator mapping vertex and fourth-vertex positions to deformation gradients.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Rest pose of the mesh whose deformation is unknown.
+    F : (m, 3) int64
+        Triangles.
+    faces : (k,) int64, optional
+        Which faces to take rows for (with repetition); all faces by default.
+    V_inv : (m, 3, 3), optional
+        Precomputed :func:`inverse_frames`.
+
+    Returns
+    -------
+    (3k, n + m) scipy.sparse.csr_matrix
+        Row ``3 i + l`` gives entry ``T[c, l]`` of the gradient of face ``faces[i]`` when applied to
+        the column vector of coordinate c of all unknowns: the n vertices followed by the m fourth
+        vertices (unknown j of the second block is face j's fourth vertex).
+
+    Notes
+    -----
+    ``T_j = Ṽ_j V_j⁻¹`` is linear in the deformed positions ``ṽ1..ṽ4`` when the fourth vertex is an
+    unknown in its own right (Sumner & Popović 2004, eq. 5-8).
+    """
+    n, m = V.shape[0], F.shape[0]
+    if V_inv is None:
+        V_inv = inverse_frames(V, F)
+    if faces is None:
+        faces = np.arange(m)
+    C = _local_frame_coefficients(V_inv)[faces]  # (k, 3, 4)
+    k = faces.shape[0]
+    cols = np.concatenate([F[faces], (n + faces)[:, None]], axis=1)  # (k, 4)
+    rows = np.arange(3 * k).reshape(k, 3)
+    R = np.broadcast_to(rows[:, :, None], (k, 3, 4))
+    Cc = np.broadcast_to(cols[:, None, :], (k, 3, 4))
+    return sp.csr_matrix((C.ravel(), (R.ravel(), Cc.ravel())), shape=(3 * k, n + m))
+
+
+def gradient_operator(V: np.ndarray, F: np.ndarray, faces: np.ndarray | None = None, V_inv=None) -> sp.csr_matrix:
+    """Sparse in-plane gradient operator of a piecewise-linear function on the mesh.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+    faces : (k,) int64, optional
+        Faces to take rows for (with repetition); all by default.
+    V_inv : (m, 3, 3), optional
+        Precomputed :func:`inverse_frames`.
+
+    Returns
+    -------
+    (3k, n) scipy.sparse.csr_matrix
+        Row ``3 i + l`` is the l-th spatial component of the gradient on face ``faces[i]``.
+
+    Notes
+    -----
+    The first two rows ``a1, a2`` of ``V⁻¹`` are the in-plane dual basis of the edges ``e1, e2``
+    (``a_i · e_j = δ_ij``, ``a_i ⟂ n``), so ``∇x = a1 (x2 − x1) + a2 (x3 − x1)``: the same in-plane part
+    of ``T = Ṽ V⁻¹`` that remains once the free fourth vertex is eliminated (Botsch et al. 2006).
+    """
+    n, m = V.shape[0], F.shape[0]
+    if V_inv is None:
+        V_inv = inverse_frames(V, F)
+    if faces is None:
+        faces = np.arange(m)
+    # Local coefficients (k, 3 spatial components, 3 local vertices): -(a1 + a2), a1, a2.
+    a1, a2 = V_inv[faces, 0, :], V_inv[faces, 1, :]
+    C = np.stack([-(a1 + a2), a1, a2], axis=-1)
+    k = faces.shape[0]
+    rows = np.arange(3 * k).reshape(k, 3)
+    R = np.broadcast_to(rows[:, :, None], (k, 3, 3))
+    Cc = np.broadcast_to(F[faces][:, None, :], (k, 3, 3))
+    return sp.csr_matrix((C.ravel(), (R.ravel(), Cc.ravel())), shape=(3 * k, n))
+
+
+def face_adjacency(F: np.ndarray, n_vertices: int | None = None) -> np.ndarray:
+    """Pairs (i, j), i < j, of faces that share an edge (any number of faces per edge), (e, 2) int64.
+
+    Unlike a manifold half-edge structure this accepts non-manifold edges: every pair of faces on the
+    same undirected edge is listed once.
+    """
+    m = F.shape[0]
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    fid = np.tile(np.arange(m), 3)
+    if n_vertices is None:
+        n_vertices = int(F.max()) + 1
+    key = E[:, 0] * np.int64(n_vertices) + E[:, 1]
+    order = np.argsort(key, kind="stable")
+    key, fid = key[order], fid[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    counts = np.diff(np.r_[starts, key.size])
+    pairs = []
+    # Manifold edges (two faces) are the common case: vectorised.
+    two = starts[counts == 2]
+    pairs.append(np.stack([fid[two], fid[two + 1]], axis=1))
+    # Non-manifold edges (three or more faces): every pair on the edge. Rare; loop over edge valence.
+    for c in np.unique(counts[counts > 2]):
+        s = starts[counts == c]
+        for a in range(c):
+            for b in range(a + 1, c):
+                pairs.append(np.stack([fid[s + a], fid[s + b]], axis=1))
+    P = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
+    P = np.sort(P, axis=1)
+    P = P[P[:, 0] != P[:, 1]]
+    return np.unique(P, axis=0).astype(np.int64)
+
+
+def face_components(F: np.ndarray, n_vertices: int, faces: np.ndarray | None = None):
+    """Connected components of a set of faces, connected through shared vertices.
+
+    Parameters
+    ----------
+    F : (m, 3) int64
+    n_vertices : int
+    faces : (k,) int64, optional
+        Subset of faces to consider (default: all).
+
+    Returns
+    -------
+    n_comp : int
+        Number of components that contain at least one of the faces.
+    vertex_label : (n_vertices,) int64
+        Component of each vertex, -1 for vertices touched by none of the faces.
+    """
+    if faces is None:
+        faces = np.arange(F.shape[0])
+    Fs = F[faces]
+    r = np.concatenate([Fs[:, 0], Fs[:, 1], Fs[:, 2]])
+    c = np.concatenate([Fs[:, 1], Fs[:, 2], Fs[:, 0]])
+    A = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(n_vertices, n_vertices))
+    _, lab = connected_components(A, directed=False)
+    used = np.zeros(n_vertices, bool)
+    used[Fs.ravel()] = True
+    # Renumber the components that hold faces 0..n_comp-1, in order of their lowest vertex.
+    uniq, first = np.unique(lab[used], return_index=True)
+    order = np.argsort(np.flatnonzero(used)[first])
+    remap = -np.ones(lab.max() + 1, np.int64)
+    remap[uniq[order]] = np.arange(uniq.size)
+    out = np.where(used, remap[lab], -1)
+    return int(uniq.size), out.astype(np.int64)
+
+
+def bounding_box_diagonal(V: np.ndarray) -> float:
+    """Length of the diagonal of the axis-aligned bounding box of ``V``."""
+    return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))

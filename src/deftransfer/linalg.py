@@ -1,0 +1,170 @@
+"""Sparse symmetric positive definite factorizations, factored once and solved many times.
+
+Backends, each optional but scipy:
+
+* ``"cholespy"``: CHOLMOD through cholespy. The default for :class:`CholeskyFactor`: its
+  back-substitution with many right-hand sides is the fastest measured here (scripts/bench_transfer.py).
+* ``"cholmod"``: CHOLMOD through cvxopt, with a separate symbolic analysis that
+  :meth:`CholeskyFactor.refactor` reuses when only the values change, and a supernodal numeric
+  factorization that is several times faster than cholespy's on the correspondence systems. The
+  correspondence solve, which factors once per weight level, prefers it.
+* ``"scipy"``: SuperLU with a symmetric ordering; always available, slowest.
+
+Which one ran is recorded in :attr:`CholeskyFactor.backend`. A matrix that is not positive definite
+raises :class:`NotPositiveDefiniteError`, whatever the backend.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from ._checks import DeftransferError
+
+__all__ = ["BACKENDS", "CholeskyFactor", "NotPositiveDefiniteError", "available_backends", "default_backend"]
+
+try:  # pragma: no cover - which branch runs depends on the machine
+    from cholespy import CholeskySolverD, MatrixType
+
+    _HAVE_CHOLESPY = True
+except ImportError:  # pragma: no cover
+    _HAVE_CHOLESPY = False
+
+try:  # pragma: no cover
+    import cvxopt
+    import cvxopt.cholmod
+
+    _HAVE_CVXOPT = True
+except ImportError:  # pragma: no cover
+    _HAVE_CVXOPT = False
+
+#: Backends this module knows.
+BACKENDS = ("cholespy", "cholmod", "scipy")
+_AVAILABLE = {"cholespy": _HAVE_CHOLESPY, "cholmod": _HAVE_CVXOPT, "scipy": True}
+_INSTALL = {"cholespy": "cholespy", "cholmod": "cvxopt", "scipy": "scipy"}
+
+
+class NotPositiveDefiniteError(DeftransferError, np.linalg.LinAlgError):
+    """The system matrix is singular or indefinite (e.g. an unconstrained degree of freedom)."""
+
+
+def available_backends() -> tuple:
+    """The backends that can be imported here, in :data:`BACKENDS` order."""
+    return tuple(b for b in BACKENDS if _AVAILABLE[b])
+
+
+def default_backend(prefer: tuple = ("cholespy", "cholmod", "scipy")) -> str:
+    """The first importable backend of ``prefer``."""
+    return next(b for b in prefer if _AVAILABLE[b])
+
+
+def _to_cvxopt_lower(K: sp.csc_matrix):
+    L = sp.tril(K).tocsc()
+    L.sort_indices()
+    return cvxopt.spmatrix(
+        cvxopt.matrix(L.data), cvxopt.matrix(L.indices.astype(np.int64)),
+        cvxopt.matrix(np.repeat(np.arange(L.shape[1], dtype=np.int64), np.diff(L.indptr))), size=L.shape,
+    )
+
+
+class CholeskyFactor:
+    """Factor a sparse SPD matrix ``K`` once; solve ``K X = B`` for any number of right-hand sides.
+
+    Parameters
+    ----------
+    K : (n, n) scipy.sparse matrix
+        Symmetric positive definite. Only its lower triangle is read by the cholespy backend.
+    backend : {"cholespy", "cholmod", "scipy"}, optional
+        Default: :func:`default_backend`.
+
+    Attributes
+    ----------
+    backend : str
+        The backend that holds the factor.
+    n : int
+        Size of the system.
+
+    Raises
+    ------
+    NotPositiveDefiniteError
+        If the factorization finds the matrix is not positive definite.
+
+    Examples
+    --------
+    >>> import scipy.sparse as sp, numpy as np
+    >>> f = CholeskyFactor(sp.diags([2.0, 4.0]).tocsc())
+    >>> f.solve(np.array([[2.0], [4.0]])).ravel()
+    array([1., 1.])
+    """
+
+    def __init__(self, K: sp.spmatrix, backend: str | None = None):
+        backend = backend or default_backend()
+        if backend not in BACKENDS:
+            raise ValueError(f"backend should be one of {BACKENDS}, got {backend!r}")
+        if not _AVAILABLE[backend]:
+            raise ImportError(f"backend {backend!r} was asked for but {_INSTALL[backend]} is not installed")
+        K = sp.csc_matrix(K)
+        self.n = K.shape[0]
+        self.backend = backend
+        self._symbolic = None
+        self._factor(K)
+
+    def _factor(self, K: sp.csc_matrix):
+        backend = self.backend
+        if backend == "cholmod":
+            A = _to_cvxopt_lower(K)
+            cvxopt.cholmod.options["supernodal"] = 2
+            if self._symbolic is None:
+                self._symbolic = cvxopt.cholmod.symbolic(A, uplo="L")
+            try:
+                cvxopt.cholmod.numeric(A, self._symbolic)
+            except ArithmeticError as exc:
+                self._symbolic = None
+                raise NotPositiveDefiniteError(f"system matrix is not positive definite (column {exc})") from None
+        elif backend == "cholespy":
+            L = sp.tril(K).tocoo()
+            try:
+                self._solver = CholeskySolverD(
+                    self.n,
+                    np.ascontiguousarray(L.row, dtype=np.int32),
+                    np.ascontiguousarray(L.col, dtype=np.int32),
+                    np.ascontiguousarray(L.data, dtype=np.float64),
+                    MatrixType.COO,
+                )
+            except ValueError as exc:
+                raise NotPositiveDefiniteError(f"system matrix is not positive definite ({exc})") from None
+        else:
+            # SuperLU with a symmetric fill-reducing ordering; it does not test definiteness, so check
+            # the pivots: an SPD matrix factored without pivoting has a positive diagonal in U.
+            try:
+                self._lu = spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                     options={"SymmetricMode": True})
+            except RuntimeError as exc:
+                raise NotPositiveDefiniteError(f"system matrix is singular ({exc})") from None
+            d = self._lu.U.diagonal()
+            if not np.all(d > 0) or not np.all(np.isfinite(d)):
+                raise NotPositiveDefiniteError("system matrix is not positive definite (non-positive pivot)")
+
+    def refactor(self, K: sp.spmatrix) -> None:
+        """Factor a new matrix with the same sparsity pattern, reusing the symbolic analysis where the
+        backend has one (``"cholmod"``); other backends factor from scratch."""
+        K = sp.csc_matrix(K)
+        if K.shape != (self.n, self.n):
+            raise ValueError(f"matrix should be {self.n}×{self.n}, got {K.shape}")
+        self._factor(K)
+
+    def solve(self, B: np.ndarray) -> np.ndarray:
+        """Solve ``K X = B``; ``B`` is (n,) or (n, k). Returns a new array of the same shape."""
+        B = np.ascontiguousarray(B, dtype=np.float64)
+        if B.shape[0] != self.n:
+            raise ValueError(f"right-hand side should have {self.n} rows, got {B.shape}")
+        if self.backend == "cholespy":
+            X = np.empty_like(B)
+            self._solver.solve(B, X)
+            return X
+        if self.backend == "cholmod":
+            X = cvxopt.matrix(B.reshape(self.n, -1))
+            cvxopt.cholmod.solve(self._symbolic, X)
+            return np.array(X).reshape(B.shape)
+        return self._lu.solve(B)

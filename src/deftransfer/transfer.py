@@ -1,0 +1,506 @@
+"""Deformation transfer: make the target perform the source's deformations (paper §4).
+
+The system matrix depends only on the target rest mesh and the triangle correspondence, so
+:class:`DeformationTransfer` assembles and factors it once; each pose then costs one sparse product
+for the right-hand side and one batched back-substitution. :func:`deformation_transfer` wraps it for
+the one-call case.
+
+References
+----------
+.. [1] R. W. Sumner and J. Popović, "Deformation Transfer for Triangle Meshes", ACM Transactions on
+   Graphics 23(3) (SIGGRAPH 2004), §4, eq. 5-10.
+.. [2] M. Botsch, R. Sumner, M. Pauly and M. Gross, "Deformation Transfer for Detail-Preserving
+   Surface Editing", VMV 2006.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import geometry as geo
+from ._checks import InputError, as_index_pairs, as_mesh, as_poses
+from .linalg import CholeskyFactor, NotPositiveDefiniteError
+
+__all__ = ["FORMULATIONS", "WEIGHTINGS", "TransferReport", "DeformationTransfer", "deformation_transfer"]
+
+#: ``"gradient"``: vertices only (Botsch et al. 2006), the default (it is the faster one);
+#: ``"paper"``: vertices and the target's fourth vertices as unknowns (Sumner & Popović 2004, eq. 8).
+FORMULATIONS = ("gradient", "paper")
+#: ``"uniform"``: every matched pair weighs the same (the paper's energy, eq. 9);
+#: ``"area"``: each pair weighted by its target triangle's area (the usual Poisson form).
+WEIGHTINGS = ("uniform", "area")
+
+_FACTOR_CACHE_SIZE = 4
+
+
+@dataclass(frozen=True)
+class TransferReport:
+    """What :class:`DeformationTransfer` found and did while setting up.
+
+    Attributes
+    ----------
+    formulation, weighting, backend : str
+        The choices in force (``backend``: the sparse Cholesky that holds the factor).
+    n_pairs : int
+        Triangle pairs given.
+    n_energy_terms : int
+        Pairs in the energy, after dropping degenerate faces and adding filled ones.
+    n_degenerate_source, n_degenerate_target : int
+        Zero-area or near-degenerate triangles (see :func:`geometry.degenerate_faces`), left out.
+    n_dropped_pairs : int
+        Given pairs left out because one of their triangles is degenerate.
+    n_filled_faces : int
+        Target triangles without a partner that take the partner of the nearest matched triangle
+        (breadth-first over shared edges).
+    n_identity_faces : int
+        Target triangles in a part of the mesh with no matched triangle at all: held to the identity.
+    n_components : int
+        Connected components of the target (through shared vertices) in the energy; each has its
+        own translation, fixed as described in :class:`DeformationTransfer`.
+    n_isolated_vertices : int
+        Target vertices on no non-degenerate face: moved by the mean source displacement.
+    n_unknowns : int
+        Size of the factored system (before anchoring).
+    factor_s : float
+        Assembly plus factorization time in seconds.
+    """
+
+    formulation: str
+    weighting: str
+    backend: str
+    n_pairs: int
+    n_energy_terms: int
+    n_degenerate_source: int
+    n_degenerate_target: int
+    n_dropped_pairs: int
+    n_filled_faces: int
+    n_identity_faces: int
+    n_components: int
+    n_isolated_vertices: int
+    n_unknowns: int
+    factor_s: float
+
+
+def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
+    """Give every usable target face without a pair the source face of its nearest matched face.
+
+    Breadth-first over faces that share an edge, level by level (a Python loop over levels, not over
+    faces); ties go to the neighbour with the lowest face index, so the result is deterministic.
+    Faces that no matched face reaches get ``identity_index`` (the identity transform).
+
+    Returns the extra pairs (e, 2) and how many of them are identity pairs.
+    """
+    m = F_tgt.shape[0]
+    partner = np.full(m, -1, np.int64)
+    # One partner per matched face: the lowest source face index (deterministic).
+    order = np.lexsort((pairs[:, 0], pairs[:, 1]))
+    p = pairs[order]
+    first = np.r_[True, p[1:, 1] != p[:-1, 1]]
+    partner[p[first, 1]] = p[first, 0]
+    todo = usable_tgt & (partner < 0)
+    if not todo.any():
+        return np.zeros((0, 2), np.int64), 0
+    adj = geo.face_adjacency(F_tgt, n_tgt)
+    adj = adj[usable_tgt[adj[:, 0]] & usable_tgt[adj[:, 1]]]
+    unmatched = np.flatnonzero(todo)
+    filled = np.full(m, -1, np.int64)
+    known = partner >= 0
+    value = partner.copy()
+    while True:
+        # Edges from a known face to an unknown one, both directions.
+        a, b = adj[:, 0], adj[:, 1]
+        ab = known[a] & ~known[b]
+        ba = known[b] & ~known[a]
+        src_face = np.r_[a[ab], b[ba]]
+        dst_face = np.r_[b[ab], a[ba]]
+        if dst_face.size == 0:
+            break
+        o = np.lexsort((src_face, dst_face))
+        src_face, dst_face = src_face[o], dst_face[o]
+        keep = np.r_[True, dst_face[1:] != dst_face[:-1]]
+        value[dst_face[keep]] = value[src_face[keep]]
+        known[dst_face[keep]] = True
+    filled[unmatched] = value[unmatched]
+    n_identity = int(np.sum(filled[unmatched] < 0))
+    filled[unmatched[filled[unmatched] < 0]] = identity_index
+    extra = np.stack([filled[unmatched], unmatched], axis=1)
+    return extra, n_identity
+
+
+class DeformationTransfer:
+    """Factor-once deformation transfer from a source mesh to a target mesh.
+
+    Parameters
+    ----------
+    V_src : (n_s, 3) float64
+        Source rest pose.
+    F_src : (m_s, 3) int64
+        Source triangles (every source pose shares them).
+    V_tgt : (n_t, 3) float64
+        Target rest pose.
+    F_tgt : (m_t, 3) int64
+        Target triangles.
+    pairs : (k, 2) int64
+        Triangle correspondence: rows (source face, target face). A face may appear in many pairs.
+    formulation : {"gradient", "paper"}
+        Unknowns: target vertices only (default, faster), or vertices and fourth vertices.
+    weighting : {"uniform", "area"}
+        Weight of each pair's term: equal (the paper) or the target triangle's area / mean area.
+    backend : {"cholespy", "scipy"}, optional
+        Sparse Cholesky backend; cholespy when importable.
+    fill_unmatched : bool
+        Give target triangles without a partner the partner of their nearest matched neighbour
+        (default). If False, an uncovered target vertex is an error.
+
+    Attributes
+    ----------
+    report : TransferReport
+        What was found and done during setup (degenerate faces, filled faces, components, timings).
+
+    Notes
+    -----
+    For each pair (s, t) the source deformation gradient is ``S_s = Ṽ_s V_s⁻¹`` with the frame
+    ``V = [v2 − v1, v3 − v1, v4 − v1]`` and ``v4 = v1 + (v2−v1)×(v3−v1)/sqrt(|(v2−v1)×(v3−v1)|)``.
+    The target's deformed vertices minimise (Sumner & Popović 2004, eq. 9)
+
+    .. math:: E(x) = \\sum_{(s,t)} w_{st} \\lVert S_s - T_t(x) \\rVert_F^2,
+
+    with ``T_t = T̃_t V_t⁻¹`` linear in the unknowns. The normal equations ``AᵀA x = Aᵀ c`` share one
+    matrix for x, y and z, so it is factored once (sparse Cholesky) and every pose, or a batch of
+    poses, costs one back-substitution with 3·T right-hand sides.
+
+    *Paper* formulation: the unknowns are the target vertices and one fourth vertex per matched target
+    triangle; ``T_t`` is then the full 3×3 frame map. *Gradient* formulation (Botsch et al. 2006): the
+    free fourth vertex of each target triangle takes ``T_t n = S_s n`` at the optimum, which leaves,
+    per pair, the in-plane gradient ``∇x`` of the piecewise-linear target against ``S_s``; with equal
+    weights the two give the same vertices to round-off, with ``n_t`` instead of ``n_t + m_t`` unknowns.
+    Since ``∇`` maps into the triangle's plane, ``∇ᵀ S = ∇ᵀ (S P)`` with ``P`` the projection onto the
+    plane, so no projection is needed on the right-hand side.
+
+    The right-hand side is linear in the source pose's vertices and fourth-vertex offsets:
+    ``Aᵀ c = B_x X + B_e E + b_0``; ``B_x``, ``B_e`` and ``b_0`` are precomputed sparse products.
+
+    **Global position.** The energy fixes each connected component of the target only up to a
+    translation. Each component is solved with its lowest-index vertex anchored, then translated so
+    that the mean displacement of the centroids of its matched target triangles equals the mean
+    displacement of the centroids of the source triangles they are matched to (each pair counted
+    once). The rest pose therefore returns the target rest pose exactly, and self-transfer returns the
+    source pose. A component that contains a positional constraint is placed by it instead.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    >>> pairs = np.stack([np.arange(4), np.arange(4)], axis=1)
+    >>> dt = DeformationTransfer(V, F, V, F, pairs)
+    >>> np.allclose(dt.transfer(2.0 * V + 1.0), 2.0 * V + 1.0)
+    True
+    """
+
+    def __init__(
+        self,
+        V_src,
+        F_src,
+        V_tgt,
+        F_tgt,
+        pairs,
+        *,
+        formulation: str = "gradient",
+        weighting: str = "uniform",
+        backend: str | None = None,
+        fill_unmatched: bool = True,
+    ):
+        t0 = time.perf_counter()
+        if formulation not in FORMULATIONS:
+            raise InputError(f"formulation should be one of {FORMULATIONS}, got {formulation!r}")
+        if weighting not in WEIGHTINGS:
+            raise InputError(f"weighting should be one of {WEIGHTINGS}, got {weighting!r}")
+        V_src, F_src = as_mesh(V_src, F_src, "source")
+        V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
+        pairs = as_index_pairs(pairs, F_src.shape[0], F_tgt.shape[0], "pairs", ("source face", "target face"))
+        self.V_src, self.F_src, self.V_tgt, self.F_tgt = V_src, F_src, V_tgt, F_tgt
+        self.formulation, self.weighting = formulation, weighting
+        n_s, m_s = V_src.shape[0], F_src.shape[0]
+        n_t, m_t = V_tgt.shape[0], F_tgt.shape[0]
+
+        deg_s = geo.degenerate_faces(V_src, F_src)
+        deg_t = geo.degenerate_faces(V_tgt, F_tgt)
+        ok = ~deg_s[pairs[:, 0]] & ~deg_t[pairs[:, 1]]
+        P = np.unique(pairs[ok], axis=0)
+        if P.shape[0] == 0:
+            raise InputError("no usable triangle pair: every pair involves a degenerate triangle")
+        n_identity = 0
+        extra = np.zeros((0, 2), np.int64)
+        if fill_unmatched:
+            extra, n_identity = _fill_unmatched(F_tgt, n_t, P, ~deg_t, identity_index=m_s)
+        P = np.concatenate([P, extra])
+        self.pairs = P  # energy terms: (source face or m_s for the identity, target face)
+        ps, pt = P[:, 0], P[:, 1]
+        k = P.shape[0]
+
+        # Which target unknowns the energy touches, and its connected components.
+        n_comp, label = geo.face_components(F_tgt, n_t, np.unique(pt))
+        if not fill_unmatched:
+            used = np.zeros(n_t, bool)
+            used[F_tgt[~deg_t].ravel()] = True
+            uncovered = used & (label < 0)
+            if uncovered.any():
+                raise InputError(
+                    f"{int(uncovered.sum())} target vertices lie on no matched triangle (first: vertex "
+                    f"{int(np.argmax(uncovered))}); the transfer would be singular. Use fill_unmatched=True "
+                    "or a correspondence that covers every target triangle"
+                )
+        self._label, self._n_comp = label, n_comp
+        self._verts = np.flatnonzero(label >= 0)  # target vertices that are unknowns
+
+        # Per-pair weights and the operator A (rows 3 per pair) on the target unknowns.
+        Vinv_t = geo.inverse_frames(V_tgt, F_tgt)
+        if weighting == "area":
+            da = geo.double_areas(V_tgt, F_tgt)
+            w = da[pt] / da[pt].mean()
+        else:
+            w = np.ones(k)
+        sw = np.repeat(np.sqrt(w), 3)
+        if formulation == "gradient":
+            A = geo.gradient_operator(V_tgt, F_tgt, pt, Vinv_t)
+            cols = self._verts
+        else:
+            A = geo.frame_operator(V_tgt, F_tgt, pt, Vinv_t)
+            cols = np.r_[self._verts, n_t + np.unique(pt)]
+        A = sp.diags(sw) @ A[:, cols]
+        At = A.T.tocsr()
+        self._K = (At @ A).tocsc()
+        self._n_unknowns = cols.size
+
+        # Right-hand side: Aᵀ c with c = gathered source gradients, written linear in the source pose.
+        # Row 3i+l of c is S_{s_i}[:, l], and S[:, l] = Σ_j Ṽ[:, j] V⁻¹[j, l] with Ṽ = [x2-x1, x3-x1, E].
+        Vinv_s = geo.inverse_frames(V_src, F_src)
+        Gs = geo.gradient_operator(V_src, F_src, None, Vinv_s)  # (3 m_s, n_s): the x2-x1, x3-x1 part
+        a3 = Vinv_s[:, 2, :]  # (m_s, 3): the fourth-vertex part
+        We = sp.csr_matrix(
+            (a3.ravel(), (np.arange(3 * m_s), np.repeat(np.arange(m_s), 3))), shape=(3 * m_s, m_s)
+        )
+        real = ps < m_s
+        rows = (3 * np.flatnonzero(real)[:, None] + np.arange(3)).ravel()
+        gcols = (3 * ps[real][:, None] + np.arange(3)).ravel()
+        Gather = sp.csr_matrix((np.ones(rows.size), (rows, gcols)), shape=(3 * k, 3 * m_s))
+        AtW = At @ sp.diags(sw)
+        B = (AtW @ Gather).tocsr()
+        self._Bx = (B @ Gs).tocsr()
+        self._Be = (B @ We).tocsr()
+        ident = np.flatnonzero(~real)
+        c0 = np.zeros((3 * k, 3))
+        if ident.size:
+            idr = (3 * ident[:, None] + np.arange(3)).ravel()
+            c0[idr, np.tile(np.arange(3), ident.size)] = 1.0
+        self._b0 = AtW @ c0
+
+        # Placement: pair-averaged centroid displacement of the source vs the target, per component.
+        comp_of_pair = label[F_tgt[pt, 0]]
+        self._Msrc, self._Mtgt = self._placement_operators(comp_of_pair, ps, pt, real)
+        # Anchor: the lowest-index vertex of each component (components are numbered in that order).
+        _, first = np.unique(label[self._verts], return_index=True)
+        self._anchors = self._verts[first]
+        self._pos = -np.ones(n_t + m_t, np.int64)  # target vertex -> row in the unknowns
+        self._pos[cols] = np.arange(cols.size)
+        self._factors: OrderedDict = OrderedDict()
+        self._backend_request = backend
+        self._factor_for(np.zeros(0, np.int64))  # the unconstrained factor, now
+        self.report = TransferReport(
+            formulation=formulation,
+            weighting=weighting,
+            backend=self.backend,
+            n_pairs=int(pairs.shape[0]),
+            n_energy_terms=int(k),
+            n_degenerate_source=int(deg_s.sum()),
+            n_degenerate_target=int(deg_t.sum()),
+            n_dropped_pairs=int((~ok).sum()),
+            n_filled_faces=int(extra.shape[0] - n_identity),
+            n_identity_faces=int(n_identity),
+            n_components=int(n_comp),
+            n_isolated_vertices=int(n_t - self._verts.size),
+            n_unknowns=int(self._n_unknowns),
+            factor_s=time.perf_counter() - t0,
+        )
+
+    # -- setup helpers -------------------------------------------------------------------------
+    def _placement_operators(self, comp_of_pair, ps, pt, real):
+        """Sparse averaging operators (n_comp × n_s) and (n_comp × n_t) of pair centroids."""
+        n_s, n_t, C = self.V_src.shape[0], self.V_tgt.shape[0], self._n_comp
+        cnt_t = np.bincount(comp_of_pair, minlength=C).astype(float)
+        Mt = sp.csr_matrix(
+            (np.repeat(1.0 / (3.0 * cnt_t[comp_of_pair]), 3), (np.repeat(comp_of_pair, 3), self.F_tgt[pt].ravel())),
+            shape=(C, n_t),
+        )
+        cp, sr = comp_of_pair[real], ps[real]
+        cnt_s = np.bincount(cp, minlength=C).astype(float)
+        has = cnt_s > 0
+        rows = np.repeat(cp, 3)
+        vals = np.repeat(1.0 / (3.0 * np.maximum(cnt_s[cp], 1.0)), 3)
+        colsv = self.F_src[sr].ravel()
+        # Components with no real source partner follow the mean over all real pairs.
+        if not has.all():
+            glob_vals = np.full(3 * sr.size, 1.0 / (3.0 * max(sr.size, 1)))
+            for c in np.flatnonzero(~has):
+                rows = np.r_[rows, np.full(3 * sr.size, c)]
+                vals = np.r_[vals, glob_vals]
+                colsv = np.r_[colsv, self.F_src[sr].ravel()]
+        Ms = sp.csr_matrix((vals, (rows, colsv)), shape=(C, n_s))
+        # Global mean (all real pairs) for isolated target vertices.
+        self._Mglob = sp.csr_matrix(
+            (np.full(3 * sr.size, 1.0 / (3.0 * max(sr.size, 1))), (np.zeros(3 * sr.size, int), self.F_src[sr].ravel())),
+            shape=(1, n_s),
+        )
+        return Ms, Mt
+
+    def _factor_for(self, fixed_verts: np.ndarray):
+        """The factor of K with the anchors and the given constrained vertices eliminated (cached)."""
+        key = fixed_verts.tobytes()
+        if key in self._factors:
+            self._factors.move_to_end(key)
+            return self._factors[key]
+        constrained_comp = np.zeros(self._n_comp, bool)
+        constrained_comp[self._label[fixed_verts]] = True
+        anchors = self._anchors[~constrained_comp]
+        fixed_rows = self._pos[np.r_[fixed_verts, anchors]]
+        free = np.ones(self._n_unknowns, bool)
+        free[fixed_rows] = False
+        free_rows = np.flatnonzero(free)
+        Kff = self._K[free_rows][:, free_rows]
+        try:
+            fac = CholeskyFactor(Kff, self._backend_request)
+        except NotPositiveDefiniteError as exc:
+            raise NotPositiveDefiniteError(
+                f"the transfer system is not positive definite after anchoring ({exc}); "
+                "the correspondence may leave part of the target unconstrained"
+            ) from None
+        Kfc = self._K[free_rows][:, self._pos[fixed_verts]].tocsr()
+        entry = (fac, free_rows, Kfc, constrained_comp)
+        self._factors[key] = entry
+        if len(self._factors) > _FACTOR_CACHE_SIZE:
+            self._factors.popitem(last=False)
+        return entry
+
+    @property
+    def backend(self) -> str:
+        """The sparse Cholesky backend in use."""
+        return next(iter(self._factors.values()))[0].backend
+
+    # -- per pose --------------------------------------------------------------------------------
+    def rhs(self, X: np.ndarray) -> np.ndarray:
+        """Right-hand sides ``Aᵀ c`` for a batch of source poses X (T, n_s, 3): (n_unknowns, 3T)."""
+        T = X.shape[0]
+        E = geo.fourth_vertex_offsets(X, self.F_src)
+        Xm = X.transpose(1, 0, 2).reshape(X.shape[1], 3 * T)
+        Em = E.transpose(1, 0, 2).reshape(E.shape[1], 3 * T)
+        R = self._Bx @ Xm + self._Be @ Em
+        if self._b0.any():
+            R += np.tile(self._b0, (1, T))
+        return R
+
+    def transfer(self, V_src_def, constraints=None) -> np.ndarray:
+        """Transfer one source pose (n_s, 3) or a batch (T, n_s, 3) onto the target.
+
+        Parameters
+        ----------
+        V_src_def : (n_s, 3) or (T, n_s, 3) float64
+            Deformed source pose(s), with the source rest pose's faces.
+        constraints : tuple (idx, pos), optional
+            Hard positional constraints: target vertex indices idx (c,) and their positions pos,
+            (c, 3) for every pose or (T, c, 3) per pose. The factor is cached per set of indices.
+
+        Returns
+        -------
+        (n_t, 3) or (T, n_t, 3) float64
+            The deformed target, with the target's faces.
+
+        Raises
+        ------
+        InputError
+            Bad shapes, NaN input, bad constraints.
+        """
+        X, single = as_poses(V_src_def, self.V_src.shape[0], "V_src_def")
+        T = X.shape[0]
+        n_t = self.V_tgt.shape[0]
+        if constraints is None:
+            idx = np.zeros(0, np.int64)
+            pos = np.zeros((T, 0, 3))
+        else:
+            idx, pos = self._check_constraints(constraints, T)
+        fac, free_rows, Kfc, constrained_comp = self._factor_for(idx)
+        R = self.rhs(X)[free_rows]
+        if idx.size:
+            R -= Kfc @ pos.transpose(1, 0, 2).reshape(idx.size, 3 * T)
+        Y = fac.solve(R)
+        sol = np.zeros((self._n_unknowns, 3 * T))
+        sol[free_rows] = Y
+        Xt = np.empty((n_t, 3 * T))
+        nv = self._verts.size
+        Xt[self._verts] = sol[:nv]
+        if idx.size:
+            Xt[idx] = pos.transpose(1, 0, 2).reshape(idx.size, 3 * T)
+        # Place each unconstrained component (see the class notes).
+        Xs0 = np.tile(self.V_src, (1, T))
+        Xsm = X.transpose(1, 0, 2).reshape(X.shape[1], 3 * T)
+        d_src = self._Msrc @ (Xsm - Xs0)
+        d_tgt = self._Mtgt @ (Xt - np.tile(self.V_tgt, (1, T)))
+        shift = d_src - d_tgt
+        shift[constrained_comp] = 0.0
+        lab = self._label[self._verts]
+        Xt[self._verts] += shift[lab]
+        iso = np.flatnonzero(self._label < 0)
+        if iso.size:
+            Xt[iso] = np.tile(self.V_tgt[iso], (1, T)) + self._Mglob @ (Xsm - Xs0)
+        out = Xt.reshape(n_t, T, 3).transpose(1, 0, 2)
+        if not np.all(np.isfinite(out)):
+            raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
+        out = np.ascontiguousarray(out)
+        return out[0] if single else out
+
+    def _check_constraints(self, constraints, T):
+        try:
+            idx, pos = constraints
+        except (TypeError, ValueError):
+            raise InputError("constraints should be a pair (vertex indices (c,), positions (c, 3) or (T, c, 3))") from None
+        idx = np.asarray(idx)
+        if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+            raise InputError(f"constraint indices should be a 1-D integer array, got shape {idx.shape}, dtype {idx.dtype}")
+        idx = idx.astype(np.int64)
+        n_t = self.V_tgt.shape[0]
+        if idx.size and (idx.min() < 0 or idx.max() >= n_t):
+            raise InputError(f"constraint index out of range: the target has {n_t} vertices")
+        if np.unique(idx).size != idx.size:
+            raise InputError("constraint indices contain duplicates")
+        if idx.size and np.any(self._label[idx] < 0):
+            raise InputError(f"constrained vertex {int(idx[self._label[idx] < 0][0])} is not part of the energy")
+        pos = np.asarray(pos, dtype=np.float64)
+        if pos.shape == (idx.size, 3):
+            pos = np.broadcast_to(pos, (T, idx.size, 3))
+        if pos.shape != (T, idx.size, 3):
+            raise InputError(f"constraint positions should have shape ({idx.size}, 3) or ({T}, {idx.size}, 3), got {pos.shape}")
+        if not np.all(np.isfinite(pos)):
+            raise InputError("constraint positions contain NaN or Inf")
+        order = np.argsort(idx)
+        return idx[order], np.ascontiguousarray(pos[:, order])
+
+
+def deformation_transfer(V_src, F_src, V_tgt, F_tgt, pairs, V_src_def, **kwargs) -> np.ndarray:
+    """One call: set up a :class:`DeformationTransfer` and transfer ``V_src_def`` (one pose or a batch).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    >>> P = np.c_[np.arange(4), np.arange(4)]
+    >>> np.allclose(deformation_transfer(V, F, V, F, P, V + 5.0), V + 5.0)
+    True
+    """
+    constraints = kwargs.pop("constraints", None)
+    return DeformationTransfer(V_src, F_src, V_tgt, F_tgt, pairs, **kwargs).transfer(V_src_def, constraints)
