@@ -1,0 +1,626 @@
+"""Triangle correspondence from a few marker pairs (paper §5).
+
+The source mesh is deformed onto the target: per-triangle affine transforms that are smooth
+(E_S), close to the identity (E_I) and pull the source vertices to the closest valid point of the
+target surface (E_C), with the markers as constraints, over a schedule of rising closest-point
+weights. Then triangles are matched both ways by closest compatible centroid.
+
+Steps, each a function of its own:
+
+1. :func:`fit_similarity` pre-aligns the source to the target from the markers and
+   :func:`compute_correspondence` expresses both in a unit where the target's bounding-box diagonal
+   is 1, so weights and thresholds do not depend on the meshes' units;
+2. :class:`CorrespondenceSolver` factors the fixed part of the energy once and deforms the source;
+3. :func:`match_triangles` pairs triangles of the deformed source and of the target.
+
+References
+----------
+.. [1] R. W. Sumner and J. Popović, "Deformation Transfer for Triangle Meshes", ACM Transactions on
+   Graphics 23(3) (SIGGRAPH 2004), §5, eq. 11-13.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import igl
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from . import geometry as geo
+from ._checks import InputError, as_mesh
+from .linalg import CholeskyFactor, default_backend
+from .markers import validate_markers
+
+#: The correspondence factors once per weight level: CHOLMOD through cvxopt does that fastest
+#: (reused symbolic analysis, supernodal numeric factorization); cholespy, then scipy, otherwise.
+_FACTOR_PREFERENCE = ("cholmod", "cholespy", "scipy")
+
+__all__ = [
+    "CorrespondenceParams",
+    "IterationStats",
+    "Similarity",
+    "CorrespondenceResult",
+    "CorrespondenceSolver",
+    "fit_similarity",
+    "closest_valid_points",
+    "match_triangles",
+    "compute_correspondence",
+]
+
+
+@dataclass(frozen=True)
+class CorrespondenceParams:
+    """Weights and schedule of the correspondence solve; the defaults are the documented ones.
+
+    Attributes
+    ----------
+    w_S : float
+        Smoothness weight (paper: 1.0).
+    w_I : float
+        Identity weight (paper: 0.001).
+    w_C : tuple of float
+        Closest-point weights, one per level, after a first solve with w_C = 0 (paper: 1 → 5000).
+        Default: 1, 10, 100, 1000, 5000.
+    resolves : int
+        Closest-point updates (re-solves) per w_C level, the factor of the level reused. The deformed
+        source has to slide along the target to settle; one solve per level leaves it stuck.
+    markers : {"soft", "hard"}
+        Hard markers are eliminated from the system (the paper); soft ones are pulled with weight
+        ``w_M`` and so can give way where a marker is placed inaccurately.
+    w_M : float
+        Weight of a soft marker (per marker, against the per-vertex closest-point weight).
+    match_threshold : float
+        Largest centroid distance of a matched triangle pair, as a fraction of the target's
+        bounding-box diagonal.
+    candidates : int
+        Nearest target triangles examined when the closest point's normal is not compatible, and
+        when matching triangles.
+    """
+
+    w_S: float = 1.0
+    w_I: float = 0.001
+    w_C: tuple = (1.0, 10.0, 100.0, 1000.0, 5000.0)
+    resolves: int = 4
+    markers: str = "soft"
+    w_M: float = 1000.0
+    match_threshold: float = 0.05
+    candidates: int = 16
+
+    def __post_init__(self):
+        if self.markers not in ("soft", "hard"):
+            raise InputError(f"markers should be 'soft' or 'hard', got {self.markers!r}")
+        for name in ("w_S", "w_I", "w_M", "match_threshold"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise InputError(f"{name} should be a positive number, got {v!r}")
+        wc = tuple(float(x) for x in self.w_C)
+        if not all(np.isfinite(x) and x > 0 for x in wc):
+            raise InputError(f"w_C should be positive numbers, got {self.w_C!r}")
+        object.__setattr__(self, "w_C", wc)
+        if int(self.resolves) < 1 or int(self.candidates) < 1:
+            raise InputError("resolves and candidates should be at least 1")
+
+
+@dataclass(frozen=True)
+class IterationStats:
+    """One solve of the correspondence schedule."""
+
+    level: int
+    w_C: float
+    resolve: int
+    E_S: float
+    E_I: float
+    E_C: float
+    valid_fraction: float
+    mean_distance: float
+    time_s: float
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``x ↦ s R x + t`` (rotation R, uniform scale s, translation t)."""
+
+    R: np.ndarray
+    s: float
+    t: np.ndarray
+
+    def apply(self, V: np.ndarray) -> np.ndarray:
+        """Apply to points (n, 3)."""
+        return self.s * V @ self.R.T + self.t
+
+
+@dataclass(frozen=True)
+class CorrespondenceResult:
+    """The result of :func:`compute_correspondence`.
+
+    Attributes
+    ----------
+    pairs : (k, 2) int64
+        (source face, target face), sorted, unique.
+    V_src_deformed : (n_s, 3) float64
+        The source deformed onto the target, in the target's coordinates.
+    similarity : Similarity
+        The marker pre-alignment of the source into the target's coordinates.
+    coverage_source, coverage_target : float
+        Share of source / target triangles in at least one pair.
+    marker_rms_before, marker_rms_after : float
+        RMS marker distance (source marker vertex to target marker vertex) before and after the
+        pre-alignment, ÷ the target's bounding-box diagonal.
+    marker_rms_deformed : float
+        The same on the deformed source (0 for hard markers).
+    iterations : list of IterationStats
+    time_s : float
+        Whole correspondence, pre-alignment to matching.
+    params : CorrespondenceParams
+    """
+
+    pairs: np.ndarray
+    V_src_deformed: np.ndarray
+    similarity: Similarity
+    coverage_source: float
+    coverage_target: float
+    marker_rms_before: float
+    marker_rms_after: float
+    marker_rms_deformed: float
+    iterations: list = field(default_factory=list)
+    time_s: float = 0.0
+    params: CorrespondenceParams = field(default_factory=CorrespondenceParams)
+
+    def stats(self) -> dict:
+        """A JSON-ready summary."""
+        return {
+            "time_s": self.time_s,
+            "n_pairs": int(self.pairs.shape[0]),
+            "coverage_source": self.coverage_source,
+            "coverage_target": self.coverage_target,
+            "marker_rms_before": self.marker_rms_before,
+            "marker_rms_after": self.marker_rms_after,
+            "marker_rms_deformed": self.marker_rms_deformed,
+            "iterations": [asdict(it) for it in self.iterations],
+            "params": asdict(self.params),
+        }
+
+
+def fit_similarity(P: np.ndarray, Q: np.ndarray) -> Similarity:
+    """Least-squares similarity ``Q ≈ s R P + t`` (Umeyama 1991), a proper rotation.
+
+    Parameters
+    ----------
+    P, Q : (l, 3) float64
+        Corresponding points, l ≥ 3 and not all collinear.
+
+    Notes
+    -----
+    With centred points ``P̄, Q̄`` and ``Σ = Q̄ᵀ P̄ / l = U D Wᵀ``: ``R = U diag(1, 1, det(U Wᵀ)) Wᵀ``,
+    ``s = tr(diag(d) D) / σ_P²``, ``t = μ_Q − s R μ_P``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> P = np.eye(3); Q = 2 * P + 1
+    >>> S = fit_similarity(np.r_[P, [[0, 0, 0]]], np.r_[Q, [[1, 1, 1]]])
+    >>> round(S.s, 12), np.allclose(S.R, np.eye(3))
+    (2.0, True)
+    """
+    mp, mq = P.mean(axis=0), Q.mean(axis=0)
+    Pc, Qc = P - mp, Q - mq
+    var_p = float(np.mean(np.sum(Pc**2, axis=1)))
+    if P.shape[0] < 3 or var_p <= 0:
+        raise InputError("at least 3 distinct markers are needed to align the meshes")
+    U, D, Wt = np.linalg.svd(Qc.T @ Pc / P.shape[0])
+    d = np.ones(3)
+    if np.linalg.det(U @ Wt) < 0:
+        d[2] = -1.0
+    R = U @ np.diag(d) @ Wt
+    s = float(np.sum(D * d) / var_p)
+    if not s > 0:
+        raise InputError("the markers do not determine an alignment (they are collinear or coincident)")
+    return Similarity(R=R, s=s, t=mq - s * R @ mp)
+
+
+def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (n, 3); zero where undefined."""
+    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    N = np.zeros_like(V)
+    for k in range(3):
+        for d in range(3):
+            N[:, d] += np.bincount(F[:, k], weights=c[:, d], minlength=V.shape[0])
+    norm = np.linalg.norm(N, axis=1, keepdims=True)
+    np.divide(N, norm, out=N, where=norm > 0)
+    return N
+
+
+def _closest_points_on_triangles(P, A, B, C):
+    """Closest points of points P (k, 3) on triangles (A, B, C) (k, 3 each), vectorised.
+
+    Region tests of Ericson, *Real-Time Collision Detection* §5.1.5, written for arrays.
+    """
+    ab, ac, ap = B - A, C - A, P - A
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = P - B
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = P - C
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    denom = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(denom != 0, vb / denom, 0.0)
+        w = np.where(denom != 0, vc / denom, 0.0)
+        out = A + ab * v[:, None] + ac * w[:, None]  # interior
+        # Edges.
+        t_ab = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        out[m] = (A + ab * t_ab[:, None])[m]
+        t_ac = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        out[m] = (A + ac * t_ac[:, None])[m]
+        t_bc = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
+        m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+        out[m] = (B + (C - B) * t_bc[:, None])[m]
+    # Vertices last: they take precedence.
+    m = (d1 <= 0) & (d2 <= 0)
+    out[m] = A[m]
+    m = (d3 >= 0) & (d4 <= d3)
+    out[m] = B[m]
+    m = (d6 >= 0) & (d5 <= d6)
+    out[m] = C[m]
+    return out
+
+
+def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidates=16):
+    """Closest point on the surface (V, F) whose face normal is within 90° of the normal at P.
+
+    Parameters
+    ----------
+    P : (k, 3) float64
+        Query points.
+    N : (k, 3) float64
+        Unit normals at the query points.
+    V, F : the surface.
+    tree : igl.AABB
+        Initialised on (V, F).
+    face_normals : (m, 3) float64
+        Unit normals of (V, F).
+    centroid_tree : scipy.spatial.cKDTree
+        On the centroids of (V, F), to look for valid faces when the closest one is not.
+    candidates : int
+        How many nearest faces (by centroid) to examine for a query whose closest face is not valid.
+
+    Returns
+    -------
+    C : (k, 3) float64
+        Closest valid points (undefined where not valid).
+    face : (k,) int64
+        Their faces, -1 where no valid point was found.
+    valid : (k,) bool
+
+    Notes
+    -----
+    The closest point of the whole surface (libigl's AABB) is taken when its face normal ``n_f``
+    satisfies ``n_f · n_P > 0``; otherwise the closest point among the ``candidates`` faces nearest
+    by centroid that pass the test; a query with none is marked invalid and is left out of E_C.
+    """
+    _, I, C = tree.squared_distance(V, F, np.ascontiguousarray(P))
+    valid = np.einsum("ij,ij->i", face_normals[I], N) > 0
+    face = np.where(valid, I, -1)
+    bad = np.flatnonzero(~valid)
+    if bad.size:
+        k = min(int(candidates), F.shape[0])
+        _, cand = centroid_tree.query(P[bad], k=k)
+        cand = cand.reshape(bad.size, k)
+        Q = np.repeat(P[bad], k, axis=0)
+        cf = cand.ravel()
+        CP = _closest_points_on_triangles(Q, V[F[cf, 0]], V[F[cf, 1]], V[F[cf, 2]])
+        d2 = np.sum((CP - Q) ** 2, axis=1).reshape(bad.size, k)
+        ok = (np.einsum("ij,ij->i", face_normals[cf], np.repeat(N[bad], k, axis=0)) > 0).reshape(bad.size, k)
+        d2[~ok] = np.inf
+        j = np.argmin(d2, axis=1)
+        found = np.isfinite(d2[np.arange(bad.size), j])
+        sel = bad[found]
+        C[sel] = CP.reshape(bad.size, k, 3)[found, j[found]]
+        face[sel] = cand[found, j[found]]
+        valid[sel] = True
+    return C, face, valid
+
+
+class CorrespondenceSolver:
+    """Deform a source mesh onto a target surface (Sumner & Popović 2004, §5), factor reused per level.
+
+    The unknowns are the deformed source vertices and one fourth vertex per source triangle. The
+    fixed part of the normal matrix, ``w_S A_Sᵀ A_S + w_I A_Iᵀ A_I`` (+ soft markers), is assembled once;
+    each w_C level adds ``w_C`` on the diagonal of the vertices whose closest point is valid at the
+    level's start and is factored once; its re-solves update only the closest points (right-hand side).
+    A vertex whose closest point turns invalid during a level is held where it is for the rest of it.
+
+    Parameters
+    ----------
+    V_src : (n_s, 3) float64
+        Source rest pose, already in the working frame (aligned and scaled).
+    F_src : (m_s, 3) int64
+    V_tgt : (n_t, 3) float64
+        Target surface in the same frame.
+    F_tgt : (m_t, 3) int64
+    markers : (l, 2) int64
+        (source vertex, target vertex) pairs.
+    params : CorrespondenceParams
+
+    Notes
+    -----
+    With ``T_j`` the transform of source triangle j (linear in the unknowns, eq. 5-8 of the paper)
+    and ``c_i`` the closest valid target point of deformed vertex ``ṽ_i``:
+
+    .. math:: E = w_S \\sum_{i \\sim j} \\lVert T_i - T_j \\rVert_F^2 + w_I \\sum_j \\lVert T_j - I \\rVert_F^2
+              + w_C \\sum_i \\lVert ṽ_i - c_i \\rVert^2 \\;(+\\; w_M \\sum_{markers} \\lVert ṽ_s - v_t \\rVert^2)
+
+    where ``i ∼ j`` runs over triangles sharing an edge. x, y and z share the matrix.
+    """
+
+    def __init__(self, V_src, F_src, V_tgt, F_tgt, markers, params: CorrespondenceParams | None = None):
+        self.params = params or CorrespondenceParams()
+        self.V_src, self.F_src, self.V_tgt, self.F_tgt = V_src, F_src, V_tgt, F_tgt
+        self.markers = markers
+        n, m = V_src.shape[0], F_src.shape[0]
+        self.n, self.m, self.N = n, m, n + m
+        pr = self.params
+        t0 = time.perf_counter()
+        A = geo.frame_operator(V_src, F_src)  # (3m, N)
+        adj = _edge_adjacency(F_src, n)
+        rows_i = (3 * adj[:, 0][:, None] + np.arange(3)).ravel()
+        rows_j = (3 * adj[:, 1][:, None] + np.arange(3)).ravel()
+        A_S = (A[rows_i] - A[rows_j]).tocsr()
+        self._A_S, self._A_I = A_S, A
+        K0 = pr.w_S * (A_S.T @ A_S) + pr.w_I * (A.T @ A)
+        # Identity target: row 3j+l of A applied to coordinate c should be δ_lc.
+        I_rhs = np.zeros((3 * m, 3))
+        I_rhs[np.arange(3 * m), np.tile(np.arange(3), m)] = 1.0
+        self._I_rhs = I_rhs
+        b0 = pr.w_I * (A.T @ I_rhs)
+        self._marker_src = markers[:, 0]
+        self._marker_pos = V_tgt[markers[:, 1]]
+        if pr.markers == "soft":
+            K0 = K0 + sp.coo_matrix(
+                (np.full(len(markers), pr.w_M), (self._marker_src, self._marker_src)), shape=(self.N, self.N)
+            )
+            b0 = b0.copy()
+            b0[self._marker_src] += pr.w_M * self._marker_pos
+            self._free = np.arange(self.N)
+        else:
+            free = np.ones(self.N, bool)
+            free[self._marker_src] = False
+            self._free = np.flatnonzero(free)
+        K0 = K0.tocsc()
+        self._K0, self._b0 = K0, b0
+        if pr.markers == "hard":
+            fixed = self._marker_src
+            self._Kfc = K0[self._free][:, fixed].tocsr()
+            self._b0 = b0[self._free] - self._Kfc @ self._marker_pos
+            self._K0 = K0[self._free][:, self._free].tocsc()
+        self._K0.sort_indices()
+        self._diag_pos = _diagonal_positions(self._K0)
+        # Surface queries on the target: built once (the target does not move).
+        self._tree = igl.AABB()
+        self._tree.init(V_tgt, F_tgt)
+        self._tn = geo.face_normals(V_tgt, F_tgt)
+        self._ctree = cKDTree(V_tgt[F_tgt].mean(axis=1))
+        # Free-row index of each vertex (-1 if eliminated).
+        self._row = -np.ones(self.N, np.int64)
+        self._row[self._free] = np.arange(self._free.size)
+        self.setup_s = time.perf_counter() - t0
+
+    def _full(self, y: np.ndarray) -> np.ndarray:
+        """All unknowns (N, 3) from the free ones."""
+        if self.params.markers == "soft":
+            return y
+        x = np.empty((self.N, 3))
+        x[self._free] = y
+        x[self._marker_src] = self._marker_pos
+        return x
+
+    def energies(self, x: np.ndarray, C=None, valid=None):
+        """(E_S, E_I, E_C) of the unknowns x (N, 3), the E_C part without its weight."""
+        e_s = float(np.sum((self._A_S @ x) ** 2))
+        e_i = float(np.sum((self._A_I @ x - self._I_rhs) ** 2))
+        e_c = 0.0 if C is None else float(np.sum((x[: self.n][valid] - C[valid]) ** 2))
+        return e_s, e_i, e_c
+
+    def solve(self, progress: Callable[[IterationStats], None] | None = None):
+        """Run the schedule; return the deformed source vertices (n_s, 3) and the iteration stats."""
+        pr = self.params
+        stats = []
+        t = time.perf_counter()
+        fac = CholeskyFactor(self._K0, default_backend(_FACTOR_PREFERENCE))
+        self.backend = fac.backend
+        x = self._full(fac.solve(self._b0))
+        e = self.energies(x)
+        stats.append(IterationStats(0, 0.0, 0, *e, 0.0, float("nan"), time.perf_counter() - t))
+        if progress:
+            progress(stats[-1])
+        verts = np.arange(self.n)
+        for level, wc in enumerate(pr.w_C, start=1):
+            t = time.perf_counter()
+            V = x[: self.n]
+            C, _, valid = closest_valid_points(
+                V, _vertex_normals(V, self.F_src), self.V_tgt, self.F_tgt, self._tree, self._tn, self._ctree,
+                pr.candidates,
+            )
+            active = valid.copy()
+            if pr.markers == "hard":
+                active[self._marker_src] = False
+            rows = self._row[verts[active]]
+            K = self._K0.copy()
+            K.data[self._diag_pos[rows]] += wc  # same pattern: the symbolic analysis is reused
+            fac.refactor(K)
+            for r in range(pr.resolves):
+                if r > 0:
+                    t = time.perf_counter()
+                    V = x[: self.n]
+                    Cn, _, vn = closest_valid_points(
+                        V, _vertex_normals(V, self.F_src), self.V_tgt, self.F_tgt, self._tree, self._tn,
+                        self._ctree, pr.candidates,
+                    )
+                    # Vertices active in this level's matrix whose point turned invalid stay put.
+                    C = np.where(vn[:, None], Cn, V)
+                    valid = vn
+                b = self._b0.copy()
+                b[rows] += wc * C[active]
+                x = self._full(fac.solve(b))
+                e = self.energies(x, C, active & valid)
+                dist = float(np.mean(np.linalg.norm(x[: self.n][active] - C[active], axis=1))) if active.any() else 0.0
+                stats.append(
+                    IterationStats(level, wc, r, *e, float(valid.mean()), dist, time.perf_counter() - t)
+                )
+                if progress:
+                    progress(stats[-1])
+        return x[: self.n].copy(), stats
+
+
+def _diagonal_positions(K: sp.csc_matrix) -> np.ndarray:
+    """Index into ``K.data`` of each diagonal entry (K in CSC with sorted indices, full diagonal)."""
+    cols = np.repeat(np.arange(K.shape[1]), np.diff(K.indptr))
+    pos = np.flatnonzero(K.indices == cols)
+    assert pos.size == K.shape[0], "every unknown has a diagonal entry (the identity term)"
+    return pos
+
+
+def _edge_adjacency(F: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Pairs of triangles sharing an edge: libigl's triangle_triangle_adjacency on an edge-manifold
+    mesh, :func:`geometry.face_adjacency` otherwise (libigl's routine assumes manifold edges)."""
+    manifold = bool(igl.is_edge_manifold(F)[0])
+    if not manifold:
+        return geo.face_adjacency(F, n_vertices)
+    TT, _ = igl.triangle_triangle_adjacency(F)
+    i = np.repeat(np.arange(F.shape[0]), 3)
+    j = TT.ravel()
+    keep = (j >= 0) & (i < j)
+    return np.stack([i[keep], j[keep]], axis=1).astype(np.int64)
+
+
+def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16):
+    """Match triangles of two overlapping surfaces both ways by closest compatible centroid.
+
+    Parameters
+    ----------
+    V_a, F_a : the deformed source.
+    V_b, F_b : the target.
+    threshold : float
+        Largest centroid distance, in the meshes' units.
+    candidates : int
+        How many nearest centroids to examine for a compatible one.
+
+    Returns
+    -------
+    pairs : (k, 2) int64
+        Unique, sorted (face of a, face of b).
+    coverage_a, coverage_b : float
+        Share of the faces of a / of b that are in at least one pair.
+
+    Notes
+    -----
+    Compatible: centroid distance ≤ ``threshold`` and normals within 90° (``n_a · n_b > 0``). Each
+    triangle of a takes its closest compatible triangle of b and each triangle of b its closest
+    compatible triangle of a; the union of both lists, without duplicates, is the correspondence
+    (Sumner & Popović 2004, §5).
+    """
+    ca, cb = V_a[F_a].mean(axis=1), V_b[F_b].mean(axis=1)
+    na, nb = geo.face_normals(V_a, F_a), geo.face_normals(V_b, F_b)
+
+    def one_way(cq, nq, tree, nr):
+        k = min(int(candidates), nr.shape[0])
+        d, j = tree.query(cq, k=k, distance_upper_bound=threshold)
+        d, j = d.reshape(len(cq), k), j.reshape(len(cq), k)
+        hit = np.isfinite(d)
+        jj = np.where(hit, j, 0)
+        ok = hit & (np.einsum("ikd,id->ik", nr[jj], nq) > 0)
+        first = np.argmax(ok, axis=1)
+        found = ok[np.arange(len(cq)), first]
+        return np.flatnonzero(found), jj[np.arange(len(cq)), first][found]
+
+    ia, ja = one_way(ca, na, cKDTree(cb), nb)
+    ib, jb = one_way(cb, nb, cKDTree(ca), na)
+    pairs = np.unique(np.r_[np.c_[ia, ja], np.c_[jb, ib]].astype(np.int64), axis=0)
+    cov_a = np.unique(pairs[:, 0]).size / F_a.shape[0]
+    cov_b = np.unique(pairs[:, 1]).size / F_b.shape[0]
+    return pairs, float(cov_a), float(cov_b)
+
+
+def compute_correspondence(
+    V_src,
+    F_src,
+    V_tgt,
+    F_tgt,
+    markers,
+    params: CorrespondenceParams | None = None,
+    progress: Callable[[IterationStats], None] | None = None,
+) -> CorrespondenceResult:
+    """Triangle correspondence between a source and a target rest mesh from marker pairs.
+
+    Parameters
+    ----------
+    V_src, F_src : (n_s, 3) float64, (m_s, 3) int64
+        Source rest mesh.
+    V_tgt, F_tgt : (n_t, 3) float64, (m_t, 3) int64
+        Target rest mesh.
+    markers : (l, 2) int64
+        (source vertex, target vertex) pairs, l ≥ 3.
+    params : CorrespondenceParams, optional
+        Weights and schedule (defaults documented there).
+    progress : callable, optional
+        Called with an :class:`IterationStats` after every solve.
+
+    Returns
+    -------
+    CorrespondenceResult
+
+    Notes
+    -----
+    The source is pre-aligned by the similarity that best maps its marker vertices onto the
+    target's (:func:`fit_similarity`), then both meshes are expressed in a unit where the target's
+    bounding-box diagonal is 1 (so the weights and the matching threshold mean the same for a mesh
+    in millimetres and one in metres). The source is deformed onto the target
+    (:class:`CorrespondenceSolver`), and the triangles are matched (:func:`match_triangles`).
+    """
+    t0 = time.perf_counter()
+    params = params or CorrespondenceParams()
+    V_src, F_src = as_mesh(V_src, F_src, "source")
+    V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
+    markers = validate_markers(markers, V_src.shape[0], V_tgt.shape[0])
+    if markers.shape[0] < 3:
+        raise InputError(f"at least 3 markers are needed, got {markers.shape[0]}")
+    diag = geo.bounding_box_diagonal(V_tgt)
+    P, Q = V_src[markers[:, 0]], V_tgt[markers[:, 1]]
+    sim = fit_similarity(P, Q)
+
+    def rms(a, b):
+        return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=1))) / diag)
+
+    before = rms(P, Q)
+    Vs_al = sim.apply(V_src)
+    after = rms(Vs_al[markers[:, 0]], Q)
+    # Working frame: target bounding box centred at 0, diagonal 1.
+    centre = 0.5 * (V_tgt.max(axis=0) + V_tgt.min(axis=0))
+    Vs_w = (Vs_al - centre) / diag
+    Vt_w = (V_tgt - centre) / diag
+    solver = CorrespondenceSolver(Vs_w, F_src, Vt_w, F_tgt, markers, params)
+    Vd_w, iters = solver.solve(progress)
+    pairs, cov_s, cov_t = match_triangles(Vd_w, F_src, Vt_w, F_tgt, params.match_threshold, params.candidates)
+    V_def = Vd_w * diag + centre
+    deformed = rms(V_def[markers[:, 0]], Q)
+    return CorrespondenceResult(
+        pairs=pairs,
+        V_src_deformed=V_def,
+        similarity=sim,
+        coverage_source=cov_s,
+        coverage_target=cov_t,
+        marker_rms_before=before,
+        marker_rms_after=after,
+        marker_rms_deformed=deformed,
+        iterations=iters,
+        time_s=time.perf_counter() - t0,
+        params=params,
+    )
