@@ -79,16 +79,19 @@ class CorrespondenceParams:
     candidates : int
         Nearest target triangles examined when the closest point's normal is not compatible, and
         when matching triangles.
+    anderson : int
+        History length of the Anderson acceleration of the re-solves within a level (0: off).
     """
 
     w_S: float = 1.0
     w_I: float = 0.001
     w_C: tuple = (1.0, 10.0, 100.0, 1000.0, 5000.0)
-    resolves: int = 4
+    resolves: tuple = (1, 1, 4, 16, 12)
     markers: str = "soft"
-    w_M: float = 1000.0
+    w_M: float = 100.0
     match_threshold: float = 0.05
-    candidates: int = 16
+    candidates: int = 64
+    anderson: int = 5
 
     def __post_init__(self):
         if self.markers not in ("soft", "hard"):
@@ -101,8 +104,12 @@ class CorrespondenceParams:
         if not all(np.isfinite(x) and x > 0 for x in wc):
             raise InputError(f"w_C should be positive numbers, got {self.w_C!r}")
         object.__setattr__(self, "w_C", wc)
-        if int(self.resolves) < 1 or int(self.candidates) < 1:
-            raise InputError("resolves and candidates should be at least 1")
+        r = (self.resolves,) * len(wc) if np.ndim(self.resolves) == 0 else tuple(self.resolves)
+        if len(r) != len(wc) or any(int(x) != x or x < 1 for x in r):
+            raise InputError(f"resolves should be a whole number ≥ 1 or one per w_C level, got {self.resolves!r}")
+        object.__setattr__(self, "resolves", tuple(int(x) for x in r))
+        if int(self.candidates) < 1:
+            raise InputError("candidates should be at least 1")
 
 
 @dataclass(frozen=True)
@@ -273,6 +280,23 @@ def _closest_points_on_triangles(P, A, B, C):
     return out
 
 
+#: libigl's AABB answers a batch of queries on several threads only above this many points.
+_AABB_PARALLEL_MIN = 10001
+
+
+def _aabb_query(tree, V, F, P):
+    """``tree.squared_distance`` for points P, padded to the size at which libigl uses its threads.
+
+    Padding a batch of 8431 queries to 10001 (copies of the first point, dropped again) takes 14 ms
+    instead of 21 ms on two cores (measured with the horse against the camel).
+    """
+    k = P.shape[0]
+    if 0 < k < _AABB_PARALLEL_MIN:
+        P = np.concatenate([P, np.broadcast_to(P[:1], (_AABB_PARALLEL_MIN - k, 3))])
+    d2, I, C = tree.squared_distance(V, F, np.ascontiguousarray(P))
+    return d2[:k], I[:k], C[:k]
+
+
 def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidates=16):
     """Closest point on the surface (V, F) whose face normal is within 90° of the normal at P.
 
@@ -306,7 +330,7 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
     satisfies ``n_f · n_P > 0``; otherwise the closest point among the ``candidates`` faces nearest
     by centroid that pass the test; a query with none is marked invalid and is left out of E_C.
     """
-    _, I, C = tree.squared_distance(V, F, np.ascontiguousarray(P))
+    _, I, C = _aabb_query(tree, V, F, P)
     valid = np.einsum("ij,ij->i", face_normals[I], N) > 0
     face = np.where(valid, I, -1)
     bad = np.flatnonzero(~valid)
@@ -429,6 +453,34 @@ class CorrespondenceSolver:
         e_c = 0.0 if C is None else float(np.sum((x[: self.n][valid] - C[valid]) ** 2))
         return e_s, e_i, e_c
 
+    def _accelerate(self, Vq: np.ndarray, G: np.ndarray, hist_f: list, hist_g: list) -> np.ndarray:
+        """Next query positions for the fixed-point map ``G(Vq)`` (solve with the closest points of Vq).
+
+        Anderson acceleration (type II, history ``params.anderson``): with residuals ``f = G − Vq``,
+        take ``G_k − ΔG γ`` where ``γ`` minimises ``‖f_k − ΔF γ‖``. Closest-point iterations creep
+        along the surface; extrapolating over the last few steps moves the mesh there in far fewer
+        solves. The history restarts when the residual grows (a safeguard against the closest-point
+        map's jumps). With ``anderson=0`` this is the plain iteration ``Vq ← G``.
+        """
+        m = self.params.anderson
+        if m <= 0:
+            return G
+        f = (G - Vq).ravel()
+        if hist_f and f @ f > hist_f[-1] @ hist_f[-1]:
+            hist_f.clear()
+            hist_g.clear()
+        hist_f.append(f)
+        hist_g.append(G.ravel())
+        if len(hist_f) > m + 1:
+            hist_f.pop(0)
+            hist_g.pop(0)
+        if len(hist_f) < 2:
+            return G
+        dF = np.diff(np.array(hist_f), axis=0)
+        dG = np.diff(np.array(hist_g), axis=0)
+        gamma, *_ = np.linalg.lstsq(dF.T, f, rcond=None)
+        return (G.ravel() - dG.T @ gamma).reshape(G.shape)
+
     def solve(self, progress: Callable[[IterationStats], None] | None = None):
         """Run the schedule; return the deformed source vertices (n_s, 3) and the iteration stats."""
         pr = self.params
@@ -456,20 +508,23 @@ class CorrespondenceSolver:
             K = self._K0.copy()
             K.data[self._diag_pos[rows]] += wc  # same pattern: the symbolic analysis is reused
             fac.refactor(K)
-            for r in range(pr.resolves):
+            Vq = x[: self.n]  # where the closest points are queried
+            hist_f: list = []
+            hist_g: list = []
+            for r in range(pr.resolves[level - 1]):
                 if r > 0:
                     t = time.perf_counter()
-                    V = x[: self.n]
                     Cn, _, vn = closest_valid_points(
-                        V, _vertex_normals(V, self.F_src), self.V_tgt, self.F_tgt, self._tree, self._tn,
+                        Vq, _vertex_normals(Vq, self.F_src), self.V_tgt, self.F_tgt, self._tree, self._tn,
                         self._ctree, pr.candidates,
                     )
                     # Vertices active in this level's matrix whose point turned invalid stay put.
-                    C = np.where(vn[:, None], Cn, V)
+                    C = np.where(vn[:, None], Cn, Vq)
                     valid = vn
                 b = self._b0.copy()
                 b[rows] += wc * C[active]
                 x = self._full(fac.solve(b))
+                Vq = self._accelerate(Vq, x[: self.n], hist_f, hist_g)
                 e = self.energies(x, C, active & valid)
                 dist = float(np.mean(np.linalg.norm(x[: self.n][active] - C[active], axis=1))) if active.any() else 0.0
                 stats.append(
@@ -530,16 +585,26 @@ def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16):
     ca, cb = V_a[F_a].mean(axis=1), V_b[F_b].mean(axis=1)
     na, nb = geo.face_normals(V_a, F_a), geo.face_normals(V_b, F_b)
 
-    def one_way(cq, nq, tree, nr):
-        k = min(int(candidates), nr.shape[0])
-        d, j = tree.query(cq, k=k, distance_upper_bound=threshold)
+    def nearest_compatible(cq, nq, tree, nr, k):
+        k = min(int(k), nr.shape[0])
+        d, j = tree.query(cq, k=k, distance_upper_bound=threshold, workers=-1)
         d, j = d.reshape(len(cq), k), j.reshape(len(cq), k)
         hit = np.isfinite(d)
         jj = np.where(hit, j, 0)
         ok = hit & (np.einsum("ikd,id->ik", nr[jj], nq) > 0)
         first = np.argmax(ok, axis=1)
         found = ok[np.arange(len(cq)), first]
-        return np.flatnonzero(found), jj[np.arange(len(cq)), first][found]
+        return found, jj[np.arange(len(cq)), first]
+
+    def one_way(cq, nq, tree, nr):
+        # Most triangles find a compatible partner among the 8 nearest; look further for the rest.
+        found, j = nearest_compatible(cq, nq, tree, nr, min(8, candidates))
+        rest = np.flatnonzero(~found)
+        if rest.size and candidates > 8:
+            f2, j2 = nearest_compatible(cq[rest], nq[rest], tree, nr, candidates)
+            found[rest[f2]] = True
+            j[rest[f2]] = j2[f2]
+        return np.flatnonzero(found), j[found]
 
     ia, ja = one_way(ca, na, cKDTree(cb), nb)
     ib, jb = one_way(cb, nb, cKDTree(ca), na)

@@ -350,3 +350,21 @@ def face_components(F: np.ndarray, n_vertices: int, faces: np.ndarray | None = N
 def bounding_box_diagonal(V: np.ndarray) -> float:
     """Length of the diagonal of the axis-aligned bounding box of ``V``."""
     return float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+
+
+def translation_free_errors(V: np.ndarray, V_ref: np.ndarray) -> np.ndarray:
+    """Per-vertex distances between ``V`` and ``V_ref`` after removing the best translation.
+
+    Parameters
+    ----------
+    V, V_ref : (n, 3) or (T, n, 3) float64
+
+    Returns
+    -------
+    (n,) or (T, n) float64
+        ``|v_i − r_i − t|`` with ``t = mean(V − V_ref)``, the translation that minimises the sum of
+        squared distances.
+    """
+    D = V - V_ref
+    D = D - D.mean(axis=-2, keepdims=True)
+    return np.linalg.norm(D, axis=-1)

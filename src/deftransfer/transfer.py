@@ -15,6 +15,7 @@ References
 
 from __future__ import annotations
 
+import os
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -130,6 +131,67 @@ def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
     filled[unmatched[filled[unmatched] < 0]] = identity_index
     extra = np.stack([filled[unmatched], unmatched], axis=1)
     return extra, n_identity
+
+
+def _vertex_major(X: np.ndarray) -> np.ndarray:
+    """Poses (T, n, 3) as a C-contiguous (n, 3, T) array: row i holds vertex i's coordinates over
+    the batch, coordinate by coordinate, so that (n, 3T) columns are ordered c·T + t."""
+    return np.ascontiguousarray(X.transpose(1, 2, 0))
+
+
+def _fourth_vertex_offsets_vertex_major(Xm: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """:func:`geometry.fourth_vertex_offsets` for poses stored vertex-major, (n, 3, T) → (m, 3, T).
+
+    The same formula, arranged for the hot path: row gathers of contiguous (3, T) blocks and the
+    cross product written out per component on contiguous length-T rows.
+    """
+    a = Xm[F[:, 0]]
+    e1 = Xm[F[:, 1]] - a
+    e2 = Xm[F[:, 2]] - a
+    x1, y1, z1 = e1[:, 0], e1[:, 1], e1[:, 2]
+    x2, y2, z2 = e2[:, 0], e2[:, 1], e2[:, 2]
+    c = a  # reuse the buffer
+    np.subtract(y1 * z2, z1 * y2, out=c[:, 0])
+    np.subtract(z1 * x2, x1 * z2, out=c[:, 1])
+    np.subtract(x1 * y2, y1 * x2, out=c[:, 2])
+    norm = np.sqrt(np.sqrt(c[:, 0] ** 2 + c[:, 1] ** 2 + c[:, 2] ** 2))  # |c|^(1/2)
+    scale = np.zeros_like(norm)
+    np.divide(1.0, norm, out=scale, where=norm > 0)
+    c *= scale[:, None, :]
+    return c
+
+
+#: Doubles per work block of the fourth-vertex computation: small enough to stay in cache.
+_BLOCK_DOUBLES = 150_000
+_POOL = None
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)))
+    return _POOL
+
+
+def _fourth_vertex_offsets_blocked(Xm: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """:func:`_fourth_vertex_offsets_vertex_major` over blocks of faces that fit in cache, on threads.
+
+    numpy releases the GIL in its element-wise loops, so blocks run in parallel; on the 48-frame
+    gallop this takes 12 ms instead of 47 ms for the whole array at once (2 cores).
+    """
+    m, T = F.shape[0], Xm.shape[2]
+    B = max(64, _BLOCK_DOUBLES // (3 * T))
+    if m <= B:
+        return _fourth_vertex_offsets_vertex_major(Xm, F)
+    out = np.empty((m, 3, T))
+
+    def job(s):
+        out[s : s + B] = _fourth_vertex_offsets_vertex_major(Xm, F[s : s + B])
+
+    list(_pool().map(job, range(0, m, B)))
+    return out
 
 
 class DeformationTransfer:
@@ -304,6 +366,9 @@ class DeformationTransfer:
         # Placement: pair-averaged centroid displacement of the source vs the target, per component.
         comp_of_pair = label[F_tgt[pt, 0]]
         self._Msrc, self._Mtgt = self._placement_operators(comp_of_pair, ps, pt, real)
+        self._Msrc_rest = self._Msrc @ V_src
+        self._Mtgt_rest = self._Mtgt @ V_tgt
+        self._Mglob_rest = self._Mglob @ V_src
         # Anchor: the lowest-index vertex of each component (components are numbered in that order).
         _, first = np.unique(label[self._verts], return_index=True)
         self._anchors = self._verts[first]
@@ -381,7 +446,10 @@ class DeformationTransfer:
                 "the correspondence may leave part of the target unconstrained"
             ) from None
         Kfc = self._K[free_rows][:, self._pos[fixed_verts]].tocsr()
-        entry = (fac, free_rows, Kfc, constrained_comp)
+        # Rows of the solution that are target vertices (the rest are fourth vertices), and which.
+        y_rows = np.flatnonzero(free_rows < self._verts.size)
+        y_verts = self._verts[free_rows[y_rows]]
+        entry = (fac, free_rows, Kfc, constrained_comp, y_rows, y_verts)
         self._factors[key] = entry
         if len(self._factors) > _FACTOR_CACHE_SIZE:
             self._factors.popitem(last=False)
@@ -394,14 +462,15 @@ class DeformationTransfer:
 
     # -- per pose --------------------------------------------------------------------------------
     def rhs(self, X: np.ndarray) -> np.ndarray:
-        """Right-hand sides ``Aᵀ c`` for a batch of source poses X (T, n_s, 3): (n_unknowns, 3T)."""
-        T = X.shape[0]
-        E = geo.fourth_vertex_offsets(X, self.F_src)
-        Xm = X.transpose(1, 0, 2).reshape(X.shape[1], 3 * T)
-        Em = E.transpose(1, 0, 2).reshape(E.shape[1], 3 * T)
-        R = self._Bx @ Xm + self._Be @ Em
+        """Right-hand sides ``Aᵀ c`` for source poses X (T, n_s, 3): (n_unknowns, 3T), column c·T + t."""
+        return self._rhs(_vertex_major(X))
+
+    def _rhs(self, Xm: np.ndarray) -> np.ndarray:
+        n_s, _, T = Xm.shape
+        Em = _fourth_vertex_offsets_blocked(Xm, self.F_src)
+        R = self._Bx @ Xm.reshape(n_s, 3 * T) + self._Be @ Em.reshape(-1, 3 * T)
         if self._b0.any():
-            R += np.tile(self._b0, (1, T))
+            R += np.repeat(self._b0, T, axis=1)
         return R
 
     def transfer(self, V_src_def, constraints=None) -> np.ndarray:
@@ -430,37 +499,35 @@ class DeformationTransfer:
         n_t = self.V_tgt.shape[0]
         if constraints is None:
             idx = np.zeros(0, np.int64)
-            pos = np.zeros((T, 0, 3))
+            pos = None
         else:
             idx, pos = self._check_constraints(constraints, T)
-        fac, free_rows, Kfc, constrained_comp = self._factor_for(idx)
-        R = self.rhs(X)[free_rows]
+            pos = _vertex_major(pos).reshape(idx.size, 3 * T)
+        fac, free_rows, Kfc, constrained_comp, y_rows, y_verts = self._factor_for(idx)
+        Xm = _vertex_major(X)  # (n_s, 3, T); columns below are c·T + t
+        R = self._rhs(Xm)[free_rows]
         if idx.size:
-            R -= Kfc @ pos.transpose(1, 0, 2).reshape(idx.size, 3 * T)
+            R -= Kfc @ pos
         Y = fac.solve(R)
-        sol = np.zeros((self._n_unknowns, 3 * T))
-        sol[free_rows] = Y
-        Xt = np.empty((n_t, 3 * T))
-        nv = self._verts.size
-        Xt[self._verts] = sol[:nv]
+        Xt = np.zeros((n_t, 3 * T))  # anchors stay at 0 until placed
+        Xt[y_verts] = Y[y_rows]
         if idx.size:
-            Xt[idx] = pos.transpose(1, 0, 2).reshape(idx.size, 3 * T)
+            Xt[idx] = pos
         # Place each unconstrained component (see the class notes).
-        Xs0 = np.tile(self.V_src, (1, T))
-        Xsm = X.transpose(1, 0, 2).reshape(X.shape[1], 3 * T)
-        d_src = self._Msrc @ (Xsm - Xs0)
-        d_tgt = self._Mtgt @ (Xt - np.tile(self.V_tgt, (1, T)))
-        shift = d_src - d_tgt
+        Xsm = Xm.reshape(Xm.shape[0], 3 * T)
+        d_src = self._Msrc @ Xsm - np.repeat(self._Msrc_rest, T, axis=1)
+        shift = d_src - (self._Mtgt @ Xt - np.repeat(self._Mtgt_rest, T, axis=1))
         shift[constrained_comp] = 0.0
-        lab = self._label[self._verts]
-        Xt[self._verts] += shift[lab]
+        if self._n_comp == 1 and self._verts.size == n_t:
+            Xt += shift[0]
+        else:
+            Xt[self._verts] += shift[self._label[self._verts]]
         iso = np.flatnonzero(self._label < 0)
         if iso.size:
-            Xt[iso] = np.tile(self.V_tgt[iso], (1, T)) + self._Mglob @ (Xsm - Xs0)
-        out = Xt.reshape(n_t, T, 3).transpose(1, 0, 2)
-        if not np.all(np.isfinite(out)):
+            Xt[iso] = np.repeat(self.V_tgt[iso], T, axis=1) + self._Mglob @ Xsm - np.repeat(self._Mglob_rest, T, axis=1)
+        out = np.ascontiguousarray(Xt.reshape(n_t, 3, T).transpose(2, 0, 1))
+        if not np.isfinite(out).all():
             raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
-        out = np.ascontiguousarray(out)
         return out[0] if single else out
 
     def _check_constraints(self, constraints, T):
@@ -504,3 +571,109 @@ def deformation_transfer(V_src, F_src, V_tgt, F_tgt, pairs, V_src_def, **kwargs)
     """
     constraints = kwargs.pop("constraints", None)
     return DeformationTransfer(V_src, F_src, V_tgt, F_tgt, pairs, **kwargs).transfer(V_src_def, constraints)
+
+
+def transfer_pose_files(
+    corr,
+    pose_paths,
+    out_dir,
+    *,
+    formulation: str = "gradient",
+    weighting: str = "uniform",
+    backend: str | None = None,
+    ext: str = "obj",
+    overwrite: bool = False,
+    batch_size: int = 64,
+    log=None,
+) -> dict:
+    """Transfer pose files through a stored correspondence; write ``out_dir/<pose stem>.<ext>``.
+
+    Parameters
+    ----------
+    corr : io.CorrespondenceFile
+        From :func:`deftransfer.io.load_correspondence`.
+    pose_paths : list of path
+        Source poses; each must have the correspondence's source vertex count and faces.
+    out_dir : path
+        Output folder (created if missing).
+    formulation, weighting, backend
+        See :class:`DeformationTransfer`.
+    ext : {"obj", "ply", "off"}
+        Output format.
+    overwrite : bool
+        Replace outputs that exist already; by default they are skipped (and reported), so an
+        interrupted run can be resumed.
+    batch_size : int
+        Poses read and solved together (one back-substitution per batch).
+    log : callable, optional
+        Receives progress lines.
+
+    Returns
+    -------
+    dict
+        ``factor_s`` (assembly + factorization), ``per_pose_s`` (vertex array to result, amortized:
+        gradients, right-hand side, back-substitution; file I/O excluded), ``backend``,
+        ``formulation``, counts and the setup report.
+    """
+    from pathlib import Path
+
+    from .io import read_poses, write_mesh
+
+    say = log or (lambda _msg: None)
+    out_dir = Path(out_dir)
+    pose_paths = [Path(p) for p in pose_paths]
+    outputs = [out_dir / f"{p.stem}.{ext}" for p in pose_paths]
+    seen: dict = {}
+    for p, o in zip(pose_paths, outputs):
+        if o in seen:
+            raise InputError(f"{p} and {seen[o]} would both be written to {o}: pose file names must differ")
+        seen[o] = p
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"output folder {out_dir} exists and is not a folder")
+    for o in outputs:
+        if o.exists() and not o.is_file():
+            raise InputError(f"{o} exists and is not a file; refusing to replace it")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create output folder {out_dir}: {exc.strerror or exc}") from None
+    todo = [i for i, o in enumerate(outputs) if overwrite or not o.exists()]
+    skipped = len(outputs) - len(todo)
+    if skipped:
+        say(f"skipping {skipped} poses already in {out_dir} (use --overwrite to replace them)")
+    stats = {"formulation": formulation, "weighting": weighting, "n_poses": len(todo), "n_skipped": skipped}
+    if not todo:
+        say("nothing to do")
+        stats.update(factor_s=0.0, per_pose_s=0.0, backend=None)
+        return stats
+    dt = DeformationTransfer(
+        corr.V_src, corr.F_src, corr.V_tgt, corr.F_tgt, corr.pairs,
+        formulation=formulation, weighting=weighting, backend=backend,
+    )
+    rep = dt.report
+    say(
+        f"factored {rep.n_unknowns} unknowns ({rep.formulation} formulation, {rep.backend}) in {rep.factor_s:.3f} s"
+        + (f"; {rep.n_filled_faces} unmatched target triangles filled" if rep.n_filled_faces else "")
+        + (f"; {rep.n_degenerate_target} degenerate target triangles left out" if rep.n_degenerate_target else "")
+    )
+    solve_s = 0.0
+    done = 0
+    for start in range(0, len(todo), batch_size):
+        chunk = todo[start : start + batch_size]
+        X = read_poses([pose_paths[i] for i in chunk], corr.V_src, corr.F_src)
+        t = time.perf_counter()
+        Y = dt.transfer(X)
+        solve_s += time.perf_counter() - t
+        for i, Yi in zip(chunk, Y):
+            write_mesh(outputs[i], Yi, corr.F_tgt)
+        done += len(chunk)
+        say(f"transferred {done}/{len(todo)} poses")
+    stats.update(
+        factor_s=rep.factor_s,
+        per_pose_s=solve_s / len(todo),
+        backend=rep.backend,
+        report=dict(rep.__dict__),
+        output_dir=str(out_dir),
+    )
+    say(f"per pose {1000 * stats['per_pose_s']:.2f} ms (amortized over {len(todo)}); wrote {out_dir}/")
+    return stats

@@ -1,0 +1,235 @@
+"""Deformation transfer: invariances, the two formulations, placement, constraints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from _meshes import bend, icosphere, random_rotation, tetrahedron
+
+from deftransfer import geometry as geo
+from deftransfer._checks import InputError
+from deftransfer.linalg import available_backends
+from deftransfer.transfer import DeformationTransfer, deformation_transfer
+
+
+def identity_pairs(F):
+    return np.c_[np.arange(F.shape[0]), np.arange(F.shape[0])]
+
+
+def sphere_to_blob(rng):
+    """Source: an ellipsoid; target: a different tessellation level and shape, pairs by nearest centroid."""
+    Vs, Fs = icosphere(2, (1.0, 0.8, 0.6))
+    Vt, Ft = icosphere(3, (1.1, 0.7, 0.65))
+    cs, ct = Vs[Fs].mean(1), Vt[Ft].mean(1)
+    near_t = np.argmin(((ct[:, None] - cs[None]) ** 2).sum(-1), axis=1)
+    near_s = np.argmin(((cs[:, None] - ct[None]) ** 2).sum(-1), axis=1)
+    pairs = np.unique(np.r_[np.c_[near_t, np.arange(len(Ft))], np.c_[np.arange(len(Fs)), near_s]], axis=0)
+    return Vs, Fs, Vt, Ft, pairs
+
+
+@pytest.mark.parametrize("formulation", ["gradient", "paper"])
+def test_rest_pose_returns_target_rest_pose(formulation, rng):
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation=formulation)
+    assert np.abs(dt.transfer(Vs) - Vt).max() < 1e-10 * geo.bounding_box_diagonal(Vt)
+
+
+@pytest.mark.parametrize("formulation", ["gradient", "paper"])
+def test_self_transfer_reproduces_source_pose(formulation, rng):
+    V, F = icosphere(2)
+    W = bend(V)
+    out = deformation_transfer(V, F, V, F, identity_pairs(F), W, formulation=formulation)
+    # The placement rule makes it exact, not only up to translation.
+    assert np.abs(out - W).max() < 1e-9 * geo.bounding_box_diagonal(V)
+
+
+def test_rigid_motion_and_scale_carried_over(rng):
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    diag = geo.bounding_box_diagonal(Vt)
+    for _ in range(3):
+        R, t, s = random_rotation(rng), rng.normal(size=3), rng.uniform(0.5, 2.0)
+        out = dt.transfer(s * Vs @ R.T + t)
+        err = geo.translation_free_errors(out, s * Vt @ R.T)
+        assert err.max() < 1e-9 * diag
+
+
+def test_batch_equals_per_pose_and_inputs_untouched(rng):
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    poses = np.stack([bend(Vs, a) for a in (0.1, 0.4, -0.3)])
+    copies = [a.copy() for a in (Vs, Fs, Vt, Ft, P, poses)]
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    batch = dt.transfer(poses)
+    for t in range(3):
+        assert np.abs(batch[t] - dt.transfer(poses[t])).max() < 1e-12
+    for a, b in zip((Vs, Fs, Vt, Ft, P, poses), copies):
+        assert np.array_equal(a, b)
+
+
+def test_formulations_agree(rng):
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    poses = np.stack([bend(Vs, a) for a in (0.3, -0.5)])
+    a = DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation="gradient").transfer(poses)
+    b = DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation="paper").transfer(poses)
+    # Measured ~1e-14 of the diagonal here and ~1.5e-12 on horse -> camel; the bound leaves room.
+    assert np.abs(a - b).max() < 1e-10 * geo.bounding_box_diagonal(Vt)
+
+
+def test_area_weighting_is_a_different_energy(rng):
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    W = bend(Vs, 0.7)
+    a = DeformationTransfer(Vs, Fs, Vt, Ft, P, weighting="uniform").transfer(W)
+    b = DeformationTransfer(Vs, Fs, Vt, Ft, P, weighting="area").transfer(W)
+    assert np.abs(a - b).max() > 1e-6  # not the same solution ...
+    # ... but both paper and gradient forms agree with the same weights.
+    c = DeformationTransfer(Vs, Fs, Vt, Ft, P, weighting="area", formulation="paper").transfer(W)
+    assert np.abs(b - c).max() < 1e-10
+
+
+def _reference_solve(Vs, Fs, Vt, Ft, P, W):
+    """An independent solve of eq. 9: per-pair dense blocks assembled in a Python loop, unknowns
+    (vertices, fourth vertices), one translation fixed by least-norm (lsqr), then aligned."""
+    n, m = Vt.shape[0], Ft.shape[0]
+    rows, cols, vals = [], [], []
+    rhs = []
+    S = geo.deformation_gradients(Vs, W, Fs)
+    for i, (s, t) in enumerate(P):
+        a, b, c = Ft[t]
+        Vj = np.c_[Vt[b] - Vt[a], Vt[c] - Vt[a], geo.fourth_vertices(Vt, Ft[t : t + 1])[0] - Vt[a]]
+        Vinv = np.linalg.inv(Vj)
+        # T = [x_b - x_a, x_c - x_a, x_4 - x_a] Vinv; T[:, l] = sum_k e_k Vinv[k, l]
+        for l in range(3):
+            r = 3 * i + l
+            coef = {a: -Vinv[:, l].sum(), b: Vinv[0, l], c: Vinv[1, l], n + t: Vinv[2, l]}
+            for col, v in coef.items():
+                rows.append(r)
+                cols.append(col)
+                vals.append(v)
+            rhs.append(S[s][:, l])
+    A = sp.csr_matrix((vals, (rows, cols)), shape=(3 * len(P), n + m))
+    C = np.array(rhs)
+    X = np.stack([spla.lsqr(A, C[:, k], atol=1e-15, btol=1e-15, iter_lim=100000)[0] for k in range(3)], axis=1)
+    return X[:n]
+
+
+def test_agrees_with_independent_reference_solve(rng):
+    Vs, Fs = icosphere(1, (1.0, 0.8, 0.6))
+    Vt, Ft = icosphere(1, (1.2, 0.7, 0.5))
+    P = identity_pairs(Fs)
+    W = bend(Vs, 0.5)
+    ours = DeformationTransfer(Vs, Fs, Vt, Ft, P).transfer(W)
+    ref = _reference_solve(Vs, Fs, Vt, Ft, P, W)
+    assert geo.translation_free_errors(ours, ref).max() < 1e-8 * geo.bounding_box_diagonal(Vt)
+
+
+def test_anchored_normal_matrix_is_spd(rng):
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    for form in ("gradient", "paper"):
+        dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation=form)
+        _, free, *_ = dt._factor_for(np.zeros(0, np.int64))
+        K = dt._K[free][:, free].toarray()
+        assert np.abs(K - K.T).max() < 1e-12 * np.abs(K).max()
+        assert np.linalg.eigvalsh(K).min() > 0
+        # Without the anchor it is singular: the translation is free.
+        assert abs(np.linalg.eigvalsh(dt._K.toarray()).min()) < 1e-9 * np.abs(K).max()
+
+
+def test_two_component_target_is_finite_and_placed(rng):
+    """A head with a separate eye: each component follows its own matched source region."""
+    Vh, Fh = icosphere(2)
+    Ve, Fe = icosphere(1, (0.2, 0.2, 0.2))
+    Ve = Ve + [0.0, 0.0, 1.5]
+    Vt = np.r_[Vh, Ve]
+    Ft = np.r_[Fh, Fe + Vh.shape[0]]
+    Vs, Fs = Vt.copy(), Ft.copy()
+    P = identity_pairs(Ft)
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    assert dt.report.n_components == 2
+    W = Vs.copy()
+    W[Vh.shape[0]:] += [0.3, -0.2, 0.1]  # the source eye moves
+    W[: Vh.shape[0]] = bend(Vh, 0.3)
+    out = dt.transfer(W)
+    assert np.isfinite(out).all()
+    assert np.abs(out - W).max() < 1e-9
+
+
+def test_unmatched_target_faces_are_filled(rng):
+    V, F = icosphere(2)
+    keep = np.arange(F.shape[0]) % 3 != 0  # a third of the target faces lose their pair
+    P = identity_pairs(F)[keep]
+    dt = DeformationTransfer(V, F, V, F, P)
+    assert dt.report.n_filled_faces == int((~keep).sum())
+    assert np.abs(dt.transfer(V) - V).max() < 1e-10
+    with pytest.raises(InputError, match="lie on no matched triangle"):
+        DeformationTransfer(V, F, V, F, identity_pairs(F)[:10], fill_unmatched=False)
+
+
+def test_degenerate_target_faces_left_out_and_output_finite():
+    V, F = icosphere(2)
+    V2 = V.copy()
+    V2 = np.r_[V2, V2[F[0]].mean(0, keepdims=True)]  # a sliver: a new vertex on an existing triangle
+    F2 = np.r_[F, [[F[0, 0], F[0, 1], V.shape[0]]]]
+    V2[-1] = 0.5 * (V2[F[0, 0]] + V2[F[0, 1]])  # exactly on the edge: zero area
+    P = identity_pairs(F)
+    dt = DeformationTransfer(V, F, V2, F2, P)
+    assert dt.report.n_degenerate_target == 1
+    out = dt.transfer(bend(V, 0.4))
+    assert np.isfinite(out).all()
+
+
+def test_positional_constraints_met_and_factor_reused(rng):
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    idx = np.array([0, 5, 17])
+    poses = np.stack([bend(Vs, 0.2), bend(Vs, -0.2)])
+    pos = Vt[idx] + rng.normal(scale=0.05, size=(2, 3, 3))
+    out = dt.transfer(poses, constraints=(idx, pos))
+    assert np.abs(out[:, idx] - pos).max() < 1e-14
+    n_factors = len(dt._factors)
+    dt.transfer(poses, constraints=(idx[::-1], pos[:, ::-1]))  # same set, other order
+    assert len(dt._factors) == n_factors
+    # The rest pose with the rest positions as constraints still gives the rest pose.
+    assert np.abs(dt.transfer(Vs, constraints=(idx, Vt[idx])) - Vt).max() < 1e-10
+
+
+@pytest.mark.parametrize("backend", available_backends())
+def test_backends_agree(backend, rng):
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    W = bend(Vs, 0.5)
+    ref = DeformationTransfer(Vs, Fs, Vt, Ft, P, backend="scipy").transfer(W)
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, backend=backend)
+    assert dt.report.backend == backend
+    assert np.abs(dt.transfer(W) - ref).max() < 1e-10
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(formulation="nope"), "formulation should be one of"),
+        (dict(weighting="nope"), "weighting should be one of"),
+    ],
+)
+def test_bad_options(kwargs, match):
+    V, F = tetrahedron()
+    with pytest.raises(InputError, match=match):
+        DeformationTransfer(V, F, V, F, identity_pairs(F), **kwargs)
+
+
+def test_bad_inputs():
+    V, F = tetrahedron()
+    P = identity_pairs(F)
+    with pytest.raises(InputError, match=r"pairs row 0 refers to target face 9"):
+        DeformationTransfer(V, F, V, F, np.array([[0, 9]]))
+    dt = DeformationTransfer(V, F, V, F, P)
+    with pytest.raises(InputError, match=r"V_src_def should have shape \(4, 3\)"):
+        dt.transfer(np.zeros((5, 3)))
+    with pytest.raises(InputError, match="NaN or Inf"):
+        dt.transfer(np.full((4, 3), np.nan))
+    with pytest.raises(InputError, match="constraint index out of range"):
+        dt.transfer(V, constraints=([7], [[0, 0, 0]]))
+    with pytest.raises(InputError, match="duplicates"):
+        dt.transfer(V, constraints=([1, 1], [[0, 0, 0], [0, 0, 0]]))
+    with pytest.raises(InputError, match="constraint positions should have shape"):
+        dt.transfer(V, constraints=([1], [[0, 0]]))
