@@ -29,6 +29,7 @@ import igl
 import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
+from threadpoolctl import threadpool_limits
 
 from . import geometry as geo
 from ._checks import InputError, as_mesh
@@ -334,8 +335,11 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
     valid = np.einsum("ij,ij->i", face_normals[I], N) > 0
     face = np.where(valid, I, -1)
     bad = np.flatnonzero(~valid)
-    if bad.size:
-        k = min(int(candidates), F.shape[0])
+    # Most invalid queries find a valid face among the 8 nearest; the rest look at all candidates.
+    for k in sorted({min(8, int(candidates)), int(candidates)}):
+        if not bad.size:
+            break
+        k = min(k, F.shape[0])
         _, cand = centroid_tree.query(P[bad], k=k)
         cand = cand.reshape(bad.size, k)
         Q = np.repeat(P[bad], k, axis=0)
@@ -350,6 +354,7 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         C[sel] = CP.reshape(bad.size, k, 3)[found, j[found]]
         face[sel] = cand[found, j[found]]
         valid[sel] = True
+        bad = bad[~found]
     return C, face, valid
 
 
@@ -482,7 +487,16 @@ class CorrespondenceSolver:
         return (G.ravel() - dG.T @ gamma).reshape(G.shape)
 
     def solve(self, progress: Callable[[IterationStats], None] | None = None):
-        """Run the schedule; return the deformed source vertices (n_s, 3) and the iteration stats."""
+        """Run the schedule; return the deformed source vertices (n_s, 3) and the iteration stats.
+
+        BLAS is held to one thread meanwhile: its only use here is tiny (the acceleration's least
+        squares), and OpenBLAS's idle threads spin on the cores that libigl's closest-point queries
+        need (measured: 10-15% of the correspondence time on two cores).
+        """
+        with threadpool_limits(limits=1, user_api="blas"):
+            return self._solve(progress)
+
+    def _solve(self, progress):
         pr = self.params
         stats = []
         t = time.perf_counter()
