@@ -32,12 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
+from deftransfer import datasets
+
 REPO = Path(__file__).resolve().parents[1]
-try:
-    from deftransfer import datasets
-except ModuleNotFoundError:  # running from a source checkout without an installed package
-    sys.path.insert(0, str(REPO / "src"))
-    from deftransfer import datasets
 
 #: Small marker files copied byte for byte (paths below DATA_DIR/markers/ and OUT/markers/).
 MARKER_FILES = [

@@ -7,17 +7,12 @@ repository (``../shared/data``); everything else runs on a fresh checkout.
 from __future__ import annotations
 
 import hashlib
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-try:
-    from deftransfer import datasets
-except ModuleNotFoundError:  # package not installed: test the source checkout
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-    from deftransfer import datasets
+from deftransfer import datasets
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 needs_shared = pytest.mark.skipif(not SHARED_DATA.is_dir(), reason=f"source data {SHARED_DATA} not present")

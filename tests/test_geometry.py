@@ -5,8 +5,8 @@ from __future__ import annotations
 import igl
 import numpy as np
 import pytest
-from _meshes import icosphere, random_rotation, tetrahedron
 
+from _meshes import icosphere, random_rotation, tetrahedron
 from deftransfer import geometry as geo
 
 
@@ -87,7 +87,7 @@ def _naive_frame_gradients(V, F, X, X4):
 
 def test_frame_operator_equals_naive_loop(rng):
     V, F = icosphere(1)
-    n, m = V.shape[0], F.shape[0]
+    m = F.shape[0]
     X = V + 0.2 * rng.normal(size=V.shape)
     X4 = geo.fourth_vertices(V, F) + 0.2 * rng.normal(size=(m, 3))
     A = geo.frame_operator(V, F)
@@ -124,7 +124,6 @@ def test_face_adjacency_matches_libigl_on_manifold(sphere):
 
 def test_face_adjacency_non_manifold_edge():
     # Three triangles on edge (0, 1): every pair is adjacent.
-    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]])
     F = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])
     assert geo.face_adjacency(F, 5).tolist() == [[0, 1], [0, 2], [1, 2]]
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from _meshes import bend, icosphere, random_rotation, tetrahedron
 
+from _meshes import bend, icosphere, random_rotation, tetrahedron
 from deftransfer import geometry as geo
 from deftransfer._checks import InputError
 from deftransfer.linalg import available_backends
@@ -110,7 +110,9 @@ def _reference_solve(Vs, Fs, Vt, Ft, P, W):
             rhs.append(S[s][:, l])
     A = sp.csr_matrix((vals, (rows, cols)), shape=(3 * len(P), n + m))
     C = np.array(rhs)
-    X = np.stack([spla.lsqr(A, C[:, k], atol=1e-15, btol=1e-15, iter_lim=100000)[0] for k in range(3)], axis=1)
+    X = np.stack(
+        [spla.lsqr(A, C[:, k], atol=1e-15, btol=1e-15, iter_lim=100000)[0] for k in range(3)], axis=1
+    )
     return X[:n]
 
 
@@ -148,7 +150,7 @@ def test_two_component_target_is_finite_and_placed(rng):
     dt = DeformationTransfer(Vs, Fs, Vt, Ft, P)
     assert dt.report.n_components == 2
     W = Vs.copy()
-    W[Vh.shape[0]:] += [0.3, -0.2, 0.1]  # the source eye moves
+    W[Vh.shape[0] :] += [0.3, -0.2, 0.1]  # the source eye moves
     W[: Vh.shape[0]] = bend(Vh, 0.3)
     out = dt.transfer(W)
     assert np.isfinite(out).all()

@@ -59,7 +59,9 @@ def as_vertices(V, name: str = "V", *, n: int | None = None) -> np.ndarray:
     bad = ~np.isfinite(A)
     if bad.any():
         i = int(np.argwhere(bad.any(axis=1))[0, 0])
-        raise InputError(f"{name} has {int(bad.any(axis=1).sum())} vertices with NaN or Inf coordinates (first: vertex {i})")
+        raise InputError(
+            f"{name} has {int(bad.any(axis=1).sum())} vertices with NaN or Inf coordinates (first: vertex {i})"
+        )
     return np.ascontiguousarray(A)
 
 
@@ -126,7 +128,9 @@ def as_poses(P, n: int, name: str = "poses") -> tuple[np.ndarray, bool]:
     return np.ascontiguousarray(A), single
 
 
-def as_index_pairs(P, n_first: int, n_second: int, name: str = "pairs", what=("source", "target")) -> np.ndarray:
+def as_index_pairs(
+    P, n_first: int, n_second: int, name: str = "pairs", what=("source", "target")
+) -> np.ndarray:
     """Return index pairs as a C-contiguous int64 (k, 2) array with each column in range, or raise.
 
     Parameters

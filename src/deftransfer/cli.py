@@ -79,7 +79,11 @@ def cmd_correspond(args) -> int:
 
         pairs = read_triangle_pairs(args.triangle_pairs)
         pairs = as_index_pairs(
-            pairs, F_src.shape[0], F_tgt.shape[0], str(args.triangle_pairs), ("source triangle", "target triangle")
+            pairs,
+            F_src.shape[0],
+            F_tgt.shape[0],
+            str(args.triangle_pairs),
+            ("source triangle", "target triangle"),
         )
         pairs = np.unique(pairs, axis=0)
         params = {"method": "triangle-pairs", "triangle_pairs_file": str(args.triangle_pairs)}
@@ -97,7 +101,13 @@ def cmd_correspond(args) -> int:
             kw["markers"] = "hard"
         p = CorrespondenceParams(**kw)
         res = compute_correspondence(
-            V_src, F_src, V_tgt, F_tgt, markers, p, progress=None if args.quiet else lambda s: _say(_format_iteration(s))
+            V_src,
+            F_src,
+            V_tgt,
+            F_tgt,
+            markers,
+            p,
+            progress=None if args.quiet else lambda s: _say(_format_iteration(s)),
         )
         pairs = res.pairs
         stats.update(res.stats())

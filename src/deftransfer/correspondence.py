@@ -107,7 +107,9 @@ class CorrespondenceParams:
         object.__setattr__(self, "w_C", wc)
         r = (self.resolves,) * len(wc) if np.ndim(self.resolves) == 0 else tuple(self.resolves)
         if len(r) != len(wc) or any(int(x) != x or x < 1 for x in r):
-            raise InputError(f"resolves should be a whole number ≥ 1 or one per w_C level, got {self.resolves!r}")
+            raise InputError(
+                f"resolves should be a whole number ≥ 1 or one per w_C level, got {self.resolves!r}"
+            )
         object.__setattr__(self, "resolves", tuple(int(x) for x in r))
         if int(self.candidates) < 1:
             raise InputError("candidates should be at least 1")
@@ -512,7 +514,13 @@ class CorrespondenceSolver:
             t = time.perf_counter()
             V = x[: self.n]
             C, _, valid = closest_valid_points(
-                V, _vertex_normals(V, self.F_src), self.V_tgt, self.F_tgt, self._tree, self._tn, self._ctree,
+                V,
+                _vertex_normals(V, self.F_src),
+                self.V_tgt,
+                self.F_tgt,
+                self._tree,
+                self._tn,
+                self._ctree,
                 pr.candidates,
             )
             active = valid.copy()
@@ -529,8 +537,14 @@ class CorrespondenceSolver:
                 if r > 0:
                     t = time.perf_counter()
                     Cn, _, vn = closest_valid_points(
-                        Vq, _vertex_normals(Vq, self.F_src), self.V_tgt, self.F_tgt, self._tree, self._tn,
-                        self._ctree, pr.candidates,
+                        Vq,
+                        _vertex_normals(Vq, self.F_src),
+                        self.V_tgt,
+                        self.F_tgt,
+                        self._tree,
+                        self._tn,
+                        self._ctree,
+                        pr.candidates,
                     )
                     # Vertices active in this level's matrix whose point turned invalid stay put.
                     C = np.where(vn[:, None], Cn, Vq)
@@ -540,7 +554,11 @@ class CorrespondenceSolver:
                 x = self._full(fac.solve(b))
                 Vq = self._accelerate(Vq, x[: self.n], hist_f, hist_g)
                 e = self.energies(x, C, active & valid)
-                dist = float(np.mean(np.linalg.norm(x[: self.n][active] - C[active], axis=1))) if active.any() else 0.0
+                dist = (
+                    float(np.mean(np.linalg.norm(x[: self.n][active] - C[active], axis=1)))
+                    if active.any()
+                    else 0.0
+                )
                 stats.append(
                     IterationStats(level, wc, r, *e, float(valid.mean()), dist, time.perf_counter() - t)
                 )

@@ -37,22 +37,46 @@ def run_demo(out_dir, log=None) -> dict:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     horse, camel = datasets.load_horse(), datasets.load_camel()
-    markers = read_markers(datasets.marker_path(MARKERS), n_source=horse.V.shape[0], n_target=camel.V.shape[0])
-    say(f"horse {horse.V.shape[0]} v / {horse.F.shape[0]} f → camel {camel.V.shape[0]} v / {camel.F.shape[0]} f, "
-        f"{markers.shape[0]} markers ({MARKERS})")
-    res = compute_correspondence(
-        horse.V, horse.F, camel.V, camel.F, markers,
-        progress=lambda s: say(f"  correspondence level {s.level} (w_C={s.w_C:g}) solve {s.resolve + 1}: "
-                               f"valid closest points {100 * s.valid_fraction:.1f}%")
-        if s.resolve == 0 else None,
+    markers = read_markers(
+        datasets.marker_path(MARKERS), n_source=horse.V.shape[0], n_target=camel.V.shape[0]
     )
-    say(f"correspondence: {res.pairs.shape[0]} triangle pairs in {res.time_s:.2f} s; coverage "
-        f"{100 * res.coverage_source:.1f}% horse, {100 * res.coverage_target:.1f}% camel")
+    say(
+        f"horse {horse.V.shape[0]} v / {horse.F.shape[0]} f → camel {camel.V.shape[0]} v / {camel.F.shape[0]} f, "
+        f"{markers.shape[0]} markers ({MARKERS})"
+    )
+    res = compute_correspondence(
+        horse.V,
+        horse.F,
+        camel.V,
+        camel.F,
+        markers,
+        progress=lambda s: (
+            say(
+                f"  correspondence level {s.level} (w_C={s.w_C:g}) solve {s.resolve + 1}: "
+                f"valid closest points {100 * s.valid_fraction:.1f}%"
+            )
+            if s.resolve == 0
+            else None
+        ),
+    )
+    say(
+        f"correspondence: {res.pairs.shape[0]} triangle pairs in {res.time_s:.2f} s; coverage "
+        f"{100 * res.coverage_source:.1f}% horse, {100 * res.coverage_target:.1f}% camel"
+    )
     corr_path = out / "horse_camel.npz"
-    save_correspondence(corr_path, horse.V, horse.F, camel.V, camel.F, res.pairs,
-                        {"method": "markers", "markers_file": MARKERS, **res.stats()["params"]})
+    save_correspondence(
+        corr_path,
+        horse.V,
+        horse.F,
+        camel.V,
+        camel.F,
+        res.pairs,
+        {"method": "markers", "markers_file": MARKERS, **res.stats()["params"]},
+    )
     dt = DeformationTransfer(horse.V, horse.F, camel.V, camel.F, res.pairs)
-    say(f"transfer: factored {dt.report.n_unknowns} unknowns ({dt.report.backend}) in {dt.report.factor_s:.3f} s")
+    say(
+        f"transfer: factored {dt.report.n_unknowns} unknowns ({dt.report.backend}) in {dt.report.factor_s:.3f} s"
+    )
     t = time.perf_counter()
     gallop = dt.transfer(horse.gallop)
     per_pose = (time.perf_counter() - t) / gallop.shape[0]
@@ -62,12 +86,11 @@ def run_demo(out_dir, log=None) -> dict:
         write_mesh(gdir / f"camel-gallop-{i:02d}.obj", V, camel.F)
     say(f"gallop: {gallop.shape[0]} frames, {1000 * per_pose:.2f} ms per pose; wrote {gdir}/")
     poses = dt.transfer(horse.poses)
-    diag = geo.bounding_box_diagonal(camel.V)
-    err = geo.translation_free_errors(poses, camel.poses) / diag
-    rms = np.sqrt(np.mean(err**2, axis=1))
-    mx = err.max(axis=1)
-    say(f"against the paper's camel-01..10: mean RMS {rms.mean():.4f}, mean max {mx.mean():.4f} "
-        f"(÷ bounding-box diagonal)")
+    rms, mx = geo.pose_errors(poses, camel.poses)
+    say(
+        f"against the paper's camel-01..10: mean RMS {rms.mean():.4f}, mean max {mx.mean():.4f} "
+        f"(÷ bounding-box diagonal)"
+    )
     summary = {
         "correspondence_s": res.time_s,
         "n_pairs": int(res.pairs.shape[0]),

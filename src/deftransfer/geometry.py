@@ -202,7 +202,9 @@ def _local_frame_coefficients(V_inv: np.ndarray) -> np.ndarray:
     return np.einsum("mlk,la->mka", V_inv, _D)  # (m, 3 (k: column of S), 4 (local vertex))
 
 
-def frame_operator(V: np.ndarray, F: np.ndarray, faces: np.ndarray | None = None, V_inv=None) -> sp.csr_matrix:
+def frame_operator(
+    V: np.ndarray, F: np.ndarray, faces: np.ndarray | None = None, V_inv=None
+) -> sp.csr_matrix:
     """Sparse operator mapping vertex and fourth-vertex positions to deformation gradients.
 
     Parameters
@@ -242,7 +244,9 @@ def frame_operator(V: np.ndarray, F: np.ndarray, faces: np.ndarray | None = None
     return sp.csr_matrix((C.ravel(), (R.ravel(), Cc.ravel())), shape=(3 * k, n + m))
 
 
-def gradient_operator(V: np.ndarray, F: np.ndarray, faces: np.ndarray | None = None, V_inv=None) -> sp.csr_matrix:
+def gradient_operator(
+    V: np.ndarray, F: np.ndarray, faces: np.ndarray | None = None, V_inv=None
+) -> sp.csr_matrix:
     """Sparse in-plane gradient operator of a piecewise-linear function on the mesh.
 
     Parameters
@@ -368,3 +372,29 @@ def translation_free_errors(V: np.ndarray, V_ref: np.ndarray) -> np.ndarray:
     D = V - V_ref
     D = D - D.mean(axis=-2, keepdims=True)
     return np.linalg.norm(D, axis=-1)
+
+
+def pose_errors(V: np.ndarray, V_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """RMS and max vertex distance of poses to reference poses, after removing the best translation,
+    each ÷ the bounding-box diagonal of its reference pose.
+
+    Parameters
+    ----------
+    V, V_ref : (T, n, 3) float64
+
+    Returns
+    -------
+    rms, max : (T,) float64
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> R = np.random.default_rng(0).normal(size=(1, 50, 3))
+    >>> rms, mx = pose_errors(R + 3.0, R)   # a pure translation costs nothing
+    >>> bool(rms[0] < 1e-15 and mx[0] < 1e-15)
+    True
+    """
+    e = translation_free_errors(V, V_ref)
+    diag = np.linalg.norm(V_ref.max(axis=-2) - V_ref.min(axis=-2), axis=-1)
+    e = e / diag[..., None]
+    return np.sqrt(np.mean(e**2, axis=-1)), e.max(axis=-1)

@@ -288,7 +288,7 @@ class DeformationTransfer:
         pairs = as_index_pairs(pairs, F_src.shape[0], F_tgt.shape[0], "pairs", ("source face", "target face"))
         self.V_src, self.F_src, self.V_tgt, self.F_tgt = V_src, F_src, V_tgt, F_tgt
         self.formulation, self.weighting = formulation, weighting
-        n_s, m_s = V_src.shape[0], F_src.shape[0]
+        m_s = F_src.shape[0]
         n_t, m_t = V_tgt.shape[0], F_tgt.shape[0]
 
         deg_s = geo.degenerate_faces(V_src, F_src)
@@ -400,7 +400,10 @@ class DeformationTransfer:
         n_s, n_t, C = self.V_src.shape[0], self.V_tgt.shape[0], self._n_comp
         cnt_t = np.bincount(comp_of_pair, minlength=C).astype(float)
         Mt = sp.csr_matrix(
-            (np.repeat(1.0 / (3.0 * cnt_t[comp_of_pair]), 3), (np.repeat(comp_of_pair, 3), self.F_tgt[pt].ravel())),
+            (
+                np.repeat(1.0 / (3.0 * cnt_t[comp_of_pair]), 3),
+                (np.repeat(comp_of_pair, 3), self.F_tgt[pt].ravel()),
+            ),
             shape=(C, n_t),
         )
         cp, sr = comp_of_pair[real], ps[real]
@@ -419,7 +422,10 @@ class DeformationTransfer:
         Ms = sp.csr_matrix((vals, (rows, colsv)), shape=(C, n_s))
         # Global mean (all real pairs) for isolated target vertices.
         self._Mglob = sp.csr_matrix(
-            (np.full(3 * sr.size, 1.0 / (3.0 * max(sr.size, 1))), (np.zeros(3 * sr.size, int), self.F_src[sr].ravel())),
+            (
+                np.full(3 * sr.size, 1.0 / (3.0 * max(sr.size, 1))),
+                (np.zeros(3 * sr.size, int), self.F_src[sr].ravel()),
+            ),
             shape=(1, n_s),
         )
         return Ms, Mt
@@ -524,7 +530,11 @@ class DeformationTransfer:
             Xt[self._verts] += shift[self._label[self._verts]]
         iso = np.flatnonzero(self._label < 0)
         if iso.size:
-            Xt[iso] = np.repeat(self.V_tgt[iso], T, axis=1) + self._Mglob @ Xsm - np.repeat(self._Mglob_rest, T, axis=1)
+            Xt[iso] = (
+                np.repeat(self.V_tgt[iso], T, axis=1)
+                + self._Mglob @ Xsm
+                - np.repeat(self._Mglob_rest, T, axis=1)
+            )
         out = np.ascontiguousarray(Xt.reshape(n_t, 3, T).transpose(2, 0, 1))
         if not np.isfinite(out).all():
             raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
@@ -534,10 +544,14 @@ class DeformationTransfer:
         try:
             idx, pos = constraints
         except (TypeError, ValueError):
-            raise InputError("constraints should be a pair (vertex indices (c,), positions (c, 3) or (T, c, 3))") from None
+            raise InputError(
+                "constraints should be a pair (vertex indices (c,), positions (c, 3) or (T, c, 3))"
+            ) from None
         idx = np.asarray(idx)
         if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
-            raise InputError(f"constraint indices should be a 1-D integer array, got shape {idx.shape}, dtype {idx.dtype}")
+            raise InputError(
+                f"constraint indices should be a 1-D integer array, got shape {idx.shape}, dtype {idx.dtype}"
+            )
         idx = idx.astype(np.int64)
         n_t = self.V_tgt.shape[0]
         if idx.size and (idx.min() < 0 or idx.max() >= n_t):
@@ -545,12 +559,16 @@ class DeformationTransfer:
         if np.unique(idx).size != idx.size:
             raise InputError("constraint indices contain duplicates")
         if idx.size and np.any(self._label[idx] < 0):
-            raise InputError(f"constrained vertex {int(idx[self._label[idx] < 0][0])} is not part of the energy")
+            raise InputError(
+                f"constrained vertex {int(idx[self._label[idx] < 0][0])} is not part of the energy"
+            )
         pos = np.asarray(pos, dtype=np.float64)
         if pos.shape == (idx.size, 3):
             pos = np.broadcast_to(pos, (T, idx.size, 3))
         if pos.shape != (T, idx.size, 3):
-            raise InputError(f"constraint positions should have shape ({idx.size}, 3) or ({T}, {idx.size}, 3), got {pos.shape}")
+            raise InputError(
+                f"constraint positions should have shape ({idx.size}, 3) or ({T}, {idx.size}, 3), got {pos.shape}"
+            )
         if not np.all(np.isfinite(pos)):
             raise InputError("constraint positions contain NaN or Inf")
         order = np.argsort(idx)
@@ -647,14 +665,24 @@ def transfer_pose_files(
         stats.update(factor_s=0.0, per_pose_s=0.0, backend=None)
         return stats
     dt = DeformationTransfer(
-        corr.V_src, corr.F_src, corr.V_tgt, corr.F_tgt, corr.pairs,
-        formulation=formulation, weighting=weighting, backend=backend,
+        corr.V_src,
+        corr.F_src,
+        corr.V_tgt,
+        corr.F_tgt,
+        corr.pairs,
+        formulation=formulation,
+        weighting=weighting,
+        backend=backend,
     )
     rep = dt.report
     say(
         f"factored {rep.n_unknowns} unknowns ({rep.formulation} formulation, {rep.backend}) in {rep.factor_s:.3f} s"
         + (f"; {rep.n_filled_faces} unmatched target triangles filled" if rep.n_filled_faces else "")
-        + (f"; {rep.n_degenerate_target} degenerate target triangles left out" if rep.n_degenerate_target else "")
+        + (
+            f"; {rep.n_degenerate_target} degenerate target triangles left out"
+            if rep.n_degenerate_target
+            else ""
+        )
     )
     solve_s = 0.0
     done = 0

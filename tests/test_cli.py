@@ -1,0 +1,190 @@
+"""The command line: end-to-end runs on small meshes, one-line errors with exit code 2, resuming."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from _meshes import bend, icosphere
+from deftransfer.cli import main
+from deftransfer.io import load_correspondence, read_mesh, write_mesh
+from deftransfer.markers import write_markers
+
+
+@pytest.fixture
+def meshes(tmp_path):
+    Vs, Fs = icosphere(2, (1.0, 0.8, 0.6))
+    Vt, Ft = icosphere(2, (1.1, 0.75, 0.6))
+    write_mesh(tmp_path / "src.obj", Vs, Fs)
+    write_mesh(tmp_path / "tgt.ply", Vt, Ft)
+    for i, a in enumerate((0.2, -0.3, 0.5), start=1):
+        write_mesh(tmp_path / f"pose-{i}.obj", bend(Vs, a), Fs)
+    np.savetxt(tmp_path / "pairs.txt", np.c_[np.arange(len(Fs)), np.arange(len(Fs))], fmt="%d")
+    idx = np.arange(0, Vs.shape[0], 17)
+    write_markers(tmp_path / "markers.txt", np.c_[idx, idx])
+    return tmp_path, (Vs, Fs, Vt, Ft)
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_correspond_and_transfer_end_to_end(meshes, capsys):
+    d, (Vs, Fs, Vt, Ft) = meshes
+    code, _, err = run(
+        capsys,
+        "correspond",
+        d / "src.obj",
+        d / "tgt.ply",
+        "--markers",
+        d / "markers.txt",
+        "-o",
+        d / "c.npz",
+        "--stats",
+        d / "cstats.json",
+    )
+    assert code == 0, err
+    assert "level 5" in err and "coverage" in err
+    stats = json.loads((d / "cstats.json").read_text())
+    assert {"time_s", "iterations", "coverage_source", "coverage_target"} <= set(stats)
+    corr = load_correspondence(d / "c.npz")
+    assert np.array_equal(corr.F_tgt, Ft)
+    code, _, err = run(
+        capsys, "transfer", d / "c.npz", d / "pose-*.obj", "-o", d / "out", "--stats", d / "t.json"
+    )
+    assert code == 0, err
+    for i in (1, 2, 3):
+        V, F = read_mesh(d / "out" / f"pose-{i}.obj")
+        assert V.shape == Vt.shape and np.array_equal(F, Ft) and np.isfinite(V).all()
+    t = json.loads((d / "t.json").read_text())
+    assert {"factor_s", "per_pose_s", "backend", "formulation"} <= set(t)
+    assert t["formulation"] == "gradient" and t["n_poses"] == 3
+
+
+def test_triangle_pairs_correspondence_and_full_precision(meshes, capsys):
+    d, (Vs, Fs, Vt, Ft) = meshes
+    assert (
+        run(
+            capsys,
+            "correspond",
+            d / "src.obj",
+            d / "src.obj",
+            "--triangle-pairs",
+            d / "pairs.txt",
+            "-o",
+            d / "self.npz",
+        )[0]
+        == 0
+    )
+    assert (
+        run(capsys, "transfer", d / "self.npz", d / "pose-1.obj", "-o", d / "o", "--formulation", "paper")[0]
+        == 0
+    )
+    V, _ = read_mesh(d / "o" / "pose-1.obj")
+    # Self-transfer through files: the pose comes back to ~1e-12, so nothing was rounded on the way.
+    assert np.abs(V - bend(Vs, 0.2)).max() < 1e-10
+
+
+def test_resume_skips_existing_and_overwrite_replaces(meshes, capsys):
+    d, _ = meshes
+    run(
+        capsys,
+        "correspond",
+        d / "src.obj",
+        d / "tgt.ply",
+        "--triangle-pairs",
+        d / "pairs.txt",
+        "-o",
+        d / "c.npz",
+    )
+    assert run(capsys, "transfer", d / "c.npz", d / "pose-1.obj", "-o", d / "out")[0] == 0
+    before = (d / "out" / "pose-1.obj").stat().st_mtime_ns
+    code, _, err = run(capsys, "transfer", d / "c.npz", d / "pose-1.obj", d / "pose-2.obj", "-o", d / "out")
+    assert code == 0 and "skipping 1 poses already in" in err
+    assert (d / "out" / "pose-1.obj").stat().st_mtime_ns == before
+    assert (d / "out" / "pose-2.obj").exists()
+    code, _, err = run(capsys, "transfer", d / "c.npz", d / "pose-1.obj", "-o", d / "out", "--overwrite")
+    assert code == 0 and "skipping" not in err
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (
+            [
+                "correspond",
+                "{d}/missing.obj",
+                "{d}/tgt.ply",
+                "--markers",
+                "{d}/markers.txt",
+                "-o",
+                "{d}/c.npz",
+            ],
+            "missing.obj",
+        ),
+        (["correspond", "{d}/src.obj", "{d}/tgt.ply", "-o", "{d}/c.npz"], "exactly one of --markers"),
+        (
+            ["correspond", "{d}/src.obj", "{d}/tgt.ply", "--markers", "{d}/pairs.txt", "-o", "{d}/c.npz"],
+            "pairs.txt",
+        ),
+        (["transfer", "{d}/nothing.npz", "{d}/pose-1.obj", "-o", "{d}/out"], "nothing.npz"),
+        (["transfer", "{d}/markers.txt", "{d}/pose-1.obj", "-o", "{d}/out"], "markers.txt"),
+    ],
+)
+def test_bad_input_one_line_exit_2_no_output(meshes, capsys, argv, match):
+    d, _ = meshes
+    code, out, err = run(capsys, *[a.format(d=d) for a in argv])
+    assert code == 2
+    errors = [line for line in err.strip().splitlines() if line.startswith("error")]
+    # Progress lines may come first; the error is one line, the last, naming the culprit.
+    assert len(errors) == 1 and err.strip().splitlines()[-1] == errors[0] and match in errors[0]
+    assert "Traceback" not in err
+    assert not (d / "c.npz").exists() and not (d / "out").exists()
+
+
+def test_pose_with_other_faces_refused(meshes, capsys):
+    d, (Vs, Fs, Vt, Ft) = meshes
+    run(
+        capsys,
+        "correspond",
+        d / "src.obj",
+        d / "tgt.ply",
+        "--triangle-pairs",
+        d / "pairs.txt",
+        "-o",
+        d / "c.npz",
+    )
+    write_mesh(d / "bad.obj", Vs[:-1], Fs[Fs.max(axis=1) < Vs.shape[0] - 1])
+    code, _, err = run(capsys, "transfer", d / "c.npz", d / "bad.obj", "-o", d / "out")
+    assert code == 2 and "bad.obj" in err and "vertices" in err
+    assert not (d / "out" / "bad.obj").exists()
+
+
+def test_debug_shows_traceback(meshes):
+    d, _ = meshes
+    with pytest.raises(Exception, match="missing.obj"):
+        main(
+            [
+                "--debug",
+                "correspond",
+                str(d / "missing.obj"),
+                str(d / "tgt.ply"),
+                "--markers",
+                str(d / "markers.txt"),
+                "-o",
+                str(d / "c.npz"),
+            ]
+        )
+
+
+@pytest.mark.slow
+def test_demo(tmp_path, capsys):
+    code, _, err = run(capsys, "demo", "-o", tmp_path / "demo")
+    assert code == 0, err
+    summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
+    assert summary["mean_rms"] <= 0.010 and summary["mean_max"] <= 0.030
+    assert len(list((tmp_path / "demo" / "camel-gallop").glob("*.obj"))) == 48
