@@ -11,8 +11,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
-
 from . import datasets
 from . import geometry as geo
 from .correspondence import compute_correspondence
