@@ -117,7 +117,9 @@ class CorrespondenceParams:
 
 @dataclass(frozen=True)
 class IterationStats:
-    """One solve of the correspondence schedule."""
+    """One solve of the correspondence schedule: its level and w_C, the energy terms after the solve
+    (E_C without its weight), the share of vertices with a valid closest point, their mean distance to
+    it, and the time, whole and by part (closest points, factorization, solve)."""
 
     level: int
     w_C: float
@@ -128,6 +130,9 @@ class IterationStats:
     valid_fraction: float
     mean_distance: float
     time_s: float
+    closest_s: float = 0.0
+    factor_s: float = 0.0
+    solve_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -166,6 +171,9 @@ class CorrespondenceResult:
     time_s : float
         Whole correspondence, pre-alignment to matching.
     params : CorrespondenceParams
+    timings : dict
+        Seconds by stage: ``setup_s`` (operators, fixed normal matrix, AABB), ``solve_s`` (the
+        schedule), ``match_s`` (triangle matching).
     """
 
     pairs: np.ndarray
@@ -179,6 +187,7 @@ class CorrespondenceResult:
     iterations: list = field(default_factory=list)
     time_s: float = 0.0
     params: CorrespondenceParams = field(default_factory=CorrespondenceParams)
+    timings: dict = field(default_factory=dict)
 
     def stats(self) -> dict:
         """A JSON-ready summary."""
@@ -192,6 +201,7 @@ class CorrespondenceResult:
             "marker_rms_deformed": self.marker_rms_deformed,
             "iterations": [asdict(it) for it in self.iterations],
             "params": asdict(self.params),
+            "timings": dict(self.timings),
         }
 
 
@@ -498,60 +508,64 @@ class CorrespondenceSolver:
         with threadpool_limits(limits=1, user_api="blas"):
             return self._solve(progress)
 
+    def _closest(self, V: np.ndarray):
+        """Closest valid target points of the deformed source vertices V (n_s, 3)."""
+        C, _, valid = closest_valid_points(
+            V,
+            _vertex_normals(V, self.F_src),
+            self.V_tgt,
+            self.F_tgt,
+            self._tree,
+            self._tn,
+            self._ctree,
+            self.params.candidates,
+        )
+        return C, valid
+
     def _solve(self, progress):
         pr = self.params
         stats = []
-        t = time.perf_counter()
+        clock = time.perf_counter
+        t0 = clock()
         fac = CholeskyFactor(self._K0, default_backend(_FACTOR_PREFERENCE))
+        t1 = clock()
         self.backend = fac.backend
         x = self._full(fac.solve(self._b0))
-        e = self.energies(x)
-        stats.append(IterationStats(0, 0.0, 0, *e, 0.0, float("nan"), time.perf_counter() - t))
+        t2 = clock()
+        stats.append(
+            IterationStats(
+                0, 0.0, 0, *self.energies(x), 0.0, float("nan"), clock() - t0, 0.0, t1 - t0, t2 - t1
+            )
+        )
         if progress:
             progress(stats[-1])
-        verts = np.arange(self.n)
+        rows_of = self._row[np.arange(self.n)]
         for level, wc in enumerate(pr.w_C, start=1):
-            t = time.perf_counter()
-            V = x[: self.n]
-            C, _, valid = closest_valid_points(
-                V,
-                _vertex_normals(V, self.F_src),
-                self.V_tgt,
-                self.F_tgt,
-                self._tree,
-                self._tn,
-                self._ctree,
-                pr.candidates,
-            )
-            active = valid.copy()
-            if pr.markers == "hard":
-                active[self._marker_src] = False
-            rows = self._row[verts[active]]
-            K = self._K0.copy()
-            K.data[self._diag_pos[rows]] += wc  # same pattern: the symbolic analysis is reused
-            fac.refactor(K)
             Vq = x[: self.n]  # where the closest points are queried
             hist_f: list = []
             hist_g: list = []
             for r in range(pr.resolves[level - 1]):
-                if r > 0:
-                    t = time.perf_counter()
-                    Cn, _, vn = closest_valid_points(
-                        Vq,
-                        _vertex_normals(Vq, self.F_src),
-                        self.V_tgt,
-                        self.F_tgt,
-                        self._tree,
-                        self._tn,
-                        self._ctree,
-                        pr.candidates,
-                    )
+                t0 = clock()
+                Cn, valid = self._closest(Vq)
+                t1 = clock()
+                if r == 0:
+                    # The level's matrix: w_C on the vertices whose closest point is valid now.
+                    active = valid.copy()
+                    if pr.markers == "hard":
+                        active[self._marker_src] = False
+                    rows = rows_of[active]
+                    K = self._K0.copy()
+                    K.data[self._diag_pos[rows]] += wc  # same pattern: the symbolic analysis is reused
+                    fac.refactor(K)
+                    C = Cn
+                else:
                     # Vertices active in this level's matrix whose point turned invalid stay put.
-                    C = np.where(vn[:, None], Cn, Vq)
-                    valid = vn
+                    C = np.where(valid[:, None], Cn, Vq)
+                t2 = clock()
                 b = self._b0.copy()
                 b[rows] += wc * C[active]
                 x = self._full(fac.solve(b))
+                t3 = clock()
                 Vq = self._accelerate(Vq, x[: self.n], hist_f, hist_g)
                 e = self.energies(x, C, active & valid)
                 dist = (
@@ -560,7 +574,9 @@ class CorrespondenceSolver:
                     else 0.0
                 )
                 stats.append(
-                    IterationStats(level, wc, r, *e, float(valid.mean()), dist, time.perf_counter() - t)
+                    IterationStats(
+                        level, wc, r, *e, float(valid.mean()), dist, clock() - t0, t1 - t0, t2 - t1, t3 - t2
+                    )
                 )
                 if progress:
                     progress(stats[-1])
@@ -704,8 +720,11 @@ def compute_correspondence(
     Vs_w = (Vs_al - centre) / diag
     Vt_w = (V_tgt - centre) / diag
     solver = CorrespondenceSolver(Vs_w, F_src, Vt_w, F_tgt, markers, params)
+    t1 = time.perf_counter()
     Vd_w, iters = solver.solve(progress)
+    t2 = time.perf_counter()
     pairs, cov_s, cov_t = match_triangles(Vd_w, F_src, Vt_w, F_tgt, params.match_threshold, params.candidates)
+    timings = {"setup_s": solver.setup_s, "solve_s": t2 - t1, "match_s": time.perf_counter() - t2}
     V_def = Vd_w * diag + centre
     deformed = rms(V_def[markers[:, 0]], Q)
     return CorrespondenceResult(
@@ -720,4 +739,5 @@ def compute_correspondence(
         iterations=iters,
         time_s=time.perf_counter() - t0,
         params=params,
+        timings=timings,
     )

@@ -151,7 +151,16 @@ def inverse_frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     Fr = frames(V, F)
     bad = degenerate_faces(V, F)
     Fr[bad] = np.eye(3)
-    return np.linalg.inv(Fr)
+    return _inv3(Fr)
+
+
+def _inv3(M: np.ndarray) -> np.ndarray:
+    """Inverses of a stack of 3×3 matrices by the adjugate: rows ``(c1×c2, c2×c0, c0×c1) / det`` for
+    columns c0, c1, c2 (several times faster than ``np.linalg.inv`` on many small matrices)."""
+    c0, c1, c2 = M[..., :, 0], M[..., :, 1], M[..., :, 2]
+    r0, r1, r2 = np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)
+    det = np.einsum("...i,...i->...", c0, r0)
+    return np.stack([r0, r1, r2], axis=-2) / det[..., None, None]
 
 
 def deformation_gradients(V: np.ndarray, V_def: np.ndarray, F: np.ndarray, V_inv: np.ndarray | None = None):

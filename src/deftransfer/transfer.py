@@ -87,6 +87,12 @@ class TransferReport:
     factor_s: float
 
 
+def _unique_pairs(P: np.ndarray, n_second: int) -> np.ndarray:
+    """Unique rows of an (k, 2) index array, sorted (a 1-D unique on a combined key: fast)."""
+    key = np.unique(P[:, 0] * np.int64(n_second) + P[:, 1])
+    return np.stack([key // n_second, key % n_second], axis=1)
+
+
 def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
     """Give every usable target face without a pair the source face of its nearest matched face.
 
@@ -294,7 +300,7 @@ class DeformationTransfer:
         deg_s = geo.degenerate_faces(V_src, F_src)
         deg_t = geo.degenerate_faces(V_tgt, F_tgt)
         ok = ~deg_s[pairs[:, 0]] & ~deg_t[pairs[:, 1]]
-        P = np.unique(pairs[ok], axis=0)
+        P = _unique_pairs(pairs[ok], F_tgt.shape[0])
         if P.shape[0] == 0:
             raise InputError("no usable triangle pair: every pair involves a degenerate triangle")
         n_identity = 0
@@ -343,19 +349,16 @@ class DeformationTransfer:
         # Right-hand side: Aᵀ c with c = gathered source gradients, written linear in the source pose.
         # Row 3i+l of c is S_{s_i}[:, l], and S[:, l] = Σ_j Ṽ[:, j] V⁻¹[j, l] with Ṽ = [x2-x1, x3-x1, E].
         Vinv_s = geo.inverse_frames(V_src, F_src)
-        Gs = geo.gradient_operator(V_src, F_src, None, Vinv_s)  # (3 m_s, n_s): the x2-x1, x3-x1 part
-        a3 = Vinv_s[:, 2, :]  # (m_s, 3): the fourth-vertex part
-        We = sp.csr_matrix(
-            (a3.ravel(), (np.arange(3 * m_s), np.repeat(np.arange(m_s), 3))), shape=(3 * m_s, m_s)
-        )
         real = ps < m_s
-        rows = (3 * np.flatnonzero(real)[:, None] + np.arange(3)).ravel()
-        gcols = (3 * ps[real][:, None] + np.arange(3)).ravel()
-        Gather = sp.csr_matrix((np.ones(rows.size), (rows, gcols)), shape=(3 * k, 3 * m_s))
+        ps_real = np.where(real, ps, 0)
+        # Per pair: the x2-x1, x3-x1 part of S (the source's gradient rows) and the fourth-vertex part.
+        Gs = geo.gradient_operator(V_src, F_src, ps_real, Vinv_s)  # (3k, n_s)
+        a3 = Vinv_s[ps_real, 2, :]  # (k, 3)
+        We = sp.csr_matrix((a3.ravel(), (np.arange(3 * k), np.repeat(ps_real, 3))), shape=(3 * k, m_s))
+        AtW = At @ sp.diags(sw * np.repeat(real, 3))  # identity pairs have no source rows
+        self._Bx = (AtW @ Gs).tocsr()
+        self._Be = (AtW @ We).tocsr()
         AtW = At @ sp.diags(sw)
-        B = (AtW @ Gather).tocsr()
-        self._Bx = (B @ Gs).tocsr()
-        self._Be = (B @ We).tocsr()
         ident = np.flatnonzero(~real)
         c0 = np.zeros((3 * k, 3))
         if ident.size:
