@@ -1,0 +1,304 @@
+"""How every stage's cost grows with the mesh size: horse → camel and subdivided copies.
+
+    python scripts/bench.py [--quick] [--out DIR] [--levels 0 1 2] [--repeats N]
+
+Sizes: the paper's horse (16,843 faces) and camel (43,814), and copies made by midpoint subdivision
+(each level ×4 faces: camel 175k and 700k). Midpoint subdivision is linear in the vertex positions,
+so the same operator subdivides every gallop frame and the markers keep their vertex indices.
+Every measurement runs in a fresh process, so its peak resident memory is its own. In one run:
+
+- correspondence (markers → triangle pairs, the defaults): total time, peak memory, and the parts
+  summed over iterations (closest points, factorizations, solves) plus setup and matching;
+- transfer of the 48-frame gallop: assembly, factorization, and per pose (amortized over the batch)
+  split into right-hand side and back-substitution; peak memory; for every formulation and backend
+  at the smaller sizes, the default (gradient, cholespy) at the largest;
+- a naive baseline at the paper's size: rebuild and refactor for every pose (scipy SuperLU);
+- the limit: nonzeros and bytes of the Cholesky factor (CHOLMOD through cvxopt reports it) and the
+  time to stream that many bytes from memory once, next to the back-substitution per right-hand side;
+- growth exponents k of time ∝ faces^k (least squares on log-log) per stage.
+
+Writes ``bench.json`` and ``bench.md`` to --out. Medians over --repeats. Data: Sumner & Popović 2004.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+# ---------------------------------------------------------------------------------------------------
+def subdivide(V: np.ndarray, F: np.ndarray, levels: int, poses: np.ndarray | None = None):
+    """Midpoint subdivision ``levels`` times; the same linear operator is applied to the poses."""
+    import scipy.sparse as sp
+
+    for _ in range(levels):
+        n, m = V.shape[0], F.shape[0]
+        E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+        uniq, inv = np.unique(E, axis=0, return_inverse=True)
+        S = sp.vstack(
+            [
+                sp.identity(n, format="csr"),
+                sp.csr_matrix(
+                    (np.full(2 * len(uniq), 0.5), (np.repeat(np.arange(len(uniq)), 2), uniq.ravel())),
+                    shape=(len(uniq), n),
+                ),
+            ]
+        ).tocsr()
+        idx = n + inv.reshape(3, m).T
+        a, b, c = F[:, 0], F[:, 1], F[:, 2]
+        ab, bc, ca = idx[:, 0], idx[:, 1], idx[:, 2]
+        F = np.concatenate([np.c_[a, ab, ca], np.c_[b, bc, ab], np.c_[c, ca, bc], np.c_[ab, bc, ca]])
+        V = S @ V
+        if poses is not None:
+            poses = np.stack([S @ P for P in poses])
+    return np.ascontiguousarray(V), np.ascontiguousarray(F, dtype=np.int64), poses
+
+
+def _data(level: int, with_poses: bool):
+    from deftransfer import datasets
+    from deftransfer.markers import read_markers
+
+    h, c = datasets.load_horse(), datasets.load_camel()
+    Vs, Fs, gallop = subdivide(np.array(h.V), np.array(h.F), level, np.array(h.gallop) if with_poses else None)
+    Vt, Ft, _ = subdivide(np.array(c.V), np.array(c.F), level)
+    M = read_markers(datasets.marker_path("Golevka/horse_camel.cons"))
+    return Vs, Fs, Vt, Ft, M, gallop
+
+
+def _rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def job_correspond(level: int, out_pairs: str) -> dict:
+    from deftransfer.correspondence import compute_correspondence
+
+    Vs, Fs, Vt, Ft, M, _ = _data(level, False)
+    base = _rss_mib()
+    res = compute_correspondence(Vs, Fs, Vt, Ft, M)
+    np.save(out_pairs, res.pairs)
+    it = res.iterations
+    return {
+        "level": level,
+        "faces_src": int(Fs.shape[0]),
+        "faces_tgt": int(Ft.shape[0]),
+        "time_s": res.time_s,
+        "setup_s": res.timings["setup_s"],
+        "closest_s": float(sum(s.closest_s for s in it)),
+        "factor_s": float(sum(s.factor_s for s in it)),
+        "solve_s": float(sum(s.solve_s for s in it)),
+        "match_s": res.timings["match_s"],
+        "n_solves": len(it),
+        "coverage_target": res.coverage_target,
+        "peak_rss_mib": _rss_mib(),
+        "data_rss_mib": base,
+    }
+
+
+def job_transfer(level: int, pairs_file: str, formulation: str, backend: str, repeats: int) -> dict:
+    from deftransfer.transfer import DeformationTransfer
+
+    Vs, Fs, Vt, Ft, _, X = _data(level, True)
+    P = np.load(pairs_file, allow_pickle=False)
+    setup, per_pose, rhs, solve = [], [], [], []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation=formulation, backend=backend)
+        setup.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        dt.transfer(X)
+        per_pose.append((time.perf_counter() - t) / X.shape[0])
+        fac, free, *_ = dt._factor_for(np.zeros(0, np.int64))
+        t = time.perf_counter()
+        R = dt.rhs(X)[free]
+        rhs.append((time.perf_counter() - t) / X.shape[0])
+        t = time.perf_counter()
+        fac.solve(R)
+        solve.append((time.perf_counter() - t) / X.shape[0])
+    # Factorization alone, once more on the assembled matrix.
+    from deftransfer.linalg import CholeskyFactor
+
+    K = dt._K[free][:, free].tocsc()
+    t = time.perf_counter()
+    CholeskyFactor(K, dt.report.backend)
+    factor_only = time.perf_counter() - t
+    return {
+        "level": level,
+        "faces_tgt": int(Ft.shape[0]),
+        "formulation": formulation,
+        "backend": dt.report.backend,
+        "n_unknowns": dt.report.n_unknowns,
+        "nnz_K": int(K.nnz),
+        "setup_s": float(np.median(setup)),
+        "factor_s": factor_only,
+        "assembly_s": float(np.median(setup)) - factor_only,
+        "per_pose_s": float(np.median(per_pose)),
+        "rhs_per_pose_s": float(np.median(rhs)),
+        "solve_per_pose_s": float(np.median(solve)),
+        "n_poses": int(X.shape[0]),
+        "peak_rss_mib": _rss_mib(),
+    }
+
+
+def job_naive(level: int, pairs_file: str, n_poses: int) -> dict:
+    from deftransfer.transfer import DeformationTransfer
+
+    Vs, Fs, Vt, Ft, _, X = _data(level, True)
+    P = np.load(pairs_file, allow_pickle=False)
+    times = []
+    for Xi in X[:n_poses]:
+        t = time.perf_counter()
+        DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation="paper", backend="scipy").transfer(Xi)
+        times.append(time.perf_counter() - t)
+    return {"level": level, "per_pose_s": float(np.median(times)), "runs_s": times, "peak_rss_mib": _rss_mib()}
+
+
+def job_limit(level: int, pairs_file: str) -> dict:
+    """Size of the Cholesky factor (CHOLMOD via cvxopt, AMD ordering) and the time to stream it."""
+    import cvxopt
+    import cvxopt.cholmod
+
+    from deftransfer.linalg import _to_cvxopt_lower
+    from deftransfer.transfer import DeformationTransfer
+
+    Vs, Fs, Vt, Ft, _, _ = _data(level, False)
+    P = np.load(pairs_file, allow_pickle=False)
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, backend="cholmod")
+    _, free, *_ = dt._factor_for(np.zeros(0, np.int64))
+    A = _to_cvxopt_lower(dt._K[free][:, free].tocsc())
+    cvxopt.cholmod.options["supernodal"] = 2
+    Fs_ = cvxopt.cholmod.symbolic(A, uplo="L")
+    cvxopt.cholmod.numeric(A, Fs_)
+    L = cvxopt.cholmod.getfactor(Fs_)
+    nnz = len(L)
+    nbytes = nnz * 12  # a double and an int32 row index per nonzero
+    buf = np.ones(nbytes // 8)
+    ts = []
+    for _ in range(7):
+        t = time.perf_counter()
+        buf.sum()
+        ts.append(time.perf_counter() - t)
+    stream = float(np.median(ts))
+    return {
+        "level": level,
+        "n": int(A.size[0]),
+        "nnz_L": int(nnz),
+        "factor_mib": nbytes / 2**20,
+        "stream_once_s": stream,
+        "bandwidth_gib_s": nbytes / stream / 2**30,
+    }
+
+
+# ---------------------------------------------------------------------------------------------------
+def _child(*args) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--job", *map(str, args)]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _slope(x, y) -> float:
+    x, y = np.log(np.asarray(x, float)), np.log(np.asarray(y, float))
+    return float(np.polyfit(x, y, 1)[0]) if len(x) > 1 else float("nan")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("out"))
+    ap.add_argument("--quick", action="store_true", help="levels 0 and 1, one repeat, default backends only")
+    ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--naive-poses", type=int, default=3)
+    ap.add_argument("--job", nargs="+", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.job:
+        kind, *rest = args.job
+        fn = {"correspond": job_correspond, "transfer": job_transfer, "naive": job_naive, "limit": job_limit}[kind]
+        conv = [int(a) if a.lstrip("-").isdigit() else a for a in rest]
+        print(json.dumps(fn(*conv)))
+        return 0
+
+    from deftransfer.io import atomic_write
+    from deftransfer.linalg import available_backends
+    from deftransfer.transfer import FORMULATIONS
+
+    levels = [0, 1] if args.quick else args.levels
+    repeats = 1 if args.quick else args.repeats
+    args.out.mkdir(parents=True, exist_ok=True)
+    res: dict = {"correspond": [], "transfer": [], "naive": [], "limit": []}
+
+    def say(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    for L in levels:
+        pf = str(args.out / f"bench_pairs_L{L}.npy")
+        say(f"level {L}: correspondence ...")
+        res["correspond"].append(_child("correspond", L, pf))
+        configs = [("gradient", "cholespy")]
+        if not args.quick and L < 2:
+            configs = [(f, b) for f in FORMULATIONS for b in available_backends()]
+        for f, b in configs:
+            say(f"level {L}: transfer {f} / {b} ...")
+            res["transfer"].append(_child("transfer", L, pf, f, b, repeats))
+        say(f"level {L}: factor size ...")
+        res["limit"].append(_child("limit", L, pf))
+        if L == 0:
+            say("level 0: naive baseline ...")
+            res["naive"].append(_child("naive", 0, pf, args.naive_poses))
+
+    default = [r for r in res["transfer"] if r["formulation"] == "gradient" and r["backend"] == "cholespy"]
+    faces = [r["faces_tgt"] for r in default]
+    res["exponents"] = {
+        "correspondence": _slope([r["faces_tgt"] for r in res["correspond"]], [r["time_s"] for r in res["correspond"]]),
+        "transfer_setup": _slope(faces, [r["setup_s"] for r in default]),
+        "transfer_factor": _slope(faces, [r["factor_s"] for r in default]),
+        "transfer_per_pose": _slope(faces, [r["per_pose_s"] for r in default]),
+    }
+    res["machine"] = {"machine": platform.machine(), "python": platform.python_version(), "cores": os.cpu_count()}
+
+    L = ["# Benchmark: horse → camel and subdivided copies", ""]
+    L += [f"Medians of {repeats} runs; per pose = the 48-frame gallop amortized. {os.cpu_count()} cores.", ""]
+    L += ["## Correspondence (defaults)", "", "| target faces | source faces | total | setup | closest points | factorizations | solves | matching | solves run | peak RSS |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in res["correspond"]:
+        L.append(
+            f"| {r['faces_tgt']} | {r['faces_src']} | {r['time_s']:.2f} s | {r['setup_s']:.2f} s | {r['closest_s']:.2f} s | "
+            f"{r['factor_s']:.2f} s | {r['solve_s']:.2f} s | {r['match_s']:.2f} s | {r['n_solves']} | {r['peak_rss_mib']:.0f} MiB |"
+        )
+    L += ["", "## Transfer (48-frame gallop)", "", "| target faces | formulation | backend | unknowns | assembly | factorization | per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    naive = res["naive"][0]["per_pose_s"] if res["naive"] else None
+    for r in res["transfer"]:
+        ratio = f"{naive / r['per_pose_s']:.0f}×" if naive and r["level"] == 0 else "–"
+        L.append(
+            f"| {r['faces_tgt']} | {r['formulation']} | {r['backend']} | {r['n_unknowns']} | {r['assembly_s'] * 1000:.0f} ms | "
+            f"{r['factor_s'] * 1000:.0f} ms | {r['per_pose_s'] * 1000:.2f} ms | {r['rhs_per_pose_s'] * 1000:.2f} ms | "
+            f"{r['solve_per_pose_s'] * 1000:.2f} ms | {r['peak_rss_mib']:.0f} MiB | {ratio} |"
+        )
+    if naive:
+        L.append(f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | – | – | – | {naive * 1000:.0f} ms | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |")
+    L += ["", "## The limit: streaming the Cholesky factor", "", "| target faces | unknowns | nnz(L) | factor size | stream once | back-substitution per right-hand side (measured) |", "|---|---|---|---|---|---|"]
+    for r, d in zip(res["limit"], default):
+        L.append(
+            f"| {d['faces_tgt']} | {r['n']} | {r['nnz_L']} | {r['factor_mib']:.0f} MiB | {r['stream_once_s'] * 1000:.2f} ms | "
+            f"{d['solve_per_pose_s'] / 3 * 1000:.2f} ms |"
+        )
+    ex = res["exponents"]
+    L += ["", "## Growth exponents (time ∝ target faces^k)", "", "| stage | k |", "|---|---|"]
+    L += [f"| {k} | {v:.2f} |" for k, v in ex.items()]
+    text = "\n".join(L) + "\n"
+    print(text)
+    with atomic_write(args.out / "bench.md") as fh:
+        fh.write(text)
+    with atomic_write(args.out / "bench.json") as fh:
+        json.dump(res, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
