@@ -235,3 +235,18 @@ def test_bad_inputs():
         dt.transfer(V, constraints=([1, 1], [[0, 0, 0], [0, 0, 0]]))
     with pytest.raises(InputError, match="constraint positions should have shape"):
         dt.transfer(V, constraints=([1], [[0, 0]]))
+
+
+def test_chunked_batches_equal_one_batch(rng, monkeypatch):
+    import deftransfer.transfer as tr
+
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    poses = np.stack([bend(Vs, a) for a in np.linspace(-0.5, 0.5, 7)])
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    whole = dt.transfer(poses)
+    idx = np.array([3, 9])
+    pos = Vt[idx] + rng.normal(scale=0.01, size=(7, 2, 3))
+    whole_c = dt.transfer(poses, constraints=(idx, pos))
+    monkeypatch.setattr(tr, "_CHUNK_BYTES", 24 * Vt.shape[0] * 2)  # two poses per chunk
+    assert np.abs(dt.transfer(poses) - whole).max() < 1e-12
+    assert np.abs(dt.transfer(poses, constraints=(idx, pos)) - whole_c).max() < 1e-12

@@ -322,7 +322,8 @@ def face_adjacency(F: np.ndarray, n_vertices: int | None = None) -> np.ndarray:
     P = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
     P = np.sort(P, axis=1)
     P = P[P[:, 0] != P[:, 1]]
-    return np.unique(P, axis=0).astype(np.int64)
+    key = np.unique(P[:, 0] * np.int64(m) + P[:, 1])  # unique rows, via a 1-D key (fast)
+    return np.stack([key // m, key % m], axis=1).astype(np.int64)
 
 
 def face_components(F: np.ndarray, n_vertices: int, faces: np.ndarray | None = None):

@@ -167,6 +167,8 @@ def _fourth_vertex_offsets_vertex_major(Xm: np.ndarray, F: np.ndarray) -> np.nda
     return c
 
 
+#: Bytes of right-hand sides per chunk of poses in :meth:`DeformationTransfer.transfer`.
+_CHUNK_BYTES = 64 * 2**20
 #: Doubles per work block of the fourth-vertex computation: small enough to stay in cache.
 _BLOCK_DOUBLES = 150_000
 _POOL = None
@@ -507,10 +509,19 @@ class DeformationTransfer:
         T = X.shape[0]
         n_t = self.V_tgt.shape[0]
         if constraints is None:
-            idx = np.zeros(0, np.int64)
-            pos = None
+            idx, pos = np.zeros(0, np.int64), None
         else:
             idx, pos = self._check_constraints(constraints, T)
+        # Work on chunks of poses whose right-hand sides fit in ~64 MB: large meshes then stay in
+        # cache-friendly, already-faulted memory instead of several 400 MB temporaries.
+        chunk = max(1, _CHUNK_BYTES // (24 * max(n_t, self._n_unknowns)))
+        if T > chunk:
+            out = np.empty((T, n_t, 3))
+            for s in range(0, T, chunk):
+                c = None if pos is None else (idx, pos[s : s + chunk])
+                out[s : s + chunk] = self.transfer(X[s : s + chunk], c)
+            return out
+        if pos is not None:
             pos = _vertex_major(pos).reshape(idx.size, 3 * T)
         fac, free_rows, Kfc, constrained_comp, y_rows, y_verts = self._factor_for(idx)
         Xm = _vertex_major(X)  # (n_s, 3, T); columns below are c·T + t
