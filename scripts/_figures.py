@@ -1,0 +1,173 @@
+"""Shared helpers of the figure scripts (``scripts/fig_*.py``): data, rendering, PNG output.
+
+Not a script itself. Python puts the running script's folder first on ``sys.path``, so
+``python scripts/fig_gallop.py`` finds this module without any path tricks.
+
+Data: the bundled horse and camel (:mod:`deftransfer.datasets`) by default, or the full data folder
+(``--data DIR``: ``sumner-horse-poses/``, ``sumner-camel-poses/``, ``sumner-horse-gallop/``,
+``markers/``). Both are Sumner & Popović's (SIGGRAPH 2004) data, for research use; cite the paper.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+#: Marker file of the figures (the original horse → camel set).
+MARKERS = "Golevka/horse_camel.cons"
+#: Colours of the meshes (as in deftransfer.viz).
+HORSE_COLOR = (0.85, 0.62, 0.38)
+CAMEL_COLOR = (0.55, 0.65, 0.85)
+#: PNGs are kept below this size (bytes) so that they can be committed.
+MAX_PNG_BYTES = 300_000
+
+
+@dataclass(frozen=True)
+class Data:
+    """Horse and camel rest meshes, their poses, the horse gallop and the markers."""
+
+    V_src: np.ndarray
+    F_src: np.ndarray
+    V_tgt: np.ndarray
+    F_tgt: np.ndarray
+    poses_src: np.ndarray  # (10, n_s, 3): horse-01..10
+    poses_tgt: np.ndarray  # (10, n_t, 3): camel-01..10, the paper's transfers of horse-01..10
+    gallop: np.ndarray  # (48, n_s, 3)
+    markers: np.ndarray
+    origin: str
+
+
+def parser(doc: str) -> argparse.ArgumentParser:
+    """The common arguments: ``--data DIR`` and ``--out DIR``."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, help="full data folder (default: the bundled assets)")
+    ap.add_argument("--out", type=Path, required=True, help="folder for the figure")
+    return ap
+
+
+def load(data_dir: Path | None) -> Data:
+    """The bundled data, or the same read from the full data folder."""
+    from deftransfer import datasets
+    from deftransfer.markers import read_markers
+
+    if data_dir is None:
+        h, c = datasets.load_horse(), datasets.load_camel()
+        M = read_markers(datasets.marker_path(MARKERS), n_source=len(h.V), n_target=len(c.V))
+        return Data(h.V, h.F, c.V, c.F, h.poses, c.poses, h.gallop, M, "bundled assets")
+    from deftransfer.io import read_mesh, read_poses
+
+    d = Path(data_dir)
+    V_s, F_s = read_mesh(d / "sumner-horse-poses" / "horse-reference.obj")
+    V_t, F_t = read_mesh(d / "sumner-camel-poses" / "camel-reference.obj")
+    nn = [f"{i:02d}" for i in range(1, 11)]
+    X = read_poses([d / "sumner-horse-poses" / f"horse-{n}.obj" for n in nn], V_s, F_s)
+    Y = read_poses([d / "sumner-camel-poses" / f"camel-{n}.obj" for n in nn], V_t, F_t)
+    G = read_poses([d / "sumner-horse-gallop" / f"horse-gallop-{i:02d}.obj" for i in range(1, 49)], V_s, F_s)
+    M = read_markers(d / "markers" / MARKERS, n_source=len(V_s), n_target=len(V_t))
+    return Data(V_s, F_s, V_t, F_t, X, Y, G, M, str(d))
+
+
+def correspondence(data: Data, log=None):
+    """The correspondence of the figures: :func:`compute_correspondence` from the markers (defaults)."""
+    from deftransfer.correspondence import compute_correspondence
+
+    res = compute_correspondence(data.V_src, data.F_src, data.V_tgt, data.F_tgt, data.markers)
+    if log:
+        log(
+            f"correspondence: {len(res.pairs)} triangle pairs in {res.time_s:.1f} s "
+            f"(coverage {100 * res.coverage_source:.1f}% source, {100 * res.coverage_target:.1f}% target)"
+        )
+    return res
+
+
+def start_renderer() -> None:
+    """Polyscope, headless (EGL)."""
+    from deftransfer import viz
+
+    viz.init("openGL3_egl")
+
+
+def render_mesh(name, V, F, size, bbox, view_dir=(1.0, 0.0, 0.0), ssaa=2, **colors):
+    """Render one mesh alone (everything else removed) with a fixed camera; (h, w, 3) uint8.
+
+    ``colors``: ``color=``, ``face_colors=`` or ``vertex_colors=`` of :func:`deftransfer.viz.add_mesh`.
+    """
+    from deftransfer import viz
+
+    viz.clear()
+    viz.add_mesh(name, V, F, **colors)
+    return viz.render(size=size, view_dir=view_dir, ssaa=ssaa, bbox=bbox)[..., :3].copy()
+
+
+def union_box(*arrays) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding box of several point sets (each (n, 3) or (T, n, 3))."""
+    P = np.concatenate([np.asarray(a).reshape(-1, 3) for a in arrays])
+    return P.min(axis=0), P.max(axis=0)
+
+
+def crop_rows(img: np.ndarray, pad: int = 6) -> np.ndarray:
+    """Drop white rows above and below the content of an RGB image (keeps ``pad`` rows)."""
+    ink = np.any(img < 250, axis=(1, 2))
+    if not ink.any():
+        raise RuntimeError("the rendered image is blank")
+    r = np.flatnonzero(ink)
+    return img[max(r[0] - pad, 0) : r[-1] + pad + 1]
+
+
+def crop_common(tiles: list[np.ndarray], pad: int = 6) -> list[np.ndarray]:
+    """Crop images of one size to the union of their non-white content (one crop for all)."""
+    ink = np.any(np.stack(tiles) < 250, axis=(0, 3))
+    if not ink.any():
+        raise RuntimeError("the rendered images are blank")
+    r, c = np.flatnonzero(ink.any(axis=1)), np.flatnonzero(ink.any(axis=0))
+    r0, r1 = max(r[0] - pad, 0), r[-1] + pad + 1
+    c0, c1 = max(c[0] - pad, 0), c[-1] + pad + 1
+    return [t[r0:r1, c0:c1] for t in tiles]
+
+
+def save_png(img: np.ndarray, path: Path, max_bytes: int = MAX_PNG_BYTES) -> Path:
+    """Write an RGB uint8 image as PNG below ``max_bytes``: full colour, downscaled by up to 30 % if
+    need be; failing that, a 256-colour palette (which bands smooth gradients), downscaled further."""
+    from PIL import Image
+
+    im = Image.fromarray(np.ascontiguousarray(img[..., :3]))
+
+    def encode(x):
+        buf = io.BytesIO()
+        x.save(buf, format="PNG", optimize=True)
+        return buf.getvalue()
+
+    def scaled(f):
+        if f == 1.0:
+            return im
+        return im.resize((round(im.width * f), round(im.height * f)), Image.Resampling.LANCZOS)
+
+    for f in (1.0, 0.9, 0.8, 0.7):
+        data = encode(scaled(f))
+        if len(data) <= max_bytes:
+            path.write_bytes(data)
+            return path
+    f = 1.0
+    while True:
+        data = encode(scaled(f).quantize(colors=256, method=Image.Quantize.MAXCOVERAGE))
+        if len(data) <= max_bytes:
+            path.write_bytes(data)
+            return path
+        f *= 0.85
+
+
+def describe(path: Path) -> str:
+    """``"NNN KB, W×H px"`` of a PNG written by :func:`save_png`."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return f"{path.stat().st_size // 1024} KB, {im.width}×{im.height} px"
+
+
+def say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)

@@ -1,0 +1,95 @@
+"""Plots of the transfer benchmark: per-pose time and setup time of every configuration, and the naive
+baseline.
+
+    python scripts/fig_performance.py --bench out/bench_transfer.json --out DIR
+
+``--bench`` is the JSON that ``scripts/bench_transfer.py --out out`` writes (rows
+``{formulation, backend, setup_s, per_pose_s, ...}`` and ``naive``, the baseline that rebuilds and
+refactors the system for every pose). Without it the script says so and exits with status 2: it
+plots measurements, it does not make them. Writes ``fig_performance.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import _figures as fig
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--bench", type=Path, help="bench_transfer.json from scripts/bench_transfer.py")
+    ap.add_argument("--out", type=Path, required=True, help="folder for the figure")
+    args = ap.parse_args(argv)
+    if args.bench is None:
+        fig.say(
+            "error: no benchmark JSON given; run `python scripts/bench_transfer.py --out out` and then "
+            "`python scripts/fig_performance.py --bench out/bench_transfer.json --out DIR`"
+        )
+        return 2
+    try:
+        doc = json.loads(args.bench.read_text())
+        rows, naive = doc["rows"], doc["naive"]
+        labels = [f"{r['formulation']}\n{r['backend']}" for r in rows]
+        per_pose = np.array([r["per_pose_s"] for r in rows]) * 1e3
+        setup = np.array([r["setup_s"] for r in rows]) * 1e3
+        naive_ms = float(naive["per_pose_s"]) * 1e3
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        fig.say(f"error: cannot read the benchmark {args.bench}: {exc}")
+        return 2
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    x = np.arange(len(rows))
+    colors = ["#3b6fb6" if r["formulation"] == "gradient" else "#d08c3c" for r in rows]
+    f, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2), dpi=100)
+    a1.bar(x, per_pose, color=colors)
+    a1.axhline(naive_ms, color="#b22222", ls="--", lw=1.2)
+    a1.text(
+        len(rows) - 0.5,
+        naive_ms * 1.12,
+        f"naive: rebuild + refactor per pose, {naive_ms:.0f} ms",
+        ha="right",
+        va="bottom",
+        fontsize=8,
+        color="#b22222",
+    )
+    for xi, v in zip(x, per_pose):
+        a1.text(xi, v * 1.08, f"{v:.1f}", ha="center", va="bottom", fontsize=8)
+    a1.set_yscale("log")
+    a1.set_ylim(min(per_pose.min(), naive_ms) / 2, max(per_pose.max(), naive_ms) * 3)
+    a1.set_ylabel("per pose (ms, log scale)")
+    a1.set_title(f"per pose, batch of 48 frames ({doc.get('n_pairs', '?')} triangle pairs)", fontsize=10)
+    a2.bar(x, setup, color=colors)
+    for xi, v in zip(x, setup):
+        a2.text(xi, v + setup.max() * 0.02, f"{v:.0f}", ha="center", va="bottom", fontsize=8)
+    a2.set_ylim(0, setup.max() * 1.15)
+    a2.set_ylabel("setup: assembly + factorization (ms)")
+    a2.set_title("setup, once per correspondence", fontsize=10)
+    for a in (a1, a2):
+        a.set_xticks(x, labels, fontsize=8)
+        a.spines[["top", "right"]].set_visible(False)
+    f.tight_layout()
+    buf = io.BytesIO()
+    f.savefig(buf, format="png", dpi=100, facecolor="white")
+    plt.close(f)
+    from PIL import Image
+
+    buf.seek(0)
+    img = np.asarray(Image.open(buf).convert("RGB"))
+    path = fig.save_png(img, args.out / "fig_performance.png")
+    fig.say(f"wrote {path} ({fig.describe(path)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1541 @@
+"""Seeing it: polyscope debug views of meshes, markers, correspondences and per-triangle transforms.
+
+This is the only module that imports polyscope, and it does so lazily, inside the functions that
+draw, so that the rest of the toolkit (and the pure functions here) runs without a GL context.
+
+Two layers:
+
+- **Pure functions and classes** (numpy only, tested without any GL): :func:`polar_decomposition`,
+  :func:`rotation_vectors`, :func:`face_transforms`, :func:`transfer_residuals`,
+  :func:`scatter_to_faces`, :func:`position_colors`, :func:`match_colors`, :func:`subsample`,
+  :func:`layout_offsets`, :func:`fit_camera`, and :class:`MarkerSession` (the marker picker's state).
+- **Views** that register polyscope structures: :func:`show_meshes`, :func:`show_matches`,
+  :func:`show_transforms`, :func:`play_sequence`, :func:`pick_markers`. Each registers its structures
+  (names in the ``NAME_*`` constants) and returns; :func:`show` opens the interactive window and
+  :func:`screenshot` writes a PNG with a fixed, deterministic camera.
+
+Backends: :func:`init` uses polyscope's default (an interactive window) unless told otherwise;
+``init("openGL3_egl")`` renders headless (screenshots), ``init("openGL_mock")`` draws nothing (tests).
+Polyscope's preference file (``.polyscope.ini``) is never written.
+
+References
+----------
+.. [1] R. W. Sumner and J. Popović, "Deformation Transfer for Triangle Meshes", ACM Transactions on
+   Graphics 23(3) (SIGGRAPH 2004).
+.. [2] K. Shoemake and T. Duff, "Matrix Animation and Polar Decomposition", Graphics Interface 1992.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import geometry as geo
+from ._checks import DeftransferError, InputError, as_faces, as_mesh, as_poses, as_vertices
+
+__all__ = [
+    "ViewerError",
+    "polar_decomposition",
+    "rotation_vectors",
+    "FaceTransforms",
+    "face_transforms",
+    "transfer_residuals",
+    "scatter_to_faces",
+    "position_colors",
+    "MatchColors",
+    "match_colors",
+    "subsample",
+    "layout_offsets",
+    "fit_camera",
+    "MarkerSession",
+    "init",
+    "clear",
+    "show",
+    "screenshot",
+    "render",
+    "add_mesh",
+    "show_meshes",
+    "show_matches",
+    "show_transforms",
+    "play_sequence",
+    "pick_markers",
+    "SequencePlayer",
+    "MarkerPicker",
+]
+
+#: Structure names registered by the views (tests and scripts look them up by these names).
+NAME_SOURCE = "source"
+NAME_TARGET = "target"
+NAME_DEFORMED = "deformed source"
+NAME_SOURCE_MARKERS = "source markers"
+NAME_TARGET_MARKERS = "target markers"
+NAME_DEFORMED_MARKERS = "deformed source markers"
+NAME_SOURCE_POSE = "source pose"
+NAME_TARGET_POSE = "target pose"
+
+#: Colour of triangles that are in no pair of the correspondence (a dark grey: the position colours
+#: of :func:`position_colors` keep every channel ≥ 0.2, so the two never meet).
+UNMATCHED_COLOR = (0.08, 0.08, 0.08)
+
+#: Gap between side-by-side meshes, as a fraction of the largest mesh extent along the layout axis.
+LAYOUT_GAP = 0.15
+
+
+class ViewerError(DeftransferError):
+    """The viewer could not start (no display, no GL backend) or was asked for something it cannot do."""
+
+
+# ==================================================================================================
+# Pure functions: per-triangle transforms
+# ==================================================================================================
+
+
+def polar_decomposition(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Polar decomposition ``S = R U`` of 3×3 matrices into a rotation and a symmetric stretch.
+
+    Parameters
+    ----------
+    S : (..., 3, 3) float64
+        Matrices, e.g. the per-triangle deformation gradients of
+        :func:`deftransfer.geometry.deformation_gradients`.
+
+    Returns
+    -------
+    R : (..., 3, 3) float64
+        Rotations: ``Rᵀ R = I``, ``det R = +1``.
+    U : (..., 3, 3) float64
+        Symmetric stretches with ``R U = S``; positive definite where ``det S > 0``.
+
+    Notes
+    -----
+    With the singular value decomposition ``S = W Σ Vᵀ``: ``R = W D Vᵀ`` and ``U = V D Σ Vᵀ`` with
+    ``D = diag(1, 1, det(W Vᵀ))``. For ``det S > 0`` this is the usual polar decomposition, ``U`` the
+    unique symmetric positive definite square root of ``Sᵀ S`` and ``R`` the rotation closest to ``S``
+    in the Frobenius norm [2]_. A triangle turned inside out (``det S < 0``) has no such rotation; then
+    ``D`` flips the direction of the smallest singular value, so that ``R`` stays a rotation and ``U``
+    stays symmetric, with one negative eigenvalue.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> c, s = np.cos(0.3), np.sin(0.3)
+    >>> Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    >>> R, U = polar_decomposition(Rz @ np.diag([2.0, 1.0, 0.5]))
+    >>> np.allclose(R, Rz), np.allclose(U, np.diag([2.0, 1.0, 0.5]))
+    (True, True)
+    """
+    S = np.asarray(S, dtype=np.float64)
+    if S.shape[-2:] != (3, 3):
+        raise InputError(f"S should have shape (..., 3, 3), got {S.shape}")
+    W, sig, Vt = np.linalg.svd(S)
+    d = np.where(np.linalg.det(W @ Vt) < 0, -1.0, 1.0)
+    D = np.ones(S.shape[:-2] + (3,))
+    D[..., 2] = d
+    R = (W * D[..., None, :]) @ Vt
+    V = np.swapaxes(Vt, -1, -2)
+    U = (V * (D * sig)[..., None, :]) @ Vt
+    return R, 0.5 * (U + np.swapaxes(U, -1, -2))
+
+
+def rotation_vectors(R: np.ndarray) -> np.ndarray:
+    """Axis × angle (the rotation vector, log map) of rotation matrices.
+
+    Parameters
+    ----------
+    R : (..., 3, 3) float64
+        Rotation matrices.
+
+    Returns
+    -------
+    (..., 3) float64
+        ``θ a`` with the unit axis ``a`` and the angle ``θ ∈ [0, π]``: ``R = exp([θ a]×)``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> c, s = np.cos(0.5), np.sin(0.5)
+    >>> rotation_vectors(np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])).round(12)
+    array([0.5, 0. , 0. ])
+    """
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape[-2:] != (3, 3):
+        raise InputError(f"R should have shape (..., 3, 3), got {R.shape}")
+    flat = R.reshape(-1, 3, 3)
+    if flat.shape[0] == 0:
+        return np.zeros(R.shape[:-2] + (3,))
+    return Rotation.from_matrix(flat).as_rotvec().reshape(R.shape[:-2] + (3,))
+
+
+@dataclass(frozen=True)
+class FaceTransforms:
+    """Per-triangle deformation gradients of one pose and their polar decomposition.
+
+    Attributes
+    ----------
+    S : (m, 3, 3) float64
+        Deformation gradients ``S = Ṽ V⁻¹``.
+    R, U : (m, 3, 3) float64
+        ``S = R U`` (:func:`polar_decomposition`).
+    rotation : (m, 3) float64
+        Axis × angle of ``R`` (:func:`rotation_vectors`), in radians.
+    angle : (m,) float64
+        ``|rotation|``, the rotation angle in radians.
+    stretch : (m, 3) float64
+        Singular values of ``S`` (the principal stretches), descending.
+    """
+
+    S: np.ndarray
+    R: np.ndarray
+    U: np.ndarray
+    rotation: np.ndarray
+    angle: np.ndarray
+    stretch: np.ndarray
+
+
+def face_transforms(V: np.ndarray, V_def: np.ndarray, F: np.ndarray) -> FaceTransforms:
+    """Deformation gradients of a pose and their rotation and stretch, per triangle.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+        Rest pose.
+    V_def : (n, 3) float64
+        Deformed pose with the same faces.
+    F : (m, 3) int64
+        Triangles.
+
+    Returns
+    -------
+    FaceTransforms
+
+    Notes
+    -----
+    ``S = Ṽ V⁻¹`` (Sumner & Popović 2004, eq. 3) is split as ``S = R U`` (:func:`polar_decomposition`):
+    ``R`` is how the triangle turned, ``U`` how it was stretched; the singular values of ``S`` are the
+    eigenvalues of ``U`` (up to the sign of the smallest, for an inverted triangle). Degenerate rest
+    triangles get ``S = Ṽ`` (their inverse frame is the identity, see
+    :func:`deftransfer.geometry.inverse_frames`).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]); F = np.array([[0, 1, 2]])
+    >>> ft = face_transforms(V, 3.0 * V, F)
+    >>> ft.stretch.round(12).tolist(), ft.angle.round(12).tolist()
+    ([[3.0, 3.0, 3.0]], [0.0])
+    """
+    V, F = as_mesh(V, F, "rest mesh")
+    V_def = as_vertices(V_def, "V_def", n=V.shape[0])
+    S = geo.deformation_gradients(V, V_def, F)
+    R, U = polar_decomposition(S)
+    rot = rotation_vectors(R)
+    return FaceTransforms(
+        S=S,
+        R=R,
+        U=U,
+        rotation=rot,
+        angle=np.linalg.norm(rot, axis=-1),
+        stretch=np.linalg.svd(S, compute_uv=False),
+    )
+
+
+def transfer_residuals(
+    V_src: np.ndarray,
+    F_src: np.ndarray,
+    V_src_def: np.ndarray,
+    V_tgt: np.ndarray,
+    F_tgt: np.ndarray,
+    V_tgt_def: np.ndarray,
+    pairs: np.ndarray,
+) -> np.ndarray:
+    """Per matched pair, how far the target's transform is from the source's: ``‖S_s − T_t‖_F``.
+
+    Parameters
+    ----------
+    V_src, F_src : (n_s, 3) float64, (m_s, 3) int64
+        Source rest mesh.
+    V_src_def : (n_s, 3) float64
+        Source pose.
+    V_tgt, F_tgt : (n_t, 3) float64, (m_t, 3) int64
+        Target rest mesh.
+    V_tgt_def : (n_t, 3) float64
+        Target pose (the result of the transfer).
+    pairs : (k, 2) int64
+        (source face, target face) pairs of the correspondence.
+
+    Returns
+    -------
+    (k,) float64
+        ``‖S_s − T_t‖_F`` for every pair ``(s, t)``, the square root of that pair's term of the
+        transfer energy.
+
+    Notes
+    -----
+    Deformation transfer minimises ``Σ_(s,t) ‖S_s − T_t‖²_F`` over the target vertices
+    (Sumner & Popović 2004, eq. 9), with ``S = Ṽ V⁻¹`` of the source pose and ``T`` the same of the
+    target result (eq. 3; the target's fourth vertex is computed from its deformed triangle, as
+    everywhere in :mod:`deftransfer.geometry`). The residual is zero where the target follows the
+    source exactly, e.g. for a self-transfer (source = target, pairs = identity).
+    """
+    V_src, F_src = as_mesh(V_src, F_src, "source")
+    V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
+    V_src_def = as_vertices(V_src_def, "V_src_def", n=V_src.shape[0])
+    V_tgt_def = as_vertices(V_tgt_def, "V_tgt_def", n=V_tgt.shape[0])
+    from ._checks import as_index_pairs
+
+    pairs = as_index_pairs(pairs, F_src.shape[0], F_tgt.shape[0], "pairs", ("source face", "target face"))
+    S = geo.deformation_gradients(V_src, V_src_def, F_src)
+    T = geo.deformation_gradients(V_tgt, V_tgt_def, F_tgt)
+    return np.linalg.norm(S[pairs[:, 0]] - T[pairs[:, 1]], axis=(-2, -1))
+
+
+def scatter_to_faces(values: np.ndarray, faces: np.ndarray, m: int, reduce: str = "max") -> np.ndarray:
+    """Gather per-pair values onto the faces they belong to.
+
+    Parameters
+    ----------
+    values : (k,) float64
+        One value per pair (e.g. :func:`transfer_residuals`).
+    faces : (k,) int64
+        The face of each pair (a column of the correspondence).
+    m : int
+        Number of faces.
+    reduce : {"max", "mean", "sum"}
+        How values of pairs on the same face combine.
+
+    Returns
+    -------
+    (m,) float64
+        Combined value per face, 0 on faces in no pair.
+
+    Examples
+    --------
+    >>> scatter_to_faces(np.array([1.0, 3.0, 2.0]), np.array([0, 0, 2]), 4, "mean").tolist()
+    [2.0, 0.0, 2.0, 0.0]
+    """
+    values = np.asarray(values, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    if values.shape != faces.shape or values.ndim != 1:
+        raise InputError(
+            f"values and faces should be (k,) arrays of one length, got {values.shape}, {faces.shape}"
+        )
+    if faces.size and (faces.min() < 0 or faces.max() >= m):
+        raise InputError(f"faces should be in 0..{m - 1}")
+    out = np.zeros(m)
+    if reduce == "max":
+        np.maximum.at(out, faces, values)
+        return out
+    s = np.bincount(faces, weights=values, minlength=m)
+    if reduce == "sum":
+        return s
+    if reduce == "mean":
+        c = np.bincount(faces, minlength=m)
+        np.divide(s, c, out=out, where=c > 0)
+        return out
+    raise InputError(f"reduce should be 'max', 'mean' or 'sum', got {reduce!r}")
+
+
+# ==================================================================================================
+# Pure functions: colours, sampling, layout, camera
+# ==================================================================================================
+
+
+def _hsv_to_rgb(h: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """HSV (each in [0, 1]) to RGB in [0, 1], vectorised."""
+    h6 = (np.asarray(h) % 1.0) * 6.0
+    k = np.stack([(5.0 + h6) % 6.0, (3.0 + h6) % 6.0, (1.0 + h6) % 6.0], axis=-1)
+    ramp = np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+    return v[..., None] - (v * s)[..., None] * ramp
+
+
+def position_colors(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """A smooth, well-spread colouring of the faces by position.
+
+    Parameters
+    ----------
+    V : (n, 3) float64
+    F : (m, 3) int64
+
+    Returns
+    -------
+    (m, 3) float64
+        RGB in [0, 1]; every channel of every colour is at least 0.2, well away from the dark
+        :data:`UNMATCHED_COLOR`.
+
+    Notes
+    -----
+    Each coordinate of the face centroids is replaced by its rank ÷ (m − 1), ``t ∈ [0, 1]³``: the map
+    is monotone, hence as smooth as the mesh, and spreads every channel evenly over its range whatever
+    the shape's proportions. Then, in HSV: the hue runs over 80 % of the colour circle with ``t_z``
+    (shifted by ±0.04 with ``t_x``), the value rises from 0.6 to 1 with ``t_y``, the saturation is
+    0.55 to 0.75 with ``t_x``. For a y-up animal that is long along z: head, body and tail in
+    different hues, legs darker than the back, left and right sides in slightly different tones.
+    """
+    V, F = as_mesh(V, F)
+    C = V[F].mean(axis=1)
+    m = C.shape[0]
+    t = np.empty_like(C)
+    for k in range(3):
+        order = np.argsort(C[:, k], kind="stable")
+        t[order, k] = np.arange(m) / max(m - 1, 1)
+    h = 0.8 * t[:, 2] + 0.08 * (t[:, 0] - 0.5)
+    return _hsv_to_rgb(h, 0.55 + 0.2 * t[:, 0], 0.6 + 0.4 * t[:, 1])
+
+
+@dataclass(frozen=True)
+class MatchColors:
+    """Colours and counts of a triangle correspondence (see :func:`match_colors`).
+
+    Attributes
+    ----------
+    source, target : (m_s, 3), (m_t, 3) float64
+        RGB per face.
+    count_source, count_target : (m_s,), (m_t,) int64
+        Number of pairs each face is in.
+    """
+
+    source: np.ndarray
+    target: np.ndarray
+    count_source: np.ndarray
+    count_target: np.ndarray
+
+
+def match_colors(
+    V_src: np.ndarray, F_src: np.ndarray, F_tgt: np.ndarray, pairs: np.ndarray, n_target: int | None = None
+) -> MatchColors:
+    """Colour the source by position and each target triangle like the source triangles it matches.
+
+    Parameters
+    ----------
+    V_src, F_src : (n_s, 3) float64, (m_s, 3) int64
+        Source rest mesh; its colours come from :func:`position_colors`.
+    F_tgt : (m_t, 3) int64
+        Target faces.
+    pairs : (k, 2) int64
+        (source face, target face).
+    n_target : int, optional
+        Target vertex count (for the range check of ``F_tgt``; default ``F_tgt.max() + 1``).
+
+    Returns
+    -------
+    MatchColors
+        A target triangle in several pairs gets the mean colour of its source partners; triangles in
+        no pair (on either side) get :data:`UNMATCHED_COLOR`.
+    """
+    from ._checks import as_index_pairs
+
+    V_src, F_src = as_mesh(V_src, F_src, "source")
+    F_tgt = np.asarray(F_tgt)
+    F_tgt = as_faces(F_tgt, int(n_target if n_target is not None else F_tgt.max() + 1), "target F")
+    m_s, m_t = F_src.shape[0], F_tgt.shape[0]
+    pairs = as_index_pairs(pairs, m_s, m_t, "pairs", ("source face", "target face"))
+    cs = position_colors(V_src, F_src)
+    cnt_s = np.bincount(pairs[:, 0], minlength=m_s)
+    cnt_t = np.bincount(pairs[:, 1], minlength=m_t)
+    ct = np.zeros((m_t, 3))
+    for k in range(3):
+        ct[:, k] = np.bincount(pairs[:, 1], weights=cs[pairs[:, 0], k], minlength=m_t)
+    np.divide(ct, cnt_t[:, None], out=ct, where=cnt_t[:, None] > 0)
+    ct[cnt_t == 0] = UNMATCHED_COLOR
+    cs = cs.copy()
+    cs[cnt_s == 0] = UNMATCHED_COLOR
+    return MatchColors(source=cs, target=ct, count_source=cnt_s, count_target=cnt_t)
+
+
+def subsample(m: int, max_count: int, seed: int = 0, weights: np.ndarray | None = None) -> np.ndarray:
+    """A deterministic random subset of ``range(m)`` of at most ``max_count`` indices, sorted.
+
+    Parameters
+    ----------
+    m : int
+    max_count : int
+    seed : int
+        Seed of the generator: the same arguments give the same subset.
+    weights : (m,) float, optional
+        Relative chance of each index (e.g. triangle areas, so that arrows spread evenly over a
+        surface instead of crowding where the mesh is dense).
+
+    Examples
+    --------
+    >>> subsample(5, 10).tolist()
+    [0, 1, 2, 3, 4]
+    >>> len(subsample(1000, 10))
+    10
+    """
+    if m <= max_count:
+        return np.arange(m, dtype=np.int64)
+    p = None
+    if weights is not None:
+        w = np.clip(np.asarray(weights, float), 0.0, None)
+        if w.shape != (m,) or not np.isfinite(w).all():
+            raise InputError(f"weights should be {m} finite numbers, got shape {w.shape}")
+        nz = int(np.count_nonzero(w))
+        if nz < max_count:  # every weighted index, then the rest uniformly
+            w = w + (w.sum() or 1.0) * 1e-9
+        p = w / w.sum()
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(m, size=int(max_count), replace=False, p=p)).astype(np.int64)
+
+
+def layout_offsets(
+    boxes: Sequence[tuple[np.ndarray, np.ndarray]], axis: int, gap: float = LAYOUT_GAP, up: int | None = 1
+) -> np.ndarray:
+    """Translations that put bounding boxes side by side along an axis, standing on the same ground.
+
+    Parameters
+    ----------
+    boxes : sequence of (lo (3,), hi (3,))
+        Bounding boxes, in layout order.
+    axis : int
+        0, 1 or 2: the axis along which they are lined up.
+    gap : float
+        Space between neighbours, as a fraction of the largest extent along ``axis``.
+    up : int or None
+        The up axis: along it the boxes' lower faces are aligned (so meshes stand on one ground
+        plane); along the remaining axis they are centred on the first. ``None``: centre on both.
+
+    Returns
+    -------
+    (len(boxes), 3) float64
+        Translation of each box; the first box keeps its position.
+
+    Examples
+    --------
+    >>> b = (np.zeros(3), np.ones(3))
+    >>> layout_offsets([b, b], axis=0, gap=0.5).tolist()
+    [[0.0, 0.0, 0.0], [1.5, 0.0, 0.0]]
+    """
+    lo = np.array([b[0] for b in boxes], dtype=np.float64)
+    hi = np.array([b[1] for b in boxes], dtype=np.float64)
+    ext = hi - lo
+    spacing = gap * float(ext[:, axis].max())
+    mid = 0.5 * (lo + hi)
+    out = mid[0] - mid  # centre every box on the first one ...
+    if up is not None:
+        out[:, up] = lo[0, up] - lo[:, up]  # ... standing on the same ground ...
+    cursor = hi[0, axis] + spacing
+    for i in range(1, len(boxes)):  # ... then line them up along the axis
+        out[i, axis] = cursor - lo[i, axis]
+        cursor += ext[i, axis] + spacing
+    out[0] = 0.0
+    return out
+
+
+def fit_camera(
+    lo: np.ndarray,
+    hi: np.ndarray,
+    view_dir: Sequence[float],
+    up: Sequence[float] = (0.0, 1.0, 0.0),
+    fov_deg: float = 45.0,
+    aspect: float = 16 / 9,
+    margin: float = 1.04,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Camera position and look-at point that frame a bounding box, for a given viewing direction.
+
+    Parameters
+    ----------
+    lo, hi : (3,) float64
+        The box to frame.
+    view_dir : (3,) float
+        Direction the camera looks in (from the camera to the scene).
+    up : (3,) float
+        The scene's up direction.
+    fov_deg : float
+        Vertical field of view.
+    aspect : float
+        Width ÷ height of the image.
+    margin : float
+        Extra room around the box (1 = touching the image border).
+
+    Returns
+    -------
+    eye, target : (3,) float64
+
+    Notes
+    -----
+    The box's eight corners are projected onto the camera's right and up axes; the distance is the
+    smallest at which every corner is inside the vertical and horizontal fields of view (measured
+    from the box's front face, so that near corners do not escape). The result depends only on the
+    arguments: the same scene gives the same picture.
+    """
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    d = np.asarray(view_dir, float)
+    d = d / np.linalg.norm(d)
+    u = np.asarray(up, float)
+    right = np.cross(d, u)
+    if np.linalg.norm(right) < 1e-9:
+        raise InputError("view_dir should not be parallel to up")
+    right /= np.linalg.norm(right)
+    upc = np.cross(right, d)
+    centre = 0.5 * (lo + hi)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    rel = corners - centre
+    half_w = np.abs(rel @ right).max() * margin
+    half_h = np.abs(rel @ upc).max() * margin
+    depth = np.abs(rel @ d).max()
+    t = np.tan(np.radians(fov_deg) / 2)
+    dist = max(half_h / t, half_w / (t * aspect)) + depth
+    return centre - dist * d, centre
+
+
+def _project(points: np.ndarray, view: np.ndarray, fov_deg: float, width: float, height: float) -> np.ndarray:
+    """Screen coordinates (pixels, y down) of points for an OpenGL view matrix; NaN behind the camera."""
+    P = np.c_[points, np.ones(len(points))] @ view.T
+    z = -P[:, 2]
+    t = np.tan(np.radians(fov_deg) / 2)
+    out = np.full((len(points), 2), np.nan)
+    ok = z > 1e-9
+    x = P[ok, 0] / (z[ok] * t * (width / height))
+    y = P[ok, 1] / (z[ok] * t)
+    out[ok, 0] = 0.5 * (x + 1.0) * width
+    out[ok, 1] = 0.5 * (1.0 - y) * height
+    return out
+
+
+def _robust_range(x: np.ndarray, q: float = 99.0) -> tuple[float, float]:
+    """(0, q-th percentile) of non-negative values, so that a few outliers do not wash out the map."""
+    hi = float(np.percentile(x, q)) if x.size else 1.0
+    return 0.0, hi if hi > 0 else 1.0
+
+
+def _side_view_dir(lo: np.ndarray, hi: np.ndarray, up: int = 1) -> np.ndarray:
+    """Viewing direction ``d = up × e_long`` for which the longest horizontal axis points to the right
+    of the image (right = d × up)."""
+    a, b = (k for k in range(3) if k != up)
+    long = b if hi[b] - lo[b] >= hi[a] - lo[a] else a
+    return np.cross(np.eye(3)[up], np.eye(3)[long])
+
+
+def _box(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding box (lo, hi) of points (n, 3) or of frames (T, n, 3)."""
+    V = np.asarray(V).reshape(-1, 3)
+    return V.min(axis=0), V.max(axis=0)
+
+
+def _side_axes(V: np.ndarray, up: int = 1) -> tuple[int, int]:
+    """(viewing axis, layout axis) for a side view: look along the thinnest horizontal axis and line
+    meshes up along the other one (for the horse and the camel, y up: view along x, layout along z)."""
+    lo, hi = _box(V)
+    a, b = (k for k in range(3) if k != up)
+    return (a, b) if hi[a] - lo[a] <= hi[b] - lo[b] else (b, a)
+
+
+# ==================================================================================================
+# The marker picker's logic (no polyscope)
+# ==================================================================================================
+
+
+class MarkerSession:
+    """State of an interactive marker-picking session: marker pairs, a half-made pair, undo.
+
+    A pair is made by picking a source vertex and a target vertex, in either order:
+    :meth:`add_source` then :meth:`add_target`, or the other way round. Picking a second vertex on the
+    same side before the pair is complete replaces the first. Every change can be undone.
+
+    Parameters
+    ----------
+    n_source, n_target : int
+        Vertex counts of the source and target meshes (picked indices are checked against them).
+    markers : (l, 2) int64, optional
+        Pairs to start from (e.g. read from a file to continue).
+
+    Attributes
+    ----------
+    pending_source, pending_target : int or None
+        The picked vertex waiting for its partner (at most one of them is set).
+    dirty : bool
+        Changes since the last :meth:`save` or :meth:`load`.
+
+    Examples
+    --------
+    >>> s = MarkerSession(100, 200)
+    >>> s.add_source(3); s.add_target(150)
+    (3, 150)
+    >>> s.add_target(7); s.add_source(9)
+    (9, 7)
+    >>> s.markers.tolist()
+    [[3, 150], [9, 7]]
+    >>> s.undo(); s.markers.tolist(), s.pending_target
+    True
+    ([[3, 150]], 7)
+    """
+
+    def __init__(self, n_source: int, n_target: int, markers: np.ndarray | None = None):
+        self.n_source = int(n_source)
+        self.n_target = int(n_target)
+        self._pairs: list[tuple[int, int]] = []
+        if markers is not None and len(markers):
+            from .markers import validate_markers
+
+            A = validate_markers(markers, self.n_source, self.n_target)
+            self._pairs = [(int(s), int(t)) for s, t in A.tolist()]
+        self.pending_source: int | None = None
+        self.pending_target: int | None = None
+        self._history: list[tuple] = []
+        self.dirty = False
+
+    # -- state -----------------------------------------------------------------------------------
+    @property
+    def pairs(self) -> list[tuple[int, int]]:
+        """The complete pairs (source vertex, target vertex), in the order they were made."""
+        return list(self._pairs)
+
+    @property
+    def markers(self) -> np.ndarray:
+        """The complete pairs as an (l, 2) int64 array (the format of :mod:`deftransfer.markers`)."""
+        return np.array(self._pairs, dtype=np.int64).reshape(-1, 2)
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+    def status(self) -> str:
+        """One line saying what the session waits for."""
+        if self.pending_source is not None:
+            return f"source vertex {self.pending_source} picked: pick its partner on the target"
+        if self.pending_target is not None:
+            return f"target vertex {self.pending_target} picked: pick its partner on the source"
+        return f"{len(self._pairs)} pairs; pick a vertex on the source or on the target"
+
+    def _snapshot(self) -> None:
+        self._history.append((tuple(self._pairs), self.pending_source, self.pending_target, self.dirty))
+
+    def _check(self, v, side: str) -> int:
+        n = self.n_source if side == "source" else self.n_target
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise InputError(f"{side} vertex should be an integer, got {v!r}")
+        v = int(v)
+        if not 0 <= v < n:
+            raise InputError(f"{side} vertex {v} is out of range: the {side} has {n} vertices")
+        col = 0 if side == "source" else 1
+        for i, p in enumerate(self._pairs):
+            if p[col] == v:
+                raise InputError(f"{side} vertex {v} is already in pair {i} ({p[0]} ↔ {p[1]})")
+        return v
+
+    # -- editing ---------------------------------------------------------------------------------
+    def add_source(self, v: int) -> tuple[int, int] | None:
+        """Pick a source vertex; returns the completed pair if a target vertex was waiting.
+
+        Raises
+        ------
+        InputError
+            If ``v`` is out of range or already in a pair.
+        """
+        v = self._check(v, "source")
+        self._snapshot()
+        if self.pending_target is not None:
+            pair = (v, self.pending_target)
+            self._pairs.append(pair)
+            self.pending_target = None
+            self.dirty = True
+            return pair
+        self.pending_source = v
+        return None
+
+    def add_target(self, v: int) -> tuple[int, int] | None:
+        """Pick a target vertex; returns the completed pair if a source vertex was waiting.
+
+        Raises
+        ------
+        InputError
+            If ``v`` is out of range or already in a pair.
+        """
+        v = self._check(v, "target")
+        self._snapshot()
+        if self.pending_source is not None:
+            pair = (self.pending_source, v)
+            self._pairs.append(pair)
+            self.pending_source = None
+            self.dirty = True
+            return pair
+        self.pending_target = v
+        return None
+
+    def clear_pending(self) -> None:
+        """Forget the half-made pair (undoable)."""
+        if self.pending_source is None and self.pending_target is None:
+            return
+        self._snapshot()
+        self.pending_source = self.pending_target = None
+
+    def delete(self, i: int) -> tuple[int, int]:
+        """Delete pair ``i`` (negative indices count from the end); returns it.
+
+        Raises
+        ------
+        InputError
+            If there is no pair ``i``.
+        """
+        n = len(self._pairs)
+        if not -n <= int(i) < n:
+            raise InputError(f"there is no pair {i}: the session has {n} pairs")
+        self._snapshot()
+        self.dirty = True
+        return self._pairs.pop(int(i))
+
+    def undo(self) -> bool:
+        """Undo the last change (a pick, a deletion, a load); False if there is nothing to undo."""
+        if not self._history:
+            return False
+        pairs, self.pending_source, self.pending_target, self.dirty = self._history.pop()
+        self._pairs = list(pairs)
+        return True
+
+    # -- files -----------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike, comment: str | None = None) -> Path:
+        """Write the complete pairs with :func:`deftransfer.markers.write_markers` (canonical format).
+
+        A half-made pair is not written.
+
+        Raises
+        ------
+        InputError
+            If there is no complete pair, or the file cannot be written.
+        """
+        from .markers import write_markers
+
+        if not self._pairs:
+            raise InputError("no marker pairs to save yet")
+        write_markers(path, self.markers, comment=comment)
+        self.dirty = False
+        return Path(path)
+
+    def load(self, path: str | os.PathLike, one_based: bool = False) -> int:
+        """Replace the pairs by those of a marker file (any format :func:`read_markers` reads); undoable.
+
+        Returns
+        -------
+        int
+            Number of pairs read.
+
+        Raises
+        ------
+        InputError
+            If the file cannot be read or does not fit the meshes.
+        """
+        from .markers import read_markers
+
+        A = read_markers(path, one_based=one_based, n_source=self.n_source, n_target=self.n_target)
+        self._snapshot()
+        self._pairs = [(int(s), int(t)) for s, t in A.tolist()]
+        self.pending_source = self.pending_target = None
+        self.dirty = False
+        return len(self._pairs)
+
+
+def _vertex_from_pick(
+    F: np.ndarray, V: np.ndarray, element_type: str, index: int, bary=None, position=None
+) -> int | None:
+    """The vertex meant by a pick on a surface mesh: the vertex itself, the face corner with the largest
+    barycentric coordinate, or else the vertex nearest to the picked position."""
+    if element_type == "vertex":
+        return int(index)
+    if element_type == "face" and bary is not None and 0 <= index < F.shape[0]:
+        return int(F[index][int(np.argmax(bary))])
+    if position is not None:
+        return int(np.argmin(np.sum((V - np.asarray(position)) ** 2, axis=1)))
+    return None
+
+
+# ==================================================================================================
+# Polyscope layer
+# ==================================================================================================
+
+_callbacks: list[Callable[[], None]] = []
+
+
+def _ps():
+    """Import polyscope (lazily); a clear error if it is missing."""
+    try:
+        import polyscope as ps
+    except ImportError as exc:  # pragma: no cover - polyscope is a dependency
+        raise ViewerError(f"the viewer needs polyscope ({exc}); pip install polyscope") from None
+    return ps
+
+
+def init(backend: str | None = None) -> str:
+    """Start polyscope once (later calls do nothing) and set the scene defaults of these views.
+
+    Parameters
+    ----------
+    backend : str, optional
+        Polyscope backend: ``None`` for ``"auto"`` (an interactive window where there is a display,
+        else headless EGL), ``"openGL3_glfw"`` for a window or an error, ``"openGL3_egl"`` to
+        render headless (screenshots on a machine without a display), ``"openGL_mock"`` for tests.
+
+    Returns
+    -------
+    str
+        The backend in use.
+
+    Raises
+    ------
+    ViewerError
+        If polyscope cannot start (no display for a window, no EGL for headless rendering).
+    """
+    ps = _ps()
+    if not ps.is_initialized():
+        if backend in (None, "auto", "openGL3_glfw") and not _have_display():
+            # Checked here: polyscope would print several lines and fail again at exit.
+            raise ViewerError(
+                "there is no display for an interactive window (DISPLAY is not set); "
+                "write a picture with --screenshot FILE (headless EGL) instead"
+            )
+        ps.set_use_prefs_file(False)  # never write .polyscope.ini
+        ps.set_program_name("deftransfer")
+        ps.set_errors_throw_exceptions(True)
+        try:
+            ps.init(backend or "auto")
+        except Exception as exc:  # polyscope raises RuntimeError with the GL/EGL reason
+            raise ViewerError(f"polyscope could not start ({backend or 'auto'} backend): {exc}") from None
+        ps.set_up_dir("y_up")
+        ps.set_front_dir("z_front")
+        ps.set_ground_plane_mode("shadow_only")
+        ps.set_background_color((1.0, 1.0, 1.0))
+        ps.set_automatically_compute_scene_extents(True)
+        ps.set_user_callback(_dispatch)
+    return ps.get_render_engine_backend_name()
+
+
+def _have_display() -> bool:
+    """Whether a window can be opened: always on macOS and Windows, with X11 or Wayland elsewhere."""
+    import sys
+
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _dispatch() -> None:
+    for cb in list(_callbacks):
+        cb()
+
+
+def clear() -> None:
+    """Remove every structure and every view callback (start a new view in the same window)."""
+    ps = _ps()
+    _callbacks.clear()
+    if ps.is_initialized():
+        ps.remove_all_structures()
+
+
+def show(frames: int | None = None) -> None:
+    """Open the interactive window (returns when it is closed), or run ``frames`` frames and return.
+
+    Raises
+    ------
+    ViewerError
+        If polyscope runs headless (no display): there is no window to open; use :func:`screenshot`.
+    """
+    ps = _ps()
+    init()
+    if frames is None and ps.is_headless():
+        raise ViewerError(
+            f"polyscope runs headless ({ps.get_render_engine_backend_name()}, no display): there is no window "
+            "to open; write a picture with --screenshot FILE instead"
+        )
+    ps.show(frames)
+
+
+def _set_camera(size, view_dir, ssaa, bbox, margin) -> None:
+    """Window size, supersampling, ground plane and a camera that frames ``bbox`` (see :func:`screenshot`)."""
+    ps = _ps()
+    init()
+    w, h = int(size[0]), int(size[1])
+    ps.set_window_size(w, h)
+    ps.set_SSAA_factor(int(ssaa))
+    if bbox is None:
+        lo, hi = (np.asarray(b, float) for b in ps.get_bounding_box())
+        ps.set_ground_plane_height_mode("automatic")
+    else:
+        lo, hi = (np.asarray(b, float) for b in bbox)
+        # A fixed box fixes the ground too: frames of an animation then share one floor.
+        ps.set_ground_plane_height_mode("manual")
+        ps.set_ground_plane_height(float(lo[1]))
+    if view_dir is None:
+        view_dir = _side_view_dir(lo, hi)
+    ps.set_vertical_fov_degrees(45.0)
+    eye, target = fit_camera(lo, hi, view_dir, (0.0, 1.0, 0.0), 45.0, w / h, margin)
+    ps.look_at(tuple(eye), tuple(target))
+
+
+def screenshot(
+    path: str | os.PathLike,
+    size: tuple[int, int] = (1280, 720),
+    view_dir: Sequence[float] | None = None,
+    ssaa: int = 2,
+    bbox: tuple[np.ndarray, np.ndarray] | None = None,
+    margin: float = 1.04,
+) -> Path:
+    """Write a PNG of the registered structures, with a fixed camera (the same scene, the same image).
+
+    Parameters
+    ----------
+    path : path
+        Output ``.png``.
+    size : (width, height)
+        Image size in pixels.
+    view_dir : (3,) float, optional
+        Direction the camera looks in; default: a side view across the scene's longest horizontal
+        axis, which then runs left to right on the image (``(1, 0, 0)`` for the horse and the camel
+        side by side along z; see :func:`layout_offsets`).
+    ssaa : int
+        Supersampling factor (anti-aliasing).
+    bbox : (lo, hi), optional
+        The box to frame, and whose bottom (y) is the ground; default: polyscope's bounding box of
+        the scene. Give the same box to frames of an animation so that they share a camera.
+    margin : float
+        Room around the box, see :func:`fit_camera`.
+
+    Returns
+    -------
+    pathlib.Path
+
+    Raises
+    ------
+    InputError
+        If the folder of ``path`` does not exist.
+    ViewerError
+        If polyscope wrote no file.
+
+    Notes
+    -----
+    The camera depends only on the box, the direction and the size (:func:`fit_camera`), so the same
+    scene gives the same picture. Use the ``"openGL3_egl"`` backend (:func:`init`) to render without a
+    display.
+    """
+    ps = _ps()
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise InputError(f"cannot write screenshot {path}: folder {path.parent} does not exist")
+    _set_camera(size, view_dir, ssaa, bbox, margin)
+    ps.screenshot(str(path), transparent_bg=False)
+    if not path.is_file() and ps.get_render_engine_backend_name() != "openGL_mock":
+        raise ViewerError(f"polyscope did not write the screenshot {path}")
+    return path
+
+
+def render(
+    size: tuple[int, int] = (1280, 720),
+    view_dir: Sequence[float] | None = None,
+    ssaa: int = 2,
+    bbox: tuple[np.ndarray, np.ndarray] | None = None,
+    margin: float = 1.04,
+) -> np.ndarray:
+    """Like :func:`screenshot`, but return the picture as an (height, width, 4) uint8 RGBA array."""
+    _set_camera(size, view_dir, ssaa, bbox, margin)
+    return np.asarray(_ps().screenshot_to_buffer(transparent_bg=False))
+
+
+def _register_mesh(name: str, V: np.ndarray, F: np.ndarray, **kw):
+    ps = _ps()
+    kw.setdefault("smooth_shade", True)
+    kw.setdefault("edge_width", 0.0)
+    return ps.register_surface_mesh(name, V, F, **kw)
+
+
+def add_mesh(
+    name: str,
+    V: np.ndarray,
+    F: np.ndarray,
+    color: Sequence[float] | None = None,
+    face_colors: np.ndarray | None = None,
+    vertex_colors: np.ndarray | None = None,
+):
+    """Register a smooth-shaded mesh, optionally coloured per face or per vertex (RGB in [0, 1]).
+
+    The building block of the figure scripts; returns the polyscope ``SurfaceMesh``.
+    """
+    init()
+    V, F = as_mesh(V, F, name)
+    m = _register_mesh(name, V, F, **({} if color is None else {"color": tuple(color)}))
+    if face_colors is not None:
+        m.add_color_quantity("colour", np.asarray(face_colors, float), defined_on="faces", enabled=True)
+    if vertex_colors is not None:
+        m.add_color_quantity("colour", np.asarray(vertex_colors, float), defined_on="vertices", enabled=True)
+    return m
+
+
+def _register_markers(name: str, P: np.ndarray, n_markers: int, radius: float):
+    """Marker points coloured by marker index (the same index, the same colour on every mesh)."""
+    ps = _ps()
+    pc = ps.register_point_cloud(name, P, radius=radius)
+    pc.add_scalar_quantity(
+        "marker index",
+        np.arange(len(P), dtype=float),
+        cmap="rainbow",
+        vminmax=(0.0, max(n_markers - 1, 1)),
+        enabled=True,
+    )
+    return pc
+
+
+class _LabelOverlay:
+    """Draws text labels next to 3D points in the interactive window (imgui foreground draw list)."""
+
+    def __init__(self):
+        self.enabled = True
+        self.groups: list[tuple[np.ndarray, list[str]]] = []
+
+    def __call__(self) -> None:
+        ps = _ps()
+        psim = ps.imgui
+        _, self.enabled = psim.Checkbox("marker labels", self.enabled)
+        if not self.enabled or not self.groups:
+            return
+        cam = ps.get_view_camera_parameters()
+        w, h = ps.get_window_size()
+        dl = psim.GetForegroundDrawList()
+        col = psim.GetColorU32((0.0, 0.0, 0.0, 1.0))
+        for P, labels in self.groups:
+            xy = _project(P, np.asarray(cam.get_view_mat()), cam.get_fov_vertical_deg(), w, h)
+            for (x, y), text in zip(xy, labels):
+                if np.isfinite(x):
+                    dl.AddText((float(x) + 4.0, float(y) - 6.0), col, text)
+
+
+def show_meshes(
+    V_src: np.ndarray,
+    F_src: np.ndarray,
+    V_tgt: np.ndarray,
+    F_tgt: np.ndarray,
+    markers: np.ndarray | None = None,
+    V_src_deformed: np.ndarray | None = None,
+    labels: bool = True,
+) -> dict:
+    """Source and target side by side (and the deformed source of the correspondence), with markers.
+
+    Parameters
+    ----------
+    V_src, F_src : source rest mesh.
+    V_tgt, F_tgt : target rest mesh.
+    markers : (l, 2) int64, optional
+        Marker pairs, drawn as points coloured by marker index (the same colour on both meshes), with
+        their index as a text label in the interactive window.
+    V_src_deformed : (n_s, 3) float64, optional
+        :attr:`deftransfer.correspondence.CorrespondenceResult.V_src_deformed`, the source deformed
+        onto the target; drawn to the right of the target, and also over the target as a
+        translucent overlay (``"deformed source (over target)"``, disabled by default).
+    labels : bool
+        Draw marker labels (interactive window only).
+
+    Returns
+    -------
+    dict
+        Structure name → the offset (3,) it was translated by.
+    """
+    init()
+    V_src, F_src = as_mesh(V_src, F_src, "source")
+    V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
+    meshes = [(NAME_SOURCE, V_src, F_src), (NAME_TARGET, V_tgt, F_tgt)]
+    if V_src_deformed is not None:
+        meshes.append((NAME_DEFORMED, as_vertices(V_src_deformed, "V_src_deformed", n=V_src.shape[0]), F_src))
+    _, lay = _side_axes(V_tgt)
+    offs = layout_offsets([_box(V) for _, V, _ in meshes], lay)
+    colors = {
+        NAME_SOURCE: (0.85, 0.62, 0.38),
+        NAME_TARGET: (0.55, 0.65, 0.85),
+        NAME_DEFORMED: (0.85, 0.62, 0.38),
+    }
+    out = {}
+    for (name, V, F), o in zip(meshes, offs):
+        _register_mesh(name, V + o, F, color=colors[name])
+        out[name] = o
+    if V_src_deformed is not None:
+        ov = _register_mesh(
+            NAME_DEFORMED + " (over target)", meshes[2][1] + offs[1], F_src, color=colors[NAME_DEFORMED]
+        )
+        ov.set_transparency(0.5)
+        ov.set_enabled(False)
+    if markers is not None:
+        from .markers import validate_markers
+
+        M = validate_markers(markers, V_src.shape[0], V_tgt.shape[0])
+        r = 0.004
+        overlay = _LabelOverlay()
+        text = [str(i) for i in range(len(M))]
+        for name, mname, col in (
+            (NAME_SOURCE, NAME_SOURCE_MARKERS, 0),
+            (NAME_TARGET, NAME_TARGET_MARKERS, 1),
+            (NAME_DEFORMED, NAME_DEFORMED_MARKERS, 0),
+        ):
+            if name not in out:
+                continue
+            V = dict((n, v) for n, v, _ in meshes)[name]
+            P = V[M[:, col]] + out[name]
+            _register_markers(mname, P, len(M), r)
+            overlay.groups.append((P, text))
+        if labels:
+            overlay.enabled = True
+            _callbacks.append(overlay)
+    return out
+
+
+def show_matches(
+    V_src: np.ndarray, F_src: np.ndarray, V_tgt: np.ndarray, F_tgt: np.ndarray, pairs: np.ndarray
+) -> MatchColors:
+    """Matched triangles: the source coloured by position, each target triangle like its partners.
+
+    Registers the source and the target side by side, each with a face colour quantity
+    ``"matched colour"`` (unmatched triangles in :data:`UNMATCHED_COLOR`) and a face scalar
+    ``"match count"`` (pairs per triangle).
+
+    Returns
+    -------
+    MatchColors
+    """
+    init()
+    V_src, F_src = as_mesh(V_src, F_src, "source")
+    V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
+    mc = match_colors(V_src, F_src, F_tgt, pairs, V_tgt.shape[0])
+    _, lay = _side_axes(V_tgt)
+    offs = layout_offsets([_box(V_src), _box(V_tgt)], lay)
+    for (name, V, F, col, cnt), o in zip(
+        (
+            (NAME_SOURCE, V_src, F_src, mc.source, mc.count_source),
+            (NAME_TARGET, V_tgt, F_tgt, mc.target, mc.count_target),
+        ),
+        offs,
+    ):
+        m = _register_mesh(name, V + o, F)
+        m.add_color_quantity("matched colour", col, defined_on="faces", enabled=True)
+        m.add_scalar_quantity(
+            "match count",
+            cnt.astype(float),
+            defined_on="faces",
+            cmap="viridis",
+            vminmax=(0.0, max(float(cnt.max()), 1.0)),
+        )
+    return mc
+
+
+def show_transforms(
+    V_src: np.ndarray,
+    F_src: np.ndarray,
+    V_src_def: np.ndarray,
+    V_tgt: np.ndarray | None = None,
+    F_tgt: np.ndarray | None = None,
+    V_tgt_def: np.ndarray | None = None,
+    pairs: np.ndarray | None = None,
+    max_vectors: int = 3000,
+) -> FaceTransforms:
+    """Per-triangle transforms of a source pose, and the transfer residual on the target result.
+
+    On the source pose (``"source pose"``): the rotation of each ``S = R U`` as axis × angle
+    (face vector ``"rotation (axis × angle)"``, shown on at most ``max_vectors`` faces, a fixed random
+    subset drawn with probability proportional to the rest area, zero elsewhere), the angle in degrees (``"rotation angle (deg)"``) and the principal
+    stretches (``"stretch σ1"``, ``"σ2"``, ``"σ3"``: singular values of S). With a target result
+    (``"target pose"``, placed beside it): ``"residual ‖S − T‖_F"`` per target triangle (the largest
+    over its pairs; 0 on unmatched triangles) and ``"matched"`` (0/1).
+
+    Parameters
+    ----------
+    V_src, F_src, V_src_def : source rest mesh and pose.
+    V_tgt, F_tgt, V_tgt_def, pairs : optional
+        Target rest mesh, the transferred pose and the correspondence; all four or none.
+    max_vectors : int
+        Most rotation arrows drawn (dense meshes get a subset).
+
+    Returns
+    -------
+    FaceTransforms
+        Of the source pose.
+    """
+    init()
+    ft = face_transforms(V_src, V_src_def, F_src)
+    V_src_def = np.asarray(V_src_def, float)
+    F_src = np.asarray(F_src, np.int64)
+    have_tgt = [x is not None for x in (V_tgt, F_tgt, V_tgt_def, pairs)]
+    if any(have_tgt) and not all(have_tgt):
+        raise InputError("give all of V_tgt, F_tgt, V_tgt_def and pairs, or none")
+    boxes = [_box(V_src_def)]
+    if all(have_tgt):
+        boxes.append(_box(V_tgt_def))
+    _, lay = _side_axes(V_src_def)
+    offs = layout_offsets(boxes, lay)
+    m = _register_mesh(NAME_SOURCE_POSE, V_src_def + offs[0], F_src, color=(0.85, 0.62, 0.38))
+    vec = np.zeros_like(ft.rotation)
+    keep = subsample(F_src.shape[0], max_vectors, weights=geo.double_areas(np.asarray(V_src, float), F_src))
+    vec[keep] = ft.rotation[keep]
+    m.add_vector_quantity(
+        "rotation (axis × angle)",
+        vec,
+        defined_on="faces",
+        vectortype="standard",
+        enabled=True,
+        color=(0.05, 0.1, 0.6),
+        length=0.06,  # of the scene's length scale, for the longest arrow (a half turn)
+        radius=0.0015,
+    )
+    deg = np.degrees(ft.angle)
+    m.add_scalar_quantity(
+        "rotation angle (deg)",
+        deg,
+        defined_on="faces",
+        cmap="viridis",
+        enabled=True,
+        vminmax=_robust_range(deg),
+    )
+    for k in range(3):
+        m.add_scalar_quantity(f"stretch σ{k + 1}", ft.stretch[:, k], defined_on="faces", cmap="coolwarm")
+    if all(have_tgt):
+        V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
+        res = transfer_residuals(V_src, F_src, V_src_def, V_tgt, F_tgt, V_tgt_def, pairs)
+        P = np.asarray(pairs, np.int64)
+        per_face = scatter_to_faces(res, P[:, 1], F_tgt.shape[0], "max")
+        matched = np.bincount(P[:, 1], minlength=F_tgt.shape[0]) > 0
+        t = _register_mesh(
+            NAME_TARGET_POSE, np.asarray(V_tgt_def, float) + offs[1], F_tgt, color=(0.55, 0.65, 0.85)
+        )
+        t.add_scalar_quantity(
+            "residual ‖S − T‖_F",
+            per_face,
+            defined_on="faces",
+            cmap="reds",
+            enabled=True,
+            vminmax=_robust_range(per_face),
+        )
+        t.add_scalar_quantity("matched", matched.astype(float), defined_on="faces", cmap="blues")
+    return ft
+
+
+class SequencePlayer:
+    """A frame slider (and a play button) for meshes that move through a sequence of poses.
+
+    Made by :func:`play_sequence`; :meth:`set_frame` moves every mesh to a frame, :meth:`__call__`
+    draws the controls (it is the polyscope user callback).
+    """
+
+    def __init__(self, meshes: list[tuple[str, np.ndarray, np.ndarray]], fps: float = 24.0):
+        self.meshes = meshes  # (structure name, frames (T, n, 3), offset (3,))
+        self.n_frames = meshes[0][1].shape[0]
+        self.frame = 0
+        self.playing = False
+        self.fps = float(fps)
+        self._t_last = None
+
+    def set_frame(self, i: int) -> int:
+        """Show frame ``i`` (wrapped into range); returns the frame shown."""
+        ps = _ps()
+        self.frame = int(i) % self.n_frames
+        for name, frames, off in self.meshes:
+            ps.get_surface_mesh(name).update_vertex_positions(frames[self.frame] + off)
+        return self.frame
+
+    def __call__(self) -> None:
+        import time
+
+        psim = _ps().imgui
+        changed, i = psim.SliderInt("frame", self.frame, 0, self.n_frames - 1)
+        if changed:
+            self.set_frame(i)
+        _, self.playing = psim.Checkbox("play", self.playing)
+        if self.playing:
+            now = time.perf_counter()
+            if self._t_last is None or now - self._t_last >= 1.0 / self.fps:
+                self._t_last = now
+                self.set_frame(self.frame + 1)
+
+
+def play_sequence(
+    F_tgt: np.ndarray,
+    frames_tgt: np.ndarray,
+    F_src: np.ndarray | None = None,
+    frames_src: np.ndarray | None = None,
+    fps: float = 24.0,
+) -> SequencePlayer:
+    """Play a transferred sequence with a frame slider (interactive; call :func:`show` after it).
+
+    Parameters
+    ----------
+    F_tgt : (m_t, 3) int64
+        Target faces.
+    frames_tgt : (T, n_t, 3) float64
+        The transferred poses.
+    F_src, frames_src : optional
+        The source poses they came from, played alongside.
+    fps : float
+        Playback speed of the play button.
+
+    Returns
+    -------
+    SequencePlayer
+    """
+    init()
+    Xt = np.asarray(frames_tgt, float)
+    Xt, _ = as_poses(Xt, Xt.shape[-2], "frames_tgt")
+    F_tgt = as_faces(F_tgt, Xt.shape[1], "F_tgt")
+    items = []
+    if frames_src is not None:
+        Xs = np.asarray(frames_src, float)
+        Xs, _ = as_poses(Xs, Xs.shape[-2], "frames_src")
+        if Xs.shape[0] != Xt.shape[0]:
+            raise InputError(f"frames_src has {Xs.shape[0]} frames but frames_tgt has {Xt.shape[0]}")
+        items.append((NAME_SOURCE_POSE, Xs, as_faces(F_src, Xs.shape[1], "F_src"), (0.85, 0.62, 0.38)))
+    items.append((NAME_TARGET_POSE, Xt, F_tgt, (0.55, 0.65, 0.85)))
+    _, lay = _side_axes(Xt[0])
+    offs = layout_offsets([_box(X) for _, X, _, _ in items], lay)
+    meshes = []
+    for (name, X, F, col), o in zip(items, offs):
+        _register_mesh(name, X[0] + o, F, color=col)
+        meshes.append((name, X, o))
+    player = SequencePlayer(meshes, fps)
+    _callbacks.append(player)
+    return player
+
+
+class MarkerPicker:
+    """The clicking layer of the marker picker: turns polyscope picks into :class:`MarkerSession` calls.
+
+    Made by :func:`pick_markers`. Click a vertex on the source, then its partner on the target (or the
+    other way round); the panel lists the pairs with a delete button each, and has undo, save and load.
+    """
+
+    def __init__(self, session: MarkerSession, V_src, F_src, V_tgt, F_tgt, offset: np.ndarray, path: str):
+        self.session = session
+        self.V_src, self.F_src, self.V_tgt, self.F_tgt = V_src, F_src, V_tgt, F_tgt
+        self.offset = offset
+        self.path = path
+        self.message = ""
+        self.radius = 0.004  # relative to the scene's length scale, as polyscope's radii are
+        self.refresh()
+
+    def handle_pick(self, structure: str, element_type: str, index: int, bary=None, position=None):
+        """Apply one pick; returns the completed pair or None. Errors go to :attr:`message`."""
+        try:
+            if structure == NAME_SOURCE:
+                v = _vertex_from_pick(self.F_src, self.V_src, element_type, index, bary, position)
+                pair = None if v is None else self.session.add_source(v)
+            elif structure == NAME_TARGET:
+                pos = None if position is None else np.asarray(position) - self.offset
+                v = _vertex_from_pick(self.F_tgt, self.V_tgt, element_type, index, bary, pos)
+                pair = None if v is None else self.session.add_target(v)
+            else:
+                return None
+        except InputError as exc:
+            self.message = str(exc)
+            return None
+        self.message = "" if pair is None else f"pair {len(self.session) - 1}: {pair[0]} ↔ {pair[1]}"
+        self.refresh()
+        return pair
+
+    def refresh(self) -> None:
+        """Redraw the marker points and the pending pick."""
+        ps = _ps()
+        M = self.session.markers
+        for name, V, col, off in (
+            (NAME_SOURCE_MARKERS, self.V_src, 0, 0.0),
+            (NAME_TARGET_MARKERS, self.V_tgt, 1, self.offset),
+        ):
+            if len(M):
+                _register_markers(name, V[M[:, col]] + off, len(M), self.radius)
+            elif ps.has_point_cloud(name):
+                ps.remove_point_cloud(name)
+        pend = []
+        if self.session.pending_source is not None:
+            pend.append(self.V_src[self.session.pending_source])
+        if self.session.pending_target is not None:
+            pend.append(self.V_tgt[self.session.pending_target] + self.offset)
+        if pend:
+            ps.register_point_cloud(
+                "pending pick", np.array(pend), radius=1.6 * self.radius, color=(1.0, 0.0, 0.0)
+            )
+        elif ps.has_point_cloud("pending pick"):
+            ps.remove_point_cloud("pending pick")
+
+    def save(self) -> None:
+        try:
+            p = self.session.save(self.path)
+            self.message = f"saved {len(self.session)} pairs to {p}"
+        except InputError as exc:
+            self.message = str(exc)
+
+    def load(self) -> None:
+        try:
+            n = self.session.load(self.path)
+            self.message = f"loaded {n} pairs from {self.path}"
+        except InputError as exc:
+            self.message = str(exc)
+        self.refresh()
+
+    def __call__(self) -> None:
+        ps = _ps()
+        psim = ps.imgui
+        if ps.have_selection():
+            sel = ps.get_selection()
+            if sel.is_hit:
+                d = sel.structure_data
+                self.handle_pick(
+                    sel.structure_name,
+                    d.get("element_type", ""),
+                    int(d.get("index", sel.local_index)),
+                    d.get("bary_coords"),
+                    sel.position,
+                )
+            ps.reset_selection()
+        psim.TextUnformatted(self.session.status())
+        if self.message:
+            psim.TextUnformatted(self.message)
+        if psim.Button("undo"):
+            self.session.undo()
+            self.refresh()
+        psim.SameLine()
+        if psim.Button("forget pick"):
+            self.session.clear_pending()
+            self.refresh()
+        _, self.path = psim.InputText("file", self.path)
+        if psim.Button("save"):
+            self.save()
+        psim.SameLine()
+        if psim.Button("load"):
+            self.load()
+        if self.session.dirty:
+            psim.SameLine()
+            psim.TextUnformatted("(unsaved changes)")
+        for i, (s, t) in enumerate(self.session.pairs):
+            if psim.SmallButton(f"x##del{i}"):
+                self.session.delete(i)
+                self.refresh()
+                break
+            psim.SameLine()
+            psim.TextUnformatted(f"{i}: {s} ↔ {t}")
+
+
+def pick_markers(
+    V_src: np.ndarray,
+    F_src: np.ndarray,
+    V_tgt: np.ndarray,
+    F_tgt: np.ndarray,
+    path: str | os.PathLike = "markers.txt",
+    session: MarkerSession | None = None,
+) -> MarkerPicker:
+    """Interactive marker picker: registers both meshes side by side and the picking panel.
+
+    Call :func:`show` afterwards. Saving writes ``path`` in the canonical marker format
+    (:func:`deftransfer.markers.write_markers`); if ``path`` exists and no ``session`` is given, its
+    pairs are loaded so that picking continues where it stopped.
+
+    Returns
+    -------
+    MarkerPicker
+    """
+    init()
+    V_src, F_src = as_mesh(V_src, F_src, "source")
+    V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
+    if session is None:
+        session = MarkerSession(V_src.shape[0], V_tgt.shape[0])
+        if Path(path).is_file():
+            session.load(path)
+    _, lay = _side_axes(V_tgt)
+    offs = layout_offsets([_box(V_src), _box(V_tgt)], lay)
+    _register_mesh(NAME_SOURCE, V_src, F_src, color=(0.85, 0.62, 0.38))
+    _register_mesh(NAME_TARGET, V_tgt + offs[1], F_tgt, color=(0.55, 0.65, 0.85))
+    picker = MarkerPicker(session, V_src, F_src, V_tgt, F_tgt, offs[1], os.fspath(path))
+    _callbacks.append(picker)
+    return picker

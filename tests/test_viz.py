@@ -1,0 +1,533 @@
+"""Views, their pure helpers and the marker picker's logic (polyscope with the mock backend)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from _meshes import bend, icosphere, random_rotation, tetrahedron
+from deftransfer import viz
+from deftransfer._checks import InputError
+from deftransfer.markers import CANONICAL_HEADER, read_markers
+from deftransfer.transfer import DeformationTransfer
+
+# ---------------------------------------------------------------------------------------------------
+# polar decomposition, rotation vectors, transforms, residuals
+# ---------------------------------------------------------------------------------------------------
+
+
+def _is_rotation(R, tol=1e-10):
+    I = np.broadcast_to(np.eye(3), R.shape)
+    return np.allclose(np.swapaxes(R, -1, -2) @ R, I, atol=tol) and np.allclose(
+        np.linalg.det(R), 1.0, atol=tol
+    )
+
+
+def test_polar_decomposition_rotation_times_spd_stretch(rng):
+    S = rng.normal(size=(200, 3, 3))
+    S[np.linalg.det(S) < 0, :, 0] *= -1  # det S > 0
+    S_in = S.copy()
+    R, U = viz.polar_decomposition(S)
+    assert np.array_equal(S, S_in), "input modified"
+    assert _is_rotation(R)
+    assert np.allclose(U, np.swapaxes(U, -1, -2))
+    assert np.all(np.linalg.eigvalsh(U) > 0)
+    assert np.allclose(R @ U, S)
+
+
+def test_polar_decomposition_of_an_inverted_triangle_keeps_a_rotation(rng):
+    S = rng.normal(size=(50, 3, 3))
+    S[np.linalg.det(S) > 0, :, 0] *= -1  # det S < 0
+    R, U = viz.polar_decomposition(S)
+    assert _is_rotation(R)
+    assert np.allclose(U, np.swapaxes(U, -1, -2))
+    assert np.allclose(R @ U, S)
+    assert np.all((np.linalg.eigvalsh(U) < 0).sum(axis=-1) == 1)
+
+
+def test_polar_decomposition_of_a_rotation_is_that_rotation(rng):
+    Q = np.array([random_rotation(rng) for _ in range(10)])
+    R, U = viz.polar_decomposition(Q)
+    assert np.allclose(R, Q) and np.allclose(U, np.eye(3))
+
+
+def test_polar_decomposition_rejects_bad_shapes():
+    with pytest.raises(InputError, match=r"S should have shape \(\.\.\., 3, 3\)"):
+        viz.polar_decomposition(np.zeros((4, 2, 2)))
+
+
+def _rodrigues(w):
+    th = np.linalg.norm(w)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def test_rotation_vectors_invert_rodrigues(rng):
+    W = rng.normal(size=(20, 3))
+    W *= (rng.uniform(0.01, 3.0, size=20) / np.linalg.norm(W, axis=1))[:, None]
+    R = np.array([_rodrigues(w) for w in W])
+    assert np.allclose(viz.rotation_vectors(R), W)
+    assert viz.rotation_vectors(np.zeros((0, 3, 3))).shape == (0, 3)
+    with pytest.raises(InputError, match="R should have shape"):
+        viz.rotation_vectors(np.eye(2))
+
+
+def test_face_transforms_under_rigid_motion_and_uniform_scale(sphere, rng):
+    V, F = sphere
+    Q = random_rotation(rng)
+    ft = viz.face_transforms(V, 2.5 * V @ Q.T + 1.0, F)
+    angle = np.arccos((np.trace(Q) - 1) / 2)
+    assert np.allclose(ft.angle, angle)
+    assert np.allclose(ft.R, Q)
+    assert np.allclose(ft.stretch, 2.5)
+    assert np.allclose(ft.U, 2.5 * np.eye(3))
+
+
+def test_face_transforms_checks_the_pose(sphere):
+    V, F = sphere
+    with pytest.raises(InputError, match="V_def should have 162 vertices"):
+        viz.face_transforms(V, V[:-1], F)
+
+
+def test_residual_is_zero_for_self_transfer(sphere):
+    V, F = sphere
+    P = np.c_[np.arange(len(F)), np.arange(len(F))]
+    X = bend(V)
+    Y = DeformationTransfer(V, F, V, F, P).transfer(X)
+    r = viz.transfer_residuals(V, F, X, V, F, Y, P)
+    assert r.shape == (len(F),)
+    assert r.max() < 1e-8
+    # ... and not zero when the target does not follow
+    assert viz.transfer_residuals(V, F, X, V, F, V, P).max() > 0.1
+
+
+def test_scatter_to_faces():
+    vals, faces = np.array([1.0, 3.0, 2.0]), np.array([0, 0, 2])
+    assert viz.scatter_to_faces(vals, faces, 4, "max").tolist() == [3.0, 0.0, 2.0, 0.0]
+    assert viz.scatter_to_faces(vals, faces, 4, "sum").tolist() == [4.0, 0.0, 2.0, 0.0]
+    assert viz.scatter_to_faces(vals, faces, 4, "mean").tolist() == [2.0, 0.0, 2.0, 0.0]
+    with pytest.raises(InputError, match="reduce should be"):
+        viz.scatter_to_faces(vals, faces, 4, "median")
+    with pytest.raises(InputError, match=r"faces should be in 0\.\.1"):
+        viz.scatter_to_faces(vals, faces, 3 - 1)
+    with pytest.raises(InputError, match="one length"):
+        viz.scatter_to_faces(vals, faces[:2], 4)
+
+
+# ---------------------------------------------------------------------------------------------------
+# colours, sampling, layout, camera
+# ---------------------------------------------------------------------------------------------------
+
+
+def test_position_colors_are_smooth_spread_and_far_from_unmatched(sphere):
+    V, F = sphere
+    C = viz.position_colors(V, F)
+    assert C.shape == (len(F), 3) and C.min() >= 0 and C.max() <= 1
+    assert np.linalg.norm(C - np.array(viz.UNMATCHED_COLOR), axis=1).min() > 0.2
+    # neighbouring faces get close colours, far-apart faces may not: smooth
+    from deftransfer.geometry import face_adjacency
+
+    A = face_adjacency(F)
+    d_nb = np.linalg.norm(C[A[:, 0]] - C[A[:, 1]], axis=1)
+    d_any = np.linalg.norm(C[:, None] - C[None], axis=-1)
+    assert np.median(d_nb) < 0.25 * np.median(d_any)
+    assert np.ptp(C, axis=0).min() > 0.3  # every channel is used
+
+
+def test_match_colors_follow_the_source_and_flag_unmatched(sphere):
+    V, F = sphere
+    m = len(F)
+    P = np.c_[np.arange(m - 3), np.arange(m - 3)]  # the last three faces are unmatched on both sides
+    P = np.r_[P, [[0, 1]]]  # target face 1 is matched twice
+    P_in = P.copy()
+    mc = viz.match_colors(V, F, F, P)
+    assert np.array_equal(P, P_in)
+    C = viz.position_colors(V, F)
+    assert np.allclose(mc.target[5], C[5])
+    assert np.allclose(mc.target[1], 0.5 * (C[0] + C[1]))
+    assert np.allclose(mc.target[-3:], viz.UNMATCHED_COLOR)
+    assert np.allclose(mc.source[-3:], viz.UNMATCHED_COLOR)
+    assert mc.count_target[1] == 2 and mc.count_target[-1] == 0 and mc.count_source[0] == 2
+    with pytest.raises(InputError, match="pairs row 0 refers to target face"):
+        viz.match_colors(V, F, F, np.array([[0, m]]))
+
+
+def test_subsample_is_deterministic_and_bounded():
+    a, b = viz.subsample(10_000, 100), viz.subsample(10_000, 100)
+    assert np.array_equal(a, b) and len(np.unique(a)) == 100 and np.all(np.diff(a) > 0)
+    assert viz.subsample(5, 100).tolist() == [0, 1, 2, 3, 4]
+
+
+def test_layout_offsets_line_up_without_overlap_on_one_ground(rng):
+    boxes = []
+    for _ in range(4):
+        lo = rng.normal(size=3)
+        boxes.append((lo, lo + rng.uniform(0.5, 2, size=3)))
+    off = viz.layout_offsets(boxes, axis=2, gap=0.1, up=1)
+    assert np.allclose(off[0], 0)
+    lo = np.array([b[0] for b in boxes]) + off
+    hi = np.array([b[1] for b in boxes]) + off
+    assert np.all(lo[1:, 2] > hi[:-1, 2])
+    assert np.allclose(lo[:, 1], lo[0, 1])
+    mid0 = 0.5 * (lo[:, 0] + hi[:, 0])
+    assert np.allclose(mid0, mid0[0])
+
+
+def _look_at(eye, target, up=(0.0, 1.0, 0.0)):
+    f = (target - eye) / np.linalg.norm(target - eye)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    M = np.eye(4)
+    M[0, :3], M[1, :3], M[2, :3] = r, u, -f
+    M[:3, 3] = -M[:3, :3] @ eye
+    return M
+
+
+@pytest.mark.parametrize("view_dir", [(1.0, 0, 0), (0, 0, -1.0), (1.0, -0.4, 0.3)])
+def test_fit_camera_keeps_the_whole_box_in_the_image(view_dir):
+    lo, hi = np.array([-0.2, 0.0, -0.6]), np.array([0.2, 0.9, 0.5])
+    eye, target = viz.fit_camera(lo, hi, view_dir, fov_deg=45.0, aspect=2.0, margin=1.0)
+    assert np.allclose(target, 0.5 * (lo + hi))
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    xy = viz._project(corners, _look_at(eye, target), 45.0, 800.0, 400.0)
+    assert np.all(np.isfinite(xy))
+    assert np.all((xy[:, 0] >= -1e-6) & (xy[:, 0] <= 800 + 1e-6))
+    assert np.all((xy[:, 1] >= -1e-6) & (xy[:, 1] <= 400 + 1e-6))
+    # tight: some corner touches the border within a few pixels
+    slack = np.min(np.r_[xy[:, 0], 800 - xy[:, 0], xy[:, 1], 400 - xy[:, 1]])
+    assert slack < 60
+    with pytest.raises(InputError, match="parallel"):
+        viz.fit_camera(lo, hi, (0, 1.0, 0))
+
+
+def test_side_view_puts_the_long_axis_left_to_right():
+    lo, hi = np.array([-0.2, 0.0, -1.0]), np.array([0.2, 0.9, 1.0])
+    d = viz._side_view_dir(lo, hi)
+    assert np.allclose(np.cross(d, [0, 1, 0]), [0, 0, 1])  # right = +z
+    assert viz._side_axes(np.array([lo, hi])) == (0, 2)
+
+
+# ---------------------------------------------------------------------------------------------------
+# marker session (no GL)
+# ---------------------------------------------------------------------------------------------------
+
+
+def test_marker_session_pairs_in_either_order():
+    s = viz.MarkerSession(10, 20)
+    assert s.add_source(3) is None and s.pending_source == 3
+    assert "partner on the target" in s.status()
+    assert s.add_target(15) == (3, 15)
+    assert s.add_target(4) is None and s.pending_target == 4
+    assert "partner on the source" in s.status()
+    assert s.add_source(5) == (5, 4)
+    assert s.markers.tolist() == [[3, 15], [5, 4]] and s.markers.dtype == np.int64
+    assert len(s) == 2 and s.dirty
+    # a second pick on the same side replaces the first
+    s.add_source(1)
+    s.add_source(2)
+    assert s.add_target(0) == (2, 0)
+
+
+def test_marker_session_refuses_reused_and_out_of_range_vertices():
+    s = viz.MarkerSession(10, 20, markers=np.array([[1, 2]]))
+    with pytest.raises(InputError, match=r"source vertex 1 is already in pair 0 \(1 ↔ 2\)"):
+        s.add_source(1)
+    with pytest.raises(InputError, match="target vertex 2 is already in pair 0"):
+        s.add_target(2)
+    with pytest.raises(InputError, match="target vertex 20 is out of range: the target has 20 vertices"):
+        s.add_target(20)
+    with pytest.raises(InputError, match="source vertex should be an integer"):
+        s.add_source(1.5)
+    with pytest.raises(InputError, match="marker 0 refers to target vertex 30"):
+        viz.MarkerSession(10, 20, markers=np.array([[1, 30]]))
+
+
+def test_marker_session_undo_and_delete():
+    s = viz.MarkerSession(10, 20)
+    assert not s.undo()
+    s.add_source(1)
+    s.add_target(2)
+    s.add_source(3)
+    s.add_target(4)
+    assert s.delete(0) == (1, 2) and s.pairs == [(3, 4)]
+    with pytest.raises(InputError, match="there is no pair 5: the session has 1 pairs"):
+        s.delete(5)
+    assert s.undo() and s.pairs == [(1, 2), (3, 4)]  # the deletion
+    assert s.undo() and s.pairs == [(1, 2)] and s.pending_source == 3  # the pair 3-4
+    s.clear_pending()
+    assert s.pending_source is None
+    assert s.undo() and s.pending_source == 3
+    assert s.undo() and s.pending_source is None and s.pairs == [(1, 2)]
+    assert s.undo() and s.undo() and s.pairs == [] and not s.dirty
+    assert not s.undo()
+
+
+def test_marker_session_save_load_round_trip(tmp_path):
+    s = viz.MarkerSession(100, 200)
+    with pytest.raises(InputError, match="no marker pairs to save"):
+        s.save(tmp_path / "m.txt")
+    for a, b in [(5, 7), (9, 150), (0, 199)]:
+        s.add_source(a)
+        s.add_target(b)
+    s.add_source(42)  # half-made: not saved
+    path = s.save(tmp_path / "m.txt", comment="picked by hand")
+    assert not s.dirty
+    text = path.read_text()
+    assert text.splitlines()[0] == CANONICAL_HEADER and "# picked by hand" in text
+    assert read_markers(path).tolist() == [[5, 7], [9, 150], [0, 199]]
+    t = viz.MarkerSession(100, 200)
+    t.add_source(1)
+    assert t.load(path) == 3 and t.markers.tolist() == s.markers.tolist() and t.pending_source is None
+    t.add_source(11)
+    t.add_target(12)
+    assert t.dirty and len(t) == 4
+    assert t.undo() and t.undo() and t.undo()  # back to before the load
+    assert t.pairs == [] and t.pending_source == 1
+    small = viz.MarkerSession(3, 3)
+    with pytest.raises(InputError, match="source vertex 5 is out of range"):
+        small.load(path)
+    with pytest.raises(InputError, match="cannot read marker file"):
+        small.load(tmp_path / "missing.txt")
+
+
+def test_vertex_from_pick():
+    V, F = tetrahedron()
+    assert viz._vertex_from_pick(F, V, "vertex", 2) == 2
+    assert viz._vertex_from_pick(F, V, "face", 1, bary=np.array([0.1, 0.2, 0.7])) == F[1, 2]
+    assert viz._vertex_from_pick(F, V, "edge", 0, position=(0.9, 0.05, 0.0)) == 1
+    assert viz._vertex_from_pick(F, V, "edge", 0) is None
+
+
+# ---------------------------------------------------------------------------------------------------
+# views, with polyscope's mock backend
+# ---------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def ps_dir(tmp_path_factory):
+    """Polyscope started once with the mock backend, from an empty folder (to see what it writes)."""
+    d = tmp_path_factory.mktemp("polyscope")
+    old = os.getcwd()
+    os.chdir(d)
+    try:
+        backend = viz.init("openGL_mock")
+    finally:
+        os.chdir(old)
+    if backend != "openGL_mock":
+        pytest.skip(f"polyscope was already started with the {backend} backend in this process")
+    return d
+
+
+@pytest.fixture
+def ps(ps_dir):
+    import polyscope
+
+    viz.clear()
+    yield polyscope
+    viz.clear()
+
+
+def _pair():
+    V, F = icosphere(2)
+    Vt = V * np.array([1.3, 0.9, 1.1]) + np.array([0.0, 0.0, 3.0])
+    P = np.c_[np.arange(len(F)), np.arange(len(F))]
+    return V, F, Vt, F, P
+
+
+def test_show_meshes_registers_meshes_and_markers(ps):
+    V, F, Vt, Ft, _ = _pair()
+    M = np.array([[0, 0], [5, 5], [40, 40]])
+    offs = viz.show_meshes(V, F, Vt, Ft, markers=M, V_src_deformed=Vt)
+    for name in (viz.NAME_SOURCE, viz.NAME_TARGET, viz.NAME_DEFORMED):
+        assert ps.has_surface_mesh(name)
+    for name in (viz.NAME_SOURCE_MARKERS, viz.NAME_TARGET_MARKERS, viz.NAME_DEFORMED_MARKERS):
+        assert ps.has_point_cloud(name)
+    assert ps.get_point_cloud(viz.NAME_TARGET_MARKERS).n_points() == 3
+    assert np.allclose(offs[viz.NAME_SOURCE], 0)
+    viz.show(frames=2)  # the label overlay runs
+    viz.clear()
+    viz.show_meshes(V, F, Vt, Ft)
+    assert ps.has_surface_mesh(viz.NAME_TARGET) and not ps.has_point_cloud(viz.NAME_SOURCE_MARKERS)
+
+
+def test_show_matches_registers_colours_and_counts(ps):
+    V, F, Vt, Ft, P = _pair()
+    mc = viz.show_matches(V, F, Vt, Ft, P[:-10])
+    assert ps.has_surface_mesh(viz.NAME_SOURCE) and ps.has_surface_mesh(viz.NAME_TARGET)
+    assert (mc.count_target == 0).sum() == 10
+    assert np.allclose(mc.target[-10:], viz.UNMATCHED_COLOR)
+
+
+def test_show_transforms_with_and_without_a_target(ps):
+    V, F, Vt, Ft, P = _pair()
+    X = bend(V)
+    ft = viz.show_transforms(V, F, X, max_vectors=50)
+    assert ps.has_surface_mesh(viz.NAME_SOURCE_POSE) and not ps.has_surface_mesh(viz.NAME_TARGET_POSE)
+    assert ft.S.shape == (len(F), 3, 3)
+    viz.clear()
+    Y = DeformationTransfer(V, F, Vt, Ft, P).transfer(X)
+    viz.show_transforms(V, F, X, Vt, Ft, Y, P)
+    assert ps.has_surface_mesh(viz.NAME_TARGET_POSE)
+    with pytest.raises(InputError, match="give all of V_tgt, F_tgt, V_tgt_def and pairs, or none"):
+        viz.show_transforms(V, F, X, Vt, Ft)
+
+
+def test_play_sequence_moves_the_meshes(ps):
+    V, F, Vt, Ft, _ = _pair()
+    frames_s = np.stack([V + 0.1 * t for t in range(4)])
+    frames_t = np.stack([Vt + 0.2 * t for t in range(4)])
+    player = viz.play_sequence(Ft, frames_t, F, frames_s)
+    assert player.n_frames == 4
+    assert player.set_frame(6) == 2
+    viz.show(frames=2)  # the slider runs
+    with pytest.raises(InputError, match="frames_src has 3 frames but frames_tgt has 4"):
+        viz.play_sequence(Ft, frames_t, F, frames_s[:3])
+
+
+def test_pick_markers_turns_picks_into_pairs_and_saves(ps, tmp_path):
+    V, F, Vt, Ft, _ = _pair()
+    path = tmp_path / "picked.txt"
+    picker = viz.pick_markers(V, F, Vt, Ft, path)
+    assert picker.handle_pick(viz.NAME_SOURCE, "vertex", 7) is None
+    assert ps.has_point_cloud("pending pick")
+    assert picker.handle_pick(viz.NAME_TARGET, "face", 0, bary=np.array([0.0, 1.0, 0.0])) == (7, F[0, 1])
+    assert ps.has_point_cloud(viz.NAME_TARGET_MARKERS) and not ps.has_point_cloud("pending pick")
+    # a position on the (shifted) target maps back to the nearest target vertex
+    picker.handle_pick(viz.NAME_TARGET, "edge", 0, position=Vt[12] + picker.offset)
+    assert picker.session.pending_target == 12
+    picker.handle_pick(viz.NAME_SOURCE, "vertex", 7)  # already used: a message, no exception
+    assert "already in pair 0" in picker.message
+    assert picker.handle_pick("something else", "vertex", 0) is None
+    picker.save()
+    assert read_markers(path).tolist() == [[7, int(F[0, 1])]]
+    viz.show(frames=2)  # the panel runs
+    viz.clear()
+    again = viz.pick_markers(V, F, Vt, Ft, path)  # continues from the file
+    assert again.session.pairs == [(7, int(F[0, 1]))]
+
+
+def test_no_preferences_file_is_written(ps, ps_dir):
+    viz.show_meshes(*_pair()[:4])
+    viz.show(frames=1)
+    assert not (ps_dir / ".polyscope.ini").exists() and not (ps_dir / "imgui.ini").exists()
+
+
+def test_screenshot_with_the_mock_backend(ps, tmp_path):
+    V, F, Vt, Ft, P = _pair()
+    viz.show_matches(V, F, Vt, Ft, P)
+    out = viz.screenshot(tmp_path / "shot.png", size=(320, 200), ssaa=1)
+    if not out.exists():
+        pytest.skip("the mock backend does not write screenshots")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_importing_the_toolkit_does_not_import_polyscope():
+    code = (
+        "import sys, deftransfer.viz, deftransfer.cli, deftransfer.correspondence, deftransfer.transfer;"
+        "sys.exit('polyscope' in sys.modules)"
+    )
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_render_returns_an_image(ps):
+    viz.show_meshes(*_pair()[:4])
+    img = viz.render(size=(160, 120), ssaa=1)
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 4
+
+
+def test_screenshot_refuses_a_missing_folder(ps, tmp_path):
+    viz.show_meshes(*_pair()[:4])
+    with pytest.raises(InputError, match="folder .* does not exist"):
+        viz.screenshot(tmp_path / "nope" / "x.png")
+
+
+# ---------------------------------------------------------------------------------------------------
+# the `view` and `pick` subcommands (in this process polyscope runs the mock backend)
+# ---------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def files(tmp_path):
+    from deftransfer.io import save_correspondence, write_mesh
+    from deftransfer.markers import write_markers
+
+    V, F, Vt, Ft, P = _pair()
+    write_mesh(tmp_path / "src.obj", V, F)
+    write_mesh(tmp_path / "tgt.obj", Vt, Ft)
+    write_mesh(tmp_path / "pose.obj", bend(V), F)
+    save_correspondence(tmp_path / "c.npz", V, F, Vt, Ft, P, {"method": "test"})
+    write_markers(tmp_path / "m.txt", np.array([[0, 0], [10, 10], [40, 40], [100, 100]]))
+    return tmp_path
+
+
+def _cli(*args):
+    from deftransfer.cli import main
+
+    return main([str(a) for a in args])
+
+
+def test_cli_view_screenshots(ps, files, capsys):
+    d = files
+    assert (
+        _cli(
+            "view",
+            "meshes",
+            d / "src.obj",
+            d / "tgt.obj",
+            "--markers",
+            d / "m.txt",
+            "--screenshot",
+            d / "a.png",
+        )
+        == 0
+    )
+    assert ps.has_point_cloud(viz.NAME_TARGET_MARKERS)
+    viz.clear()
+    assert _cli("view", "matches", d / "c.npz", "--screenshot", d / "b.png", "--size", "320x200") == 0
+    assert ps.has_surface_mesh(viz.NAME_TARGET)
+    viz.clear()
+    assert _cli("view", "transforms", d / "c.npz", d / "pose.obj", "--screenshot", d / "c.png") == 0
+    assert ps.has_surface_mesh(viz.NAME_TARGET_POSE)
+    viz.clear()
+    assert (
+        _cli("view", "transforms", d / "c.npz", d / "pose.obj", "--no-transfer", "--screenshot", d / "d.png")
+        == 0
+    )
+    assert not ps.has_surface_mesh(viz.NAME_TARGET_POSE)
+    assert "wrote" in capsys.readouterr().err
+
+
+def test_cli_view_errors(ps, files, capsys):
+    d = files
+    assert (
+        _cli("view", "meshes", d / "src.obj", d / "tgt.obj", "--deformed", "--screenshot", d / "a.png") == 2
+    )
+    assert "--deformed needs --markers FILE" in capsys.readouterr().err
+    assert _cli("view", "matches", d / "c.npz", "--screenshot", d / "no" / "b.png") == 2
+    assert "does not exist" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        _cli("view", "matches", d / "c.npz", "--size", "big")
+    assert "expected WIDTHxHEIGHT" in capsys.readouterr().err
+    # interactive views need a window; polyscope runs headless (mock) here
+    assert _cli("view", "play", d / "c.npz", d / "pose.obj") == 2
+    assert "no display" in capsys.readouterr().err
+    assert _cli("pick", d / "src.obj", d / "tgt.obj", "-o", d / "picked.txt", "--markers", d / "m.txt") == 2
+    assert "no display" in capsys.readouterr().err
+
+
+def test_interactive_views_need_a_display_before_polyscope_starts(monkeypatch):
+    code = (
+        "import sys; from deftransfer import viz\n"
+        "try:\n    viz.init()\nexcept viz.ViewerError as e:\n    print(e); sys.exit(3)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    if sys.platform in ("darwin", "win32"):
+        pytest.skip("a window can always be opened here")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 3 and "no display" in out.stdout
