@@ -1,4 +1,4 @@
-"""Command line: ``deftransfer correspond | transfer | demo``.
+"""Command line: ``deftransfer correspond | transfer | clean | demo | view | pick``.
 
 This module only parses arguments, calls the library and prints. Every error the toolkit raises on
 purpose (:class:`~deftransfer._checks.DeftransferError`) and every OS error becomes one line
@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
+import threading
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +22,8 @@ from . import __version__
 from ._checks import DeftransferError, InputError
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT
+EXIT_TERMINATED = 143  # 128 + SIGTERM
 
 
 def _say(msg: str, quiet: bool = False) -> None:
@@ -68,6 +73,12 @@ def cmd_correspond(args) -> int:
 
     if (args.markers is None) == (args.triangle_pairs is None):
         raise InputError("give exactly one of --markers FILE or --triangle-pairs FILE")
+    from .io import check_output_path
+
+    inputs = (args.source, args.target, args.markers, args.triangle_pairs)
+    check_output_path(args.output, inputs=inputs, kind="correspondence")
+    if args.stats:
+        check_output_path(args.stats, inputs=(*inputs, args.output), kind="json")
     t0 = time.perf_counter()
     V_src, F_src = read_mesh(args.source)
     V_tgt, F_tgt = read_mesh(args.target)
@@ -86,6 +97,10 @@ def cmd_correspond(args) -> int:
             ("source triangle", "target triangle"),
         )
         pairs = np.unique(pairs, axis=0)
+        if args.clean or args.remesh is not None:
+            raise InputError(
+                "--clean and --remesh work with --markers only (the pairs refer to the given meshes)"
+            )
         params = {"method": "triangle-pairs", "triangle_pairs_file": str(args.triangle_pairs)}
         stats.update(
             coverage_source=float(np.unique(pairs[:, 0]).size / F_src.shape[0]),
@@ -96,21 +111,44 @@ def cmd_correspond(args) -> int:
             args.markers, one_based=args.one_based, n_source=V_src.shape[0], n_target=V_tgt.shape[0]
         )
         _say(f"markers {args.markers}: {markers.shape[0]} pairs", args.quiet)
+        from ._checks import check_correspondence_inputs
+
+        names = (str(args.source), str(args.target), str(args.markers))
+        preprocess = args.clean or args.remesh is not None or args.close_holes is not None
+        if not preprocess:  # with --clean / --remesh the solve checks the meshes it is given
+            check_correspondence_inputs(V_src, F_src, V_tgt, F_tgt, markers, names)
         kw = {}
         if args.hard_markers:
             kw["markers"] = "hard"
         p = CorrespondenceParams(**kw)
-        res = compute_correspondence(
-            V_src,
-            F_src,
-            V_tgt,
-            F_tgt,
-            markers,
-            p,
-            progress=None if args.quiet else lambda s: _say(_format_iteration(s)),
-        )
-        pairs = res.pairs
-        stats.update(res.stats())
+        progress = None if args.quiet else lambda s: _say(_format_iteration(s))
+        if preprocess:
+            from .preprocess import correspond_preprocessed
+
+            pre = correspond_preprocessed(
+                V_src,
+                F_src,
+                V_tgt,
+                F_tgt,
+                markers,
+                clean=args.clean,
+                close_holes=args.close_holes,
+                remesh_edge=args.remesh,
+                params=p,
+                progress=progress,
+            )
+            for line in pre.describe():
+                _say(line, args.quiet)
+            res, pairs, V_tgt, F_tgt = pre.correspondence, pre.pairs, pre.V_tgt, pre.F_tgt
+        else:
+            res = compute_correspondence(V_src, F_src, V_tgt, F_tgt, markers, p, progress=progress)
+            pairs = res.pairs
+        if pairs.shape[0] == 0:
+            raise InputError(
+                f"no triangle pairs found: no triangle of the deformed source {args.source} came close to a "
+                f"target triangle facing the same way; check that {args.markers} pairs matching features"
+            )
+        stats.update(pre.stats() if preprocess else res.stats())
         params = {"method": "markers", "markers_file": str(args.markers), **stats["params"]}
         _say(
             f"marker RMS ÷ diagonal: {res.marker_rms_before:.4g} before alignment, {res.marker_rms_after:.4g} after, "
@@ -134,13 +172,15 @@ def cmd_correspond(args) -> int:
 
 
 def cmd_transfer(args) -> int:
-    from .io import check_mesh_matches, expand_pose_args, load_correspondence
+    from .io import check_mesh_matches, check_output_path, expand_pose_args, load_correspondence, read_mesh
     from .transfer import transfer_pose_files
 
+    if args.stats:
+        check_output_path(args.stats, inputs=(args.correspondence, args.source, args.target), kind="json")
     corr = load_correspondence(args.correspondence)
+    if args.source is not None:
+        check_mesh_matches(corr, *read_mesh(args.source), "source", args.source)
     if args.target is not None:
-        from .io import read_mesh
-
         check_mesh_matches(corr, *read_mesh(args.target), "target", args.target)
     paths = expand_pose_args(args.poses)
     stats = transfer_pose_files(
@@ -160,11 +200,165 @@ def cmd_transfer(args) -> int:
     return 0
 
 
+def cmd_clean(args) -> int:
+    from .io import check_output_path, read_mesh, write_mesh
+    from .preprocess import clean_mesh
+
+    check_output_path(args.output, inputs=(args.input,))
+    if args.report:
+        check_output_path(args.report, inputs=(args.input, args.output), kind="json")
+    V, F = read_mesh(args.input)
+    res = clean_mesh(
+        V,
+        F,
+        close_holes=args.close_holes,
+        orient=not args.no_orient,
+        min_component_faces=args.min_component_faces,
+    )
+    write_mesh(args.output, res.V, res.F)
+    _say(f"{args.input} → {args.output}: {res.summary()}", args.quiet)
+    if args.report:
+        _write_json(args.report, {"input": str(args.input), "output": str(args.output), **res.to_json()})
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
     run_demo(args.output, log=None if args.quiet else _say)
     return 0
+
+
+def cmd_view(args) -> int:
+    """``deftransfer view meshes|matches|transforms|play``: polyscope views (see deftransfer.viz)."""
+    from . import viz
+    from .io import expand_pose_args, load_correspondence, read_mesh, read_poses
+
+    shot = getattr(args, "screenshot", None)
+    if shot is not None:
+        from .io import check_output_path
+
+        check_output_path(shot)
+    viz.init("openGL3_egl" if shot is not None else None)
+    if args.view == "meshes":
+        from .markers import read_markers
+
+        V_s, F_s = read_mesh(args.source)
+        V_t, F_t = read_mesh(args.target)
+        M = deformed = None
+        if args.markers is not None:
+            M = read_markers(args.markers, one_based=args.one_based, n_source=len(V_s), n_target=len(V_t))
+        if args.deformed:
+            from .correspondence import compute_correspondence
+
+            if M is None:
+                raise InputError("--deformed needs --markers FILE (the correspondence is solved from them)")
+            deformed = compute_correspondence(V_s, F_s, V_t, F_t, M).V_src_deformed
+        viz.show_meshes(V_s, F_s, V_t, F_t, M, deformed)
+    else:
+        c = load_correspondence(args.correspondence)
+        if args.view == "matches":
+            viz.show_matches(c.V_src, c.F_src, c.V_tgt, c.F_tgt, c.pairs)
+        else:
+            from .transfer import DeformationTransfer
+
+            paths = [args.pose] if args.view == "transforms" else expand_pose_args(args.poses)
+            X = read_poses(paths, c.V_src, c.F_src)
+            Y = (
+                None
+                if getattr(args, "no_transfer", False)
+                else DeformationTransfer(c.V_src, c.F_src, c.V_tgt, c.F_tgt, c.pairs).transfer(X)
+            )
+            if args.view == "play":
+                viz.play_sequence(c.F_tgt, Y, c.F_src, X)
+            elif Y is None:
+                viz.show_transforms(c.V_src, c.F_src, X[0])
+            else:
+                viz.show_transforms(c.V_src, c.F_src, X[0], c.V_tgt, c.F_tgt, Y[0], c.pairs)
+    if shot is not None:
+        viz.screenshot(shot, size=args.size)
+        _say(f"wrote {shot}")
+    else:
+        viz.show()
+    return 0
+
+
+def cmd_pick(args) -> int:
+    """``deftransfer pick``: the interactive marker picker (see deftransfer.viz.pick_markers)."""
+    from . import viz
+    from .io import check_output_path, read_mesh
+
+    check_output_path(args.output)
+    V_s, F_s = read_mesh(args.source)
+    V_t, F_t = read_mesh(args.target)
+    session = viz.MarkerSession(len(V_s), len(V_t))
+    if args.markers is not None:
+        session.load(args.markers, one_based=args.one_based)
+    elif args.output.is_file():
+        session.load(args.output)
+    viz.init()
+    viz.pick_markers(V_s, F_s, V_t, F_t, args.output, session)
+    viz.show()
+    if session.dirty:
+        _say(f"warning: {len(session)} pairs were not saved (use the 'save' button)")
+    return 0
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 1280x720, got {text!r}") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise argparse.ArgumentTypeError(f"image size should be 16..8192 pixels each way, got {text!r}")
+    return w, h
+
+
+def _add_view_parsers(sub) -> None:
+    """The ``view`` and ``pick`` subcommands."""
+    v = sub.add_parser("view", help="look at meshes, markers, correspondences and transforms (polyscope)")
+    vs = v.add_subparsers(dest="view", required=True)
+
+    def shot(p):
+        p.add_argument(
+            "--screenshot", type=Path, help="write this PNG headless (EGL) instead of opening a window"
+        )
+        p.add_argument(
+            "--size", type=_size, default=(1280, 720), help="screenshot size WxH (default 1280x720)"
+        )
+        p.set_defaults(func=cmd_view)
+
+    m = vs.add_parser("meshes", help="source and target side by side, with markers")
+    m.add_argument("source", type=Path, help="source rest mesh")
+    m.add_argument("target", type=Path, help="target rest mesh")
+    m.add_argument("--markers", type=Path, help="marker file to draw")
+    m.add_argument("--one-based", action="store_true", help="marker indices start at 1")
+    m.add_argument(
+        "--deformed", action="store_true", help="solve the correspondence, show the deformed source"
+    )
+    shot(m)
+    a = vs.add_parser("matches", help="matched triangles in matching colours, unmatched ones dark")
+    a.add_argument("correspondence", type=Path, help="correspondence file (.npz)")
+    shot(a)
+    t = vs.add_parser("transforms", help="rotation and stretch of a source pose, transfer residual ‖S − T‖_F")
+    t.add_argument("correspondence", type=Path, help="correspondence file (.npz)")
+    t.add_argument("pose", type=Path, help="a source pose")
+    t.add_argument("--no-transfer", action="store_true", help="only the source side (no residual)")
+    shot(t)
+    p = vs.add_parser("play", help="transfer poses and play them with a frame slider (interactive)")
+    p.add_argument("correspondence", type=Path, help="correspondence file (.npz)")
+    p.add_argument("poses", nargs="+", help="source pose files (globs are expanded)")
+    p.set_defaults(func=cmd_view)
+
+    k = sub.add_parser("pick", help="pick marker pairs by clicking vertices (interactive)")
+    k.add_argument("source", type=Path, help="source rest mesh")
+    k.add_argument("target", type=Path, help="target rest mesh")
+    k.add_argument(
+        "-o", "--output", type=Path, required=True, help="marker file to save (continued if it exists)"
+    )
+    k.add_argument("--markers", type=Path, help="start from this marker file instead")
+    k.add_argument("--one-based", action="store_true", help="--markers indices start at 1")
+    k.set_defaults(func=cmd_pick)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -190,6 +384,20 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--hard-markers", action="store_true", help="markers as hard constraints (the paper)")
     c.add_argument("-o", "--output", type=Path, required=True, help="correspondence file to write (.npz)")
     c.add_argument("--stats", type=Path, help="write timings, per-iteration figures and coverage as JSON")
+    c.add_argument(
+        "--clean",
+        action="store_true",
+        help="clean both meshes first ('deftransfer clean'); stores the cleaned target",
+    )
+    c.add_argument(
+        "--close-holes", type=int, metavar="N", help="with --clean: close holes of at most N edges"
+    )
+    c.add_argument(
+        "--remesh",
+        type=float,
+        metavar="EDGE",
+        help="correspond on remeshed copies (edge ÷ bounding-box diagonal, e.g. 0.01), carried back to the meshes",
+    )
     c.add_argument("-q", "--quiet", action="store_true")
     c.set_defaults(func=cmd_correspond)
 
@@ -197,6 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("correspondence", type=Path, help="correspondence file from 'deftransfer correspond'")
     t.add_argument("poses", nargs="+", help="source pose files (globs are expanded)")
     t.add_argument("-o", "--output", type=Path, required=True, help="folder for the transferred poses")
+    t.add_argument("--source", type=Path, help="check that this is the correspondence's source mesh")
     t.add_argument("--target", type=Path, help="check that this is the correspondence's target mesh")
     t.add_argument("--formulation", choices=FORMULATIONS, default="gradient")
     t.add_argument("--weighting", choices=WEIGHTINGS, default="uniform")
@@ -211,25 +420,66 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--output", type=Path, default=Path("demo-out"))
     d.add_argument("-q", "--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)
+
+    k = sub.add_parser(
+        "clean", help="clean a mesh (duplicates, zero-area and non-manifold faces), with a vertex map"
+    )
+    k.add_argument("input", type=Path, help="mesh to clean (.obj, .ply, .off)")
+    k.add_argument("-o", "--output", type=Path, required=True, help="cleaned mesh to write")
+    k.add_argument(
+        "--report", type=Path, help="write the per-filter counts and the vertex / face maps as JSON"
+    )
+    k.add_argument("--close-holes", type=int, metavar="N", help="close holes of at most N boundary edges")
+    k.add_argument("--no-orient", action="store_true", help="leave the faces' orientation as it is")
+    k.add_argument(
+        "--min-component-faces", type=int, metavar="K", help="remove connected parts of fewer than K faces"
+    )
+    k.add_argument("-q", "--quiet", action="store_true")
+    k.set_defaults(func=cmd_clean)
+    _add_view_parsers(sub)
     return p
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that every ``finally`` runs and no temporary file is left."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """Warnings (e.g. polygons split into triangles) as one line ``warning: …``, without source lines."""
+    print(f"warning: {' '.join(str(message).split())}", file=sys.stderr, flush=True)
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
     try:
-        return args.func(args)
-    except KeyboardInterrupt:
+        with warnings.catch_warnings():
+            if not args.debug:
+                warnings.showwarning = _show_warning
+            return args.func(args)
+    except KeyboardInterrupt as exc:
         if args.debug:
             raise
-        print("error: interrupted", file=sys.stderr)
-        return 130
+        what = "terminated" if isinstance(exc, _Terminated) else "interrupted"
+        if args.command == "transfer":
+            what += "; the poses written so far are complete: run the same command again to resume"
+        print(f"error: {what}", file=sys.stderr)
+        return EXIT_TERMINATED if isinstance(exc, _Terminated) else EXIT_INTERRUPTED
     except (DeftransferError, OSError, ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
         if args.debug:
             raise
         msg = " ".join(str(exc).split()) or type(exc).__name__
         print(f"error: {msg}", file=sys.stderr)
         return EXIT_USAGE
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 if __name__ == "__main__":  # pragma: no cover

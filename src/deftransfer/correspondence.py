@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
 from . import geometry as geo
-from ._checks import InputError, as_mesh
+from ._checks import InputError, as_mesh, check_correspondence_inputs
 from .linalg import CholeskyFactor, default_backend
 from .markers import validate_markers
 
@@ -242,16 +242,23 @@ def fit_similarity(P: np.ndarray, Q: np.ndarray) -> Similarity:
     return Similarity(R=R, s=s, t=mq - s * R @ mp)
 
 
-def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (n, 3); zero where undefined."""
+def _vertex_normals(V: np.ndarray, F: np.ndarray, incidence: sp.csr_matrix | None = None) -> np.ndarray:
+    """Area-weighted unit vertex normals (n, 3); zero where undefined.
+
+    ``incidence`` is the (n, m) vertex-face incidence matrix (see :func:`_incidence`), reused when
+    the normals of the same mesh are needed many times.
+    """
     c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    N = np.zeros_like(V)
-    for k in range(3):
-        for d in range(3):
-            N[:, d] += np.bincount(F[:, k], weights=c[:, d], minlength=V.shape[0])
+    N = (_incidence(F, V.shape[0]) if incidence is None else incidence) @ c
     norm = np.linalg.norm(N, axis=1, keepdims=True)
     np.divide(N, norm, out=N, where=norm > 0)
     return N
+
+
+def _incidence(F: np.ndarray, n: int) -> sp.csr_matrix:
+    """Vertex-face incidence (n, m): 1 where vertex i is a corner of face j."""
+    m = F.shape[0]
+    return sp.csr_matrix((np.ones(3 * m), (F.ravel(), np.repeat(np.arange(m), 3))), shape=(n, m))
 
 
 def _closest_points_on_triangles(P, A, B, C):
@@ -444,6 +451,7 @@ class CorrespondenceSolver:
             self._K0 = K0[self._free][:, self._free].tocsc()
         self._K0.sort_indices()
         self._diag_pos = _diagonal_positions(self._K0)
+        self._incid = _incidence(F_src, n)
         # Surface queries on the target: built once (the target does not move).
         self._tree = igl.AABB()
         self._tree.init(V_tgt, F_tgt)
@@ -512,7 +520,7 @@ class CorrespondenceSolver:
         """Closest valid target points of the deformed source vertices V (n_s, 3)."""
         C, _, valid = closest_valid_points(
             V,
-            _vertex_normals(V, self.F_src),
+            _vertex_normals(V, self.F_src, self._incid),
             self.V_tgt,
             self.F_tgt,
             self._tree,
@@ -705,6 +713,7 @@ def compute_correspondence(
     markers = validate_markers(markers, V_src.shape[0], V_tgt.shape[0])
     if markers.shape[0] < 3:
         raise InputError(f"at least 3 markers are needed, got {markers.shape[0]}")
+    check_correspondence_inputs(V_src, F_src, V_tgt, F_tgt, markers)
     diag = geo.bounding_box_diagonal(V_tgt)
     P, Q = V_src[markers[:, 0]], V_tgt[markers[:, 1]]
     sim = fit_similarity(P, Q)

@@ -21,6 +21,7 @@ import contextlib
 import dataclasses
 import glob
 import hashlib
+import itertools
 import json
 import os
 import re
@@ -42,6 +43,7 @@ __all__ = [
     "CORRESPONDENCE_VERSION",
     "CorrespondenceFile",
     "atomic_write",
+    "check_output_path",
     "read_mesh",
     "write_mesh",
     "read_poses",
@@ -67,6 +69,7 @@ PathLike = str | os.PathLike
 # ----------------------------------------------------------------------------------------------------
 
 _umask_cache: list[int] = []
+_TMP_COUNTER = itertools.count()
 
 
 def _umask() -> int:
@@ -95,6 +98,62 @@ def _check_output_folder(shown: str, target: Path) -> None:
         raise InputError(f"cannot write {shown}: folder {name} is not writable")
     if target.is_dir():
         raise InputError(f"cannot write {shown}: it is a folder")
+
+
+#: What an existing file must look like (its first bytes) before an output of that kind replaces it.
+_OUTPUT_KINDS: dict[str, tuple[Callable[[bytes], bool], str]] = {
+    "correspondence": (lambda head: head[:2] == b"PK", "a correspondence (.npz) file"),
+    "json": (lambda head: head.lstrip()[:1] in (b"{", b"["), "a JSON file"),
+}
+
+
+def check_output_path(
+    path: PathLike, *, inputs: Iterable[PathLike | None] = (), kind: str | None = None
+) -> None:
+    """Refuse, before any work is done, an output file that cannot or should not be written.
+
+    :func:`atomic_write` makes the same folder checks when it writes; calling this first lets a long
+    computation fail in its first second rather than after its last.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The output file.
+    inputs : iterable of str or os.PathLike
+        Files the run reads (``None`` entries are ignored); the output may not be one of them.
+    kind : {"correspondence", "json"}, optional
+        If the output exists already and is not empty, its first bytes must look like this kind of file:
+        a slip of ``-o`` never replaces, say, a mesh with a correspondence file.
+
+    Raises
+    ------
+    InputError
+        If the output's folder does not exist, is not a folder or is not writable, the output is a
+        folder, it is one of ``inputs``, or it exists and is not of ``kind``.
+    """
+    shown = os.fspath(path)
+    target = Path(shown)
+    if target.is_symlink():
+        target = Path(os.path.realpath(target))
+    _check_output_folder(shown, target)
+    real = os.path.realpath(target)
+    for p in inputs:
+        if p is not None and os.path.realpath(os.fspath(p)) == real:
+            raise InputError(
+                f"cannot write {shown}: it is also an input ({os.fspath(p)}); choose another name"
+            )
+    if kind is not None and target.is_file():
+        looks_like, desc = _OUTPUT_KINDS[kind]
+        try:
+            with open(target, "rb") as fh:
+                head = fh.read(64)
+        except OSError:
+            return  # atomic_write replaces it without reading it
+        if head.strip() and not looks_like(head):
+            raise InputError(
+                f"cannot write {shown}: it exists and is not {desc}; refusing to replace it "
+                "(remove it first or choose another name)"
+            )
 
 
 @contextlib.contextmanager
@@ -140,12 +199,18 @@ def atomic_write(
         target = Path(os.path.realpath(target))
     _check_output_folder(shown, target)
     folder = target.parent
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=folder)
-    except PermissionError:
-        raise InputError(f"cannot write {shown}: folder {os.fspath(folder) or '.'} is not writable") from None
+    # A prefix no other call uses: if Ctrl-C lands inside mkstemp, after it created the file but before
+    # it returned the name, the clean-up below still finds the file by its prefix.
+    prefix = f".{target.name}.{os.getpid()}-{next(_TMP_COUNTER)}-"
+    fd, tmp = -1, None
     owned = False  # whether a file object has taken over fd (and closes it)
     try:
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=folder)
+        except PermissionError:
+            raise InputError(
+                f"cannot write {shown}: folder {os.fspath(folder) or '.'} is not writable"
+            ) from None
         try:
             file_mode = stat.S_IMODE(os.stat(target).st_mode)
         except OSError:
@@ -163,11 +228,16 @@ def atomic_write(
             os.fsync(f.fileno())
         os.replace(tmp, target)
     except BaseException:
-        if not owned:
+        if not owned and fd >= 0:
             with contextlib.suppress(OSError):
                 os.close(fd)
         with contextlib.suppress(OSError):
-            os.unlink(tmp)
+            if tmp is not None:
+                os.unlink(tmp)
+            else:
+                for name in os.listdir(folder):
+                    if name.startswith(prefix) and name.endswith(".tmp"):
+                        os.unlink(folder / name)
         raise
     # Make the rename itself durable (best effort: not every platform / file system allows it).
     with contextlib.suppress(OSError, AttributeError):
@@ -1296,7 +1366,10 @@ def load_correspondence(path: PathLike) -> CorrespondenceFile:
     except OSError as exc:
         raise InputError(f"{prefix}: {exc.strerror or exc}") from None
     if magic[:1] == b"\x80":
-        raise InputError(f"{prefix}: it contains pickled objects, which are never loaded")
+        raise InputError(
+            f"{prefix}: it contains pickled objects, which are never loaded "
+            "(the file is a Python pickle, not an .npz archive)"
+        )
     if magic[:2] != b"PK":
         what = "an .npy array" if magic == b"\x93NUMPY" else "empty" if not magic else "not a zip archive"
         raise InputError(f"{prefix}: not an .npz correspondence file ({what})")
@@ -1314,7 +1387,10 @@ def load_correspondence(path: PathLike) -> CorrespondenceFile:
         raise
     except ValueError as exc:
         if "pickle" in str(exc).lower() or "object arrays" in str(exc).lower():
-            raise InputError(f"{prefix}: it contains pickled objects, which are never loaded") from None
+            entry = next((k for k in _CORR_KEYS if k not in got), "?")
+            raise InputError(
+                f"{prefix}: it contains pickled objects, which are never loaded (the entry '{entry}')"
+            ) from None
         raise InputError(f"{prefix}: the file is corrupt ({exc})") from None
     except Exception as exc:  # BadZipFile, zlib.error, EOFError, OSError ...
         raise InputError(f"{prefix}: the file is corrupt ({type(exc).__name__}: {exc})") from None

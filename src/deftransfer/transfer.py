@@ -24,8 +24,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import geometry as geo
-from ._checks import InputError, as_index_pairs, as_mesh, as_poses
-from .linalg import CholeskyFactor, NotPositiveDefiniteError
+from ._checks import InputError, as_index_pairs, as_mesh, as_poses, check_coordinate_range
+from .linalg import BACKENDS, CholeskyFactor, NotPositiveDefiniteError, available_backends
 
 __all__ = ["FORMULATIONS", "WEIGHTINGS", "TransferReport", "DeformationTransfer", "deformation_transfer"]
 
@@ -293,6 +293,14 @@ class DeformationTransfer:
             raise InputError(f"weighting should be one of {WEIGHTINGS}, got {weighting!r}")
         V_src, F_src = as_mesh(V_src, F_src, "source")
         V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
+        check_coordinate_range(V_src, "source")
+        check_coordinate_range(V_tgt, "target")
+        if backend is not None and backend not in available_backends():
+            if backend not in BACKENDS:
+                raise InputError(f"backend should be one of {BACKENDS}, got {backend!r}")
+            raise InputError(
+                f"backend {backend!r} is not installed here; available: {', '.join(available_backends())}"
+            )
         pairs = as_index_pairs(pairs, F_src.shape[0], F_tgt.shape[0], "pairs", ("source face", "target face"))
         self.V_src, self.F_src, self.V_tgt, self.F_tgt = V_src, F_src, V_tgt, F_tgt
         self.formulation, self.weighting = formulation, weighting
@@ -506,6 +514,7 @@ class DeformationTransfer:
             Bad shapes, NaN input, bad constraints.
         """
         X, single = as_poses(V_src_def, self.V_src.shape[0], "V_src_def")
+        check_coordinate_range(X, "V_src_def")
         T = X.shape[0]
         n_t = self.V_tgt.shape[0]
         if constraints is None:
@@ -665,6 +674,14 @@ def transfer_pose_files(
     for o in outputs:
         if o.exists() and not o.is_file():
             raise InputError(f"{o} exists and is not a file; refusing to replace it")
+    inputs = {os.path.realpath(p): p for p in pose_paths}
+    if getattr(corr, "path", None):
+        inputs[os.path.realpath(corr.path)] = corr.path
+    for o in outputs:
+        if os.path.realpath(o) in inputs:
+            raise InputError(
+                f"{o} would overwrite the input {inputs[os.path.realpath(o)]}; choose another output folder"
+            )
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -703,6 +720,8 @@ def transfer_pose_files(
     for start in range(0, len(todo), batch_size):
         chunk = todo[start : start + batch_size]
         X = read_poses([pose_paths[i] for i in chunk], corr.V_src, corr.F_src)
+        for i, Xi in zip(chunk, X):
+            check_coordinate_range(Xi, str(pose_paths[i]))
         t = time.perf_counter()
         Y = dt.transfer(X)
         solve_s += time.perf_counter() - t
