@@ -68,7 +68,9 @@ def _data(level: int, with_poses: bool):
     from deftransfer.markers import read_markers
 
     h, c = datasets.load_horse(), datasets.load_camel()
-    Vs, Fs, gallop = subdivide(np.array(h.V), np.array(h.F), level, np.array(h.gallop) if with_poses else None)
+    Vs, Fs, gallop = subdivide(
+        np.array(h.V), np.array(h.F), level, np.array(h.gallop) if with_poses else None
+    )
     Vt, Ft, _ = subdivide(np.array(c.V), np.array(c.F), level)
     M = read_markers(datasets.marker_path("Golevka/horse_camel.cons"))
     return Vs, Fs, Vt, Ft, M, gallop
@@ -158,7 +160,12 @@ def job_naive(level: int, pairs_file: str, n_poses: int) -> dict:
         t = time.perf_counter()
         DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation="paper", backend="scipy").transfer(Xi)
         times.append(time.perf_counter() - t)
-    return {"level": level, "per_pose_s": float(np.median(times)), "runs_s": times, "peak_rss_mib": _rss_mib()}
+    return {
+        "level": level,
+        "per_pose_s": float(np.median(times)),
+        "runs_s": times,
+        "peak_rss_mib": _rss_mib(),
+    }
 
 
 def job_limit(level: int, pairs_file: str) -> dict:
@@ -220,7 +227,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.job:
         kind, *rest = args.job
-        fn = {"correspond": job_correspond, "transfer": job_transfer, "naive": job_naive, "limit": job_limit}[kind]
+        fn = {"correspond": job_correspond, "transfer": job_transfer, "naive": job_naive, "limit": job_limit}[
+            kind
+        ]
         conv = [int(a) if a.lstrip("-").isdigit() else a for a in rest]
         print(json.dumps(fn(*conv)))
         return 0
@@ -256,22 +265,39 @@ def main(argv=None) -> int:
     default = [r for r in res["transfer"] if r["formulation"] == "gradient" and r["backend"] == "cholespy"]
     faces = [r["faces_tgt"] for r in default]
     res["exponents"] = {
-        "correspondence": _slope([r["faces_tgt"] for r in res["correspond"]], [r["time_s"] for r in res["correspond"]]),
+        "correspondence": _slope(
+            [r["faces_tgt"] for r in res["correspond"]], [r["time_s"] for r in res["correspond"]]
+        ),
         "transfer_setup": _slope(faces, [r["setup_s"] for r in default]),
         "transfer_factor": _slope(faces, [r["factor_s"] for r in default]),
         "transfer_per_pose": _slope(faces, [r["per_pose_s"] for r in default]),
     }
-    res["machine"] = {"machine": platform.machine(), "python": platform.python_version(), "cores": os.cpu_count()}
+    res["machine"] = {
+        "machine": platform.machine(),
+        "python": platform.python_version(),
+        "cores": os.cpu_count(),
+    }
 
     L = ["# Benchmark: horse → camel and subdivided copies", ""]
     L += [f"Medians of {repeats} runs; per pose = the 48-frame gallop amortized. {os.cpu_count()} cores.", ""]
-    L += ["## Correspondence (defaults)", "", "| target faces | source faces | total | setup | closest points | factorizations | solves | matching | solves run | peak RSS |", "|---|---|---|---|---|---|---|---|---|---|"]
+    L += [
+        "## Correspondence (defaults)",
+        "",
+        "| target faces | source faces | total | setup | closest points | factorizations | solves | matching | solves run | peak RSS |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in res["correspond"]:
         L.append(
             f"| {r['faces_tgt']} | {r['faces_src']} | {r['time_s']:.2f} s | {r['setup_s']:.2f} s | {r['closest_s']:.2f} s | "
             f"{r['factor_s']:.2f} s | {r['solve_s']:.2f} s | {r['match_s']:.2f} s | {r['n_solves']} | {r['peak_rss_mib']:.0f} MiB |"
         )
-    L += ["", "## Transfer (48-frame gallop)", "", "| target faces | formulation | backend | unknowns | assembly | factorization | per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    L += [
+        "",
+        "## Transfer (48-frame gallop)",
+        "",
+        "| target faces | formulation | backend | unknowns | assembly | factorization | per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     naive = res["naive"][0]["per_pose_s"] if res["naive"] else None
     for r in res["transfer"]:
         ratio = f"{naive / r['per_pose_s']:.0f}×" if naive and r["level"] == 0 else "–"
@@ -281,8 +307,16 @@ def main(argv=None) -> int:
             f"{r['solve_per_pose_s'] * 1000:.2f} ms | {r['peak_rss_mib']:.0f} MiB | {ratio} |"
         )
     if naive:
-        L.append(f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | – | – | – | {naive * 1000:.0f} ms | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |")
-    L += ["", "## The limit: streaming the Cholesky factor", "", "| target faces | unknowns | nnz(L) | factor size | stream once | back-substitution per right-hand side (measured) |", "|---|---|---|---|---|---|"]
+        L.append(
+            f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | – | – | – | {naive * 1000:.0f} ms | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |"
+        )
+    L += [
+        "",
+        "## The limit: streaming the Cholesky factor",
+        "",
+        "| target faces | unknowns | nnz(L) | factor size | stream once | back-substitution per right-hand side (measured) |",
+        "|---|---|---|---|---|---|",
+    ]
     for r, d in zip(res["limit"], default):
         L.append(
             f"| {d['faces_tgt']} | {r['n']} | {r['nnz_L']} | {r['factor_mib']:.0f} MiB | {r['stream_once_s'] * 1000:.2f} ms | "

@@ -53,6 +53,16 @@ def main(argv=None) -> int:
     ap.add_argument("--triangle-pairs", type=Path, help="use these triangle pairs instead of markers")
     ap.add_argument("--perturb", type=int, default=0, help="move each target marker to one of its K nearest")
     ap.add_argument("--formulation", default="gradient")
+    ap.add_argument(
+        "--remesh",
+        type=float,
+        metavar="EDGE",
+        help="correspond on remeshed copies (edge ÷ diagonal), carried back",
+    )
+    ap.add_argument("--carry", choices=("pairs", "deformation"), default="pairs", help="with --remesh")
+    ap.add_argument(
+        "--remesh-method", choices=("isotropic", "decimate"), default="isotropic", help="with --remesh"
+    )
     args = ap.parse_args(argv)
     d = args.data_dir
     try:
@@ -72,12 +82,35 @@ def main(argv=None) -> int:
             if args.perturb:
                 markers = perturb_markers(markers, V_t, args.perturb)
             params = CorrespondenceParams(markers="hard" if args.hard_markers else "soft")
-            res = compute_correspondence(V_s, F_s, V_t, F_t, markers, params)
-            pairs, corr_s = res.pairs, res.time_s
-            corr = res.stats()
+            if args.remesh:
+                from deftransfer.preprocess import correspond_resampled
+
+                rc = correspond_resampled(
+                    V_s,
+                    F_s,
+                    V_t,
+                    F_t,
+                    markers,
+                    edge_length=args.remesh,
+                    params=params,
+                    carry=args.carry,
+                    method=args.remesh_method,
+                )
+                pairs, corr_s = rc.pairs, rc.time_s
+                corr = {**rc.correspondence.stats(), **rc.stats()}
+                del corr["resampled_correspondence"]
+            else:
+                res = compute_correspondence(V_s, F_s, V_t, F_t, markers, params)
+                pairs, corr_s = res.pairs, res.time_s
+                corr = res.stats()
             label = f"{markers.shape[0]} markers ({mpath.name}), {params.markers}" + (
                 f", perturbed (k={args.perturb})" if args.perturb else ""
             )
+            if args.remesh:
+                label += (
+                    f", {args.remesh_method} remesh (edge {args.remesh:g}: source {rc.source.V.shape[0]}, target "
+                    f"{rc.target.V.shape[0]} vertices; carried back by {args.carry})"
+                )
     except DeftransferError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

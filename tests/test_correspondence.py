@@ -199,3 +199,17 @@ def test_too_few_markers(rng):
         compute_correspondence(V, F, V, F, np.array([[0, 0], [1, 1]]))
     with pytest.raises(InputError, match="refers to target vertex 999"):
         compute_correspondence(V, F, V, F, np.array([[0, 0], [1, 1], [2, 999]]))
+
+
+def test_face_order_does_not_matter(rng):
+    """Reordering the source's faces gives the same correspondence (pairs renumbered) and the same
+    deformed source up to round-off: no choice in the solve depends on which of several equally
+    close faces a query reports."""
+    Vs, Fs, Vt, Ft, M = deformed_pair(rng)
+    perm = rng.permutation(Fs.shape[0])
+    a = compute_correspondence(Vs, Fs, Vt, Ft, M, FAST)
+    b = compute_correspondence(Vs, Fs[perm], Vt, Ft, M, FAST)
+    pb = b.pairs.copy()
+    pb[:, 0] = perm[pb[:, 0]]
+    assert np.array_equal(np.unique(pb, axis=0), a.pairs)
+    assert np.abs(a.V_src_deformed - b.V_src_deformed).max() < 1e-9

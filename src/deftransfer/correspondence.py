@@ -317,7 +317,25 @@ def _aabb_query(tree, V, F, P):
     return d2[:k], I[:k], C[:k]
 
 
-def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidates=16):
+def _face_rings(F: np.ndarray, n_vertices: int, cap: int = 24) -> np.ndarray:
+    """For every face, the faces that share a vertex with it, (m, 3·cap) int64 padded with the face
+    itself (at most ``cap`` faces per corner are listed: a vertex of higher valence is truncated)."""
+    m = F.shape[0]
+    order = np.argsort(F.ravel(), kind="stable")
+    faces_by_vertex = order // 3
+    indptr = np.r_[0, np.cumsum(np.bincount(F.ravel(), minlength=n_vertices))]
+    start = indptr[F]  # (m, 3)
+    count = np.minimum(indptr[F + 1] - start, cap)
+    j = np.arange(cap)
+    idx = start[:, :, None] + j
+    ok = j < count[:, :, None]
+    ring = np.where(
+        ok, faces_by_vertex[np.minimum(idx, faces_by_vertex.size - 1)], np.arange(m)[:, None, None]
+    )
+    return ring.reshape(m, 3 * cap)
+
+
+def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidates=16, face_rings=None):
     """Closest point on the surface (V, F) whose face normal is within 90° of the normal at P.
 
     Parameters
@@ -335,6 +353,8 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         On the centroids of (V, F), to look for valid faces when the closest one is not.
     candidates : int
         How many nearest faces (by centroid) to examine for a query whose closest face is not valid.
+    face_rings : (m, r) int64, optional
+        :func:`_face_rings` of (V, F): the faces around the closest one, examined first.
 
     Returns
     -------
@@ -347,20 +367,28 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
     Notes
     -----
     The closest point of the whole surface (libigl's AABB) is taken when its face normal ``n_f``
-    satisfies ``n_f · n_P > 0``; otherwise the closest point among the ``candidates`` faces nearest
-    by centroid that pass the test; a query with none is marked invalid and is left out of E_C.
+    satisfies ``n_f · n_P > 0``; otherwise the closest point among the faces that pass the test out
+    of: the faces around the closest one and the 8 nearest by centroid, then, for queries still
+    without one, the ``candidates`` nearest by centroid; a query with none is marked invalid and is
+    left out of E_C. Looking around the closest face first matters when the closest point lies on an
+    edge or a vertex shared with a valid face: which of the faces there the AABB reports depends on
+    round-off, and the answer must not.
     """
     _, I, C = _aabb_query(tree, V, F, P)
     valid = np.einsum("ij,ij->i", face_normals[I], N) > 0
     face = np.where(valid, I, -1)
     bad = np.flatnonzero(~valid)
-    # Most invalid queries find a valid face among the 8 nearest; the rest look at all candidates.
-    for k in sorted({min(8, int(candidates)), int(candidates)}):
+    # Most invalid queries find a valid face around the closest one or among the 8 nearest; the
+    # rest look at all candidates.
+    for stage, k in enumerate(sorted({min(8, int(candidates)), int(candidates)})):
         if not bad.size:
             break
         k = min(k, F.shape[0])
         _, cand = centroid_tree.query(P[bad], k=k)
         cand = cand.reshape(bad.size, k)
+        if stage == 0 and face_rings is not None:
+            cand = np.concatenate([face_rings[I[bad]], cand], axis=1)
+            k = cand.shape[1]
         Q = np.repeat(P[bad], k, axis=0)
         cf = cand.ravel()
         CP = _closest_points_on_triangles(Q, V[F[cf, 0]], V[F[cf, 1]], V[F[cf, 2]])
@@ -457,6 +485,7 @@ class CorrespondenceSolver:
         self._tree.init(V_tgt, F_tgt)
         self._tn = geo.face_normals(V_tgt, F_tgt)
         self._ctree = cKDTree(V_tgt[F_tgt].mean(axis=1))
+        self._rings = _face_rings(F_tgt, V_tgt.shape[0])
         # Free-row index of each vertex (-1 if eliminated).
         self._row = -np.ones(self.N, np.int64)
         self._row[self._free] = np.arange(self._free.size)
@@ -527,6 +556,7 @@ class CorrespondenceSolver:
             self._tn,
             self._ctree,
             self.params.candidates,
+            self._rings,
         )
         return C, valid
 

@@ -614,6 +614,16 @@ def deformation_transfer(V_src, F_src, V_tgt, F_tgt, pairs, V_src_def, **kwargs)
     return DeformationTransfer(V_src, F_src, V_tgt, F_tgt, pairs, **kwargs).transfer(V_src_def, constraints)
 
 
+def _read_checked_poses(paths, corr) -> np.ndarray:
+    """Read pose files against the correspondence's source mesh; check every coordinate's range."""
+    from .io import read_poses
+
+    X = read_poses(paths, corr.V_src, corr.F_src)
+    for p, Xi in zip(paths, X):
+        check_coordinate_range(Xi, str(p))
+    return X
+
+
 def transfer_pose_files(
     corr,
     pose_paths,
@@ -658,7 +668,7 @@ def transfer_pose_files(
     """
     from pathlib import Path
 
-    from .io import read_poses, write_mesh
+    from .io import write_mesh
 
     say = log or (lambda _msg: None)
     out_dir = Path(out_dir)
@@ -682,10 +692,6 @@ def transfer_pose_files(
             raise InputError(
                 f"{o} would overwrite the input {inputs[os.path.realpath(o)]}; choose another output folder"
             )
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputError(f"cannot create output folder {out_dir}: {exc.strerror or exc}") from None
     todo = [i for i, o in enumerate(outputs) if overwrite or not o.exists()]
     skipped = len(outputs) - len(todo)
     if skipped:
@@ -695,33 +701,43 @@ def transfer_pose_files(
         say("nothing to do")
         stats.update(factor_s=0.0, per_pose_s=0.0, backend=None)
         return stats
-    dt = DeformationTransfer(
-        corr.V_src,
-        corr.F_src,
-        corr.V_tgt,
-        corr.F_tgt,
-        corr.pairs,
-        formulation=formulation,
-        weighting=weighting,
-        backend=backend,
-    )
+    # The first batch is read before anything is created, so a bad pose leaves nothing behind.
+    first = todo[:batch_size]
+    X = _read_checked_poses([pose_paths[i] for i in first], corr)
+    try:
+        dt = DeformationTransfer(
+            corr.V_src,
+            corr.F_src,
+            corr.V_tgt,
+            corr.F_tgt,
+            corr.pairs,
+            formulation=formulation,
+            weighting=weighting,
+            backend=backend,
+        )
+    except InputError as exc:
+        name = getattr(corr, "path", None) or "the correspondence"
+        raise InputError(f"{name}: {exc}") from None
     rep = dt.report
+    notes = [
+        f"{rep.n_filled_faces} unmatched target triangles filled" if rep.n_filled_faces else "",
+        f"{rep.n_degenerate_source} degenerate source triangles left out" if rep.n_degenerate_source else "",
+        f"{rep.n_degenerate_target} degenerate target triangles left out" if rep.n_degenerate_target else "",
+    ]
     say(
         f"factored {rep.n_unknowns} unknowns ({rep.formulation} formulation, {rep.backend}) in {rep.factor_s:.3f} s"
-        + (f"; {rep.n_filled_faces} unmatched target triangles filled" if rep.n_filled_faces else "")
-        + (
-            f"; {rep.n_degenerate_target} degenerate target triangles left out"
-            if rep.n_degenerate_target
-            else ""
-        )
+        + "".join(f"; {n}" for n in notes if n)
     )
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create output folder {out_dir}: {exc.strerror or exc}") from None
     solve_s = 0.0
     done = 0
     for start in range(0, len(todo), batch_size):
         chunk = todo[start : start + batch_size]
-        X = read_poses([pose_paths[i] for i in chunk], corr.V_src, corr.F_src)
-        for i, Xi in zip(chunk, X):
-            check_coordinate_range(Xi, str(pose_paths[i]))
+        if start > 0:
+            X = _read_checked_poses([pose_paths[i] for i in chunk], corr)
         t = time.perf_counter()
         Y = dt.transfer(X)
         solve_s += time.perf_counter() - t
