@@ -66,9 +66,12 @@ class CorrespondenceParams:
     w_C : tuple of float
         Closest-point weights, one per level, after a first solve with w_C = 0 (paper: 1 → 5000).
         Default: 1, 10, 100, 1000, 5000.
-    resolves : int
+    resolves : int or tuple of int
         Closest-point updates (re-solves) per w_C level, the factor of the level reused. The deformed
-        source has to slide along the target to settle; one solve per level leaves it stuck.
+        source has to slide along the target to settle; one solve per level leaves it stuck, and the
+        high levels need the most. Default: 1, 1, 4, 12, 10 (29 solves in all). On horse → camel,
+        (1, 1, 4, 16, 12) gives 0.0081 mean RMS against the paper's results instead of 0.0088, in
+        about 20 % more time; one solve per level gives 0.0151 (scripts/validate_paper.py).
     markers : {"soft", "hard"}
         Hard markers are eliminated from the system (the paper); soft ones are pulled with weight
         ``w_M`` and so can give way where a marker is placed inaccurately.
@@ -87,7 +90,7 @@ class CorrespondenceParams:
     w_S: float = 1.0
     w_I: float = 0.001
     w_C: tuple = (1.0, 10.0, 100.0, 1000.0, 5000.0)
-    resolves: tuple = (1, 1, 4, 16, 12)
+    resolves: tuple = (1, 1, 4, 12, 10)
     markers: str = "soft"
     w_M: float = 100.0
     match_threshold: float = 0.05
@@ -317,7 +320,7 @@ def _aabb_query(tree, V, F, P):
     return d2[:k], I[:k], C[:k]
 
 
-def _face_rings(F: np.ndarray, n_vertices: int, cap: int = 24) -> np.ndarray:
+def _face_rings(F: np.ndarray, n_vertices: int, cap: int = 12) -> np.ndarray:
     """For every face, the faces that share a vertex with it, (m, 3·cap) int64 padded with the face
     itself (at most ``cap`` faces per corner are listed: a vertex of higher valence is truncated)."""
     m = F.shape[0]
