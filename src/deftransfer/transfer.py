@@ -19,6 +19,7 @@ import os
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -85,6 +86,20 @@ class TransferReport:
     n_isolated_vertices: int
     n_unknowns: int
     factor_s: float
+
+
+class _Factor(NamedTuple):
+    """A factorization of the system with some vertices fixed, and what goes with it."""
+
+    fac: CholeskyFactor
+    free_rows: np.ndarray  # unknowns left in the system
+    Kfc: sp.csr_matrix  # coupling of the free unknowns to the constrained vertices
+    constrained_comp: np.ndarray  # components placed by constraints (not by the placement rule)
+    y_rows: np.ndarray  # rows of the solution that are target vertices ...
+    y_verts: np.ndarray  # ... and which vertices they are
+    Bx: sp.csr_matrix  # the right-hand side operators, restricted to the free rows
+    Be: sp.csr_matrix
+    b0: np.ndarray
 
 
 def _unique_pairs(P: np.ndarray, n_second: int) -> np.ndarray:
@@ -468,7 +483,17 @@ class DeformationTransfer:
         # Rows of the solution that are target vertices (the rest are fourth vertices), and which.
         y_rows = np.flatnonzero(free_rows < self._verts.size)
         y_verts = self._verts[free_rows[y_rows]]
-        entry = (fac, free_rows, Kfc, constrained_comp, y_rows, y_verts)
+        entry = _Factor(
+            fac,
+            free_rows,
+            Kfc,
+            constrained_comp,
+            y_rows,
+            y_verts,
+            self._Bx[free_rows],
+            self._Be[free_rows],
+            self._b0[free_rows],
+        )
         self._factors[key] = entry
         if len(self._factors) > _FACTOR_CACHE_SIZE:
             self._factors.popitem(last=False)
@@ -484,12 +509,17 @@ class DeformationTransfer:
         """Right-hand sides ``Aᵀ c`` for source poses X (T, n_s, 3): (n_unknowns, 3T), column c·T + t."""
         return self._rhs(_vertex_major(X))
 
-    def _rhs(self, Xm: np.ndarray) -> np.ndarray:
+    def _rhs(self, Xm: np.ndarray, Bx=None, Be=None, b0=None) -> np.ndarray:
+        """``Bx X + Be E + b0`` for vertex-major poses Xm (n_s, 3, T); the operators default to all rows."""
+        Bx = self._Bx if Bx is None else Bx
+        Be = self._Be if Be is None else Be
+        b0 = self._b0 if b0 is None else b0
         n_s, _, T = Xm.shape
         Em = _fourth_vertex_offsets_blocked(Xm, self.F_src)
-        R = self._Bx @ Xm.reshape(n_s, 3 * T) + self._Be @ Em.reshape(-1, 3 * T)
-        if self._b0.any():
-            R += np.repeat(self._b0, T, axis=1)
+        R = Bx @ Xm.reshape(n_s, 3 * T)
+        R += Be @ Em.reshape(-1, 3 * T)
+        if b0.any():
+            R += np.repeat(b0, T, axis=1)
         return R
 
     def transfer(self, V_src_def, constraints=None) -> np.ndarray:
@@ -532,14 +562,15 @@ class DeformationTransfer:
             return out
         if pos is not None:
             pos = _vertex_major(pos).reshape(idx.size, 3 * T)
-        fac, free_rows, Kfc, constrained_comp, y_rows, y_verts = self._factor_for(idx)
+        f = self._factor_for(idx)
+        fac, Kfc, constrained_comp, y_rows, y_verts = f.fac, f.Kfc, f.constrained_comp, f.y_rows, f.y_verts
         Xm = _vertex_major(X)  # (n_s, 3, T); columns below are c·T + t
-        R = self._rhs(Xm)[free_rows]
+        R = self._rhs(Xm, f.Bx, f.Be, f.b0)  # only the free rows
         if idx.size:
             R -= Kfc @ pos
         Y = fac.solve(R)
         Xt = np.zeros((n_t, 3 * T))  # anchors stay at 0 until placed
-        Xt[y_verts] = Y[y_rows]
+        Xt[y_verts] = Y if y_rows.size == Y.shape[0] else Y[y_rows]
         if idx.size:
             Xt[idx] = pos
         # Place each unconstrained component (see the class notes).
