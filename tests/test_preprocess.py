@@ -625,11 +625,11 @@ def test_dirty_horse_is_cleaned_back_and_transfers_like_the_horse(paper):
 @pytest.mark.slow
 def test_closing_a_hole_also_closes_the_horses_own(paper):
     """Cleaning with close_holes=3 restores the triangle the dirt removed, and also fills the horse's
-    own 3-edge hole. The correspondence solve then sees a mesh with one more triangle, so its result
-    differs from the original horse's; how much is not a property of cleaning: the solve responds to
-    any change of its input with differences of order 1e-4 of the diagonal (measured: moving one face
-    of the unmodified horse to the end of F changes the transfer by up to 3.5e-4; see
-    docs/preprocess.md). What must hold is the mesh and the accuracy."""
+    own 3-edge hole. The correspondence solve then sees a mesh with one more triangle (more smoothness
+    and identity terms there), and the iterative schedule carries the change across the mesh, so the
+    result differs from the original horse's (measured up to 2.2e-3 of the diagonal, median 6e-5);
+    the order of the faces no longer matters (test_correspondence.py::test_face_order_does_not_matter).
+    What must hold is the mesh and the accuracy."""
     from deftransfer.correspondence import compute_correspondence
 
     horse, camel, M, _, Y0 = paper
@@ -648,7 +648,7 @@ def test_closing_a_hole_also_closes_the_horses_own(paper):
     assert (
         abs(rms.mean() - rms0.mean()) < 2e-4 and abs(mx.mean() - mx0.mean()) < 5e-4
     )  # measured ~3e-6, ~2e-5
-    assert np.abs(Y - Y0).max() / diag < 5e-3  # measured 2.0e-3 (median 8e-5), not ≤ 1e-6: see above
+    assert np.abs(Y - Y0).max() / diag < 5e-3  # measured 2.2e-3 (median 6e-5), not ≤ 1e-6: see above
 
 
 @pytest.mark.slow
