@@ -53,7 +53,7 @@ def test_markers_to_transfer_reproduces_the_paper(horse, camel):
     assert res.coverage_target > 0.99
     dt = DeformationTransfer(horse.V, horse.F, camel.V, camel.F, res.pairs)
     rms, mx = errors(dt.transfer(horse.poses), camel.poses, camel.V)
-    # Acceptance: mean RMS <= 0.010 and mean max <= 0.030 (measured 0.0088 and 0.0227).
+    # Acceptance: mean RMS <= 0.010 and mean max <= 0.030 (measured 0.0090 and 0.0238).
     assert rms.mean() <= 0.010
     assert mx.mean() <= 0.030
     # Doing nothing is far worse: the comparison means something.

@@ -648,7 +648,9 @@ def test_closing_a_hole_also_closes_the_horses_own(paper):
     assert (
         abs(rms.mean() - rms0.mean()) < 2e-4 and abs(mx.mean() - mx0.mean()) < 5e-4
     )  # measured ~3e-6, ~2e-5
-    assert np.abs(Y - Y0).max() / diag < 5e-3  # measured 2.2e-3 (median 6e-5), not ≤ 1e-6: see above
+    assert (
+        np.abs(Y - Y0).max() / diag < 5e-3
+    )  # measured 2.2e-3 before the damped acceleration, not ≤ 1e-6: see above
 
 
 @pytest.mark.slow
@@ -659,5 +661,31 @@ def test_remeshed_correspondence_reproduces_the_paper(paper):
     Y = DeformationTransfer(horse.V, horse.F, camel.V, camel.F, rc.pairs).transfer(horse.poses)
     assert Y.shape == camel.poses.shape  # the camel's own topology
     rms, mx = geo.pose_errors(Y, camel.poses)
-    # The acceptance bounds of test_paper.py (measured 0.0081 and 0.0237).
+    # The acceptance bounds of test_paper.py (measured 0.0081 and 0.0237 with the earlier defaults).
     assert rms.mean() <= 0.010 and mx.mean() <= 0.030
+
+
+@pytest.mark.slow
+def test_dirty_horse_with_hole_transfers_like_the_cleaned_horse(paper):
+    """The whole acceptance case, hole included: the dirty horse (duplicates, zero-area faces, a fin,
+    a duplicated face and a one-triangle hole) cleaned with close_holes=3 is the original horse
+    cleaned the same way (which closes the horse's own 3-edge hole too), up to the order of its
+    faces and the corner order of the restored triangle; corresponded with the camel and transferred,
+    the two agree to 1.3e-4 of the diagonal (measured). Not 1e-6: the correspondence solve's discrete
+    decisions (which closest points pass the 90° test) react to the round-off of a re-indexed but
+    identical mesh; a random permutation of the faces alone changes it by 6e-13
+    (test_correspondence.py::test_face_order_does_not_matter), a rotated triangle by this much."""
+    from deftransfer.correspondence import compute_correspondence
+
+    horse, camel, M, _, _ = paper
+    d = make_dirty(horse.V, horse.F, np.random.default_rng(1))
+    c = clean_mesh(d.V, d.F, close_holes=3)
+    ref = clean_mesh(horse.V, horse.F, close_holes=3)
+    assert np.array_equal(c.V.view(np.int64), ref.V.view(np.int64))
+    assert oriented(c.F) == oriented(ref.F)  # the same triangles; the restored one comes last
+    diag = geo.bounding_box_diagonal(camel.V)
+    out = []
+    for cm, markers, poses in ((c, remap_markers(M, c), c.apply(d.pose(horse.poses))), (ref, M, horse.poses)):
+        res = compute_correspondence(cm.V, cm.F, camel.V, camel.F, markers)
+        out.append(DeformationTransfer(cm.V, cm.F, camel.V, camel.F, res.pairs).transfer(poses))
+    assert np.abs(out[0] - out[1]).max() / diag <= 1e-3  # measured 1.3e-4

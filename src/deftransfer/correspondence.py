@@ -69,9 +69,9 @@ class CorrespondenceParams:
     resolves : int or tuple of int
         Closest-point updates (re-solves) per w_C level, the factor of the level reused. The deformed
         source has to slide along the target to settle; one solve per level leaves it stuck, and the
-        high levels need the most. Default: 1, 1, 4, 12, 10 (29 solves in all). On horse → camel,
-        (1, 1, 4, 16, 12) gives 0.0081 mean RMS against the paper's results instead of 0.0088, in
-        about 20 % more time; one solve per level gives 0.0151 (scripts/validate_paper.py).
+        high levels need the most. Default: 1, 1, 4, 12, 10 (29 solves in all; on horse → camel 0.0090
+        mean RMS against the paper's results, scripts/validate_paper.py). One solve per level, with
+        hard markers, gives 0.0151.
     markers : {"soft", "hard"}
         Hard markers are eliminated from the system (the paper); soft ones are pulled with weight
         ``w_M`` and so can give way where a marker is placed inaccurately.
@@ -535,7 +535,7 @@ class CorrespondenceSolver:
             return G
         dF = np.diff(np.array(hist_f), axis=0)
         dG = np.diff(np.array(hist_g), axis=0)
-        gamma, *_ = np.linalg.lstsq(dF.T, f, rcond=None)
+        gamma = _regularized_lstsq(dF, f)
         return (G.ravel() - dG.T @ gamma).reshape(G.shape)
 
     def solve(self, progress: Callable[[IterationStats], None] | None = None):
@@ -622,6 +622,19 @@ class CorrespondenceSolver:
                 if progress:
                     progress(stats[-1])
         return x[: self.n].copy(), stats
+
+
+def _regularized_lstsq(dF: np.ndarray, f: np.ndarray, rel: float = 1e-2) -> np.ndarray:
+    """``argmin_γ ‖f − dFᵀ γ‖² + λ‖γ‖²`` with ``λ = rel · tr(dF dFᵀ)``, via the small normal equations.
+
+    The Tikhonov term damps the extrapolation along nearly dependent directions of the history.
+    Without it (a plain least squares, or ``rel`` ≤ 3e-3) the accelerated iteration amplifies
+    round-off: permuting the horse's faces moved its transfer by 1e-3 of the diagonal; with
+    ``rel = 1e-2`` by 6e-13, for 0.0090 instead of 0.0088 mean RMS against the paper's results.
+    """
+    Gm = dF @ dF.T
+    lam = rel * max(float(np.trace(Gm)), np.finfo(float).tiny)
+    return np.linalg.solve(Gm + lam * np.eye(Gm.shape[0]), dF @ f)
 
 
 def _diagonal_positions(K: sp.csc_matrix) -> np.ndarray:
