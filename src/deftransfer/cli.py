@@ -8,7 +8,6 @@ purpose (:class:`~deftransfer._checks.DeftransferError`) and every OS error beco
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 import threading
@@ -38,23 +37,9 @@ def _peak_rss_mib() -> float:
 
 
 def _write_json(path, obj) -> None:
-    from .io import atomic_write
+    from .io import write_json
 
-    with atomic_write(path) as f:
-        json.dump(obj, f, indent=2, default=_json_default)
-        f.write("\n")
-
-
-def _json_default(o):
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, tuple):
-        return list(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    write_json(path, obj)
 
 
 def _format_iteration(s) -> str:

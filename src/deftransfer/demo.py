@@ -7,14 +7,13 @@ horse-01..10 transferred against the paper's own camel-01..10.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
 from . import datasets
 from . import geometry as geo
 from .correspondence import compute_correspondence
-from .io import atomic_write, save_correspondence, write_mesh
+from .io import save_correspondence, write_json, write_mesh
 from .markers import read_markers
 from .transfer import DeformationTransfer
 
@@ -100,7 +99,6 @@ def run_demo(out_dir, log=None) -> dict:
         "mean_rms": float(rms.mean()),
         "mean_max": float(mx.mean()),
     }
-    with atomic_write(out / "summary.json") as f:
-        json.dump(summary, f, indent=2)
+    write_json(out / "summary.json", summary)
     say(f"results in {out}/ (correspondence horse_camel.npz, camel-gallop/*.obj, summary.json)")
     return summary

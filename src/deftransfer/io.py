@@ -1255,6 +1255,19 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"{type(o).__name__} is not JSON serialisable")
 
 
+def write_json(path: PathLike, obj: Any) -> None:
+    """Write ``obj`` as indented JSON, atomically (numpy scalars and arrays, paths and sets converted).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+    obj : JSON-serialisable object
+    """
+    with atomic_write(path) as f:
+        json.dump(obj, f, indent=2, default=_json_default)
+        f.write("\n")
+
+
 def save_correspondence(
     path: PathLike, V_src: Any, F_src: Any, V_tgt: Any, F_tgt: Any, pairs: Any, params: dict
 ) -> None:
