@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 
 from _meshes import icosphere
-from deftransfer import transfer as dtr
 from deftransfer._checks import (
     MAX_COORDINATE,
     InputError,
@@ -300,7 +299,10 @@ def test_backend_refusals(monkeypatch):
         InputError, match=r"backend should be one of \('cholespy', 'cholmod', 'scipy'\), got 'mkl'"
     ):
         DeformationTransfer(V, F, V, F, P, backend="mkl")
-    monkeypatch.setattr(dtr, "available_backends", lambda: ("scipy",))
+    import deftransfer.linalg as la
+
+    monkeypatch.setitem(la._AVAILABLE, "cholmod", False)
+    monkeypatch.setitem(la._AVAILABLE, "cholespy", False)
     with pytest.raises(InputError, match=r"backend 'cholmod' is not installed here; available: scipy"):
         DeformationTransfer(V, F, V, F, P, backend="cholmod")
 

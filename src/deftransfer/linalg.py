@@ -20,9 +20,16 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ._checks import DeftransferError
+from ._checks import DeftransferError, InputError
 
-__all__ = ["BACKENDS", "CholeskyFactor", "NotPositiveDefiniteError", "available_backends", "default_backend"]
+__all__ = [
+    "BACKENDS",
+    "CholeskyFactor",
+    "NotPositiveDefiniteError",
+    "available_backends",
+    "check_backend",
+    "default_backend",
+]
 
 try:  # pragma: no cover - which branch runs depends on the machine
     from cholespy import CholeskySolverD, MatrixType
@@ -45,7 +52,6 @@ _CHOLESPY_BLOCK = 16
 #: Backends this module knows.
 BACKENDS = ("cholespy", "cholmod", "scipy")
 _AVAILABLE = {"cholespy": _HAVE_CHOLESPY, "cholmod": _HAVE_CVXOPT, "scipy": True}
-_INSTALL = {"cholespy": "cholespy", "cholmod": "cvxopt", "scipy": "scipy"}
 
 
 class NotPositiveDefiniteError(DeftransferError, np.linalg.LinAlgError):
@@ -55,6 +61,20 @@ class NotPositiveDefiniteError(DeftransferError, np.linalg.LinAlgError):
 def available_backends() -> tuple:
     """The backends that can be imported here, in :data:`BACKENDS` order."""
     return tuple(b for b in BACKENDS if _AVAILABLE[b])
+
+
+def check_backend(backend: str | None) -> str:
+    """The backend to use for ``backend`` (None: :func:`default_backend`), or :class:`InputError`
+    if it is unknown or cannot be imported here."""
+    if backend is None:
+        return default_backend()
+    if backend not in BACKENDS:
+        raise InputError(f"backend should be one of {BACKENDS}, got {backend!r}")
+    if not _AVAILABLE[backend]:
+        raise InputError(
+            f"backend {backend!r} is not installed here; available: {', '.join(available_backends())}"
+        )
+    return backend
 
 
 def default_backend(prefer: tuple = ("cholespy", "cholmod", "scipy")) -> str:
@@ -92,6 +112,8 @@ class CholeskyFactor:
 
     Raises
     ------
+    InputError
+        If the backend is unknown or not installed (:func:`check_backend`).
     NotPositiveDefiniteError
         If the factorization finds the matrix is not positive definite.
 
@@ -104,11 +126,7 @@ class CholeskyFactor:
     """
 
     def __init__(self, K: sp.spmatrix, backend: str | None = None):
-        backend = backend or default_backend()
-        if backend not in BACKENDS:
-            raise ValueError(f"backend should be one of {BACKENDS}, got {backend!r}")
-        if not _AVAILABLE[backend]:
-            raise ImportError(f"backend {backend!r} was asked for but {_INSTALL[backend]} is not installed")
+        backend = check_backend(backend)
         K = sp.csc_matrix(K)
         self.n = K.shape[0]
         self.backend = backend

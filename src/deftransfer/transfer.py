@@ -26,7 +26,7 @@ import scipy.sparse as sp
 
 from . import geometry as geo
 from ._checks import InputError, as_index_pairs, as_mesh, as_poses, check_coordinate_range
-from .linalg import BACKENDS, CholeskyFactor, NotPositiveDefiniteError, available_backends
+from .linalg import CholeskyFactor, NotPositiveDefiniteError, check_backend
 
 __all__ = ["FORMULATIONS", "WEIGHTINGS", "TransferReport", "DeformationTransfer", "deformation_transfer"]
 
@@ -310,12 +310,7 @@ class DeformationTransfer:
         V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
         check_coordinate_range(V_src, "source")
         check_coordinate_range(V_tgt, "target")
-        if backend is not None and backend not in available_backends():
-            if backend not in BACKENDS:
-                raise InputError(f"backend should be one of {BACKENDS}, got {backend!r}")
-            raise InputError(
-                f"backend {backend!r} is not installed here; available: {', '.join(available_backends())}"
-            )
+        check_backend(backend)  # before the assembly: a bad name fails at once
         pairs = as_index_pairs(pairs, F_src.shape[0], F_tgt.shape[0], "pairs", ("source face", "target face"))
         self.V_src, self.F_src, self.V_tgt, self.F_tgt = V_src, F_src, V_tgt, F_tgt
         self.formulation, self.weighting = formulation, weighting
