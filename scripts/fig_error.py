@@ -44,8 +44,7 @@ def main(argv=None) -> int:
     Y = DeformationTransfer(data.V_src, data.F_src, data.V_tgt, data.F_tgt, res.pairs).transfer(
         data.poses_src
     )
-    diag = np.linalg.norm(data.poses_tgt.max(axis=1) - data.poses_tgt.min(axis=1), axis=-1)
-    E = geo.translation_free_errors(Y, data.poses_tgt) / diag[:, None]  # (10, n_t)
+    E = geo.pose_vertex_errors(Y, data.poses_tgt)  # (10, n_t)
     rms = np.sqrt(np.mean(E**2, axis=1))
     fig.say("RMS per pose ÷ diagonal: " + ", ".join(f"{r:.4f}" for r in rms))
     vmax = float(np.percentile(E, 99.5))

@@ -32,6 +32,9 @@ __all__ = [
     "face_adjacency",
     "face_components",
     "bounding_box_diagonal",
+    "translation_free_errors",
+    "pose_vertex_errors",
+    "pose_errors",
 ]
 
 #: A triangle counts as degenerate when twice its area is below this fraction of its longest edge
@@ -384,6 +387,13 @@ def translation_free_errors(V: np.ndarray, V_ref: np.ndarray) -> np.ndarray:
     return np.linalg.norm(D, axis=-1)
 
 
+def pose_vertex_errors(V: np.ndarray, V_ref: np.ndarray) -> np.ndarray:
+    """Per-vertex distances after removing the best translation (:func:`translation_free_errors`),
+    ÷ the bounding-box diagonal of each reference pose; (T, n) for (T, n, 3) inputs."""
+    diag = np.linalg.norm(V_ref.max(axis=-2) - V_ref.min(axis=-2), axis=-1)
+    return translation_free_errors(V, V_ref) / diag[..., None]
+
+
 def pose_errors(V: np.ndarray, V_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """RMS and max vertex distance of poses to reference poses, after removing the best translation,
     each ÷ the bounding-box diagonal of its reference pose.
@@ -404,7 +414,5 @@ def pose_errors(V: np.ndarray, V_ref: np.ndarray) -> tuple[np.ndarray, np.ndarra
     >>> bool(rms[0] < 1e-15 and mx[0] < 1e-15)
     True
     """
-    e = translation_free_errors(V, V_ref)
-    diag = np.linalg.norm(V_ref.max(axis=-2) - V_ref.min(axis=-2), axis=-1)
-    e = e / diag[..., None]
+    e = pose_vertex_errors(V, V_ref)
     return np.sqrt(np.mean(e**2, axis=-1)), e.max(axis=-1)
