@@ -195,7 +195,7 @@ def test_bad_params(kwargs, match):
 
 def test_too_few_markers(rng):
     V, F = icosphere(1)
-    with pytest.raises(InputError, match="at least 3 markers"):
+    with pytest.raises(InputError, match="at least 3 marker pairs are needed"):
         compute_correspondence(V, F, V, F, np.array([[0, 0], [1, 1]]))
     with pytest.raises(InputError, match="refers to target vertex 999"):
         compute_correspondence(V, F, V, F, np.array([[0, 0], [1, 1], [2, 999]]))

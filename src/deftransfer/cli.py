@@ -96,12 +96,8 @@ def cmd_correspond(args) -> int:
             args.markers, one_based=args.one_based, n_source=V_src.shape[0], n_target=V_tgt.shape[0]
         )
         _say(f"markers {args.markers}: {markers.shape[0]} pairs", args.quiet)
-        from ._checks import check_correspondence_inputs
-
         names = (str(args.source), str(args.target), str(args.markers))
         preprocess = args.clean or args.remesh is not None or args.close_holes is not None
-        if not preprocess:  # with --clean / --remesh the solve checks the meshes it is given
-            check_correspondence_inputs(V_src, F_src, V_tgt, F_tgt, markers, names)
         kw = {}
         if args.hard_markers:
             kw["markers"] = "hard"
@@ -126,7 +122,9 @@ def cmd_correspond(args) -> int:
                 _say(line, args.quiet)
             res, pairs, V_tgt, F_tgt = pre.correspondence, pre.pairs, pre.V_tgt, pre.F_tgt
         else:
-            res = compute_correspondence(V_src, F_src, V_tgt, F_tgt, markers, p, progress=progress)
+            res = compute_correspondence(
+                V_src, F_src, V_tgt, F_tgt, markers, p, progress=progress, names=names
+            )
             pairs = res.pairs
         if pairs.shape[0] == 0:
             raise InputError(

@@ -724,6 +724,7 @@ def compute_correspondence(
     markers,
     params: CorrespondenceParams | None = None,
     progress: Callable[[IterationStats], None] | None = None,
+    names: tuple[str, str, str] = ("source", "target", "markers"),
 ) -> CorrespondenceResult:
     """Triangle correspondence between a source and a target rest mesh from marker pairs.
 
@@ -739,6 +740,8 @@ def compute_correspondence(
         Weights and schedule (defaults documented there).
     progress : callable, optional
         Called with an :class:`IterationStats` after every solve.
+    names : (str, str, str)
+        What error messages call the source, the target and the markers (e.g. their file names).
 
     Returns
     -------
@@ -757,9 +760,7 @@ def compute_correspondence(
     V_src, F_src = as_mesh(V_src, F_src, "source")
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     markers = validate_markers(markers, V_src.shape[0], V_tgt.shape[0])
-    if markers.shape[0] < 3:
-        raise InputError(f"at least 3 markers are needed, got {markers.shape[0]}")
-    check_correspondence_inputs(V_src, F_src, V_tgt, F_tgt, markers)
+    check_correspondence_inputs(V_src, F_src, V_tgt, F_tgt, markers, names)
     diag = geo.bounding_box_diagonal(V_tgt)
     P, Q = V_src[markers[:, 0]], V_tgt[markers[:, 1]]
     sim = fit_similarity(P, Q)
