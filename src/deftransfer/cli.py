@@ -87,10 +87,10 @@ def cmd_correspond(args) -> int:
                 "--clean and --remesh work with --markers only (the pairs refer to the given meshes)"
             )
         params = {"method": "triangle-pairs", "triangle_pairs_file": str(args.triangle_pairs)}
-        stats.update(
-            coverage_source=float(np.unique(pairs[:, 0]).size / F_src.shape[0]),
-            coverage_target=float(np.unique(pairs[:, 1]).size / F_tgt.shape[0]),
-        )
+        from .correspondence import pair_coverage
+
+        cov = pair_coverage(pairs, F_src.shape[0], F_tgt.shape[0])
+        stats.update(coverage_source=cov[0], coverage_target=cov[1])
     else:
         markers = read_markers(
             args.markers, one_based=args.one_based, n_source=V_src.shape[0], n_target=V_tgt.shape[0]

@@ -49,6 +49,7 @@ __all__ = [
     "fit_similarity",
     "closest_valid_points",
     "match_triangles",
+    "pair_coverage",
     "compute_correspondence",
 ]
 
@@ -658,6 +659,11 @@ def _edge_adjacency(F: np.ndarray, n_vertices: int) -> np.ndarray:
     return np.stack([i[keep], j[keep]], axis=1).astype(np.int64)
 
 
+def pair_coverage(pairs: np.ndarray, m_a: int, m_b: int) -> tuple[float, float]:
+    """Shares of the m_a first-side and m_b second-side triangles that are in at least one pair."""
+    return float(np.unique(pairs[:, 0]).size / m_a), float(np.unique(pairs[:, 1]).size / m_b)
+
+
 def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16):
     """Match triangles of two overlapping surfaces both ways by closest compatible centroid.
 
@@ -711,9 +717,7 @@ def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16):
     ia, ja = one_way(ca, na, cKDTree(cb), nb)
     ib, jb = one_way(cb, nb, cKDTree(ca), na)
     pairs = np.unique(np.r_[np.c_[ia, ja], np.c_[jb, ib]].astype(np.int64), axis=0)
-    cov_a = np.unique(pairs[:, 0]).size / F_a.shape[0]
-    cov_b = np.unique(pairs[:, 1]).size / F_b.shape[0]
-    return pairs, float(cov_a), float(cov_b)
+    return (pairs, *pair_coverage(pairs, F_a.shape[0], F_b.shape[0]))
 
 
 def compute_correspondence(

@@ -46,6 +46,7 @@ from .correspondence import (
     IterationStats,
     compute_correspondence,
     match_triangles,
+    pair_coverage,
 )
 from .markers import validate_markers
 
@@ -983,9 +984,7 @@ def carry_pairs_back(
     out = np.r_[np.c_[s_a, t_a], np.c_[s_b, t_b]]
     out = out[(out >= 0).all(axis=1)]
     out = np.unique(out, axis=0).astype(np.int64)
-    cov_s = np.unique(out[:, 0]).size / F_src.shape[0]
-    cov_t = np.unique(out[:, 1]).size / F_tgt.shape[0]
-    return out, float(cov_s), float(cov_t)
+    return (out, *pair_coverage(out, F_src.shape[0], F_tgt.shape[0]))
 
 
 def _carry_deformation(V_src, F_src, V_src_r, F_src_r, V_def_r, V_tgt, F_tgt, params: CorrespondenceParams):
@@ -1360,14 +1359,15 @@ def correspond_preprocessed(
     if rc is not None:
         p["remesh_method"] = rc.source.method
         p["carry"] = rc.carry
+    cov = pair_coverage(pairs, F_src.shape[0], Ft.shape[0])
     return PreprocessedCorrespondence(
         V_src=V_src,
         F_src=F_src,
         V_tgt=Vt,
         F_tgt=Ft,
         pairs=pairs,
-        coverage_source=float(np.unique(pairs[:, 0]).size / F_src.shape[0]),
-        coverage_target=float(np.unique(pairs[:, 1]).size / Ft.shape[0]),
+        coverage_source=cov[0],
+        coverage_target=cov[1],
         correspondence=corr,
         clean_source=cs,
         clean_target=ct,
