@@ -145,14 +145,15 @@ def degenerate_faces(V: np.ndarray, F: np.ndarray, tol: float = DEGENERATE_TOL) 
     return ~(da > tol * longest)
 
 
-def inverse_frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+def inverse_frames(V: np.ndarray, F: np.ndarray, degenerate: np.ndarray | None = None) -> np.ndarray:
     """Inverses ``V_j⁻¹`` of the rest frames, (m, 3, 3); identity for degenerate faces.
 
     The caller decides what a degenerate face means (see :func:`degenerate_faces`); returning the
-    identity there keeps every later product finite.
+    identity there keeps every later product finite. ``degenerate`` is that mask, if the caller has
+    it already.
     """
     Fr = frames(V, F)
-    bad = degenerate_faces(V, F)
+    bad = degenerate_faces(V, F) if degenerate is None else degenerate
     Fr[bad] = np.eye(3)
     return _inv3(Fr)
 

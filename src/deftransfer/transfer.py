@@ -348,7 +348,7 @@ class DeformationTransfer:
         self._verts = np.flatnonzero(label >= 0)  # target vertices that are unknowns
 
         # Per-pair weights and the operator A (rows 3 per pair) on the target unknowns.
-        Vinv_t = geo.inverse_frames(V_tgt, F_tgt)
+        Vinv_t = geo.inverse_frames(V_tgt, F_tgt, deg_t)
         if weighting == "area":
             da = geo.double_areas(V_tgt, F_tgt)
             w = da[pt] / da[pt].mean()
@@ -368,7 +368,7 @@ class DeformationTransfer:
 
         # Right-hand side: Aᵀ c with c = gathered source gradients, written linear in the source pose.
         # Row 3i+l of c is S_{s_i}[:, l], and S[:, l] = Σ_j Ṽ[:, j] V⁻¹[j, l] with Ṽ = [x2-x1, x3-x1, E].
-        Vinv_s = geo.inverse_frames(V_src, F_src)
+        Vinv_s = geo.inverse_frames(V_src, F_src, deg_s)
         real = ps < m_s
         ps_real = np.where(real, ps, 0)
         # Per pair: the x2-x1, x3-x1 part of S (the source's gradient rows) and the fourth-vertex part.
