@@ -173,14 +173,14 @@ def job_limit(level: int, pairs_file: str) -> dict:
     import cvxopt
     import cvxopt.cholmod
 
-    from deftransfer.linalg import _to_cvxopt_lower
+    from deftransfer.linalg import _canonical_csc, _CvxoptLower
     from deftransfer.transfer import DeformationTransfer
 
     Vs, Fs, Vt, Ft, _, _ = _data(level, False)
     P = np.load(pairs_file, allow_pickle=False)
     dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, backend="cholmod")
     _, free, *_ = dt._factor_for(np.zeros(0, np.int64))
-    A = _to_cvxopt_lower(dt._K[free][:, free].tocsc())
+    A = _CvxoptLower().matrix(_canonical_csc(dt._K[free][:, free]))
     cvxopt.cholmod.options["supernodal"] = 2
     Fs_ = cvxopt.cholmod.symbolic(A, uplo="L")
     cvxopt.cholmod.numeric(A, Fs_)

@@ -148,3 +148,13 @@ def test_degenerate_detection_is_scale_invariant(k):
     V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1e-12, 0], [0, 1, 0]]) * 10.0**k
     F = np.array([[0, 1, 2], [0, 1, 3]])
     assert geo.degenerate_faces(V, F).tolist() == [True, False]
+
+
+@pytest.mark.parametrize("shape", [(1, 3), (57, 3), (4, 33, 3)])
+def test_cross_rows_is_np_cross_bit_for_bit(rng, shape):
+    a, b = rng.normal(size=shape), rng.normal(size=shape)
+    c = geo.cross_rows(a, b)
+    assert np.array_equal(c, np.cross(a, b))
+    # Anticommutative, orthogonal to both factors.
+    assert np.array_equal(geo.cross_rows(b, a), -c)
+    assert np.allclose(np.einsum("...i,...i->...", c, a), 0, atol=1e-12)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
 
 import igl
 import numpy as np
@@ -252,7 +253,7 @@ def _vertex_normals(V: np.ndarray, F: np.ndarray, incidence: sp.csr_matrix | Non
     ``incidence`` is the (n, m) vertex-face incidence matrix (see :func:`_incidence`), reused when
     the normals of the same mesh are needed many times.
     """
-    c = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    c = geo.cross_rows(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
     N = (_incidence(F, V.shape[0]) if incidence is None else incidence) @ c
     norm = np.linalg.norm(N, axis=1, keepdims=True)
     np.divide(N, norm, out=N, where=norm > 0)
@@ -321,25 +322,55 @@ def _aabb_query(tree, V, F, P):
     return d2[:k], I[:k], C[:k]
 
 
-def _face_rings(F: np.ndarray, n_vertices: int, cap: int = 12) -> np.ndarray:
-    """For every face, the faces that share a vertex with it, (m, 3·cap) int64 padded with the face
-    itself (at most ``cap`` faces per corner are listed: a vertex of higher valence is truncated)."""
-    m = F.shape[0]
-    order = np.argsort(F.ravel(), kind="stable")
-    faces_by_vertex = order // 3
-    indptr = np.r_[0, np.cumsum(np.bincount(F.ravel(), minlength=n_vertices))]
-    start = indptr[F]  # (m, 3)
-    count = np.minimum(indptr[F + 1] - start, cap)
-    j = np.arange(cap)
-    idx = start[:, :, None] + j
-    ok = j < count[:, :, None]
-    ring = np.where(
-        ok, faces_by_vertex[np.minimum(idx, faces_by_vertex.size - 1)], np.arange(m)[:, None, None]
-    )
-    return ring.reshape(m, 3 * cap)
+class VertexFaces(NamedTuple):
+    """Faces around every vertex of a mesh, in CSR form: the faces of vertex i are
+    ``faces[indptr[i]:indptr[i + 1]]`` (ascending)."""
+
+    indptr: np.ndarray
+    faces: np.ndarray
+
+    @classmethod
+    def of(cls, F: np.ndarray, n_vertices: int) -> VertexFaces:
+        order = np.argsort(F.ravel(), kind="stable")
+        indptr = np.zeros(n_vertices + 1, np.int64)
+        np.cumsum(np.bincount(F.ravel(), minlength=n_vertices), out=indptr[1:])
+        return cls(indptr, order // 3)
+
+    def rings(self, F: np.ndarray, faces: np.ndarray, cap: int = 12) -> np.ndarray:
+        """For each of ``faces``, the faces sharing a vertex with it, (k, 3·cap) int64, padded with
+        the face itself (at most ``cap`` faces per corner: a vertex of higher valence is truncated)."""
+        corners = F[faces]  # (k, 3)
+        start = self.indptr[corners]
+        count = np.minimum(self.indptr[corners + 1] - start, cap)
+        j = np.arange(cap)
+        idx = np.minimum(start[:, :, None] + j, self.faces.size - 1)
+        ring = np.where(j < count[:, :, None], self.faces[idx], faces[:, None, None])
+        return ring.reshape(faces.shape[0], 3 * cap)
 
 
-def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidates=16, face_rings=None):
+def _closest_valid_among(P, N, V, F, face_normals, cand):
+    """Closest point of each query P[i] on the faces ``cand[i]`` whose normal passes the 90° test.
+
+    Returns (C (k, 3), face (k,), found (k,) bool); the closest points are computed only for the
+    candidates that pass the normal test.
+    """
+    b, k = cand.shape
+    ok = np.einsum("ikj,ij->ik", face_normals[cand], N) > 0
+    r, c = np.nonzero(ok)
+    cf = cand[r, c]
+    CP = _closest_points_on_triangles(P[r], V[F[cf, 0]], V[F[cf, 1]], V[F[cf, 2]])
+    d2 = np.full((b, k), np.inf)
+    d2[r, c] = np.einsum("ij,ij->i", CP - P[r], CP - P[r])
+    j = np.argmin(d2, axis=1)
+    found = np.isfinite(d2[np.arange(b), j])
+    slot = np.full((b, k), -1, np.int64)
+    slot[r, c] = np.arange(r.size)
+    C = np.zeros((b, 3))
+    C[found] = CP[slot[found, j[found]]]
+    return C, cand[np.arange(b), j], found
+
+
+def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidates=16, vertex_faces=None):
     """Closest point on the surface (V, F) whose face normal is within 90° of the normal at P.
 
     Parameters
@@ -357,8 +388,8 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         On the centroids of (V, F), to look for valid faces when the closest one is not.
     candidates : int
         How many nearest faces (by centroid) to examine for a query whose closest face is not valid.
-    face_rings : (m, r) int64, optional
-        :func:`_face_rings` of (V, F): the faces around the closest one, examined first.
+    vertex_faces : VertexFaces, optional
+        Of (V, F): the faces around the closest one are examined first.
 
     Returns
     -------
@@ -388,22 +419,14 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         if not bad.size:
             break
         k = min(k, F.shape[0])
-        _, cand = centroid_tree.query(P[bad], k=k)
+        _, cand = centroid_tree.query(P[bad], k=k, workers=-1)
         cand = cand.reshape(bad.size, k)
-        if stage == 0 and face_rings is not None:
-            cand = np.concatenate([face_rings[I[bad]], cand], axis=1)
-            k = cand.shape[1]
-        Q = np.repeat(P[bad], k, axis=0)
-        cf = cand.ravel()
-        CP = _closest_points_on_triangles(Q, V[F[cf, 0]], V[F[cf, 1]], V[F[cf, 2]])
-        d2 = np.sum((CP - Q) ** 2, axis=1).reshape(bad.size, k)
-        ok = (np.einsum("ij,ij->i", face_normals[cf], np.repeat(N[bad], k, axis=0)) > 0).reshape(bad.size, k)
-        d2[~ok] = np.inf
-        j = np.argmin(d2, axis=1)
-        found = np.isfinite(d2[np.arange(bad.size), j])
+        if stage == 0 and vertex_faces is not None:
+            cand = np.concatenate([vertex_faces.rings(F, I[bad]), cand], axis=1)
+        Cb, fb, found = _closest_valid_among(P[bad], N[bad], V, F, face_normals, cand)
         sel = bad[found]
-        C[sel] = CP.reshape(bad.size, k, 3)[found, j[found]]
-        face[sel] = cand[found, j[found]]
+        C[sel] = Cb[found]
+        face[sel] = fb[found]
         valid[sel] = True
         bad = bad[~found]
     return C, face, valid
@@ -454,7 +477,7 @@ class CorrespondenceSolver:
         rows_i = (3 * adj[:, 0][:, None] + np.arange(3)).ravel()
         rows_j = (3 * adj[:, 1][:, None] + np.arange(3)).ravel()
         A_S = (A[rows_i] - A[rows_j]).tocsr()
-        self._A_S, self._A_I = A_S, A
+        self._adj, self._A_I = adj, A
         K0 = pr.w_S * (A_S.T @ A_S) + pr.w_I * (A.T @ A)
         # Identity target: row 3j+l of A applied to coordinate c should be δ_lc.
         I_rhs = np.zeros((3 * m, 3))
@@ -488,8 +511,8 @@ class CorrespondenceSolver:
         self._tree = igl.AABB()
         self._tree.init(V_tgt, F_tgt)
         self._tn = geo.face_normals(V_tgt, F_tgt)
-        self._ctree = cKDTree(V_tgt[F_tgt].mean(axis=1))
-        self._rings = _face_rings(F_tgt, V_tgt.shape[0])
+        self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False)
+        self._vertex_faces = VertexFaces.of(F_tgt, V_tgt.shape[0])
         # Free-row index of each vertex (-1 if eliminated).
         self._row = -np.ones(self.N, np.int64)
         self._row[self._free] = np.arange(self._free.size)
@@ -506,8 +529,12 @@ class CorrespondenceSolver:
 
     def energies(self, x: np.ndarray, C=None, valid=None):
         """(E_S, E_I, E_C) of the unknowns x (N, 3), the E_C part without its weight."""
-        e_s = float(np.sum((self._A_S @ x) ** 2))
-        e_i = float(np.sum((self._A_I @ x - self._I_rhs) ** 2))
+        T = self._A_I @ x  # (3m, 3): every triangle's transform, once
+        e_i = float(np.sum((T - self._I_rhs) ** 2))
+        T = T.reshape(self.m, 9)
+        D = np.take(T, self._adj[:, 0], axis=0)
+        D -= np.take(T, self._adj[:, 1], axis=0)
+        e_s = float(np.einsum("ij,ij->", D, D))
         e_c = 0.0 if C is None else float(np.sum((x[: self.n][valid] - C[valid]) ** 2))
         return e_s, e_i, e_c
 
@@ -558,9 +585,9 @@ class CorrespondenceSolver:
             self.F_tgt,
             self._tree,
             self._tn,
-            self._ctree,
+            self.centroid_tree,
             self.params.candidates,
-            self._rings,
+            self._vertex_faces,
         )
         return C, valid
 
@@ -661,10 +688,14 @@ def _edge_adjacency(F: np.ndarray, n_vertices: int) -> np.ndarray:
 
 def pair_coverage(pairs: np.ndarray, m_a: int, m_b: int) -> tuple[float, float]:
     """Shares of the m_a first-side and m_b second-side triangles that are in at least one pair."""
-    return float(np.unique(pairs[:, 0]).size / m_a), float(np.unique(pairs[:, 1]).size / m_b)
+    a = np.zeros(m_a, bool)
+    a[pairs[:, 0]] = True
+    b = np.zeros(m_b, bool)
+    b[pairs[:, 1]] = True
+    return float(a.mean()) if m_a else 0.0, float(b.mean()) if m_b else 0.0
 
 
-def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16):
+def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16, tree_b=None):
     """Match triangles of two overlapping surfaces both ways by closest compatible centroid.
 
     Parameters
@@ -675,6 +706,8 @@ def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16):
         Largest centroid distance, in the meshes' units.
     candidates : int
         How many nearest centroids to examine for a compatible one.
+    tree_b : scipy.spatial.cKDTree, optional
+        On the centroids of (V_b, F_b), if one is at hand.
 
     Returns
     -------
@@ -714,9 +747,13 @@ def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16):
             j[rest[f2]] = j2[f2]
         return np.flatnonzero(found), j[found]
 
-    ia, ja = one_way(ca, na, cKDTree(cb), nb)
-    ib, jb = one_way(cb, nb, cKDTree(ca), na)
-    pairs = np.unique(np.r_[np.c_[ia, ja], np.c_[jb, ib]].astype(np.int64), axis=0)
+    # Unbalanced trees: built in half the time, queried as fast (measured on 700k centroids).
+    ia, ja = one_way(ca, na, cKDTree(cb, balanced_tree=False) if tree_b is None else tree_b, nb)
+    ib, jb = one_way(cb, nb, cKDTree(ca, balanced_tree=False), na)
+    # Unique pairs in lexicographic order, through one integer key per pair.
+    m_b = F_b.shape[0]
+    key = np.unique(np.r_[ia * m_b + ja, jb * m_b + ib].astype(np.int64))
+    pairs = np.stack([key // m_b, key % m_b], axis=1)
     return (pairs, *pair_coverage(pairs, F_a.shape[0], F_b.shape[0]))
 
 
@@ -783,7 +820,9 @@ def compute_correspondence(
     t1 = time.perf_counter()
     Vd_w, iters = solver.solve(progress)
     t2 = time.perf_counter()
-    pairs, cov_s, cov_t = match_triangles(Vd_w, F_src, Vt_w, F_tgt, params.match_threshold, params.candidates)
+    pairs, cov_s, cov_t = match_triangles(
+        Vd_w, F_src, Vt_w, F_tgt, params.match_threshold, params.candidates, tree_b=solver.centroid_tree
+    )
     timings = {"setup_s": solver.setup_s, "solve_s": t2 - t1, "match_s": time.perf_counter() - t2}
     V_def = Vd_w * diag + centre
     deformed = rms(V_def[markers[:, 0]], Q)

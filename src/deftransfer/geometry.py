@@ -19,6 +19,7 @@ from scipy.sparse.csgraph import connected_components
 
 __all__ = [
     "DEGENERATE_TOL",
+    "cross_rows",
     "fourth_vertex_offsets",
     "fourth_vertices",
     "frames",
@@ -51,6 +52,18 @@ def _edges(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return V[..., F[:, 1], :] - v1, V[..., F[:, 2], :] - v1
 
 
+def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products ``a × b`` of (..., 3) arrays, bit-identical to ``np.cross`` and about
+    three times faster on (m, 3) arrays (written out per component, no axis juggling)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    return out
+
+
 def fourth_vertex_offsets(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Offsets v4 - v1 of the paper's fourth vertex, for every face (and every pose of a batch).
 
@@ -78,7 +91,7 @@ def fourth_vertex_offsets(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     .. [1] Sumner & Popović 2004, eq. 1.
     """
     e1, e2 = _edges(V, F)
-    c = np.cross(e1, e2)
+    c = cross_rows(e1, e2)
     norm = np.sqrt(np.einsum("...i,...i->...", c, c))
     scale = np.zeros_like(norm)
     np.divide(1.0, np.sqrt(norm), out=scale, where=norm > 0)
@@ -118,13 +131,13 @@ def frames(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 def double_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Twice the area of each face, ``|(v2 − v1) × (v3 − v1)|``, shape (m,) (or (T, m))."""
     e1, e2 = _edges(V, F)
-    return np.linalg.norm(np.cross(e1, e2), axis=-1)
+    return np.linalg.norm(cross_rows(e1, e2), axis=-1)
 
 
 def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Unit face normals (m, 3) (or (T, m, 3)); zero for faces of zero area."""
     e1, e2 = _edges(V, F)
-    c = np.cross(e1, e2)
+    c = cross_rows(e1, e2)
     norm = np.linalg.norm(c, axis=-1, keepdims=True)
     out = np.zeros_like(c)
     np.divide(c, norm, out=out, where=norm > 0)
@@ -141,7 +154,7 @@ def degenerate_faces(V: np.ndarray, F: np.ndarray, tol: float = DEGENERATE_TOL) 
     e1, e2 = _edges(V, F)
     e3 = e2 - e1
     longest = np.max(np.stack([np.einsum("ij,ij->i", e, e) for e in (e1, e2, e3)]), axis=0)
-    da = np.linalg.norm(np.cross(e1, e2), axis=-1)
+    da = np.linalg.norm(cross_rows(e1, e2), axis=-1)
     return ~(da > tol * longest)
 
 
@@ -162,7 +175,7 @@ def _inv3(M: np.ndarray) -> np.ndarray:
     """Inverses of a stack of 3×3 matrices by the adjugate: rows ``(c1×c2, c2×c0, c0×c1) / det`` for
     columns c0, c1, c2 (several times faster than ``np.linalg.inv`` on many small matrices)."""
     c0, c1, c2 = M[..., :, 0], M[..., :, 1], M[..., :, 2]
-    r0, r1, r2 = np.cross(c1, c2), np.cross(c2, c0), np.cross(c0, c1)
+    r0, r1, r2 = cross_rows(c1, c2), cross_rows(c2, c0), cross_rows(c0, c1)
     det = np.einsum("...i,...i->...", c0, r0)
     return np.stack([r0, r1, r2], axis=-2) / det[..., None, None]
 
