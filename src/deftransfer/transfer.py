@@ -97,9 +97,9 @@ class _Factor(NamedTuple):
     constrained_comp: np.ndarray  # components placed by constraints (not by the placement rule)
     y_rows: np.ndarray  # rows of the solution that are target vertices ...
     y_verts: np.ndarray  # ... and which vertices they are
-    Bx: sp.csr_matrix  # the right-hand side operators, restricted to the free rows
-    Be: sp.csr_matrix
+    B: sp.csr_matrix  # the right-hand side operator [B_x | B_e], restricted to the free rows
     b0: np.ndarray
+    runs: np.ndarray  # (r, 3): (first row of the solution, first vertex, length) of each contiguous run
 
 
 def _unique_pairs(P: np.ndarray, n_second: int) -> np.ndarray:
@@ -182,6 +182,37 @@ def _fourth_vertex_offsets_vertex_major(Xm: np.ndarray, F: np.ndarray) -> np.nda
     return c
 
 
+def _runs(rows: np.ndarray, verts: np.ndarray) -> np.ndarray:
+    """Maximal runs where both ``rows`` and ``verts`` step by one: (r, 3) int64 of (first row, first
+    vertex, length), so that scattering rows to vertices is a few slice copies."""
+    if rows.size == 0:
+        return np.zeros((0, 3), np.int64)
+    brk = np.flatnonzero((np.diff(rows) != 1) | (np.diff(verts) != 1)) + 1
+    start = np.r_[0, brk]
+    length = np.diff(np.r_[start, rows.size])
+    return np.stack([rows[start], verts[start], length], axis=1).astype(np.int64)
+
+
+#: Rows per block of the final transposition (a block of a (n, 3T) array stays in cache).
+_TRANSPOSE_ROWS = 256
+
+
+def _pose_major(Xt: np.ndarray, T: int) -> np.ndarray | None:
+    """(n, 3T) with columns c·T + t → C-contiguous (T, n, 3), or None if any entry is not finite.
+
+    Block by block (twice as fast as one strided copy on the 48-frame camel), checking each block
+    while it is in cache.
+    """
+    n = Xt.shape[0]
+    out = np.empty((T, n, 3))
+    for i in range(0, n, _TRANSPOSE_ROWS):
+        blk = Xt[i : i + _TRANSPOSE_ROWS]
+        if not np.isfinite(blk).all():
+            return None
+        out[:, i : i + _TRANSPOSE_ROWS, :] = blk.reshape(-1, 3, T).transpose(2, 0, 1)
+    return out
+
+
 #: Bytes of right-hand sides per chunk of poses in :meth:`DeformationTransfer.transfer`.
 _CHUNK_BYTES = 64 * 2**20
 #: Doubles per work block of the fourth-vertex computation: small enough to stay in cache.
@@ -198,17 +229,20 @@ def _pool():
     return _POOL
 
 
-def _fourth_vertex_offsets_blocked(Xm: np.ndarray, F: np.ndarray) -> np.ndarray:
+def _fourth_vertex_offsets_blocked(Xm: np.ndarray, F: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """:func:`_fourth_vertex_offsets_vertex_major` over blocks of faces that fit in cache, on threads.
 
     numpy releases the GIL in its element-wise loops, so blocks run in parallel; on the 48-frame
-    gallop this takes 12 ms instead of 47 ms for the whole array at once (2 cores).
+    gallop this takes 12 ms instead of 47 ms for the whole array at once (2 cores). ``out``, if
+    given, is the (m, 3, T) array to write into.
     """
     m, T = F.shape[0], Xm.shape[2]
     B = max(64, _BLOCK_DOUBLES // (3 * T))
+    if out is None:
+        out = np.empty((m, 3, T))
     if m <= B:
-        return _fourth_vertex_offsets_vertex_major(Xm, F)
-    out = np.empty((m, 3, T))
+        out[...] = _fourth_vertex_offsets_vertex_major(Xm, F)
+        return out
 
     def job(s):
         out[s : s + B] = _fourth_vertex_offsets_vertex_major(Xm, F[s : s + B])
@@ -376,8 +410,8 @@ class DeformationTransfer:
         a3 = Vinv_s[ps_real, 2, :]  # (k, 3)
         We = sp.csr_matrix((a3.ravel(), (np.arange(3 * k), np.repeat(ps_real, 3))), shape=(3 * k, m_s))
         AtW = At @ sp.diags(sw * np.repeat(real, 3))  # identity pairs have no source rows
-        self._Bx = (AtW @ Gs).tocsr()
-        self._Be = (AtW @ We).tocsr()
+        # One operator for [X; E] stacked: a pose's right-hand side is a single sparse product.
+        self._B = (AtW @ sp.hstack([Gs, We]).tocsr()).tocsr()
         AtW = At @ sp.diags(sw)
         ident = np.flatnonzero(~real)
         c0 = np.zeros((3 * k, 3))
@@ -485,9 +519,9 @@ class DeformationTransfer:
             constrained_comp,
             y_rows,
             y_verts,
-            self._Bx[free_rows],
-            self._Be[free_rows],
+            self._B[free_rows],
             self._b0[free_rows],
+            _runs(y_rows, y_verts),
         )
         self._factors[key] = entry
         if len(self._factors) > _FACTOR_CACHE_SIZE:
@@ -502,17 +536,22 @@ class DeformationTransfer:
     # -- per pose --------------------------------------------------------------------------------
     def rhs(self, X: np.ndarray) -> np.ndarray:
         """Right-hand sides ``Aᵀ c`` for source poses X (T, n_s, 3): (n_unknowns, 3T), column c·T + t."""
-        return self._rhs(_vertex_major(X))
+        return self._rhs(self._stacked(X), self._B, self._b0)
 
-    def _rhs(self, Xm: np.ndarray, Bx=None, Be=None, b0=None) -> np.ndarray:
-        """``Bx X + Be E + b0`` for vertex-major poses Xm (n_s, 3, T); the operators default to all rows."""
-        Bx = self._Bx if Bx is None else Bx
-        Be = self._Be if Be is None else Be
-        b0 = self._b0 if b0 is None else b0
-        n_s, _, T = Xm.shape
-        Em = _fourth_vertex_offsets_blocked(Xm, self.F_src)
-        R = Bx @ Xm.reshape(n_s, 3 * T)
-        R += Be @ Em.reshape(-1, 3 * T)
+    def _stacked(self, X: np.ndarray) -> np.ndarray:
+        """``[X; E]`` for poses X (T, n_s, 3): the vertices and the fourth-vertex offsets of the
+        source triangles, vertex-major, in one (n_s + m_s, 3, T) array (columns c·T + t)."""
+        n_s, m_s, T = X.shape[1], self.F_src.shape[0], X.shape[0]
+        XE = np.empty((n_s + m_s, 3, T))
+        XE[:n_s] = X.transpose(1, 2, 0)
+        _fourth_vertex_offsets_blocked(XE[:n_s], self.F_src, out=XE[n_s:])
+        return XE
+
+    @staticmethod
+    def _rhs(XE: np.ndarray, B: sp.csr_matrix, b0: np.ndarray) -> np.ndarray:
+        """``B [X; E] + b0`` (= ``B_x X + B_e E + b_0``) for the stacked poses of :meth:`_stacked`."""
+        T = XE.shape[2]
+        R = B @ XE.reshape(XE.shape[0], 3 * T)
         if b0.any():
             R += np.repeat(b0, T, axis=1)
         return R
@@ -559,17 +598,18 @@ class DeformationTransfer:
             pos = _vertex_major(pos).reshape(idx.size, 3 * T)
         f = self._factor_for(idx)
         fac, Kfc, constrained_comp, y_rows, y_verts = f.fac, f.Kfc, f.constrained_comp, f.y_rows, f.y_verts
-        Xm = _vertex_major(X)  # (n_s, 3, T); columns below are c·T + t
-        R = self._rhs(Xm, f.Bx, f.Be, f.b0)  # only the free rows
+        XE = self._stacked(X)  # (n_s + m_s, 3, T); columns below are c·T + t
+        R = self._rhs(XE, f.B, f.b0)  # only the free rows
         if idx.size:
             R -= Kfc @ pos
         Y = fac.solve(R)
         Xt = np.zeros((n_t, 3 * T))  # anchors stay at 0 until placed
-        Xt[y_verts] = Y if y_rows.size == Y.shape[0] else Y[y_rows]
+        for r0, v0, length in f.runs:  # contiguous runs of target vertices: slice copies
+            Xt[v0 : v0 + length] = Y[r0 : r0 + length]
         if idx.size:
             Xt[idx] = pos
         # Place each unconstrained component (see the class notes).
-        Xsm = Xm.reshape(Xm.shape[0], 3 * T)
+        Xsm = XE[: X.shape[1]].reshape(X.shape[1], 3 * T)
         d_src = self._Msrc @ Xsm - np.repeat(self._Msrc_rest, T, axis=1)
         shift = d_src - (self._Mtgt @ Xt - np.repeat(self._Mtgt_rest, T, axis=1))
         shift[constrained_comp] = 0.0
@@ -584,8 +624,8 @@ class DeformationTransfer:
                 + self._Mglob @ Xsm
                 - np.repeat(self._Mglob_rest, T, axis=1)
             )
-        out = np.ascontiguousarray(Xt.reshape(n_t, 3, T).transpose(2, 0, 1))
-        if not np.isfinite(out).all():
+        out = _pose_major(Xt, T)
+        if out is None:
             raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
         return out[0] if single else out
 
