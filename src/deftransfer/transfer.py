@@ -95,11 +95,11 @@ class _Factor(NamedTuple):
     free_rows: np.ndarray  # unknowns left in the system
     Kfc: sp.csr_matrix  # coupling of the free unknowns to the constrained vertices
     constrained_comp: np.ndarray  # components placed by constraints (not by the placement rule)
-    y_rows: np.ndarray  # rows of the solution that are target vertices ...
-    y_verts: np.ndarray  # ... and which vertices they are
     B: sp.csr_matrix  # the right-hand side operator [B_x | B_e], restricted to the free rows
     b0: np.ndarray
-    runs: np.ndarray  # (r, 3): (first row of the solution, first vertex, length) of each contiguous run
+    runs: (
+        np.ndarray
+    )  # where the target vertices are in the solution: (first row, first vertex, length) per run
 
 
 def _unique_pairs(P: np.ndarray, n_second: int) -> np.ndarray:
@@ -229,7 +229,9 @@ def _pool():
     return _POOL
 
 
-def _fourth_vertex_offsets_blocked(Xm: np.ndarray, F: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+def _fourth_vertex_offsets_blocked(
+    Xm: np.ndarray, F: np.ndarray, out: np.ndarray | None = None
+) -> np.ndarray:
     """:func:`_fourth_vertex_offsets_vertex_major` over blocks of faces that fit in cache, on threads.
 
     numpy releases the GIL in its element-wise loops, so blocks run in parallel; on the 48-frame
@@ -517,8 +519,6 @@ class DeformationTransfer:
             free_rows,
             Kfc,
             constrained_comp,
-            y_rows,
-            y_verts,
             self._B[free_rows],
             self._b0[free_rows],
             _runs(y_rows, y_verts),
@@ -597,7 +597,7 @@ class DeformationTransfer:
         if pos is not None:
             pos = _vertex_major(pos).reshape(idx.size, 3 * T)
         f = self._factor_for(idx)
-        fac, Kfc, constrained_comp, y_rows, y_verts = f.fac, f.Kfc, f.constrained_comp, f.y_rows, f.y_verts
+        fac, Kfc, constrained_comp = f.fac, f.Kfc, f.constrained_comp
         XE = self._stacked(X)  # (n_s + m_s, 3, T); columns below are c·T + t
         R = self._rhs(XE, f.B, f.b0)  # only the free rows
         if idx.size:
