@@ -158,3 +158,9 @@ def test_cross_rows_is_np_cross_bit_for_bit(rng, shape):
     # Anticommutative, orthogonal to both factors.
     assert np.array_equal(geo.cross_rows(b, a), -c)
     assert np.allclose(np.einsum("...i,...i->...", c, a), 0, atol=1e-12)
+
+
+@pytest.mark.parametrize("size, high", [(0, 5), (1, 5), (1000, 7), (5000, 10**12)])
+def test_unique_ints_is_np_unique(rng, size, high):
+    a = rng.integers(-high, high, size)
+    assert np.array_equal(geo.unique_ints(a), np.unique(a))

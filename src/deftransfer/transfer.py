@@ -104,7 +104,7 @@ class _Factor(NamedTuple):
 
 def _unique_pairs(P: np.ndarray, n_second: int) -> np.ndarray:
     """Unique rows of an (k, 2) index array, sorted (a 1-D unique on a combined key: fast)."""
-    key = np.unique(P[:, 0] * np.int64(n_second) + P[:, 1])
+    key = geo.unique_ints(P[:, 0] * np.int64(n_second) + P[:, 1])
     return np.stack([key // n_second, key % n_second], axis=1)
 
 
@@ -369,7 +369,7 @@ class DeformationTransfer:
         k = P.shape[0]
 
         # Which target unknowns the energy touches, and its connected components.
-        n_comp, label = geo.face_components(F_tgt, n_t, np.unique(pt))
+        n_comp, label = geo.face_components(F_tgt, n_t, geo.unique_ints(pt))
         if not fill_unmatched:
             used = np.zeros(n_t, bool)
             used[F_tgt[~deg_t].ravel()] = True
@@ -396,7 +396,7 @@ class DeformationTransfer:
             cols = self._verts
         else:
             A = geo.frame_operator(V_tgt, F_tgt, pt, Vinv_t)
-            cols = np.r_[self._verts, n_t + np.unique(pt)]
+            cols = np.r_[self._verts, n_t + geo.unique_ints(pt)]
         A = sp.diags(sw) @ A[:, cols]
         At = A.T.tocsr()
         self._K = (At @ A).tocsc()
