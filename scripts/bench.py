@@ -9,9 +9,11 @@ Every measurement runs in a fresh process, so its peak resident memory is its ow
 
 - correspondence (markers → triangle pairs, the defaults): total time, peak memory, and the parts
   summed over iterations (closest points, factorizations, solves) plus setup and matching;
-- transfer of the 48-frame gallop: assembly, factorization, and per pose (amortized over the batch)
-  split into right-hand side and back-substitution; peak memory; for every formulation and backend
-  at the smaller sizes, the default (gradient, cholespy) at the largest;
+- transfer of the 48-frame gallop: assembly, factorization, and per pose (amortized over the batch,
+  on a set-up solver; the first batch of a fresh solver separately) split into right-hand side and
+  back-substitution; peak memory; for every formulation and backend (cholespy, CHOLMOD through cvxopt,
+  libigl's min_quad_with_fixed, scipy SuperLU) at the smaller sizes, the default (gradient,
+  cholespy) at the largest;
 - a naive baseline at the paper's size: rebuild and refactor for every pose (scipy SuperLU);
 - the limit: nonzeros and bytes of the Cholesky factor (CHOLMOD through cvxopt reports it) and the
   time to stream that many bytes from memory once, next to the back-substitution per right-hand side;
@@ -105,29 +107,59 @@ def job_correspond(level: int, out_pairs: str) -> dict:
     }
 
 
+def time_transfer(make, X: np.ndarray, repeats: int, batches: int = 5) -> dict:
+    """Time a transfer solver built by ``make()`` on the poses X (T, n_s, 3); medians over runs.
+
+    Per run: the setup (assembly + factorization), the first batch of a freshly built solver (it
+    also pays the first touch of its work arrays), then ``batches`` more batches: the steady state,
+    i.e. the per-pose cost amortized over a batch, reported as ``per_pose_s``; and the same batches
+    split into right-hand side and back-substitution.
+    """
+    setup, first, warm, rhs, solve = [], [], [], [], []
+    T = X.shape[0]
+    for _ in range(repeats):
+        t = time.perf_counter()
+        dt = make()
+        setup.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        dt.transfer(X)
+        first.append((time.perf_counter() - t) / T)
+        for _ in range(batches):
+            t = time.perf_counter()
+            dt.transfer(X)
+            warm.append((time.perf_counter() - t) / T)
+        f = dt._factor_for(np.zeros(0, np.int64))
+        for _ in range(batches):
+            t = time.perf_counter()
+            R = dt._rhs(dt._stacked(X), f.B, f.b0)
+            rhs.append((time.perf_counter() - t) / T)
+            t = time.perf_counter()
+            f.fac.solve(R)
+            solve.append((time.perf_counter() - t) / T)
+    return {
+        "dt": dt,
+        "setup_s": float(np.median(setup)),
+        "setup_runs_s": setup,
+        "first_batch_per_pose_s": float(np.median(first)),
+        "per_pose_s": float(np.median(warm)),
+        "per_pose_runs_s": warm,
+        "rhs_per_pose_s": float(np.median(rhs)),
+        "solve_per_pose_s": float(np.median(solve)),
+    }
+
+
 def job_transfer(level: int, pairs_file: str, formulation: str, backend: str, repeats: int) -> dict:
+    from deftransfer.linalg import CholeskyFactor
     from deftransfer.transfer import DeformationTransfer
 
     Vs, Fs, Vt, Ft, _, X = _data(level, True)
     P = np.load(pairs_file, allow_pickle=False)
-    setup, per_pose, rhs, solve = [], [], [], []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation=formulation, backend=backend)
-        setup.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        dt.transfer(X)
-        per_pose.append((time.perf_counter() - t) / X.shape[0])
-        fac, free, *_ = dt._factor_for(np.zeros(0, np.int64))
-        t = time.perf_counter()
-        R = dt.rhs(X)[free]
-        rhs.append((time.perf_counter() - t) / X.shape[0])
-        t = time.perf_counter()
-        fac.solve(R)
-        solve.append((time.perf_counter() - t) / X.shape[0])
+    r = time_transfer(
+        lambda: DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation=formulation, backend=backend), X, repeats
+    )
+    dt = r.pop("dt")
     # Factorization alone, once more on the assembled matrix.
-    from deftransfer.linalg import CholeskyFactor
-
+    _, free, *_ = dt._factor_for(np.zeros(0, np.int64))
     K = dt._K[free][:, free].tocsc()
     t = time.perf_counter()
     CholeskyFactor(K, dt.report.backend)
@@ -139,12 +171,9 @@ def job_transfer(level: int, pairs_file: str, formulation: str, backend: str, re
         "backend": dt.report.backend,
         "n_unknowns": dt.report.n_unknowns,
         "nnz_K": int(K.nnz),
-        "setup_s": float(np.median(setup)),
+        **r,
         "factor_s": factor_only,
-        "assembly_s": float(np.median(setup)) - factor_only,
-        "per_pose_s": float(np.median(per_pose)),
-        "rhs_per_pose_s": float(np.median(rhs)),
-        "solve_per_pose_s": float(np.median(solve)),
+        "assembly_s": r["setup_s"] - factor_only,
         "n_poses": int(X.shape[0]),
         "peak_rss_mib": _rss_mib(),
     }
@@ -279,7 +308,12 @@ def main(argv=None) -> int:
     }
 
     L = ["# Benchmark: horse → camel and subdivided copies", ""]
-    L += [f"Medians of {repeats} runs; per pose = the 48-frame gallop amortized. {os.cpu_count()} cores.", ""]
+    L += [
+        f"Medians of {repeats} runs. Per pose: the 48-frame gallop as one batch on a set-up solver, amortized "
+        "(5 batches per run); first batch: the first batch of a freshly built solver, which also pays the first "
+        f"touch of its work arrays. {os.cpu_count()} cores.",
+        "",
+    ]
     L += [
         "## Correspondence (defaults)",
         "",
@@ -295,20 +329,21 @@ def main(argv=None) -> int:
         "",
         "## Transfer (48-frame gallop)",
         "",
-        "| target faces | formulation | backend | unknowns | assembly | factorization | per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| target faces | formulation | backend | unknowns | assembly | factorization | per pose | first batch, per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     naive = res["naive"][0]["per_pose_s"] if res["naive"] else None
     for r in res["transfer"]:
         ratio = f"{naive / r['per_pose_s']:.0f}×" if naive and r["level"] == 0 else "–"
         L.append(
             f"| {r['faces_tgt']} | {r['formulation']} | {r['backend']} | {r['n_unknowns']} | {r['assembly_s'] * 1000:.0f} ms | "
-            f"{r['factor_s'] * 1000:.0f} ms | {r['per_pose_s'] * 1000:.2f} ms | {r['rhs_per_pose_s'] * 1000:.2f} ms | "
+            f"{r['factor_s'] * 1000:.0f} ms | {r['per_pose_s'] * 1000:.2f} ms | {r['first_batch_per_pose_s'] * 1000:.2f} ms | "
+            f"{r['rhs_per_pose_s'] * 1000:.2f} ms | "
             f"{r['solve_per_pose_s'] * 1000:.2f} ms | {r['peak_rss_mib']:.0f} MiB | {ratio} |"
         )
     if naive:
         L.append(
-            f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | – | – | – | {naive * 1000:.0f} ms | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |"
+            f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | – | – | – | {naive * 1000:.0f} ms | – | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |"
         )
     L += [
         "",

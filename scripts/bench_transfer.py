@@ -4,8 +4,9 @@
 
 For every formulation and every available Cholesky backend, in a fresh process each (so that peak
 memory is that configuration's own): setup (assembly + factorization) and the per-pose time amortized
-over the 48-frame batch (source vertex arrays to target vertex arrays: gradients, right-hand side,
-back-substitution; no file I/O), as medians over ``--repeats`` runs, and the peak resident memory.
+over the 48-frame batch on a set-up solver (source vertex arrays to target vertex arrays: gradients,
+right-hand side, back-substitution; no file I/O), the first batch of a freshly built solver apart, as
+medians over ``--repeats`` runs, and the peak resident memory.
 In the same run, a naive baseline rebuilds and refactors the system for every pose (scipy SuperLU),
 and the table gives each configuration's speed-up against it. Writes ``bench_transfer.json`` and
 ``bench_transfer.md``.
@@ -41,29 +42,25 @@ def _pairs(kind: str):
 
 
 def worker(formulation: str, backend: str, pairs_file: str, repeats: int) -> dict:
-    """One configuration, in this process."""
+    """One configuration, in this process (timed as in scripts/bench.py: :func:`bench.time_transfer`)."""
+    from bench import time_transfer
     from deftransfer import datasets
     from deftransfer.transfer import DeformationTransfer
 
     h, c = datasets.load_horse(), datasets.load_camel()
     P = np.load(pairs_file, allow_pickle=False)["pairs"]
     X = np.array(h.gallop)
-    setup, per_pose = [], []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        dt = DeformationTransfer(h.V, h.F, c.V, c.F, P, formulation=formulation, backend=backend)
-        setup.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        dt.transfer(X)
-        per_pose.append((time.perf_counter() - t) / X.shape[0])
+    r = time_transfer(
+        lambda: DeformationTransfer(h.V, h.F, c.V, c.F, P, formulation=formulation, backend=backend),
+        X,
+        repeats,
+    )
+    dt = r.pop("dt")
     return {
         "formulation": formulation,
         "backend": dt.report.backend,
         "n_unknowns": dt.report.n_unknowns,
-        "setup_s": float(np.median(setup)),
-        "per_pose_s": float(np.median(per_pose)),
-        "setup_runs_s": setup,
-        "per_pose_runs_s": per_pose,
+        **r,
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
 
@@ -134,20 +131,23 @@ def main(argv=None) -> int:
     lines = [
         "# Transfer benchmark: 48-frame horse gallop → camel",
         "",
-        f"{P.shape[0]} triangle pairs ({args.pairs}); medians of {args.repeats} runs; per pose = batch of 48 "
-        f"amortized; naive = rebuild + refactor per pose (median of {args.naive_poses} poses). "
+        f"{P.shape[0]} triangle pairs ({args.pairs}); medians of {args.repeats} runs; per pose = the batch of 48 "
+        "on a set-up solver, amortized (5 batches per run); first batch = the first batch of a freshly built "
+        "solver (it also pays the first touch of its work arrays); naive = rebuild + refactor per pose "
+        f"(median of {args.naive_poses} poses). "
         f"Machine: {platform.machine()}, {platform.python_version()}, {__import__('os').cpu_count()} cores.",
         "",
-        "| formulation | backend | unknowns | setup (assembly + factor) | per pose | peak RSS | vs naive |",
-        "|---|---|---|---|---|---|---|",
+        "| formulation | backend | unknowns | setup (assembly + factor) | per pose | first batch, per pose | peak RSS | vs naive |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['formulation']} | {r['backend']} | {r['n_unknowns']} | {r['setup_s'] * 1000:.0f} ms | "
-            f"{r['per_pose_s'] * 1000:.2f} ms | {r['peak_rss_mib']:.0f} MiB | {r['speedup_vs_naive']:.0f}× |"
+            f"{r['per_pose_s'] * 1000:.2f} ms | {r['first_batch_per_pose_s'] * 1000:.2f} ms | "
+            f"{r['peak_rss_mib']:.0f} MiB | {r['speedup_vs_naive']:.0f}× |"
         )
     lines.append(
-        f"| {base['formulation']} | {base['backend']} | – | – | {base['per_pose_s'] * 1000:.0f} ms | "
+        f"| {base['formulation']} | {base['backend']} | – | – | {base['per_pose_s'] * 1000:.0f} ms | – | "
         f"{base['peak_rss_mib']:.0f} MiB | 1× |"
     )
     text = "\n".join(lines) + "\n"

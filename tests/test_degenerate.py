@@ -191,6 +191,9 @@ def test_awkward_sources_in_the_correspondence():
 IGL_SAFE = {"AABB", "is_edge_manifold", "point_mesh_squared_distance", "barycentric_coordinates"}
 #: Routines that assume an edge-manifold mesh: each call must follow an ``igl.is_edge_manifold`` check.
 IGL_NEEDS_EDGE_MANIFOLD = {"triangle_triangle_adjacency"}
+#: Routines on matrices, not meshes (the "igl" solver backend): fuzzed below on singular and
+#: indefinite matrices; refusals of indefinite ones are tested for every backend in test_transfer.
+IGL_MATRIX = {"min_quad_with_fixed_data", "min_quad_with_fixed_precompute", "min_quad_with_fixed_solve"}
 
 
 def test_no_unguarded_libigl_calls():
@@ -204,7 +207,7 @@ def test_no_unguarded_libigl_calls():
                 func = text[: m.start()].rsplit("\ndef ", 1)[-1]  # the enclosing function up to the call
                 assert "igl.is_edge_manifold(" in func, f"{path.name}: igl.{name} without a manifold check"
             else:
-                assert name in IGL_SAFE, (
+                assert name in IGL_SAFE | IGL_MATRIX, (
                     f"{path.name} calls igl.{name}: check it on non-manifold and degenerate input "
                     "(add it to the fuzz below) or guard it"
                 )
@@ -232,6 +235,14 @@ for it in range(1500):
     T = F[I]
     B = igl.barycentric_coordinates(np.ascontiguousarray(C), V[T[:, 0]], V[T[:, 1]], V[T[:, 2]])
     assert B.shape == (4, 3)   # may be NaN on a degenerate triangle, but returns
+import scipy.sparse as sp
+for K in (sp.csc_matrix((3, 3)), sp.diags([1.0, -1.0, 2.0]).tocsc(), sp.csc_matrix(np.ones((3, 3)))):
+    d = igl.min_quad_with_fixed_data()
+    try:
+        igl.min_quad_with_fixed_precompute(K, np.zeros(0, np.int64), sp.csc_matrix((0, 3)), True, d)
+        igl.min_quad_with_fixed_solve(d, np.ones((3, 2)), np.zeros((0, 2)), np.zeros((0, 2)))
+    except RuntimeError:
+        pass   # refused: CholeskyFactor turns this into NotPositiveDefiniteError
 print("ok")
 """
 

@@ -10,7 +10,7 @@ import scipy.sparse.linalg as spla
 from _meshes import bend, icosphere, random_rotation, tetrahedron
 from deftransfer import geometry as geo
 from deftransfer._checks import InputError
-from deftransfer.linalg import available_backends
+from deftransfer.linalg import CholeskyFactor, NotPositiveDefiniteError, available_backends
 from deftransfer.transfer import DeformationTransfer, deformation_transfer
 
 
@@ -204,6 +204,24 @@ def test_backends_agree(backend, rng):
     dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, backend=backend)
     assert dt.report.backend == backend
     assert np.abs(dt.transfer(W) - ref).max() < 1e-10
+
+
+@pytest.mark.parametrize("backend", available_backends())
+def test_every_backend_solves_spd_and_refuses_indefinite(backend, rng):
+    n = 80
+    A = sp.random(n, n, density=0.05, random_state=1)
+    K = (A @ A.T + sp.identity(n)).tocsc()
+    B = rng.normal(size=(n, 5))
+    f = CholeskyFactor(K, backend)
+    assert f.backend == backend
+    for rhs in (B, B[:, 0], np.asfortranarray(B)):
+        X = f.solve(rhs)
+        assert X.shape == rhs.shape
+        assert np.abs(K @ X - rhs).max() < 1e-12 * np.abs(rhs).max() * n
+    f.refactor(2.0 * K)  # same pattern, new values
+    assert np.abs(2.0 * (K @ f.solve(B)) - B).max() < 1e-12 * np.abs(B).max() * n
+    with pytest.raises(NotPositiveDefiniteError):
+        CholeskyFactor(sp.diags([1.0, -1.0, 2.0]).tocsc(), backend)
 
 
 @pytest.mark.parametrize(

@@ -296,14 +296,14 @@ def test_backend_refusals(monkeypatch):
     V, F = icosphere(0)
     P = np.c_[np.arange(len(F)), np.arange(len(F))]
     with pytest.raises(
-        InputError, match=r"backend should be one of \('cholespy', 'cholmod', 'scipy'\), got 'mkl'"
+        InputError, match=r"backend should be one of \('cholespy', 'cholmod', 'igl', 'scipy'\), got 'mkl'"
     ):
         DeformationTransfer(V, F, V, F, P, backend="mkl")
     import deftransfer.linalg as la
 
     monkeypatch.setitem(la._AVAILABLE, "cholmod", False)
     monkeypatch.setitem(la._AVAILABLE, "cholespy", False)
-    with pytest.raises(InputError, match=r"backend 'cholmod' is not installed here; available: scipy"):
+    with pytest.raises(InputError, match=r"backend 'cholmod' is not installed here; available: igl, scipy"):
         DeformationTransfer(V, F, V, F, P, backend="cholmod")
 
 

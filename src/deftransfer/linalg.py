@@ -8,6 +8,8 @@ Backends, each optional but scipy:
   :meth:`CholeskyFactor.refactor` reuses when only the values change, and a supernodal numeric
   factorization that is several times faster than cholespy's on the correspondence systems. The
   correspondence solve, which factors once per weight level, prefers it.
+* ``"igl"``: libigl's ``min_quad_with_fixed`` (Eigen's simplicial Cholesky), precomputed once and
+  solved for all right-hand sides at once; libigl is a dependency, so it is always available.
 * ``"scipy"``: SuperLU with a symmetric ordering; always available, slowest.
 
 Which one ran is recorded in :attr:`CholeskyFactor.backend`. A matrix that is not positive definite
@@ -50,8 +52,8 @@ except ImportError:  # pragma: no cover
 _CHOLESPY_BLOCK = 16
 
 #: Backends this module knows.
-BACKENDS = ("cholespy", "cholmod", "scipy")
-_AVAILABLE = {"cholespy": _HAVE_CHOLESPY, "cholmod": _HAVE_CVXOPT, "scipy": True}
+BACKENDS = ("cholespy", "cholmod", "igl", "scipy")
+_AVAILABLE = {"cholespy": _HAVE_CHOLESPY, "cholmod": _HAVE_CVXOPT, "igl": True, "scipy": True}
 
 
 class NotPositiveDefiniteError(DeftransferError, np.linalg.LinAlgError):
@@ -131,7 +133,7 @@ class CholeskyFactor:
     ----------
     K : (n, n) scipy.sparse matrix
         Symmetric positive definite. Only its lower triangle is read by the cholespy backend.
-    backend : {"cholespy", "cholmod", "scipy"}, optional
+    backend : {"cholespy", "cholmod", "igl", "scipy"}, optional
         Default: :func:`default_backend`.
 
     Attributes
@@ -191,6 +193,19 @@ class CholeskyFactor:
                 )
             except ValueError as exc:
                 raise NotPositiveDefiniteError(f"system matrix is not positive definite ({exc})") from None
+        elif backend == "igl":
+            import igl
+
+            # min_quad_with_fixed minimises ½ zᵀ K z + zᵀ B, i.e. solves K z = −B; nothing is fixed.
+            self._mqwf = igl.min_quad_with_fixed_data()
+            try:
+                igl.min_quad_with_fixed_precompute(
+                    K, np.zeros(0, np.int64), sp.csc_matrix((0, self.n)), True, self._mqwf
+                )
+            except RuntimeError:
+                raise NotPositiveDefiniteError(
+                    "system matrix is not positive definite (libigl's Cholesky factorization failed)"
+                ) from None
         else:
             # SuperLU with a symmetric fill-reducing ordering; it does not test definiteness, so check
             # the pivots: an SPD matrix factored without pivoting has a positive diagonal in U.
@@ -234,4 +249,10 @@ class CholeskyFactor:
             X = cvxopt.matrix(B.reshape(self.n, -1))
             cvxopt.cholmod.solve(self._symbolic, X)
             return np.array(X).reshape(B.shape)
+        if self.backend == "igl":
+            import igl
+
+            B2 = B.reshape(self.n, -1)
+            empty = np.zeros((0, B2.shape[1]))
+            return igl.min_quad_with_fixed_solve(self._mqwf, -B2, empty, empty).reshape(B.shape)
         return self._lu.solve(B)

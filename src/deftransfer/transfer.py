@@ -213,6 +213,9 @@ def _pose_major(Xt: np.ndarray, T: int) -> np.ndarray | None:
     return out
 
 
+#: Poses per chunk when a batch is split to overlap back-substitution and right-hand side (measured
+#: on the 48-frame camel: 16 → 3 chunks).
+_PIPELINE_POSES = 16
 #: Bytes of right-hand sides per chunk of poses in :meth:`DeformationTransfer.transfer`.
 _CHUNK_BYTES = 64 * 2**20
 #: Doubles per work block of the fourth-vertex computation: small enough to stay in cache.
@@ -272,8 +275,8 @@ class DeformationTransfer:
         Unknowns: target vertices only (default, faster), or vertices and fourth vertices.
     weighting : {"uniform", "area"}
         Weight of each pair's term: equal (the paper) or the target triangle's area / mean area.
-    backend : {"cholespy", "scipy"}, optional
-        Sparse Cholesky backend; cholespy when importable.
+    backend : {"cholespy", "cholmod", "igl", "scipy"}, optional
+        Sparse Cholesky backend (:mod:`deftransfer.linalg`); cholespy when importable.
     fill_unmatched : bool
         Give target triangles without a partner the partner of their nearest matched neighbour
         (default). If False, an uncovered target vertex is an error.
@@ -585,34 +588,59 @@ class DeformationTransfer:
             idx, pos = np.zeros(0, np.int64), None
         else:
             idx, pos = self._check_constraints(constraints, T)
-        # Work on chunks of poses whose right-hand sides fit in ~64 MB: large meshes then stay in
-        # cache-friendly, already-faulted memory instead of several 400 MB temporaries.
+        # Work on chunks of poses whose right-hand sides fit in ~64 MB (large meshes then stay in
+        # cache-friendly, already-faulted memory instead of several 400 MB temporaries), and of at
+        # most _PIPELINE_POSES poses when there are several, so that one chunk's back-substitution
+        # (which releases the GIL) runs on a second core while the next chunk's right-hand side is
+        # built and the previous one is placed.
         chunk = max(1, _CHUNK_BYTES // (24 * max(n_t, self._n_unknowns)))
-        if T > chunk:
-            out = np.empty((T, n_t, 3))
-            for s in range(0, T, chunk):
-                c = None if pos is None else (idx, pos[s : s + chunk])
-                out[s : s + chunk] = self.transfer(X[s : s + chunk], c)
-            return out
-        if pos is not None:
-            pos = _vertex_major(pos).reshape(idx.size, 3 * T)
+        if T > _PIPELINE_POSES:
+            chunk = min(chunk, _PIPELINE_POSES)
         f = self._factor_for(idx)
-        fac, Kfc, constrained_comp = f.fac, f.Kfc, f.constrained_comp
-        XE = self._stacked(X)  # (n_s + m_s, 3, T); columns below are c·T + t
-        R = self._rhs(XE, f.B, f.b0)  # only the free rows
-        if idx.size:
-            R -= Kfc @ pos
-        Y = fac.solve(R)
+        spans = [(s, min(s + chunk, T)) for s in range(0, T, chunk)]
+
+        def prepare(span):
+            a, b = span
+            Xc = X[a:b]
+            XE = self._stacked(Xc)  # (n_s + m_s, 3, Tc); columns below are c·Tc + t
+            R = self._rhs(XE, f.B, f.b0)  # only the free rows
+            P = None
+            if idx.size:
+                P = _vertex_major(pos[a:b]).reshape(idx.size, 3 * (b - a))
+                R -= f.Kfc @ P
+            return XE, R, P
+
+        if len(spans) == 1:
+            XE, R, P = prepare(spans[0])
+            out = self._place(XE, f.fac.solve(R), P, idx, f)
+            return out[0] if single else out
+        out = np.empty((T, n_t, 3))
+        pool = _pool()
+        done = None  # (span, XE, P, future) of the chunk being solved
+        for span in spans + [None]:
+            nxt = prepare(span) if span is not None else None  # overlaps the solve in flight
+            if done is not None:
+                (a, b), XE, P, fut = done
+                out[a:b] = self._place(XE, fut.result(), P, idx, f)
+            if nxt is not None:
+                XE, R, P = nxt
+                done = (span, XE, P, pool.submit(f.fac.solve, R))
+        return out
+
+    def _place(self, XE, Y, P, idx, f) -> np.ndarray:
+        """Target poses (T, n_t, 3) from the solution Y of a chunk: the solved vertices, the
+        constrained ones (P), each component placed (see the class notes), isolated vertices."""
+        n_t, n_s = self.V_tgt.shape[0], self.V_src.shape[0]
+        T = XE.shape[2]
         Xt = np.zeros((n_t, 3 * T))  # anchors stay at 0 until placed
         for r0, v0, length in f.runs:  # contiguous runs of target vertices: slice copies
             Xt[v0 : v0 + length] = Y[r0 : r0 + length]
         if idx.size:
-            Xt[idx] = pos
-        # Place each unconstrained component (see the class notes).
-        Xsm = XE[: X.shape[1]].reshape(X.shape[1], 3 * T)
+            Xt[idx] = P
+        Xsm = XE[:n_s].reshape(n_s, 3 * T)
         d_src = self._Msrc @ Xsm - np.repeat(self._Msrc_rest, T, axis=1)
         shift = d_src - (self._Mtgt @ Xt - np.repeat(self._Mtgt_rest, T, axis=1))
-        shift[constrained_comp] = 0.0
+        shift[f.constrained_comp] = 0.0
         if self._n_comp == 1 and self._verts.size == n_t:
             Xt += shift[0]
         else:
@@ -627,7 +655,7 @@ class DeformationTransfer:
         out = _pose_major(Xt, T)
         if out is None:
             raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
-        return out[0] if single else out
+        return out
 
     def _check_constraints(self, constraints, T):
         try:
