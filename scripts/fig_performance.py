@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 import _figures as fig
+from bench import _slope
 
 
 def main(argv=None) -> int:
@@ -88,21 +89,22 @@ def main(argv=None) -> int:
     for a in (a1, a2):
         a.set_xticks(x, labels, fontsize=8)
         a.spines[["top", "right"]].set_visible(False)
+    _write(f, args.out / "fig_performance.png")
+    return 0
+
+
+def _write(f, path: Path) -> None:
+    """Save the matplotlib figure f as a PNG through the figures' size-checked writer."""
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
     f.tight_layout()
     buf = io.BytesIO()
     f.savefig(buf, format="png", dpi=100, facecolor="white")
     plt.close(f)
-    from PIL import Image
-
     buf.seek(0)
-    img = np.asarray(Image.open(buf).convert("RGB"))
-    path = fig.save_png(img, args.out / "fig_performance.png")
-    fig.say(f"wrote {path} ({fig.describe(path)})")
-    return 0
-
-
-def _slope(x, y) -> float:
-    return float(np.polyfit(np.log(x), np.log(y), 1)[0])
+    p = fig.save_png(np.asarray(Image.open(buf).convert("RGB")), path)
+    fig.say(f"wrote {p} ({fig.describe(p)})")
 
 
 def scaling(path: Path, out: Path) -> int:
@@ -145,16 +147,7 @@ def scaling(path: Path, out: Path) -> int:
     a.set_title("growth with the mesh size: time ∝ faces^k (least squares on log-log)", fontsize=9)
     a.legend(fontsize=8, frameon=False)
     a.spines[["top", "right"]].set_visible(False)
-    f.tight_layout()
-    buf = io.BytesIO()
-    f.savefig(buf, format="png", dpi=100, facecolor="white")
-    plt.close(f)
-    from PIL import Image
-
-    buf.seek(0)
-    img = np.asarray(Image.open(buf).convert("RGB"))
-    p = fig.save_png(img, out / "fig_scaling.png")
-    fig.say(f"wrote {p} ({fig.describe(p)})")
+    _write(f, out / "fig_scaling.png")
     return 0
 
 

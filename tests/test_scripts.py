@@ -32,7 +32,6 @@ def test_growth_exponent_of_a_power_law(k):
     x = np.array([4.4e4, 1.75e5, 7.0e5])
     y = 3e-6 * x**k
     assert abs(_load("bench")._slope(x, y) - k) < 1e-12
-    assert abs(_load("fig_performance")._slope(x, y) - k) < 1e-12
 
 
 def test_scaling_figure_from_a_benchmark_json(tmp_path):
