@@ -107,7 +107,7 @@ def job_correspond(level: int, out_pairs: str) -> dict:
     }
 
 
-def time_transfer(make, X: np.ndarray, repeats: int, batches: int = 5) -> dict:
+def time_transfer(make, X: np.ndarray, repeats: int, batches: int = 3) -> dict:
     """Time a transfer solver built by ``make()`` on the poses X (T, n_s, 3); medians over runs.
 
     Per run: the setup (assembly + factorization), the first batch of a freshly built solver (it
@@ -310,7 +310,7 @@ def main(argv=None) -> int:
     L = ["# Benchmark: horse → camel and subdivided copies", ""]
     L += [
         f"Medians of {repeats} runs. Per pose: the 48-frame gallop as one batch on a set-up solver, amortized "
-        "(5 batches per run); first batch: the first batch of a freshly built solver, which also pays the first "
+        "(3 batches per run); first batch: the first batch of a freshly built solver, which also pays the first "
         f"touch of its work arrays. {os.cpu_count()} cores.",
         "",
     ]

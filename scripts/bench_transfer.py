@@ -132,7 +132,7 @@ def main(argv=None) -> int:
         "# Transfer benchmark: 48-frame horse gallop → camel",
         "",
         f"{P.shape[0]} triangle pairs ({args.pairs}); medians of {args.repeats} runs; per pose = the batch of 48 "
-        "on a set-up solver, amortized (5 batches per run); first batch = the first batch of a freshly built "
+        "on a set-up solver, amortized (3 batches per run); first batch = the first batch of a freshly built "
         "solver (it also pays the first touch of its work arrays); naive = rebuild + refactor per pose "
         f"(median of {args.naive_poses} poses). "
         f"Machine: {platform.machine()}, {platform.python_version()}, {__import__('os').cpu_count()} cores.",

@@ -134,6 +134,8 @@ def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
     known = partner >= 0
     value = partner.copy()
     while True:
+        # Edges between two known faces never matter again: drop them (the set shrinks fast).
+        adj = adj[~(known[adj[:, 0]] & known[adj[:, 1]])]
         # Edges from a known face to an unknown one, both directions.
         a, b = adj[:, 0], adj[:, 1]
         ab = known[a] & ~known[b]
