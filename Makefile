@@ -15,9 +15,9 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
-# ... plus the test extras.
+# ... plus the test extras (and matplotlib, so that the figure scripts' test runs too).
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -e '.[test,figures]'
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed
