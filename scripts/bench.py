@@ -209,7 +209,7 @@ def job_limit(level: int, pairs_file: str) -> dict:
     P = np.load(pairs_file, allow_pickle=False)
     dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, backend="cholmod")
     _, free, *_ = dt._factor_for(np.zeros(0, np.int64))
-    A = _CvxoptLower().matrix(_canonical_csc(dt._K[free][:, free]))
+    A, _ = _CvxoptLower().matrix(_canonical_csc(dt._K[free][:, free]))
     cvxopt.cholmod.options["supernodal"] = 2
     Fs_ = cvxopt.cholmod.symbolic(A, uplo="L")
     cvxopt.cholmod.numeric(A, Fs_)

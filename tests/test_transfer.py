@@ -220,6 +220,9 @@ def test_every_backend_solves_spd_and_refuses_indefinite(backend, rng):
         assert np.abs(K @ X - rhs).max() < 1e-12 * np.abs(rhs).max() * n
     f.refactor(2.0 * K)  # same pattern, new values
     assert np.abs(2.0 * (K @ f.solve(B)) - B).max() < 1e-12 * np.abs(B).max() * n
+    K2 = (K + sp.eye(n, k=3) + sp.eye(n, k=-3) + 2.0 * sp.identity(n)).tocsc()  # another pattern
+    f.refactor(K2)
+    assert np.abs(K2 @ f.solve(B) - B).max() < 1e-12 * np.abs(B).max() * n
     with pytest.raises(NotPositiveDefiniteError):
         CholeskyFactor(sp.diags([1.0, -1.0, 2.0]).tocsc(), backend)
 
@@ -268,3 +271,24 @@ def test_chunked_batches_equal_one_batch(rng, monkeypatch):
     monkeypatch.setattr(tr, "_CHUNK_BYTES", 24 * Vt.shape[0] * 2)  # two poses per chunk
     assert np.abs(dt.transfer(poses) - whole).max() < 1e-12
     assert np.abs(dt.transfer(poses, constraints=(idx, pos)) - whole_c).max() < 1e-12
+
+
+def test_scatter_by_runs_equals_fancy_indexing(rng, monkeypatch):
+    """The solution is scattered to the target's vertices by slice copies of contiguous runs, or, with
+    many runs (many constrained vertices), by one indexed copy: the same result either way."""
+    import deftransfer.transfer as tr
+
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    poses = np.stack([bend(Vs, a) for a in (0.2, -0.3)])
+    idx = np.arange(0, Vt.shape[0], 7)  # many constrained vertices: many runs
+    pos = Vt[idx] + rng.normal(scale=0.01, size=(len(idx), 3))
+    by_runs = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    assert by_runs._factor_for(np.sort(idx)).runs is None  # more than _MAX_RUNS runs here
+    assert by_runs._factor_for(np.zeros(0, np.int64)).runs.shape[0] == 1  # all but the anchor, vertex 0
+    a = by_runs.transfer(poses, constraints=(idx, pos))
+    b = by_runs.transfer(poses)
+    monkeypatch.setattr(tr, "_MAX_RUNS", 0)
+    other = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    assert other._factor_for(np.zeros(0, np.int64)).runs is None
+    assert np.array_equal(other.transfer(poses, constraints=(idx, pos)), a)
+    assert np.array_equal(other.transfer(poses), b)

@@ -96,8 +96,8 @@ def _canonical_csc(K: sp.spmatrix) -> sp.csc_matrix:
 class _CvxoptLower:
     """The lower triangle of a CSC matrix as a cvxopt spmatrix, rebuilt cheaply for new values.
 
-    ``matrix(K)`` returns the spmatrix of ``tril(K)``; when K has the pattern of the previous call,
-    only the values are replaced (``spmatrix.V``), which skips scipy's ``tril`` and cvxopt's sort of
+    ``matrix(K)`` returns the spmatrix of ``tril(K)`` and whether K has the pattern of the previous
+    call; if it has, only the values are replaced (``spmatrix.V``), which skips scipy's ``tril`` and cvxopt's sort of
     the triplets (14 ms of the 35 ms per factorization of the correspondence system of the paper's
     horse).
     """
@@ -110,7 +110,7 @@ class _CvxoptLower:
             indptr, indices, sel, A = self._key
             if np.array_equal(K.indptr, indptr) and np.array_equal(K.indices, indices):
                 A.V = cvxopt.matrix(K.data[sel])
-                return A
+                return A, True
         n = K.shape[1]
         cols = np.repeat(np.arange(n, dtype=np.int64), np.diff(K.indptr))
         rows = K.indices.astype(np.int64)
@@ -123,7 +123,7 @@ class _CvxoptLower:
             self._key = (K.indptr.copy(), K.indices.copy(), sel, A)
         else:  # pragma: no cover - defensive
             self._key = None
-        return A
+        return A, False
 
 
 class CholeskyFactor:
@@ -170,7 +170,9 @@ class CholeskyFactor:
     def _factor(self, K: sp.csc_matrix):
         backend = self.backend
         if backend == "cholmod":
-            A = self._lower.matrix(K)
+            A, same_pattern = self._lower.matrix(K)
+            if not same_pattern:
+                self._symbolic = None  # a new pattern needs a new symbolic analysis
             cvxopt.cholmod.options["supernodal"] = 2
             if self._symbolic is None:
                 self._symbolic = cvxopt.cholmod.symbolic(A, uplo="L")

@@ -97,9 +97,9 @@ class _Factor(NamedTuple):
     constrained_comp: np.ndarray  # components placed by constraints (not by the placement rule)
     B: sp.csr_matrix  # the right-hand side operator [B_x | B_e], restricted to the free rows
     b0: np.ndarray
-    runs: (
-        np.ndarray
-    )  # where the target vertices are in the solution: (first row, first vertex, length) per run
+    y_rows: np.ndarray  # rows of the solution that are target vertices ...
+    y_verts: np.ndarray  # ... and which vertices they are
+    runs: np.ndarray | None  # the same as (first row, first vertex, length) runs, if there are few
 
 
 def _unique_pairs(P: np.ndarray, n_second: int) -> np.ndarray:
@@ -184,12 +184,19 @@ def _fourth_vertex_offsets_vertex_major(Xm: np.ndarray, F: np.ndarray) -> np.nda
     return c
 
 
-def _runs(rows: np.ndarray, verts: np.ndarray) -> np.ndarray:
+#: More runs than this and the scatter is one fancy-indexed copy instead of a loop of slice copies.
+_MAX_RUNS = 64
+
+
+def _runs(rows: np.ndarray, verts: np.ndarray) -> np.ndarray | None:
     """Maximal runs where both ``rows`` and ``verts`` step by one: (r, 3) int64 of (first row, first
-    vertex, length), so that scattering rows to vertices is a few slice copies."""
+    vertex, length), so that scattering rows to vertices is a few slice copies; None if there are
+    more than :data:`_MAX_RUNS` (many constrained or unreferenced vertices)."""
     if rows.size == 0:
         return np.zeros((0, 3), np.int64)
     brk = np.flatnonzero((np.diff(rows) != 1) | (np.diff(verts) != 1)) + 1
+    if brk.size >= _MAX_RUNS:
+        return None
     start = np.r_[0, brk]
     length = np.diff(np.r_[start, rows.size])
     return np.stack([rows[start], verts[start], length], axis=1).astype(np.int64)
@@ -526,6 +533,8 @@ class DeformationTransfer:
             constrained_comp,
             self._B[free_rows],
             self._b0[free_rows],
+            y_rows,
+            y_verts,
             _runs(y_rows, y_verts),
         )
         self._factors[key] = entry
@@ -635,8 +644,11 @@ class DeformationTransfer:
         n_t, n_s = self.V_tgt.shape[0], self.V_src.shape[0]
         T = XE.shape[2]
         Xt = np.zeros((n_t, 3 * T))  # anchors stay at 0 until placed
-        for r0, v0, length in f.runs:  # contiguous runs of target vertices: slice copies
-            Xt[v0 : v0 + length] = Y[r0 : r0 + length]
+        if f.runs is None:
+            Xt[f.y_verts] = Y[f.y_rows]
+        else:
+            for r0, v0, length in f.runs:  # contiguous runs of target vertices: slice copies
+                Xt[v0 : v0 + length] = Y[r0 : r0 + length]
         if idx.size:
             Xt[idx] = P
         Xsm = XE[:n_s].reshape(n_s, 3 * T)
