@@ -269,6 +269,9 @@ def test_chunked_batches_equal_one_batch(rng, monkeypatch):
     pos = Vt[idx] + rng.normal(scale=0.01, size=(7, 2, 3))
     whole_c = dt.transfer(poses, constraints=(idx, pos))
     monkeypatch.setattr(tr, "_CHUNK_BYTES", 24 * Vt.shape[0] * 2)  # two poses per chunk
+    assert np.abs(dt.transfer(poses) - whole).max() < 1e-12  # chunks overlapped (a small system)
+    assert np.abs(dt.transfer(poses, constraints=(idx, pos)) - whole_c).max() < 1e-12
+    monkeypatch.setattr(tr, "_PIPELINE_MAX_UNKNOWNS", 0)  # chunks one after the other
     assert np.abs(dt.transfer(poses) - whole).max() < 1e-12
     assert np.abs(dt.transfer(poses, constraints=(idx, pos)) - whole_c).max() < 1e-12
 

@@ -225,6 +225,10 @@ def _pose_major(Xt: np.ndarray, T: int) -> np.ndarray | None:
 #: Poses per chunk when a batch is split to overlap back-substitution and right-hand side (measured
 #: on the 48-frame camel: 16 → 3 chunks).
 _PIPELINE_POSES = 16
+#: Overlap only systems up to this size. Measured per pose, overlapped against one chunk after the
+#: other: 2.7 against 3.3 ms at 21,887 unknowns (the camel), equal at 87,585, 105 against 91 ms at
+#: 350,381, where the back-substitution and the right-hand side compete for memory bandwidth.
+_PIPELINE_MAX_UNKNOWNS = 50_000
 #: Bytes of right-hand sides per chunk of poses in :meth:`DeformationTransfer.transfer`.
 _CHUNK_BYTES = 64 * 2**20
 #: Doubles per work block of the fourth-vertex computation: small enough to stay in cache.
@@ -601,9 +605,9 @@ class DeformationTransfer:
             idx, pos = self._check_constraints(constraints, T)
         # Work on chunks of poses whose right-hand sides fit in ~64 MB (large meshes then stay in
         # cache-friendly, already-faulted memory instead of several 400 MB temporaries), and of at
-        # most _PIPELINE_POSES poses when there are several, so that one chunk's back-substitution
-        # (which releases the GIL) runs on a second core while the next chunk's right-hand side is
-        # built and the previous one is placed.
+        # most _PIPELINE_POSES poses when there are several, so that on a small system one chunk's
+        # back-substitution (which releases the GIL) runs on a second core while the next chunk's
+        # right-hand side is built and the previous one is placed.
         chunk = max(1, _CHUNK_BYTES // (24 * max(n_t, self._n_unknowns)))
         if T > _PIPELINE_POSES:
             chunk = min(chunk, _PIPELINE_POSES)
@@ -626,6 +630,11 @@ class DeformationTransfer:
             out = self._place(XE, f.fac.solve(R), P, idx, f)
             return out[0] if single else out
         out = np.empty((T, n_t, 3))
+        if self._n_unknowns > _PIPELINE_MAX_UNKNOWNS:  # one chunk after the other
+            for a, b in spans:
+                XE, R, P = prepare((a, b))
+                out[a:b] = self._place(XE, f.fac.solve(R), P, idx, f)
+            return out
         pool = _pool()
         done = None  # (span, XE, P, future) of the chunk being solved
         for span in spans + [None]:
