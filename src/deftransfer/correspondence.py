@@ -453,6 +453,14 @@ class CorrespondenceSolver:
         (source vertex, target vertex) pairs.
     params : CorrespondenceParams
 
+    Attributes
+    ----------
+    centroid_tree : scipy.spatial.cKDTree
+        On the target's face centroids (the fallback of the closest-point queries; the matching
+        reuses it).
+    setup_s : float
+        Time of the setup (operators, normal matrix, target queries).
+
     Notes
     -----
     With ``T_j`` the transform of source triangle j (linear in the unknowns, eq. 5-8 of the paper)
