@@ -81,7 +81,10 @@ def run_demo(out_dir, log=None) -> dict:
     gdir.mkdir(exist_ok=True)
     for i, V in enumerate(gallop, start=1):
         write_mesh(gdir / f"camel-gallop-{i:02d}.obj", V, camel.F)
-    say(f"gallop: {gallop.shape[0]} frames, {1000 * per_pose:.2f} ms per pose; wrote {gdir}/")
+    say(
+        f"gallop: {gallop.shape[0]} frames in one batch, {1000 * per_pose:.2f} ms per pose (the first batch "
+        f"of a new solver; scripts/bench_transfer.py times the steady state); wrote {gdir}/"
+    )
     poses = dt.transfer(horse.poses)
     rms, mx = geo.pose_errors(poses, camel.poses)
     say(
