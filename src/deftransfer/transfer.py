@@ -206,20 +206,19 @@ def _runs(rows: np.ndarray, verts: np.ndarray) -> np.ndarray | None:
 _TRANSPOSE_ROWS = 256
 
 
-def _pose_major(Xt: np.ndarray, T: int) -> np.ndarray | None:
-    """(n, 3T) with columns c·T + t → C-contiguous (T, n, 3), or None if any entry is not finite.
+def _pose_major(Xt: np.ndarray, out: np.ndarray) -> bool:
+    """Write (n, 3T) with columns c·T + t into ``out`` (T, n, 3); False if an entry is not finite.
 
     Block by block (twice as fast as one strided copy on the 48-frame camel), checking each block
     while it is in cache.
     """
-    n = Xt.shape[0]
-    out = np.empty((T, n, 3))
-    for i in range(0, n, _TRANSPOSE_ROWS):
+    T = out.shape[0]
+    for i in range(0, Xt.shape[0], _TRANSPOSE_ROWS):
         blk = Xt[i : i + _TRANSPOSE_ROWS]
         if not np.isfinite(blk).all():
-            return None
+            return False
         out[:, i : i + _TRANSPOSE_ROWS, :] = blk.reshape(-1, 3, T).transpose(2, 0, 1)
-    return out
+    return True
 
 
 #: Poses per chunk when a batch is split to overlap back-substitution and right-hand side (measured
@@ -397,6 +396,7 @@ class DeformationTransfer:
                     "or a correspondence that covers every target triangle"
                 )
         self._label, self._n_comp = label, n_comp
+        self._isolated = np.flatnonzero(label < 0)  # target vertices on no usable triangle
         self._verts = np.flatnonzero(label >= 0)  # target vertices that are unknowns
 
         # Per-pair weights and the operator A (rows 3 per pair) on the target unknowns.
@@ -625,31 +625,28 @@ class DeformationTransfer:
                 R -= f.Kfc @ P
             return XE, R, P
 
-        if len(spans) == 1:
-            XE, R, P = prepare(spans[0])
-            out = self._place(XE, f.fac.solve(R), P, idx, f)
-            return out[0] if single else out
         out = np.empty((T, n_t, 3))
-        if self._n_unknowns > _PIPELINE_MAX_UNKNOWNS:  # one chunk after the other
+        if len(spans) == 1 or self._n_unknowns > _PIPELINE_MAX_UNKNOWNS:  # one chunk after the other
             for a, b in spans:
                 XE, R, P = prepare((a, b))
-                out[a:b] = self._place(XE, f.fac.solve(R), P, idx, f)
-            return out
-        pool = _pool()
-        done = None  # (span, XE, P, future) of the chunk being solved
-        for span in spans + [None]:
-            nxt = prepare(span) if span is not None else None  # overlaps the solve in flight
-            if done is not None:
-                (a, b), XE, P, fut = done
-                out[a:b] = self._place(XE, fut.result(), P, idx, f)
-            if nxt is not None:
-                XE, R, P = nxt
-                done = (span, XE, P, pool.submit(f.fac.solve, R))
-        return out
+                self._place(XE, f.fac.solve(R), P, idx, f, out[a:b])
+        else:
+            pool = _pool()
+            done = None  # (span, XE, P, future) of the chunk being solved
+            for span in spans + [None]:
+                nxt = prepare(span) if span is not None else None  # overlaps the solve in flight
+                if done is not None:
+                    (a, b), XE, P, fut = done
+                    self._place(XE, fut.result(), P, idx, f, out[a:b])
+                if nxt is not None:
+                    XE, R, P = nxt
+                    done = (span, XE, P, pool.submit(f.fac.solve, R))
+        return out[0] if single else out
 
-    def _place(self, XE, Y, P, idx, f) -> np.ndarray:
-        """Target poses (T, n_t, 3) from the solution Y of a chunk: the solved vertices, the
-        constrained ones (P), each component placed (see the class notes), isolated vertices."""
+    def _place(self, XE, Y, P, idx, f, out) -> None:
+        """Write into ``out`` (T, n_t, 3) the target poses of a chunk from its solution Y: the solved
+        vertices, the constrained ones (P), each component placed (see the class notes), isolated
+        vertices."""
         n_t, n_s = self.V_tgt.shape[0], self.V_src.shape[0]
         T = XE.shape[2]
         Xt = np.zeros((n_t, 3 * T))  # anchors stay at 0 until placed
@@ -668,17 +665,15 @@ class DeformationTransfer:
             Xt += shift[0]
         else:
             Xt[self._verts] += shift[self._label[self._verts]]
-        iso = np.flatnonzero(self._label < 0)
+        iso = self._isolated
         if iso.size:
             Xt[iso] = (
                 np.repeat(self.V_tgt[iso], T, axis=1)
                 + self._Mglob @ Xsm
                 - np.repeat(self._Mglob_rest, T, axis=1)
             )
-        out = _pose_major(Xt, T)
-        if out is None:
+        if not _pose_major(Xt, out):
             raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
-        return out
 
     def _check_constraints(self, constraints, T):
         try:
