@@ -24,7 +24,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import NamedTuple
 
 import igl
 import numpy as np
@@ -322,30 +321,21 @@ def _aabb_query(tree, V, F, P):
     return d2[:k], I[:k], C[:k]
 
 
-class VertexFaces(NamedTuple):
-    """Faces around every vertex of a mesh, in CSR form: the faces of vertex i are
-    ``faces[indptr[i]:indptr[i + 1]]`` (ascending)."""
+def _face_rings(incidence: sp.csr_matrix, F: np.ndarray, faces: np.ndarray, cap: int = 12) -> np.ndarray:
+    """For each of ``faces``, the faces sharing a vertex with it, (k, 3·cap) int64, padded with the
+    face itself (at most ``cap`` faces per corner: a vertex of higher valence is truncated).
 
-    indptr: np.ndarray
-    faces: np.ndarray
-
-    @classmethod
-    def of(cls, F: np.ndarray, n_vertices: int) -> VertexFaces:
-        order = np.argsort(F.ravel(), kind="stable")
-        indptr = np.zeros(n_vertices + 1, np.int64)
-        np.cumsum(np.bincount(F.ravel(), minlength=n_vertices), out=indptr[1:])
-        return cls(indptr, order // 3)
-
-    def rings(self, F: np.ndarray, faces: np.ndarray, cap: int = 12) -> np.ndarray:
-        """For each of ``faces``, the faces sharing a vertex with it, (k, 3·cap) int64, padded with
-        the face itself (at most ``cap`` faces per corner: a vertex of higher valence is truncated)."""
-        corners = F[faces]  # (k, 3)
-        start = self.indptr[corners]
-        count = np.minimum(self.indptr[corners + 1] - start, cap)
-        j = np.arange(cap)
-        idx = np.minimum(start[:, :, None] + j, self.faces.size - 1)
-        ring = np.where(j < count[:, :, None], self.faces[idx], faces[:, None, None])
-        return ring.reshape(faces.shape[0], 3 * cap)
+    ``incidence`` is the mesh's vertex-face incidence (:func:`_incidence`): row i lists the faces
+    around vertex i, ascending.
+    """
+    indptr, around = incidence.indptr, incidence.indices
+    corners = F[faces]  # (k, 3)
+    start = indptr[corners]
+    count = np.minimum(indptr[corners + 1] - start, cap)
+    j = np.arange(cap)
+    idx = np.minimum(start[:, :, None] + j, around.size - 1)
+    ring = np.where(j < count[:, :, None], around[idx], faces[:, None, None])
+    return ring.reshape(faces.shape[0], 3 * cap)
 
 
 def _closest_valid_among(P, N, V, F, face_normals, cand):
@@ -359,8 +349,9 @@ def _closest_valid_among(P, N, V, F, face_normals, cand):
     r, c = np.nonzero(ok)
     cf = cand[r, c]
     CP = _closest_points_on_triangles(P[r], V[F[cf, 0]], V[F[cf, 1]], V[F[cf, 2]])
+    D = CP - P[r]
     d2 = np.full((b, k), np.inf)
-    d2[r, c] = np.einsum("ij,ij->i", CP - P[r], CP - P[r])
+    d2[r, c] = np.einsum("ij,ij->i", D, D)
     j = np.argmin(d2, axis=1)
     found = np.isfinite(d2[np.arange(b), j])
     slot = np.full((b, k), -1, np.int64)
@@ -370,7 +361,7 @@ def _closest_valid_among(P, N, V, F, face_normals, cand):
     return C, cand[np.arange(b), j], found
 
 
-def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidates=16, vertex_faces=None):
+def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidates=16, incidence=None):
     """Closest point on the surface (V, F) whose face normal is within 90° of the normal at P.
 
     Parameters
@@ -388,8 +379,9 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         On the centroids of (V, F), to look for valid faces when the closest one is not.
     candidates : int
         How many nearest faces (by centroid) to examine for a query whose closest face is not valid.
-    vertex_faces : VertexFaces, optional
-        Of (V, F): the faces around the closest one are examined first.
+    incidence : (n, m) scipy.sparse.csr_matrix, optional
+        Vertex-face incidence of (V, F) (:func:`_incidence`): with it, the faces around the closest
+        one are examined first.
 
     Returns
     -------
@@ -421,8 +413,8 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         k = min(k, F.shape[0])
         _, cand = centroid_tree.query(P[bad], k=k, workers=-1)
         cand = cand.reshape(bad.size, k)
-        if stage == 0 and vertex_faces is not None:
-            cand = np.concatenate([vertex_faces.rings(F, I[bad]), cand], axis=1)
+        if stage == 0 and incidence is not None:
+            cand = np.concatenate([_face_rings(incidence, F, I[bad]), cand], axis=1)
         Cb, fb, found = _closest_valid_among(P[bad], N[bad], V, F, face_normals, cand)
         sel = bad[found]
         C[sel] = Cb[found]
@@ -520,7 +512,7 @@ class CorrespondenceSolver:
         self._tree.init(V_tgt, F_tgt)
         self._tn = geo.face_normals(V_tgt, F_tgt)
         self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False)
-        self._vertex_faces = VertexFaces.of(F_tgt, V_tgt.shape[0])
+        self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
         # Free-row index of each vertex (-1 if eliminated).
         self._row = -np.ones(self.N, np.int64)
         self._row[self._free] = np.arange(self._free.size)
@@ -595,7 +587,7 @@ class CorrespondenceSolver:
             self._tn,
             self.centroid_tree,
             self.params.candidates,
-            self._vertex_faces,
+            self._tgt_incid,
         )
         return C, valid
 
