@@ -71,6 +71,7 @@ def cmd_correspond(args) -> int:
     _say(f"target {args.target}: {V_tgt.shape[0]} vertices, {F_tgt.shape[0]} triangles", args.quiet)
     stats: dict = {}
     if args.triangle_pairs is not None:
+        from . import geometry as geo
         from ._checks import as_index_pairs
 
         pairs = read_triangle_pairs(args.triangle_pairs)
@@ -81,7 +82,7 @@ def cmd_correspond(args) -> int:
             str(args.triangle_pairs),
             ("source triangle", "target triangle"),
         )
-        pairs = np.unique(pairs, axis=0)
+        pairs = geo.unique_pairs(pairs, F_tgt.shape[0])
         if args.clean or args.remesh is not None:
             raise InputError(
                 "--clean and --remesh work with --markers only (the pairs refer to the given meshes)"

@@ -750,10 +750,7 @@ def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16, 
     # Unbalanced trees: built in half the time, queried as fast (measured on 700k centroids).
     ia, ja = one_way(ca, na, cKDTree(cb, balanced_tree=False) if tree_b is None else tree_b, nb)
     ib, jb = one_way(cb, nb, cKDTree(ca, balanced_tree=False), na)
-    # Unique pairs in lexicographic order, through one integer key per pair.
-    m_b = F_b.shape[0]
-    key = geo.unique_ints(np.r_[ia * m_b + ja, jb * m_b + ib].astype(np.int64))
-    pairs = np.stack([key // m_b, key % m_b], axis=1)
+    pairs = geo.unique_pairs(np.r_[np.c_[ia, ja], np.c_[jb, ib]], F_b.shape[0])
     return (pairs, *pair_coverage(pairs, F_a.shape[0], F_b.shape[0]))
 
 

@@ -21,6 +21,7 @@ __all__ = [
     "DEGENERATE_TOL",
     "cross_rows",
     "unique_ints",
+    "unique_pairs",
     "fourth_vertex_offsets",
     "fourth_vertices",
     "frames",
@@ -69,6 +70,20 @@ def unique_ints(a: np.ndarray) -> np.ndarray:
     keep[0] = True
     np.not_equal(s[1:], s[:-1], out=keep[1:])
     return s[keep]
+
+
+def unique_pairs(P: np.ndarray, n_second: int) -> np.ndarray:
+    """Unique rows of a (k, 2) array of non-negative indices, second column below ``n_second``,
+    in lexicographic order: ``np.unique(P, axis=0)`` through one int64 key per row (fast).
+
+    Examples
+    --------
+    >>> unique_pairs(np.array([[2, 0], [0, 1], [2, 0]]), 3)
+    array([[0, 1],
+           [2, 0]])
+    """
+    key = unique_ints(P[:, 0].astype(np.int64) * np.int64(n_second) + P[:, 1])
+    return np.stack([key // n_second, key % n_second], axis=1)
 
 
 def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -358,8 +373,7 @@ def face_adjacency(F: np.ndarray, n_vertices: int | None = None) -> np.ndarray:
     P = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
     P = np.sort(P, axis=1)
     P = P[P[:, 0] != P[:, 1]]
-    key = unique_ints(P[:, 0] * np.int64(m) + P[:, 1])  # unique rows, via a 1-D key (fast)
-    return np.stack([key // m, key % m], axis=1).astype(np.int64)
+    return unique_pairs(P, m)
 
 
 def face_components(F: np.ndarray, n_vertices: int, faces: np.ndarray | None = None):

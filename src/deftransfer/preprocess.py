@@ -983,7 +983,7 @@ def carry_pairs_back(
     s_b = rs_to_s[rs_b]
     out = np.r_[np.c_[s_a, t_a], np.c_[s_b, t_b]]
     out = out[(out >= 0).all(axis=1)]
-    out = np.unique(out, axis=0).astype(np.int64)
+    out = geo.unique_pairs(out, F_tgt.shape[0])
     return (out, *pair_coverage(out, F_src.shape[0], F_tgt.shape[0]))
 
 
@@ -1352,7 +1352,7 @@ def correspond_preprocessed(
         pairs = corr.pairs
     if cs is not None:
         src_face = cs.face_map[pairs[:, 0]]
-        pairs = np.unique(np.c_[src_face, pairs[:, 1]][src_face >= 0], axis=0).astype(np.int64)
+        pairs = geo.unique_pairs(np.c_[src_face, pairs[:, 1]][src_face >= 0], Ft.shape[0])
         if pairs.shape[0] == 0:
             raise InputError("no triangle pair is left on the original source's triangles")
     p = {**asdict(params), "clean": bool(clean), "close_holes": close_holes, "remesh": remesh_edge}

@@ -102,12 +102,6 @@ class _Factor(NamedTuple):
     runs: np.ndarray | None  # the same as (first row, first vertex, length) runs, if there are few
 
 
-def _unique_pairs(P: np.ndarray, n_second: int) -> np.ndarray:
-    """Unique rows of an (k, 2) index array, sorted (a 1-D unique on a combined key: fast)."""
-    key = geo.unique_ints(P[:, 0] * np.int64(n_second) + P[:, 1])
-    return np.stack([key // n_second, key % n_second], axis=1)
-
-
 def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
     """Give every usable target face without a pair the source face of its nearest matched face.
 
@@ -371,7 +365,7 @@ class DeformationTransfer:
         deg_s = geo.degenerate_faces(V_src, F_src)
         deg_t = geo.degenerate_faces(V_tgt, F_tgt)
         ok = ~deg_s[pairs[:, 0]] & ~deg_t[pairs[:, 1]]
-        P = _unique_pairs(pairs[ok], F_tgt.shape[0])
+        P = geo.unique_pairs(pairs[ok], F_tgt.shape[0])
         if P.shape[0] == 0:
             raise InputError("no usable triangle pair: every pair involves a degenerate triangle")
         n_identity = 0
