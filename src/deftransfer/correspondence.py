@@ -695,6 +695,32 @@ def pair_coverage(pairs: np.ndarray, m_a: int, m_b: int) -> tuple[float, float]:
     return float(a.mean()) if m_a else 0.0, float(b.mean()) if m_b else 0.0
 
 
+def _nearest_compatible(cq, nq, tree: cKDTree, nr, radius: float, candidates: int):
+    """For query centroids ``cq`` with unit normals ``nq``: the nearest reference triangle (by centroid,
+    within ``radius``) whose normal is within 90° (``nq · nr > 0``), among the 8 nearest and then, for
+    the queries still without one, the ``candidates`` nearest. Returns (found (q,), index (q,)); used
+    by :func:`match_triangles` and by the preprocessing's carry-back."""
+    q = cq.shape[0]
+    found = np.zeros(q, bool)
+    idx = np.zeros(q, np.int64)
+    todo = np.arange(q)
+    for k in sorted({min(8, candidates), candidates}):
+        if not todo.size:
+            break
+        k = min(k, nr.shape[0])
+        d, j = tree.query(cq[todo], k=k, distance_upper_bound=radius, workers=-1)
+        d, j = d.reshape(todo.size, k), j.reshape(todo.size, k)
+        hit = np.isfinite(d)
+        jj = np.where(hit, j, 0)
+        ok = hit & (np.einsum("ikd,id->ik", nr[jj], nq[todo]) > 0)
+        first = np.argmax(ok, axis=1)
+        got = ok[np.arange(todo.size), first]
+        found[todo[got]] = True
+        idx[todo[got]] = jj[np.arange(todo.size), first][got]
+        todo = todo[~got]
+    return found, idx
+
+
 def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16, tree_b=None):
     """Match triangles of two overlapping surfaces both ways by closest compatible centroid.
 
@@ -726,25 +752,8 @@ def match_triangles(V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16, 
     ca, cb = V_a[F_a].mean(axis=1), V_b[F_b].mean(axis=1)
     na, nb = geo.face_normals(V_a, F_a), geo.face_normals(V_b, F_b)
 
-    def nearest_compatible(cq, nq, tree, nr, k):
-        k = min(int(k), nr.shape[0])
-        d, j = tree.query(cq, k=k, distance_upper_bound=threshold, workers=-1)
-        d, j = d.reshape(len(cq), k), j.reshape(len(cq), k)
-        hit = np.isfinite(d)
-        jj = np.where(hit, j, 0)
-        ok = hit & (np.einsum("ikd,id->ik", nr[jj], nq) > 0)
-        first = np.argmax(ok, axis=1)
-        found = ok[np.arange(len(cq)), first]
-        return found, jj[np.arange(len(cq)), first]
-
     def one_way(cq, nq, tree, nr):
-        # Most triangles find a compatible partner among the 8 nearest; look further for the rest.
-        found, j = nearest_compatible(cq, nq, tree, nr, min(8, candidates))
-        rest = np.flatnonzero(~found)
-        if rest.size and candidates > 8:
-            f2, j2 = nearest_compatible(cq[rest], nq[rest], tree, nr, candidates)
-            found[rest[f2]] = True
-            j[rest[f2]] = j2[f2]
+        found, j = _nearest_compatible(cq, nq, tree, nr, threshold, int(candidates))
         return np.flatnonzero(found), j[found]
 
     # Unbalanced trees: built in half the time, queried as fast (measured on 700k centroids).

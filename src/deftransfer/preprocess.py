@@ -44,6 +44,7 @@ from .correspondence import (
     CorrespondenceParams,
     CorrespondenceResult,
     IterationStats,
+    _nearest_compatible,
     compute_correspondence,
     match_triangles,
     pair_coverage,
@@ -870,30 +871,6 @@ def remesh(
 # ----------------------------------------------------------------------------------------------------
 # carrying a correspondence between two triangulations of the same surfaces
 # ----------------------------------------------------------------------------------------------------
-
-
-def _nearest_compatible(cq, nq, tree: cKDTree, nr, radius: float, candidates: int):
-    """For query centroids ``cq`` with unit normals ``nq``: the nearest reference triangle (by centroid,
-    within ``radius``) whose normal is within 90° (``nq · nr > 0``). Returns (found (q,), index (q,))."""
-    q = cq.shape[0]
-    found = np.zeros(q, bool)
-    idx = np.zeros(q, np.int64)
-    todo = np.arange(q)
-    for k in sorted({min(8, candidates), candidates}):
-        if not todo.size:
-            break
-        k = min(k, nr.shape[0])
-        d, j = tree.query(cq[todo], k=k, distance_upper_bound=radius, workers=-1)
-        d, j = d.reshape(todo.size, k), j.reshape(todo.size, k)
-        hit = np.isfinite(d)
-        jj = np.where(hit, j, 0)
-        ok = hit & (np.einsum("ikd,id->ik", nr[jj], nq[todo]) > 0)
-        first = np.argmax(ok, axis=1)
-        got = ok[np.arange(todo.size), first]
-        found[todo[got]] = True
-        idx[todo[got]] = jj[np.arange(todo.size), first][got]
-        todo = todo[~got]
-    return found, idx
 
 
 def _hop(V_from, F_from, V_to, F_to, radius: float, candidates: int) -> np.ndarray:
