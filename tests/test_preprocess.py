@@ -466,6 +466,22 @@ def test_correspond_preprocessed_stores_the_original_source(pair):
         correspond_preprocessed(V_s, F_s, V_t, F_t, M, close_holes=3)
 
 
+def test_clean_then_remesh_equals_remeshing_the_clean_meshes(pair):
+    """With clean=True and a remesh, the meshes are cleaned once (not again inside the resampling):
+    the same pairs as resampling the original clean meshes, which cleans them itself."""
+    V_s, F_s, V_t, F_t, M = pair
+    rng = np.random.default_rng(5)
+    ds = make_dirty(V_s, F_s, rng, hole=False)
+    dtg = make_dirty(V_t, F_t, rng, hole=False)
+    pre = correspond_preprocessed(ds.V, ds.F, dtg.V, dtg.F, M, clean=True, remesh_edge=0.05)
+    ref = correspond_resampled(V_s, F_s, V_t, F_t, M, edge_length=0.05)
+    c = pre.clean_source
+    assert pre.resampled.source.clean_before is None and pre.resampled.target.clean_before is None
+    assert np.array_equal(
+        np.unique(np.c_[np.argsort(c.face_map)[pre.pairs[:, 0]], pre.pairs[:, 1]], axis=0), ref.pairs
+    )
+
+
 # ----------------------------------------------------------------------------------------------------
 # command line
 # ----------------------------------------------------------------------------------------------------

@@ -1065,6 +1065,7 @@ def correspond_resampled(
     method: str = "isotropic",
     iterations: int = 10,
     carry: str = "pairs",
+    clean: bool = True,
 ) -> ResampledCorrespondence:
     """Triangle correspondence computed on resampled copies, carried back to the original meshes.
 
@@ -1089,6 +1090,9 @@ def correspond_resampled(
         ``"pairs"``: :func:`carry_pairs_back`. ``"deformation"``: interpolate the deformed copy of the
         source onto the original source vertices (closest point on the copy, barycentric weights) and
         match the original source and target triangles directly (the correspondence's own last step).
+    clean : bool
+        Clean each mesh before resampling it (:func:`remesh`); False for meshes that are cleaned
+        already (cleaning is idempotent, so this only saves the time).
 
     Returns
     -------
@@ -1113,8 +1117,8 @@ def correspond_resampled(
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     M = validate_markers(markers, V_src.shape[0], V_tgt.shape[0])
     _check_edge_length(edge_length)
-    rs = remesh(V_src, F_src, edge_length=edge_length, method=method, iterations=iterations)
-    rt = remesh(V_tgt, F_tgt, edge_length=edge_length, method=method, iterations=iterations)
+    rs = remesh(V_src, F_src, edge_length=edge_length, method=method, iterations=iterations, clean=clean)
+    rt = remesh(V_tgt, F_tgt, edge_length=edge_length, method=method, iterations=iterations, clean=clean)
     ms, shift_s = _carry_markers(V_src, M[:, 0], rs.V, "source")
     mt, shift_t = _carry_markers(V_tgt, M[:, 1], rt.V, "target")
     Mr = np.c_[ms, mt]
@@ -1321,7 +1325,16 @@ def correspond_preprocessed(
     rc = None
     if remesh_edge is not None:
         rc = correspond_resampled(
-            Vs, Fs, Vt, Ft, M, edge_length=remesh_edge, params=params, progress=progress, carry=carry
+            Vs,
+            Fs,
+            Vt,
+            Ft,
+            M,
+            edge_length=remesh_edge,
+            params=params,
+            progress=progress,
+            carry=carry,
+            clean=not clean,  # cleaned just above: not a second time
         )
         corr, pairs = rc.correspondence, rc.pairs
     else:
