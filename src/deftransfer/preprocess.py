@@ -68,18 +68,6 @@ __all__ = [
     "correspond_preprocessed",
 ]
 
-#: The cleaning filters, in the order :func:`clean_mesh` applies them (pymeshlab names). Hole closing
-#: and orientation are applied only when asked for (both are on by default in the CLI, holes off).
-CLEAN_FILTERS = (
-    "meshing_remove_duplicate_vertices",
-    "meshing_remove_duplicate_faces",
-    "meshing_remove_null_faces",
-    "meshing_repair_non_manifold_edges",
-    "meshing_repair_non_manifold_vertices",
-    "meshing_remove_unreferenced_vertices",
-    "meshing_close_holes",
-    "meshing_re_orient_faces_coherently",
-)
 #: ``"isotropic"``: MeshLab's isotropic explicit remeshing to the target edge length;
 #: ``"decimate"``: quadric edge collapse down to the face count of that edge length (never refines).
 REMESH_METHODS = ("isotropic", "decimate")
@@ -312,6 +300,11 @@ def _clean_steps(
     if orient:
         steps.append(("meshing_re_orient_faces_coherently", {}))
     return steps
+
+
+#: The cleaning filters, in the order :func:`clean_mesh` applies them (pymeshlab names), every
+#: optional one included: small components, hole closing and orientation run only when asked for.
+CLEAN_FILTERS = tuple(name for name, _ in _clean_steps(0, True, True, 0))
 
 
 def _position_keys(V: np.ndarray) -> np.ndarray:
