@@ -179,16 +179,22 @@ def job_transfer(level: int, pairs_file: str, formulation: str, backend: str, re
     }
 
 
-def job_naive(level: int, pairs_file: str, n_poses: int) -> dict:
+def time_naive(Vs, Fs, Vt, Ft, P, X) -> list[float]:
+    """The naive baseline: for every pose of X, assemble and factor the system again (paper
+    formulation, scipy SuperLU), then solve; the time of each pose."""
     from deftransfer.transfer import DeformationTransfer
 
-    Vs, Fs, Vt, Ft, _, X = _data(level, True)
-    P = np.load(pairs_file, allow_pickle=False)
     times = []
-    for Xi in X[:n_poses]:
+    for Xi in X:
         t = time.perf_counter()
         DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation="paper", backend="scipy").transfer(Xi)
         times.append(time.perf_counter() - t)
+    return times
+
+
+def job_naive(level: int, pairs_file: str, n_poses: int) -> dict:
+    Vs, Fs, Vt, Ft, _, X = _data(level, True)
+    times = time_naive(Vs, Fs, Vt, Ft, np.load(pairs_file, allow_pickle=False), X[:n_poses])
     return {
         "level": level,
         "per_pose_s": float(np.median(times)),

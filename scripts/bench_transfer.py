@@ -18,14 +18,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
-import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+
+from bench import _rss_mib, time_naive, time_transfer
 
 
 def _pairs(kind: str):
@@ -43,7 +44,6 @@ def _pairs(kind: str):
 
 def worker(formulation: str, backend: str, pairs_file: str, repeats: int) -> dict:
     """One configuration, in this process (timed as in scripts/bench.py: :func:`bench.time_transfer`)."""
-    from bench import time_transfer
     from deftransfer import datasets
     from deftransfer.transfer import DeformationTransfer
 
@@ -61,28 +61,23 @@ def worker(formulation: str, backend: str, pairs_file: str, repeats: int) -> dic
         "backend": dt.report.backend,
         "n_unknowns": dt.report.n_unknowns,
         **r,
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_rss_mib": _rss_mib(),
     }
 
 
 def naive(pairs_file: str, n_poses: int) -> dict:
     """Baseline: for every pose, assemble and factor the system again (scipy SuperLU), then solve."""
     from deftransfer import datasets
-    from deftransfer.transfer import DeformationTransfer
 
     h, c = datasets.load_horse(), datasets.load_camel()
     P = np.load(pairs_file, allow_pickle=False)["pairs"]
-    times = []
-    for X in h.gallop[:n_poses]:
-        t = time.perf_counter()
-        DeformationTransfer(h.V, h.F, c.V, c.F, P, formulation="paper", backend="scipy").transfer(X)
-        times.append(time.perf_counter() - t)
+    times = time_naive(h.V, h.F, c.V, c.F, P, h.gallop[:n_poses])
     return {
         "formulation": "paper",
         "backend": "scipy (rebuild + refactor per pose)",
         "per_pose_s": float(np.median(times)),
         "per_pose_runs_s": times,
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_rss_mib": _rss_mib(),
     }
 
 
@@ -135,7 +130,7 @@ def main(argv=None) -> int:
         "on a set-up solver, amortized (3 batches per run); first batch = the first batch of a freshly built "
         "solver (it also pays the first touch of its work arrays); naive = rebuild + refactor per pose "
         f"(median of {args.naive_poses} poses). "
-        f"Machine: {platform.machine()}, {platform.python_version()}, {__import__('os').cpu_count()} cores.",
+        f"Machine: {platform.machine()}, {platform.python_version()}, {os.cpu_count()} cores.",
         "",
         "| formulation | backend | unknowns | setup (assembly + factor) | per pose | first batch, per pose | peak RSS | vs naive |",
         "|---|---|---|---|---|---|---|---|",
