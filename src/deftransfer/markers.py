@@ -36,14 +36,13 @@ import json
 import operator
 import os
 import re
-import tempfile
-from contextlib import suppress
 from pathlib import Path
 
 import numpy as np
 import yaml
 
 from ._checks import InputError
+from .io import atomic_write
 
 __all__ = [
     "CANONICAL_HEADER",
@@ -568,12 +567,6 @@ def _canonical_text(markers: np.ndarray, comment: str | None) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _new_file_mode() -> int:
-    umask = os.umask(0)
-    os.umask(umask)
-    return 0o666 & ~umask
-
-
 def write_markers(path: str | os.PathLike, markers, *, comment: str | None = None) -> None:
     """Write markers in the canonical format, atomically.
 
@@ -581,9 +574,8 @@ def write_markers(path: str | os.PathLike, markers, *, comment: str | None = Non
     (0-based)``, then ``comment`` as ``#`` lines (one per line of ``comment``), then ``s t`` per
     pair. :func:`read_markers` reads it back to the identical array.
 
-    The content goes to a temporary file in the same folder, which is flushed, fsync'ed and then
-    renamed over ``path`` (:func:`os.replace`), so ``path`` holds either the old or the new content,
-    never a partial file. On any failure the temporary file is removed.
+    Written through :func:`deftransfer.io.atomic_write`: ``path`` holds either the old or the new
+    content, never a partial file.
 
     Parameters
     ----------
@@ -607,34 +599,11 @@ def write_markers(path: str | os.PathLike, markers, *, comment: str | None = Non
         data = text.encode("utf-8")
     except UnicodeEncodeError as exc:
         raise InputError(f"the marker file comment is not valid text: {exc}") from None
-    p = Path(path)
-    folder = p.parent
-    tmp_name = None
     try:
-        try:
-            mode = p.stat().st_mode & 0o7777
-        except OSError:
-            mode = _new_file_mode()
-        with tempfile.NamedTemporaryFile(
-            "wb", dir=folder, prefix=f".{p.name}.", suffix=".tmp", delete=False
-        ) as f:
-            tmp_name = f.name
+        with atomic_write(path, "wb") as f:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp_name, mode)
-        os.replace(tmp_name, p)
-        tmp_name = None
     except OSError as exc:
         raise InputError(f"cannot write marker file {path}: {exc.strerror or exc}") from exc
-    finally:
-        if tmp_name is not None:
-            with suppress(OSError):
-                os.unlink(tmp_name)
-    # Make the rename itself durable (best effort; not possible on every platform).
-    with suppress(OSError, AttributeError):
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+    except InputError as exc:  # the folder checks of atomic_write: "cannot write PATH: reason"
+        reason = str(exc).removeprefix(f"cannot write {os.fspath(path)}: ")
+        raise InputError(f"cannot write marker file {path}: {reason}") from None
