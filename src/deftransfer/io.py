@@ -328,6 +328,15 @@ class _Text:
     def line(self, i: int) -> bytes:
         return self.data[self.starts[i] : self.ends[i]]
 
+    def bad_token(self, lines: np.ndarray, ok: Callable[[bytes], bool], what: str) -> InputError | None:
+        """The error naming the first token of ``lines`` that ``ok`` refuses ("… is not WHAT"), or
+        None: the slow path, taken after a block of ``lines`` failed to parse as a whole."""
+        for line, chunk in zip(lines.tolist(), self.chunks(lines, 0), strict=True):
+            for t in chunk.split():
+                if not ok(t):
+                    return self.fail(line, f"{_snippet(t)!r} is not {what}")
+        return None
+
     def chunks(self, lines: np.ndarray, skip: int) -> list[bytes]:
         """The content of ``lines`` from ``skip`` bytes after their first token start to their end."""
         d = self.data
@@ -644,11 +653,7 @@ def _read_off(data: bytes, shown: str, polygons: str) -> tuple[np.ndarray, np.nd
     if vals is None:  # optional face colours may be floats
         vals = _numbers(blk, np.float64, int(counts.sum()))
     if vals is None:
-        for line, chunk in zip(fl.tolist(), T.chunks(fl, 0), strict=True):
-            for t in chunk.split():
-                if not _is_float(t):
-                    raise T.fail(line, f"{_snippet(t)!r} is not a number")
-        raise InputError(f"{prefix}: could not parse the faces")  # pragma: no cover
+        raise T.bad_token(fl, _is_float, "a number") or InputError(f"{prefix}: could not parse the faces")
     off = np.cumsum(counts) - counts
     kk = vals[off]
     ok = np.isfinite(kk) & (kk == np.round(kk)) & (kk >= 0)
@@ -812,11 +817,9 @@ def _ply_ascii_element(
     _, counts = _tokens_per_line(blk, lines.size)
     vals = _numbers(blk, np.float64, int(counts.sum()))
     if vals is None:
-        for line, chunk in zip(lines.tolist(), T.chunks(lines, 0), strict=True):
-            for t in chunk.split():
-                if not _is_float(t):
-                    raise T.fail(line, f"{_snippet(t)!r} is not a number")
-        raise InputError(f"{prefix}: could not parse the '{el.name}' elements")  # pragma: no cover
+        raise T.bad_token(lines, _is_float, "a number") or InputError(
+            f"{prefix}: could not parse the '{el.name}' elements"
+        )
     out: dict[str, Any] = {}
     n_props = len(el.props)
     lists = [i for i, p in enumerate(el.props) if p[2] is not None]
@@ -1554,11 +1557,7 @@ def read_triangle_pairs(path: PathLike) -> np.ndarray:
         raise T.fail(i, f"expected 2 fields (source triangle, target triangle), found {int(T.ntok[i])}")
     vals = _numbers(T.block(ne, 0), np.int64, 2 * ne.size)
     if vals is None:
-        for line, chunk in zip(ne.tolist(), T.chunks(ne, 0), strict=True):
-            for t in chunk.split():
-                if not _is_int(t):
-                    raise T.fail(line, f"{_snippet(t)!r} is not an integer")
-        raise InputError(f"{prefix}: could not parse the pairs")  # pragma: no cover
+        raise T.bad_token(ne, _is_int, "an integer") or InputError(f"{prefix}: could not parse the pairs")
     P = vals.reshape(-1, 2)
     neg = (P < 0).any(axis=1)
     if neg.any():
