@@ -18,11 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
+from deftransfer.viz import SOURCE_COLOR, TARGET_COLOR
+
 #: Marker file of the figures (the original horse → camel set).
 MARKERS = "Golevka/horse_camel.cons"
-#: Colours of the meshes (as in deftransfer.viz).
-HORSE_COLOR = (0.85, 0.62, 0.38)
-CAMEL_COLOR = (0.55, 0.65, 0.85)
+#: Colours of the meshes: the views' source and target colours.
+HORSE_COLOR, CAMEL_COLOR = SOURCE_COLOR, TARGET_COLOR
 #: PNGs are kept below this size (bytes) so that they can be committed.
 MAX_PNG_BYTES = 300_000
 

@@ -80,6 +80,9 @@ NAME_TARGET_POSE = "target pose"
 #: Colour of triangles that are in no pair of the correspondence (a dark grey: the position colours
 #: of :func:`position_colors` keep every channel ≥ 0.2, so the two never meet).
 UNMATCHED_COLOR = (0.08, 0.08, 0.08)
+#: Colours of the source (and deformed source) and of the target meshes.
+SOURCE_COLOR = (0.85, 0.62, 0.38)
+TARGET_COLOR = (0.55, 0.65, 0.85)
 
 #: Gap between side-by-side meshes, as a fraction of the largest mesh extent along the layout axis.
 LAYOUT_GAP = 0.15
@@ -438,10 +441,7 @@ def match_colors(
     cs = position_colors(V_src, F_src)
     cnt_s = np.bincount(pairs[:, 0], minlength=m_s)
     cnt_t = np.bincount(pairs[:, 1], minlength=m_t)
-    ct = np.zeros((m_t, 3))
-    for k in range(3):
-        ct[:, k] = np.bincount(pairs[:, 1], weights=cs[pairs[:, 0], k], minlength=m_t)
-    np.divide(ct, cnt_t[:, None], out=ct, where=cnt_t[:, None] > 0)
+    ct = np.stack([scatter_to_faces(cs[pairs[:, 0], k], pairs[:, 1], m_t, "mean") for k in range(3)], axis=1)
     ct[cnt_t == 0] = UNMATCHED_COLOR
     cs = cs.copy()
     cs[cnt_s == 0] = UNMATCHED_COLOR
@@ -1139,9 +1139,9 @@ def show_meshes(
     _, lay = _side_axes(V_tgt)
     offs = layout_offsets([_box(V) for _, V, _ in meshes], lay)
     colors = {
-        NAME_SOURCE: (0.85, 0.62, 0.38),
-        NAME_TARGET: (0.55, 0.65, 0.85),
-        NAME_DEFORMED: (0.85, 0.62, 0.38),
+        NAME_SOURCE: SOURCE_COLOR,
+        NAME_TARGET: TARGET_COLOR,
+        NAME_DEFORMED: SOURCE_COLOR,
     }
     out = {}
     for (name, V, F), o in zip(meshes, offs):
@@ -1259,7 +1259,7 @@ def show_transforms(
         boxes.append(_box(V_tgt_def))
     _, lay = _side_axes(V_src_def)
     offs = layout_offsets(boxes, lay)
-    m = _register_mesh(NAME_SOURCE_POSE, V_src_def + offs[0], F_src, color=(0.85, 0.62, 0.38))
+    m = _register_mesh(NAME_SOURCE_POSE, V_src_def + offs[0], F_src, color=SOURCE_COLOR)
     vec = np.zeros_like(ft.rotation)
     keep = subsample(F_src.shape[0], max_vectors, weights=geo.double_areas(np.asarray(V_src, float), F_src))
     vec[keep] = ft.rotation[keep]
@@ -1291,7 +1291,7 @@ def show_transforms(
         per_face = scatter_to_faces(res, P[:, 1], F_tgt.shape[0], "max")
         matched = np.bincount(P[:, 1], minlength=F_tgt.shape[0]) > 0
         t = _register_mesh(
-            NAME_TARGET_POSE, np.asarray(V_tgt_def, float) + offs[1], F_tgt, color=(0.55, 0.65, 0.85)
+            NAME_TARGET_POSE, np.asarray(V_tgt_def, float) + offs[1], F_tgt, color=TARGET_COLOR
         )
         t.add_scalar_quantity(
             "residual ‖S − T‖_F",
@@ -1377,8 +1377,8 @@ def play_sequence(
         Xs, _ = as_poses(Xs, Xs.shape[-2], "frames_src")
         if Xs.shape[0] != Xt.shape[0]:
             raise InputError(f"frames_src has {Xs.shape[0]} frames but frames_tgt has {Xt.shape[0]}")
-        items.append((NAME_SOURCE_POSE, Xs, as_faces(F_src, Xs.shape[1], "F_src"), (0.85, 0.62, 0.38)))
-    items.append((NAME_TARGET_POSE, Xt, F_tgt, (0.55, 0.65, 0.85)))
+        items.append((NAME_SOURCE_POSE, Xs, as_faces(F_src, Xs.shape[1], "F_src"), SOURCE_COLOR))
+    items.append((NAME_TARGET_POSE, Xt, F_tgt, TARGET_COLOR))
     _, lay = _side_axes(Xt[0])
     offs = layout_offsets([_box(X) for _, X, _, _ in items], lay)
     meshes = []
@@ -1534,8 +1534,8 @@ def pick_markers(
             session.load(path)
     _, lay = _side_axes(V_tgt)
     offs = layout_offsets([_box(V_src), _box(V_tgt)], lay)
-    _register_mesh(NAME_SOURCE, V_src, F_src, color=(0.85, 0.62, 0.38))
-    _register_mesh(NAME_TARGET, V_tgt + offs[1], F_tgt, color=(0.55, 0.65, 0.85))
+    _register_mesh(NAME_SOURCE, V_src, F_src, color=SOURCE_COLOR)
+    _register_mesh(NAME_TARGET, V_tgt + offs[1], F_tgt, color=TARGET_COLOR)
     picker = MarkerPicker(session, V_src, F_src, V_tgt, F_tgt, offs[1], os.fspath(path))
     _callbacks.append(picker)
     return picker
