@@ -148,18 +148,34 @@ def save_png(img: np.ndarray, path: Path, max_bytes: int = MAX_PNG_BYTES) -> Pat
             return im
         return im.resize((round(im.width * f), round(im.height * f)), Image.Resampling.LANCZOS)
 
-    for f in (1.0, 0.9, 0.8, 0.7):
-        data = encode(scaled(f))
-        if len(data) <= max_bytes:
-            path.write_bytes(data)
-            return path
-    f = 1.0
-    while True:
-        data = encode(scaled(f).quantize(colors=256, method=Image.Quantize.MAXCOVERAGE))
-        if len(data) <= max_bytes:
-            path.write_bytes(data)
-            return path
-        f *= 0.85
+    def candidates():
+        for f in (1.0, 0.9, 0.8, 0.7):
+            yield encode(scaled(f))
+        f = 1.0
+        while True:
+            yield encode(scaled(f).quantize(colors=256, method=Image.Quantize.MAXCOVERAGE))
+            f *= 0.85
+
+    data = next(d for d in candidates() if len(d) <= max_bytes)
+    from deftransfer.io import atomic_write
+
+    with atomic_write(path, "wb") as fh:
+        fh.write(data)
+    return path
+
+
+def save_figure(f, path: Path, dpi: int = 100) -> Path:
+    """Save a matplotlib figure as a PNG through :func:`save_png` (and close it); say so."""
+    import matplotlib.pyplot as plt
+    from PIL import Image
+
+    buf = io.BytesIO()
+    f.savefig(buf, format="png", dpi=dpi, facecolor="white")
+    plt.close(f)
+    buf.seek(0)
+    p = save_png(np.asarray(Image.open(buf).convert("RGB")), path)
+    say(f"wrote {p} ({describe(p)})")
+    return p
 
 
 def describe(path: Path) -> str:

@@ -15,7 +15,6 @@ the paper).
 
 from __future__ import annotations
 
-import io
 import sys
 
 import numpy as np
@@ -76,15 +75,7 @@ def main(argv=None) -> int:
     cb.set_label("distance to the paper's camel-NN ÷ bounding-box diagonal", fontsize=9)
     cb.ax.tick_params(labelsize=8)
     f.subplots_adjust(left=0.005, right=0.94, top=0.94, bottom=0.01)
-    buf = io.BytesIO()
-    f.savefig(buf, format="png", dpi=dpi, facecolor="white")
-    plt.close(f)
-    from PIL import Image
-
-    buf.seek(0)
-    img = np.asarray(Image.open(buf).convert("RGB"))
-    path = fig.save_png(img, args.out / "fig_error.png")
-    fig.say(f"wrote {path} ({fig.describe(path)})")
+    fig.save_figure(f, args.out / "fig_error.png", dpi)
     return 0
 
 

@@ -16,7 +16,6 @@ does not make them.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import sys
 from pathlib import Path
@@ -89,22 +88,9 @@ def main(argv=None) -> int:
     for a in (a1, a2):
         a.set_xticks(x, labels, fontsize=8)
         a.spines[["top", "right"]].set_visible(False)
-    _write(f, args.out / "fig_performance.png")
-    return 0
-
-
-def _write(f, path: Path) -> None:
-    """Save the matplotlib figure f as a PNG through the figures' size-checked writer."""
-    import matplotlib.pyplot as plt
-    from PIL import Image
-
     f.tight_layout()
-    buf = io.BytesIO()
-    f.savefig(buf, format="png", dpi=100, facecolor="white")
-    plt.close(f)
-    buf.seek(0)
-    p = fig.save_png(np.asarray(Image.open(buf).convert("RGB")), path)
-    fig.say(f"wrote {p} ({fig.describe(p)})")
+    fig.save_figure(f, args.out / "fig_performance.png")
+    return 0
 
 
 def scaling(path: Path, out: Path) -> int:
@@ -147,7 +133,8 @@ def scaling(path: Path, out: Path) -> int:
     a.set_title("growth with the mesh size: time ∝ faces^k (least squares on log-log)", fontsize=9)
     a.legend(fontsize=8, frameon=False)
     a.spines[["top", "right"]].set_visible(False)
-    _write(f, out / "fig_scaling.png")
+    f.tight_layout()
+    fig.save_figure(f, out / "fig_scaling.png")
     return 0
 
 
