@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -16,11 +17,12 @@ from _meshes import bend, icosphere
 from deftransfer import geometry as geo
 from deftransfer.cli import main
 from deftransfer.errors import InputError
-from deftransfer.io import load_correspondence, read_mesh, save_correspondence, write_mesh
+from deftransfer.io import check_output_path, load_correspondence, read_mesh, save_correspondence, write_mesh
 from deftransfer.io.npzseq import read_npz_sequence, write_npz_sequence
 from deftransfer.io.sequences import (
     BlendshapeSet,
     load_sequence,
+    output_kind,
     read_blendshapes,
     read_sequence,
     write_blendshapes,
@@ -163,6 +165,71 @@ def test_bad_sequence_input_exit_2_nothing_written(corr, capsys, make, match):
     code, _, err = run(capsys, "transfer", d / "c.npz", d / "bad.npz", "-o", d / "out.usdc")
     assert code == 2 and err.startswith("error: ") and match in err and err.count("\n") == 1
     assert not (d / "out.usdc").exists() and not [f for f in os.listdir(d) if f.endswith(".tmp.usdc")]
+
+
+def _kind_samples(d, Vs, Fs, X) -> dict:
+    """One file of every kind an output may meet: the three one-file outputs and others."""
+    write_sequence(d / "k.npz", X, Fs)
+    write_sequence(d / "k.usdc", X, Fs)
+    write_sequence(d / "k.usda", X, Fs)
+    write_blendshapes(d / "k.glb", _source_set(Vs, Fs))
+    write_blendshapes(d / "k.gltf", _source_set(Vs, Fs))
+    (d / "k.json").write_text('{"asset": "a JSON file, not glTF"}\n')
+    (d / "k.txt").write_text("my notes\n")
+    return {
+        "npz-sequence": [d / "k.npz"],
+        "usd": [d / "k.usdc", d / "k.usda"],
+        "gltf": [d / "k.glb", d / "k.gltf"],
+        None: [d / "c.npz", d / "pose-1.obj", d / "k.json", d / "k.txt"],
+    }
+
+
+def test_each_output_kind_accepts_its_own_files_only(corr):
+    """A file written by each writer passes its own kind's content check and fails every other's."""
+    d, (Vs, Fs, Vt, Ft, P), X = corr
+    samples = _kind_samples(d, Vs, Fs, X)
+    words = {"npz-sequence": "a sequence (.npz) file", "usd": "a USD layer", "gltf": "a glTF file"}
+    for kind, desc in words.items():
+        assert output_kind(samples[kind][0]) == kind
+        for other, files in samples.items():
+            for f in files:
+                if other == kind:
+                    check_output_path(f, kind=kind)
+                else:
+                    with pytest.raises(InputError, match=f"it exists and is not {re.escape(desc)}"):
+                        check_output_path(f, kind=kind)
+
+
+@pytest.mark.parametrize(
+    "command, out, existing",
+    [
+        ("transfer", "out.npz", "c.npz"),  # a correspondence archive is not a sequence archive
+        ("transfer", "out.usdc", "k.txt"),
+        ("transfer", "out.usda", "k.npz"),
+        ("blendshapes", "out.glb", "k.usdc"),
+        ("blendshapes", "out.gltf", "k.json"),
+        ("blendshapes", "out.usda", "k.glb"),
+    ],
+)
+def test_overwrite_never_replaces_a_file_of_another_kind(corr, capsys, command, out, existing):
+    d, (Vs, Fs, Vt, Ft, P), X = corr
+    _kind_samples(d, Vs, Fs, X)
+    write_blendshapes(d / "set.glb", _source_set(Vs, Fs))
+    data = (d / existing).read_bytes()
+    (d / out).write_bytes(data)
+    source = d / ("pose-1.obj" if command == "transfer" else "set.glb")
+    corr_file = d / "c.npz" if existing != "c.npz" else d / "c2.npz"
+    corr_file.write_bytes((d / "c.npz").read_bytes())
+    code, _, err = run(capsys, command, corr_file, source, "-o", d / out, "--overwrite")
+    assert code == 2 and err.startswith("error: ") and err.count("\n") == 1 and "Traceback" not in err
+    assert f"{out}: it exists and is not a" in err
+    assert (d / out).read_bytes() == data and not [f for f in os.listdir(d) if f.endswith(".tmp")]
+    # A file of the output's own kind is replaced, as asked (a USD text layer by a crate, and so on).
+    other = {"npz": "k.npz", "usdc": "k.usda", "usda": "k.usdc", "glb": "k.gltf", "gltf": "k.glb"}
+    (d / out).write_bytes((d / other[out.rsplit(".", 1)[1]]).read_bytes())
+    code, _, err = run(capsys, command, corr_file, source, "-o", d / out, "--overwrite")
+    assert code == 0, err
+    assert output_kind(d / out) is not None and (d / out).read_bytes() != data
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -1338,14 +1338,16 @@ def transfer_sequence(
         ``replaced`` (pose name → source gradients replaced by the robust check).
     """
     from .io import check_output_path
-    from .io.sequences import is_sequence_file, write_sequence
+    from .io.sequences import is_sequence_file, output_kind, write_sequence
 
     say, out = log or _quiet, Path(output)
     single = is_sequence_file(out)
     stats: dict[str, Any] = {"formulation": formulation, "weighting": weighting, "output": str(out)}
     idle = {"n_poses": 0, "factor_s": 0.0, "per_pose_s": 0.0, "backend": None}
     if single:
-        check_output_path(out, inputs=[*pose_paths, *inputs, getattr(corr, "path", None)])
+        check_output_path(
+            out, inputs=[*pose_paths, *inputs, getattr(corr, "path", None)], kind=output_kind(out)
+        )
         if stats_path and os.path.realpath(stats_path) == os.path.realpath(out):
             raise InputError(f"cannot write {stats_path}: it is also the output; choose another name")
         if out.exists() and not overwrite:
@@ -1493,7 +1495,14 @@ def blendshapes_files(
     ``V_tgt + (DT(V_src + D_k) − V_tgt)``, the neutral written is the correspondence's target rest.
     """
     from .io import check_output_path, load_correspondence
-    from .io.sequences import DEFAULT_SPARSE_TOL, BlendshapeSet, read_blendshapes, set_kind, write_blendshapes
+    from .io.sequences import (
+        DEFAULT_SPARSE_TOL,
+        BlendshapeSet,
+        output_kind,
+        read_blendshapes,
+        set_kind,
+        write_blendshapes,
+    )
 
     say, out = log or _quiet, Path(output)
     if stats_path:
@@ -1501,7 +1510,7 @@ def blendshapes_files(
     corr = load_correspondence(correspondence)
     stats: dict[str, Any] = {"output": str(out), "formulation": formulation, "weighting": weighting}
     if set_kind(out) != "folder":
-        check_output_path(out, inputs=(correspondence, source_set))
+        check_output_path(out, inputs=(correspondence, source_set), kind=output_kind(out))
         if out.exists() and not overwrite:
             say(f"{out} exists already: skipping (use --overwrite to replace it)")
             return {**stats, "n_shapes": 0, "n_skipped": 1}

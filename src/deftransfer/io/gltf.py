@@ -24,6 +24,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import re
 import struct
 from pathlib import Path
 from typing import Any
@@ -32,10 +33,10 @@ import numpy as np
 
 from .._checks import as_mesh
 from ..errors import InputError, MissingDependencyError
-from ._atomic import atomic_write
+from ._atomic import add_output_kind, atomic_write
 from .npzseq import check_names
 
-__all__ = ["GLTF_EXTENSIONS", "write_gltf_blendshapes", "read_gltf_blendshapes"]
+__all__ = ["GLTF_EXTENSIONS", "OUTPUT_KIND", "write_gltf_blendshapes", "read_gltf_blendshapes"]
 
 #: File extensions of glTF 2.0 files (binary, JSON).
 GLTF_EXTENSIONS = (".glb", ".gltf")
@@ -45,6 +46,21 @@ _FLOAT, _UINT = 5126, 5125
 _COMPONENTS = {5120: "i1", 5121: "u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _GLB_MAGIC, _JSON_CHUNK, _BIN_CHUNK = b"glTF", 0x4E4F534A, 0x004E4942
+#: The output kind (:func:`~deftransfer.io.check_output_path`) of a glTF file.
+OUTPUT_KIND = "gltf"
+#: Bytes of an existing ``.gltf`` searched for the ``"asset"`` object every glTF document has.
+_PROBE_BYTES = 1 << 20
+_ASSET_OBJECT = re.compile(rb'"asset"\s*:\s*\{')
+
+
+def _looks_like_gltf(fh) -> bool:
+    """Whether the open file is a ``.glb`` (its magic) or a JSON object with an ``"asset"`` object in
+    its first MiB (a ``.gltf``): what a glTF output may replace."""
+    head = fh.read(_PROBE_BYTES)
+    return head[:4] == _GLB_MAGIC or (head.lstrip()[:1] == b"{" and _ASSET_OBJECT.search(head) is not None)
+
+
+add_output_kind(OUTPUT_KIND, _looks_like_gltf, "a glTF file")
 
 
 def _pygltflib():

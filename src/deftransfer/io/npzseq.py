@@ -29,12 +29,27 @@ import numpy as np
 
 from .._checks import as_mesh
 from ..errors import InputError
-from ._atomic import atomic_write
+from ._atomic import add_output_kind, atomic_write
 
-__all__ = ["SEQUENCE_FORMAT", "read_npz_sequence", "write_npz_sequence", "default_names"]
+__all__ = ["SEQUENCE_FORMAT", "OUTPUT_KIND", "read_npz_sequence", "write_npz_sequence", "default_names"]
 
 #: Value of the ``format`` entry of a sequence archive.
 SEQUENCE_FORMAT = "deftransfer-sequence"
+#: The output kind (:func:`~deftransfer.io.check_output_path`) of a sequence archive.
+OUTPUT_KIND = "npz-sequence"
+
+
+def _looks_like_npz_sequence(fh) -> bool:
+    """Whether the open file is a zip archive with the two arrays a sequence needs (``points``,
+    ``faces``): what an output sequence archive may replace."""
+    try:
+        with zipfile.ZipFile(fh) as zf:
+            return {"points.npy", "faces.npy"} <= set(zf.namelist())
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError):
+        return False
+
+
+add_output_kind(OUTPUT_KIND, _looks_like_npz_sequence, "a sequence (.npz) file")
 
 
 def default_names(T: int) -> list[str]:

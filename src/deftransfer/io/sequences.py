@@ -25,6 +25,7 @@ import numpy as np
 
 from .._checks import as_mesh
 from ..errors import InputError
+from . import gltf, npzseq, usd
 from ._dispatch import MESH_EXTENSIONS, read_mesh, write_mesh
 from .gltf import GLTF_EXTENSIONS, read_gltf_blendshapes, write_gltf_blendshapes
 from .npzseq import check_names, read_npz_sequence, write_npz_sequence
@@ -45,6 +46,7 @@ __all__ = [
     "BlendshapeSet",
     "is_sequence_file",
     "set_kind",
+    "output_kind",
     "load_sequence",
     "read_sequence",
     "read_sequence_with_info",
@@ -76,6 +78,22 @@ def set_kind(path: str | os.PathLike) -> str:
     """
     ext = Path(os.fspath(path)).suffix.lower()
     return "gltf" if ext in GLTF_EXTENSIONS else "usd" if ext in USD_EXTENSIONS else "folder"
+
+
+def output_kind(path: str | os.PathLike) -> str | None:
+    """The output kind (:func:`~deftransfer.io.check_output_path`) of a one-file sequence or set at
+    ``path``, by its extension: an existing file there may be replaced only by a file of its kind.
+    None for a folder or a mesh file.
+
+    >>> output_kind("gallop.npz"), output_kind("gallop.usdc"), output_kind("face.glb"), output_kind("out")
+    ('npz-sequence', 'usd', 'gltf', None)
+    """
+    ext = Path(os.fspath(path)).suffix.lower()
+    if ext == ".npz":
+        return npzseq.OUTPUT_KIND
+    if ext in USD_EXTENSIONS:
+        return usd.OUTPUT_KIND
+    return gltf.OUTPUT_KIND if ext in GLTF_EXTENSIONS else None
 
 
 def load_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, list[str], dict]:

@@ -34,11 +34,12 @@ import numpy as np
 
 from .._checks import as_mesh
 from ..errors import InputError, MissingDependencyError
-from ._atomic import atomic_write, check_output_path
+from ._atomic import add_output_kind, atomic_write, check_output_path
 from .npzseq import check_names, default_names
 
 __all__ = [
     "USD_EXTENSIONS",
+    "OUTPUT_KIND",
     "DEFAULT_SPARSE_TOL",
     "write_usd_sequence",
     "read_usd_sequence",
@@ -50,6 +51,19 @@ __all__ = [
 USD_EXTENSIONS = (".usd", ".usda", ".usdc")
 #: Default sparsity threshold of blendshape offsets, × the neutral's bounding-box diagonal.
 DEFAULT_SPARSE_TOL = 1e-6
+#: The output kind (:func:`~deftransfer.io.check_output_path`) of a USD layer.
+OUTPUT_KIND = "usd"
+#: How a USD layer starts: the binary crate's magic, or the text format's header.
+_CRATE_MAGIC, _USDA_HEADER = b"PXR-USDC", b"#usda "
+
+
+def _looks_like_usd(fh) -> bool:
+    """Whether the open file starts as a USD layer does (crate or text): what a USD output may replace."""
+    head = fh.read(8)
+    return head == _CRATE_MAGIC or head.startswith(_USDA_HEADER)
+
+
+add_output_kind(OUTPUT_KIND, _looks_like_usd, "a USD layer")
 
 
 def _pxr():
