@@ -192,3 +192,29 @@ def test_mistyped_points_are_a_one_line_error(tmp_path):
     with pytest.raises(InputError, match="mistyped.usda: ") as exc:
         read_usd_sequence(p)
     assert "\n" not in str(exc.value)
+
+
+def test_crate_export_is_atomic_keeps_permissions_and_fits_name_max(tmp_path, rng, monkeypatch):
+    """The crate is exported beside the destination and renamed onto it: an existing file's mode is
+    kept, a new one gets 0o666 minus the umask, a name of NAME_MAX bytes works (USD's own temporary
+    name beside ours fits), and a failed export leaves the old file and no temporary."""
+    from deftransfer.io import _atomic
+
+    V, F, X = _frames(rng, 2)
+    p = tmp_path / "s.usdc"
+    p.write_bytes(b"PXR-USDC")
+    os.chmod(p, 0o640)
+    write_usd_sequence(p, X, F)
+    assert os.stat(p).st_mode & 0o777 == 0o640 and np.abs(read_usd_sequence(p)[0] - X).max() <= _f32_tol(X)
+    fresh = tmp_path / "new.usd"
+    write_usd_sequence(fresh, X, F)
+    assert os.stat(fresh).st_mode & 0o777 == 0o666 & ~_atomic._umask()
+    longest = tmp_path / ("x" * (_atomic.name_max(tmp_path) - len(".usdc")) + ".usdc")
+    write_usd_sequence(longest, X, F)
+    assert read_usd_sequence(longest)[0].shape == X.shape
+    before = p.read_bytes()
+    monkeypatch.setattr(Sdf.Layer, "Export", lambda self, path, *a, **k: False)
+    with pytest.raises(InputError, match=r"s\.usdc: USD could not export the layer"):
+        write_usd_sequence(p, 2 * X, F)
+    assert p.read_bytes() == before
+    assert sorted(os.listdir(tmp_path)) == sorted(["s.usdc", "new.usd", longest.name])

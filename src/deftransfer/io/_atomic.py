@@ -307,25 +307,11 @@ def atomic_write(
         raise InputError(f"atomic_write: mode should be 'w' or 'wb', got {mode!r}")
     shown = os.fspath(path)
     target = Path(shown)
-    _check_output_folder(shown, target)
-    check_destination(shown)
-    folder = target.parent
-    prefix = _temp_prefix(target.name, name_max(folder))
+    prefix = _prepare(shown, target, 0)
     fd, tmp = -1, None
     owned = False  # whether a file object has taken over fd (and closes it)
     try:
-        try:
-            fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=folder)
-        except PermissionError:
-            raise InputError(
-                f"cannot write {shown}: folder {os.fspath(folder) or '.'} is not writable"
-            ) from None
-        try:
-            file_mode = stat.S_IMODE(os.stat(target).st_mode)
-        except OSError:
-            file_mode = 0o666 & ~_umask()
-        with contextlib.suppress(OSError):
-            os.chmod(tmp, file_mode)
+        fd, tmp = _new_temporary(shown, target, prefix, "")
         if mode == "wb":
             f = os.fdopen(fd, "wb")
         else:
@@ -335,21 +321,122 @@ def atomic_write(
             yield f
             f.flush()
             os.fsync(f.fileno())
-        check_destination(shown)  # a link or device put there while writing is refused, not replaced
-        os.replace(tmp, target)
+        _replace(shown, tmp, target)
     except BaseException:
         if not owned and fd >= 0:
             with contextlib.suppress(OSError):
                 os.close(fd)
-        with contextlib.suppress(OSError):
-            if tmp is not None:
-                os.unlink(tmp)
-            else:
-                for name in os.listdir(folder):
-                    if name.startswith(prefix) and name.endswith(".tmp"):
-                        os.unlink(folder / name)
+        _remove_temporary(target.parent, tmp, prefix)
         raise
-    # Make the rename itself durable (best effort: not every platform / file system allows it).
+    _sync_folder(target.parent)
+
+
+#: Bytes left free in a temporary name handed to a writer: room for the writer's own temporary name
+#: beside it (USD writes ``<name without extension>.XXXXXX`` and renames it onto the path given).
+_EXPORT_RESERVE = 8
+
+
+@contextlib.contextmanager
+def atomic_path(path: PathLike, suffix: str = "") -> Iterator[str]:
+    """Write a file all-or-nothing through a library that writes only to a path of its own choosing.
+
+    Yields the name of an empty temporary file in the target's folder (ending in ``.tmp`` +
+    ``suffix``, so that a writer which picks the format by extension sees it); the body writes that
+    file (replacing it, as exporters do, is fine; the name leaves room in NAME_MAX for the writer's
+    own temporary name beside it). On success it is fsync'ed and renamed onto
+    ``path``, under the same policy as :func:`atomic_write` (permissions, refusal of links, devices
+    and folders, examined again just before the rename); if the body raises, the temporary file is
+    deleted and ``path`` is left as it was.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The file to write.
+    suffix : str
+        The temporary name's ending after ``.tmp``, e.g. ``".usdc"``.
+
+    Yields
+    ------
+    str
+        The temporary file's path.
+
+    Raises
+    ------
+    InputError
+        As :func:`atomic_write`; also when the body leaves no file at the temporary path.
+    """
+    shown = os.fspath(path)
+    target = Path(shown)
+    prefix = _prepare(shown, target, _EXPORT_RESERVE + len(os.fsencode(suffix)))
+    tmp = None
+    try:
+        fd, tmp = _new_temporary(shown, target, prefix, suffix)
+        os.close(fd)
+        yield tmp
+        try:
+            out = os.open(tmp, os.O_RDONLY)
+        except FileNotFoundError:
+            raise InputError(f"cannot write {shown}: the writer left no file") from None
+        try:
+            os.fsync(out)
+        finally:
+            os.close(out)
+        with contextlib.suppress(OSError):
+            os.chmod(tmp, _file_mode(target))
+        _replace(shown, tmp, target)
+    except BaseException:
+        _remove_temporary(target.parent, tmp, prefix)
+        raise
+    _sync_folder(target.parent)
+
+
+def _file_mode(target: Path) -> int:
+    """The permissions of the file being replaced, or what ``open`` would give a new one."""
+    try:
+        return stat.S_IMODE(os.stat(target).st_mode)
+    except OSError:
+        return 0o666 & ~_umask()
+
+
+def _prepare(shown: str, target: Path, reserve: int) -> str:
+    """The checks of the output policy; the prefix of the temporary name (see :func:`_temp_prefix`),
+    cut so that the name fits NAME_MAX with ``reserve`` bytes to spare."""
+    _check_output_folder(shown, target)
+    check_destination(shown)
+    return _temp_prefix(target.name, name_max(target.parent) - reserve)
+
+
+def _new_temporary(shown: str, target: Path, prefix: str, suffix: str) -> tuple[int, str]:
+    """A new temporary file beside ``target``, with the permissions the output will have: its
+    descriptor and name."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=".tmp" + suffix, dir=target.parent)
+    except PermissionError:
+        folder = os.fspath(target.parent) or "."
+        raise InputError(f"cannot write {shown}: folder {folder} is not writable") from None
+    with contextlib.suppress(OSError):
+        os.chmod(tmp, _file_mode(target))
+    return fd, tmp
+
+
+def _replace(shown: str, tmp: str, target: Path) -> None:
+    check_destination(shown)  # a link or device put there while writing is refused, not replaced
+    os.replace(tmp, target)
+
+
+def _remove_temporary(folder: Path, tmp: str | None, prefix: str) -> None:
+    """Delete the temporary file (found by its prefix if mkstemp was interrupted before returning)."""
+    with contextlib.suppress(OSError):
+        if tmp is not None:
+            os.unlink(tmp)
+        else:
+            for name in os.listdir(folder):
+                if name.startswith(prefix) and ".tmp" in name:
+                    os.unlink(folder / name)
+
+
+def _sync_folder(folder: Path) -> None:
+    """Make the rename itself durable (best effort: not every platform / file system allows it)."""
     with contextlib.suppress(OSError, AttributeError):
         dfd = os.open(folder, os.O_RDONLY)
         try:

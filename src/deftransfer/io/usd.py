@@ -25,7 +25,6 @@ triangles; the mesh's transform is not applied (points are read in the mesh's ow
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,7 @@ import numpy as np
 
 from .._checks import as_mesh
 from ..errors import InputError, MissingDependencyError
-from ._atomic import add_output_kind, atomic_write, check_output_path
+from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
 from .npzseq import check_names, default_names
 
 __all__ = [
@@ -113,24 +112,24 @@ def _plain(v: Any):
 
 
 def _export_atomic(layer, path: str | os.PathLike) -> None:
-    """Write ``layer`` to ``path`` all-or-nothing (through :func:`~deftransfer.io.atomic_write`).
+    """Write ``layer`` to ``path`` all-or-nothing.
 
-    A text layer is exported to a string; a binary (crate) layer, which USD writes only to a path, is
-    exported to a private temporary folder first and its bytes copied into the atomic write.
+    A text layer is exported to a string and written through :func:`~deftransfer.io.atomic_write`; a
+    binary (crate) layer, which USD writes only to a path, is exported straight to the temporary file
+    of :func:`~deftransfer.io._atomic.atomic_path` (named with the destination's extension, which
+    chooses USD's format), which is then fsync'ed and renamed onto ``path``.
     """
     shown = os.fspath(path)
     check_output_path(shown)
     ext = Path(shown).suffix.lower()
     if ext == ".usda":
         data = layer.ExportToString().encode("utf-8")
-    else:
-        with tempfile.TemporaryDirectory(prefix="deftransfer-usd-") as tmp:
-            scratch = Path(tmp) / f"layer{ext}"
-            if not layer.Export(os.fspath(scratch)):
-                raise InputError(f"cannot write {shown}: USD could not export the layer")
-            data = scratch.read_bytes()
-    with atomic_write(shown, "wb") as f:
-        f.write(data)
+        with atomic_write(shown, "wb") as f:
+            f.write(data)
+        return
+    with atomic_path(shown, suffix=ext) as tmp:
+        if not layer.Export(tmp):
+            raise InputError(f"cannot write {shown}: USD could not export the layer")
 
 
 def _new_layer(root_type: str, meta: dict | None):
