@@ -26,7 +26,6 @@ import zipfile
 from typing import IO, Any
 
 import numpy as np
-import yaml
 
 from .._checks import InputError
 
@@ -238,27 +237,40 @@ def json_loads_bounded(text: str, name: str, *, max_depth: int = MAX_JSON_DEPTH)
     return json.loads(text)
 
 
-class _NoAliasLoader(yaml.SafeLoader):
-    """``yaml.SafeLoader`` that refuses aliases (``*name``), so no expansion bomb can be built, and
-    nesting deeper than :data:`MAX_JSON_DEPTH`."""
+def _compose_node(self, parent, index):  # PyYAML's signature
+    """``compose_node`` of the no-alias loader: refuses aliases (``*name``), so no expansion bomb can
+    be built, and nesting deeper than :data:`MAX_JSON_DEPTH`."""
+    import yaml
 
-    _depth = 0
+    event = self.peek_event()
+    if isinstance(event, yaml.AliasEvent):
+        raise yaml.composer.ComposerError(
+            None, None, "aliases (*name) are not accepted in deftransfer files", event.start_mark
+        )
+    if self._depth >= MAX_JSON_DEPTH:
+        raise yaml.composer.ComposerError(
+            None, None, f"nested more than {MAX_JSON_DEPTH} levels deep", event.start_mark
+        )
+    self._depth += 1
+    try:
+        return yaml.SafeLoader.compose_node(self, parent, index)
+    finally:
+        self._depth -= 1
 
-    def compose_node(self, parent, index):  # PyYAML's signature
-        event = self.peek_event()
-        if isinstance(event, yaml.AliasEvent):
-            raise yaml.composer.ComposerError(
-                None, None, "aliases (*name) are not accepted in deftransfer files", event.start_mark
-            )
-        if self._depth >= MAX_JSON_DEPTH:
-            raise yaml.composer.ComposerError(
-                None, None, f"nested more than {MAX_JSON_DEPTH} levels deep", event.start_mark
-            )
-        self._depth += 1
-        try:
-            return super().compose_node(parent, index)
-        finally:
-            self._depth -= 1
+
+#: The no-alias loader class, made on first use (PyYAML is imported only by the readers that need it).
+_LOADER: list[type] = []
+
+
+def _no_alias_loader() -> type:
+    """``yaml.SafeLoader`` with :func:`_compose_node`."""
+    if not _LOADER:
+        import yaml
+
+        _LOADER.append(
+            type("_NoAliasLoader", (yaml.SafeLoader,), {"_depth": 0, "compose_node": _compose_node})
+        )
+    return _LOADER[0]
 
 
 def yaml_load_no_aliases(text: str) -> Any:
@@ -267,4 +279,6 @@ def yaml_load_no_aliases(text: str) -> Any:
     >>> yaml_load_no_aliases("markers: ['1:2']")
     {'markers': ['1:2']}
     """
-    return yaml.load(text, Loader=_NoAliasLoader)  # noqa: S506 - a SafeLoader subclass
+    import yaml
+
+    return yaml.load(text, Loader=_no_alias_loader())  # noqa: S506 - a SafeLoader subclass
