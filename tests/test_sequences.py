@@ -116,8 +116,11 @@ def test_transfer_to_one_file_equals_folder_output(corr, capsys, ext):
     d, (Vs, Fs, Vt, Ft, P), X = corr
     poses = [d / f"pose-{i}.obj" for i in (1, 2, 3)]
     assert run(capsys, "transfer", d / "c.npz", *poses, "-o", d / "objs")[0] == 0
-    code, _, err = run(capsys, "transfer", d / "c.npz", *poses, "-o", d / f"out.{ext}", "--fps", 25)
+    stats = ("--stats", d / "st.json")
+    code, _, err = run(capsys, "transfer", d / "c.npz", *poses, "-o", d / f"out.{ext}", "--fps", 25, *stats)
     assert code == 0, err
+    st = json.loads((d / "st.json").read_text())  # the writer's import is a part of the writing
+    assert 0.0 <= st["writer_import_s"] <= st["write_s"] and st["n_poses"] == 3
     Y, F, names, info = load_sequence(d / f"out.{ext}")
     assert names == ["pose-1", "pose-2", "pose-3"] and np.array_equal(F, Ft) and info["fps"] == 25
     ref = np.stack([read_mesh(d / "objs" / f"{n}.obj")[0] for n in names])

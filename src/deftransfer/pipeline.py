@@ -1334,11 +1334,12 @@ def transfer_sequence(
     Returns
     -------
     dict
-        ``read_s``, ``factor_s``, ``solve_s``, ``per_pose_s``, ``write_s``, counts, ``output``,
+        ``read_s``, ``factor_s``, ``solve_s``, ``per_pose_s``, ``write_s`` (including
+        ``writer_import_s``, the import of the writer's library: pxr for USD), counts, ``output``,
         ``replaced`` (pose name → source gradients replaced by the robust check).
     """
     from .io import check_output_path
-    from .io.sequences import is_sequence_file, output_kind, write_sequence
+    from .io.sequences import is_sequence_file, load_writer, output_kind, write_sequence
 
     say, out = log or _quiet, Path(output)
     single = is_sequence_file(out)
@@ -1373,7 +1374,10 @@ def transfer_sequence(
     Y = np.concatenate(Y)
     solve_s = time.perf_counter() - t
     t = time.perf_counter()
+    writer_import_s = 0.0
     if single:
+        load_writer(out)
+        writer_import_s = time.perf_counter() - t
         meta = _sequence_meta(corr, pose_paths, formulation, weighting)
         rate = fps if fps is not None else (seq_fps or 24.0)
         write_sequence(
@@ -1389,6 +1393,7 @@ def transfer_sequence(
         solve_s=solve_s,
         per_pose_s=solve_s / len(todo),
         write_s=time.perf_counter() - t,
+        writer_import_s=writer_import_s,
         backend=dt.report.backend,
         report=asdict(dt.report),
         replaced=replaced,

@@ -47,6 +47,7 @@ __all__ = [
     "is_sequence_file",
     "set_kind",
     "output_kind",
+    "load_writer",
     "load_sequence",
     "read_sequence",
     "read_sequence_with_info",
@@ -94,6 +95,19 @@ def output_kind(path: str | os.PathLike) -> str | None:
     if ext in USD_EXTENSIONS:
         return usd.OUTPUT_KIND
     return gltf.OUTPUT_KIND if ext in GLTF_EXTENSIONS else None
+
+
+def load_writer(path: str | os.PathLike) -> None:
+    """Import what writing a one-file sequence or set at ``path`` needs (``pxr`` for USD), so that a
+    caller can time it apart from the writing; writing imports it anyway.
+
+    Raises
+    ------
+    MissingDependencyError
+        A USD path without the usd-core package.
+    """
+    if Path(os.fspath(path)).suffix.lower() in USD_EXTENSIONS:
+        usd._sdf()
 
 
 def load_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, list[str], dict]:
