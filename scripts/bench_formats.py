@@ -5,15 +5,23 @@
 The bundled horse gallop (48 frames, 8,431 vertices) onto the bundled camel (21,887 vertices)
 through the bundled markers' correspondence (computed once, kept in ``DIR/work``). Every run is a
 fresh ``python -m deftransfer transfer ... --overwrite --stats`` subprocess timed from outside
-(wall time: interpreter start, imports, reading, correspondence load, factorization, solve, writing);
-the cases run interleaved, round after round, and the table gives medians:
+(wall time: interpreter start, imports, reading, correspondence load, factorization, solve, writing;
+CPU time: the child's user + system time); the cases run interleaved, round after round, and the
+table gives medians:
 
 - OBJ in → OBJ out: 48 OBJ files → a folder of 48 OBJ files (the toolkit's text at full precision);
 - npz in → USD out, USD in → USD out, npz in → npz out: one file each way.
 
 The breakdown comes from the run's ``--stats`` JSON (correspondence load, reading, factorization,
-solve, writing); "start-up" is the rest of the wall time (interpreter, imports, argument parsing),
-and ``import`` rows time ``python -c "import ..."`` of the modules the run needs, alone.
+solve, writing, and inside the writing the import of the writer's library: pxr for USD); "start-up"
+is the rest of the wall time (interpreter, imports, argument parsing), and ``import`` rows time
+``python -c "import ..."`` of the modules the run needs, alone.
+
+Conditions, the same for every case: the runs use byte-compiled modules, as an installed package
+does (``PYTHONPYCACHEPREFIX=DIR/work/pycache``, filled by one untimed warm-up round, even where
+``PYTHONDONTWRITEBYTECODE`` is set: without a bytecode cache every process compiles deftransfer's
+modules again); and ``os.sync()`` runs before each timed process, so that the disk work one case
+leaves behind (the OBJ case writes about 100 MB) is not timed inside the next one.
 
 Writes ``bench_formats.json`` and ``bench_formats.md`` to --out. Data: Sumner & Popović 2004.
 """
@@ -22,7 +30,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import resource
 import shutil
 import subprocess
 import sys
@@ -41,7 +51,7 @@ PARTS = ("load_correspondence_s", "read_s", "factor_s", "solve_s", "write_s")
 IMPORTS = {
     "python (no imports)": "pass",
     "deftransfer.cli + pipeline + transfer": "import deftransfer.cli, deftransfer.pipeline, deftransfer.transfer",
-    "pxr (usd-core)": "from pxr import Usd, UsdGeom, Vt",
+    "pxr (usd-core: Sdf, Tf, Vt, what the writer imports)": "from pxr import Sdf, Tf, Vt",
 }
 
 
@@ -80,23 +90,39 @@ def prepare(work: Path) -> dict:
     }
 
 
-def run_case(inputs: dict, kind: str, out: Path, stats: Path) -> dict:
-    """One CLI process; its wall time and its --stats."""
+def child_env(work: Path) -> dict:
+    """The subprocesses' environment: this one, with a bytecode cache under ``work``."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env["PYTHONPYCACHEPREFIX"] = str(work / "pycache")
+    return env
+
+
+def timed(cmd: list[str], env: dict) -> tuple[float, float]:
+    """Run ``cmd`` after ``os.sync()``: its wall time and its CPU time (user + system)."""
+    os.sync()
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t = time.perf_counter()
+    subprocess.run(cmd, check=True, env=env)
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def run_case(inputs: dict, kind: str, out: Path, stats: Path, env: dict) -> dict:
+    """One CLI process; its wall and CPU time and its --stats."""
     cmd = [sys.executable, "-m", "deftransfer", "transfer", str(inputs["corr"]), *map(str, inputs[kind])]
     cmd += ["-o", str(out), "--overwrite", "--stats", str(stats), "-q"]
-    t = time.perf_counter()
-    subprocess.run(cmd, check=True)
-    wall = time.perf_counter() - t
+    wall, cpu = timed(cmd, env)
     s = json.loads(stats.read_text())
-    row = {"wall_s": wall, **{k: float(s.get(k, 0.0)) for k in PARTS}}
+    row = {"wall_s": wall, "cpu_s": cpu, **{k: float(s.get(k, 0.0)) for k in PARTS}}
+    row["writer_import_s"] = float(s.get("writer_import_s", 0.0))
     row["startup_s"] = wall - sum(row[k] for k in PARTS)
     return row
 
 
-def time_import(code: str) -> float:
-    t = time.perf_counter()
-    subprocess.run([sys.executable, "-c", code], check=True)
-    return time.perf_counter() - t
+def time_import(code: str, env: dict) -> dict:
+    wall, cpu = timed([sys.executable, "-c", code], env)
+    return {"wall_s": wall, "cpu_s": cpu}
 
 
 def _median(rows: list[dict], key: str) -> float:
@@ -107,16 +133,18 @@ def table(results: dict, imports: dict, meta: dict) -> str:
     base = _median(results["OBJ in -> OBJ out"], "wall_s")
     lines = [
         f"48-frame gallop, horse ({meta['n_src']} v) → camel ({meta['n_tgt']} v); medians of {meta['repeats']} "
-        "interleaved runs, seconds, whole CLI process",
+        "interleaved runs, seconds, whole CLI process (byte-compiled, os.sync() before each run)",
         "",
-        "| case | wall | start-up | load corr. | read | factor | solve | write | speed-up vs OBJ |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| case | wall | CPU | start-up | load corr. | read | factor | solve | write (of which import) "
+        "| speed-up vs OBJ |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for case, rows in results.items():
-        cells = [f"{_median(rows, k):.3f}" for k in ("wall_s", "startup_s", *PARTS)]
-        lines.append(f"| {case} | " + " | ".join(cells) + f" | {base / _median(rows, 'wall_s'):.1f}× |")
-    lines += ["", "| imports alone (fresh interpreter) | wall |", "|---|---|"]
-    lines += [f"| {k} | {float(np.median(v)):.3f} |" for k, v in imports.items()]
+        cells = [f"{_median(rows, k):.3f}" for k in ("wall_s", "cpu_s", "startup_s", *PARTS)]
+        cells[-1] += f" ({_median(rows, 'writer_import_s'):.3f})"
+        lines.append(f"| {case} | " + " | ".join(cells) + f" | {base / _median(rows, 'wall_s'):.2f}× |")
+    lines += ["", "| imports alone (fresh interpreter) | wall | CPU |", "|---|---|---|"]
+    lines += [f"| {k} | {_median(v, 'wall_s'):.3f} | {_median(v, 'cpu_s'):.3f} |" for k, v in imports.items()]
     return "\n".join(lines) + "\n"
 
 
@@ -129,14 +157,19 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     work = args.out / "work"
     inputs = prepare(work)
+    env = child_env(work)
     results: dict[str, list] = {c: [] for c in CASES}
     imports: dict[str, list] = {k: [] for k in IMPORTS}
-    for r in range(repeats):
+    for r in range(repeats + 1):  # round 0: untimed warm-up (bytecode cache, page cache)
         for case, (kind, out) in CASES.items():
-            results[case].append(run_case(inputs, kind, work / out, work / "stats.json"))
+            row = run_case(inputs, kind, work / out, work / "stats.json", env)
+            if r:
+                results[case].append(row)
         for k, code in IMPORTS.items():
-            imports[k].append(time_import(code))
-        print(f"round {r + 1}/{repeats} done", file=sys.stderr)
+            row = time_import(code, env)
+            if r:
+                imports[k].append(row)
+        print(f"round {r}/{repeats} done{' (warm-up)' if not r else ''}", file=sys.stderr)
     meta = {
         "repeats": repeats,
         "n_frames": inputs["n_frames"],
@@ -144,7 +177,9 @@ def main(argv=None) -> int:
         "n_tgt": inputs["n_tgt"],
         "python": platform.python_version(),
         "machine": platform.machine(),
-        "cpus": __import__("os").cpu_count(),
+        "cpus": os.cpu_count(),
+        "bytecode": "cached (PYTHONPYCACHEPREFIX under --out, warm-up round)",
+        "sync_before_each_run": True,
     }
     md = table(results, imports, meta)
     print(md)
