@@ -218,3 +218,65 @@ def test_crate_export_is_atomic_keeps_permissions_and_fits_name_max(tmp_path, rn
         write_usd_sequence(p, 2 * X, F)
     assert p.read_bytes() == before
     assert sorted(os.listdir(tmp_path)) == sorted(["s.usdc", "new.usd", longest.name])
+
+
+def _both_readers(p):
+    """(layer reading, stage reading) of a sequence file, each as (X, F, samples, fps, meta)."""
+    from deftransfer.io import usd
+
+    fast, slow = usd._layer_sequence(str(p)), usd._stage_sequence(str(p))
+    return fast, slow
+
+
+@pytest.mark.parametrize("ext", ["usdc", "usda"])
+@pytest.mark.parametrize("T", [1, 3])
+def test_plain_layer_reading_equals_the_stage(tmp_path, rng, ext, T):
+    """A layer deftransfer wrote is read from its specs, and exactly as the composed stage reads it:
+    frames, faces, time samples, frame rate and custom data."""
+    V, F, X = _frames(rng, T)
+    p = tmp_path / f"s.{ext}"
+    write_usd_sequence(p, X, F, [f"f{i}" for i in range(T)], fps=12, start_frame=5, V_rest=V)
+    fast, slow = _both_readers(p)
+    assert fast is not None
+    assert np.array_equal(fast[0], slow[0]) and np.array_equal(fast[1], slow[1])
+    assert list(fast[2]) == list(slow[2]) == [5.0 + t for t in range(T)] and fast[3] == slow[3] == 12.0
+    assert dict(fast[4]) == dict(slow[4])
+
+
+def test_composed_or_unusual_layers_are_read_through_the_stage(tmp_path, rng):
+    """Sublayers, references, inactive prims and points without time samples are left to the stage:
+    the layer reader declines and read_usd_sequence gives what the stage composes."""
+    V, F, X = _frames(rng, 2)
+    write_usd_sequence(tmp_path / "inner.usda", X, F)
+    outer = Sdf.Layer.CreateNew(str(tmp_path / "outer.usda"))
+    outer.subLayerPaths.append("inner.usda")
+    outer.Save()
+    ref = Usd.Stage.CreateNew(str(tmp_path / "ref.usda"))
+    ref.DefinePrim("/Asset").GetReferences().AddReference("inner.usda", "/Root")
+    ref.GetRootLayer().Save()
+    fast_in, _ = _both_readers(tmp_path / "inner.usda")
+    for name in ("outer.usda", "ref.usda"):
+        fast, slow = _both_readers(tmp_path / name)
+        assert fast is None and np.array_equal(slow[0], fast_in[0])
+        assert np.abs(read_usd_sequence(tmp_path / name)[0] - X).max() <= _f32_tol(X)
+    stage = Usd.Stage.Open(str(tmp_path / "inner.usda"))
+    extra = UsdGeom.Mesh.Define(stage, "/Root/Extra")
+    extra.GetPrim().SetActive(False)
+    stage.GetRootLayer().Export(str(tmp_path / "inactive.usda"))
+    assert _both_readers(tmp_path / "inactive.usda")[0] is None
+    assert np.abs(read_usd_sequence(tmp_path / "inactive.usda")[0] - X).max() <= _f32_tol(X)
+
+
+def test_reading_a_plain_layer_does_not_import_usd(tmp_path, rng):
+    """The transfer's USD input is read without pxr.Usd (its import and schema registry)."""
+    import subprocess
+    import sys
+
+    V, F, X = _frames(rng, 2)
+    write_usd_sequence(tmp_path / "s.usdc", X, F)
+    code = (
+        "import sys; from deftransfer.io.usd import read_usd_sequence; "
+        f"X = read_usd_sequence({str(tmp_path / 's.usdc')!r})[0]; "
+        "assert X.shape[0] == 2 and 'pxr.Usd' not in sys.modules and 'pxr.Sdf' in sys.modules"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

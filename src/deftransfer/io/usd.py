@@ -19,7 +19,11 @@ Provenance (source, correspondence, frame names) goes to the layer's ``customLay
 at most half a float32 ulp of its coordinates (relative 2⁻²⁴ ≈ 6e-8). Writing is atomic (:func:`~deftransfer.io.atomic_write`). Faces must be
 triangles; the mesh's transform is not applied (points are read in the mesh's own space).
 
-``pxr`` (the ``usd-core`` wheel) is imported on first use only.
+A sequence file that is one plain layer (no sublayers, composition arcs, variants or inactive
+prims; one animated triangle mesh, as :func:`write_usd_sequence` writes) is read from its specs
+(``Sdf``), which is what a stage would compose from it; any other file is read through a composed
+``Usd.Stage``. ``pxr`` (the ``usd-core`` wheel) is imported on first use only, and ``pxr.Usd`` only
+when a stage is needed.
 """
 
 from __future__ import annotations
@@ -239,7 +243,7 @@ def write_usd_sequence(
 
 def _guard(read, shown: str):
     """``read(shown)``, with what a malformed layer makes USD or numpy raise as one-line InputErrors."""
-    _, Tf, _, _, _, _ = _pxr()
+    _, Tf, _ = _sdf()
     try:
         return read(shown)
     except InputError:
@@ -354,13 +358,34 @@ def read_usd_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, 
 
 
 def _read_sequence(shown: str):
-    """:func:`read_usd_sequence` on a path."""
+    """:func:`read_usd_sequence` on a path: a plain layer through :func:`_layer_sequence`, anything
+    else (or anything that layer reading does not accept) through the stage."""
+    if not os.path.isfile(shown):
+        raise InputError(f"cannot read {shown}: no such file")
+    X, F, samples, fps, custom = _layer_sequence(shown) or _stage_sequence(shown)
+    as_mesh(X[0], F, shown)
+    meta = _plain(dict(custom.get("deftransfer", {})))
+    names = [str(s) for s in meta.pop("frameNames", [])]
+    T = X.shape[0]
+    names = check_names(names if len(names) == T else default_names(T), T, shown)
+    info = {
+        "fps": float(fps),
+        "start_frame": float(samples[0]) if samples else 1.0,
+        "times": [float(t) for t in samples],
+        "meta": meta,
+    }
+    return X, F, names, info
+
+
+def _stage_sequence(shown: str):
+    """The sequence as the composed stage has it: frames, faces, time samples, fps, customLayerData."""
     _, _, Usd, _, _, _ = _pxr()
     stage = _open_stage(shown)
     mesh = _find_mesh(stage, shown, "sequence")
     F = _mesh_faces(mesh, shown)
     attr = mesh.GetPointsAttr()
-    times = list(attr.GetTimeSamples()) or [Usd.TimeCode.Default()]
+    samples = list(attr.GetTimeSamples())
+    times = samples or [Usd.TimeCode.Default()]
     frames = [_points(attr, t, shown, f"mesh {mesh.GetPath()} at time {t}") for t in times]
     n = frames[0].shape[0]
     for t, P in zip(times, frames):
@@ -369,20 +394,81 @@ def _read_sequence(shown: str):
                 f"cannot read {shown}: mesh {mesh.GetPath()} changes its topology over time "
                 f"({P.shape[0]} points at time {t}, {n} at the first)"
             )
-    X = np.stack(frames)
-    as_mesh(X[0], F, shown)
-    meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
-    names = [str(s) for s in meta.pop("frameNames", [])]
-    names = check_names(
-        names if len(names) == len(frames) else default_names(len(frames)), len(frames), shown
-    )
-    info = {
-        "fps": float(stage.GetTimeCodesPerSecond()),
-        "start_frame": float(times[0]) if attr.GetNumTimeSamples() else 1.0,
-        "times": [float(t) for t in attr.GetTimeSamples()],
-        "meta": meta,
-    }
-    return X, F, names, info
+    custom = stage.GetRootLayer().customLayerData
+    return np.stack(frames), F, samples, stage.GetTimeCodesPerSecond(), custom
+
+
+#: What a prim of a plain layer may carry: no composition arc (references, payloads, inherits,
+#: specializes, variants), no ``active`` / ``instanceable`` / clips: nothing a stage would compose.
+_PLAIN_PRIM_INFO = frozenset(
+    {"specifier", "typeName", "kind", "documentation", "comment", "customData", "hidden"}
+)
+_PLAIN_TYPES = frozenset({"", "Xform", "Scope", "Mesh"})
+
+
+def _plain_meshes(layer) -> list | None:
+    """The ``Mesh`` prim specs of a layer a stage would show as it is, or None if it is not one: it
+    has sublayers, or a prim that is not a ``def`` of a plain type with plain metadata."""
+    Sdf, _, _ = _sdf()
+    if layer.subLayerPaths:
+        return None
+    meshes, todo = [], list(layer.rootPrims)
+    while todo:
+        p = todo.pop()
+        if p.specifier != Sdf.SpecifierDef or p.typeName not in _PLAIN_TYPES or len(p.variantSets):
+            return None
+        if not set(p.ListInfoKeys()) <= _PLAIN_PRIM_INFO:
+            return None
+        meshes += [p] if p.typeName == "Mesh" else []
+        todo.extend(p.nameChildren)
+    return meshes
+
+
+def _spec_values(layer, attr) -> list:
+    """An attribute spec's default value (if authored) and its time samples in time order."""
+    vals = [attr.default] if attr.HasDefaultValue() else []
+    return vals + [layer.QueryTimeSample(attr.path, t) for t in layer.ListTimeSamplesForPath(attr.path)]
+
+
+def _layer_sequence(shown: str):
+    """What :func:`_stage_sequence` returns, read from the layer's specs without a stage (no schema
+    registry, no composition; ``Usd`` is not imported) when the file is one plain layer with one
+    animated triangle mesh whose values are all well formed; None otherwise, and then the stage
+    reads the file (and words any error)."""
+    Sdf, Tf, _ = _sdf()
+    try:
+        layer = Sdf.Layer.FindOrOpen(shown)
+    except Tf.ErrorException:
+        return None
+    meshes = None if layer is None else _plain_meshes(layer)
+    if not meshes:
+        return None
+    animated = [
+        m
+        for m in meshes
+        if "points" in m.attributes and layer.ListTimeSamplesForPath(m.attributes["points"].path)
+    ]
+    if len(animated or meshes) != 1:
+        return None
+    mesh = (animated or meshes)[0]
+    types = {"points": "point3f[]", "faceVertexCounts": "int[]", "faceVertexIndices": "int[]"}
+    attrs = [mesh.attributes[k] if k in mesh.attributes else None for k in types]
+    if any(a is None or str(a.typeName) != t for a, t in zip(attrs, types.values())):
+        return None
+    counts, index = (_spec_values(layer, a) for a in attrs[1:])
+    if len(counts) != 1 or len(index) != 1:  # one value each: the topology does not change
+        return None
+    counts, index = np.asarray(counts[0], np.int64), np.asarray(index[0], np.int64)
+    if counts.size == 0 or (counts != 3).any() or index.size != 3 * counts.size:
+        return None
+    samples = list(layer.ListTimeSamplesForPath(attrs[0].path))
+    values = [layer.QueryTimeSample(attrs[0].path, t) for t in samples] or [attrs[0].default]
+    if any(v is None for v in values) or len({len(v) for v in values}) != 1:
+        return None
+    X = np.stack([np.asarray(v, dtype=np.float64).reshape(-1, 3) for v in values])
+    if not np.isfinite(X).all():
+        return None
+    return X, index.reshape(-1, 3), samples, layer.timeCodesPerSecond, layer.customLayerData
 
 
 def _sparse(D: np.ndarray, tol: float) -> np.ndarray:
