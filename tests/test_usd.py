@@ -280,3 +280,17 @@ def test_reading_a_plain_layer_does_not_import_usd(tmp_path, rng):
         "assert X.shape[0] == 2 and 'pxr.Usd' not in sys.modules and 'pxr.Sdf' in sys.modules"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_every_extent_sample_is_its_frames_bounding_box(tmp_path, rng):
+    """Each frame's extent, read back with pxr, is exactly the min and max of that frame's stored
+    (float32) points, and equals UsdGeom's own extent computation."""
+    V, F, X = _frames(rng, 5)
+    write_usd_sequence(tmp_path / "s.usdc", X, F)
+    stage = Usd.Stage.Open(str(tmp_path / "s.usdc"))
+    mesh = UsdGeom.Mesh(stage.GetDefaultPrim().GetChildren()[0])
+    for t in mesh.GetPointsAttr().GetTimeSamples():
+        P = np.asarray(mesh.GetPointsAttr().Get(t))
+        box = np.asarray(mesh.GetExtentAttr().Get(t))
+        assert np.array_equal(box, np.stack([P.min(axis=0), P.max(axis=0)]))
+        assert np.array_equal(box, np.asarray(UsdGeom.PointBased.ComputeExtent(mesh.GetPointsAttr().Get(t))))

@@ -178,6 +178,17 @@ def _define_mesh(root, name: str, V: np.ndarray, F: np.ndarray):
     return mesh, pts, ext
 
 
+def _extents(X: np.ndarray) -> np.ndarray:
+    """Every frame's extent, (T, n, 3) → (T, 2, 3): the minimum and the maximum over the vertices.
+
+    Reduced one coordinate at a time, so that each reduction runs along the n vertices (reducing
+    the (T, n, 3) stack over its middle axis at once makes numpy's inner loop the 3 coordinates).
+    """
+    lo = np.stack([X[:, :, c].min(axis=1) for c in range(3)], axis=1)
+    hi = np.stack([X[:, :, c].max(axis=1) for c in range(3)], axis=1)
+    return np.stack([lo, hi], axis=1)
+
+
 def write_usd_sequence(
     path: str | os.PathLike,
     X: Any,
@@ -229,7 +240,7 @@ def write_usd_sequence(
     layer, root = _new_layer("Xform", {**(meta or {}), "frameNames": names})
     _, pts, ext = _define_mesh(root, mesh_name, V0, F)
     X32 = X.astype(np.float32)
-    box = np.stack([X32.min(axis=1), X32.max(axis=1)], axis=1)  # (T, 2, 3): every frame's extent at once
+    box = _extents(X32)
     for t in range(X.shape[0]):
         code = float(start_frame) + t
         layer.SetTimeSample(pts.path, code, Vt.Vec3fArray.FromNumpy(X32[t]))
