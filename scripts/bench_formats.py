@@ -133,7 +133,8 @@ def table(results: dict, imports: dict, meta: dict) -> str:
     base = _median(results["OBJ in -> OBJ out"], "wall_s")
     lines = [
         f"48-frame gallop, horse ({meta['n_src']} v) → camel ({meta['n_tgt']} v); medians of {meta['repeats']} "
-        "interleaved runs, seconds, whole CLI process (byte-compiled, os.sync() before each run)",
+        "interleaved runs, seconds, whole CLI process (byte-compiled, os.sync() before each run); "
+        f"load average {meta['load_average_1min'][0]:.1f} at the start, {meta['load_average_1min'][1]:.1f} at the end",
         "",
         "| case | wall | CPU | start-up | load corr. | read | factor | solve | write (of which import) "
         "| speed-up vs OBJ |",
@@ -158,6 +159,7 @@ def main(argv=None) -> int:
     work = args.out / "work"
     inputs = prepare(work)
     env = child_env(work)
+    load_before = os.getloadavg()[0]
     results: dict[str, list] = {c: [] for c in CASES}
     imports: dict[str, list] = {k: [] for k in IMPORTS}
     for r in range(repeats + 1):  # round 0: untimed warm-up (bytecode cache, page cache)
@@ -180,6 +182,7 @@ def main(argv=None) -> int:
         "cpus": os.cpu_count(),
         "bytecode": "cached (PYTHONPYCACHEPREFIX under --out, warm-up round)",
         "sync_before_each_run": True,
+        "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
     }
     md = table(results, imports, meta)
     print(md)
