@@ -30,8 +30,9 @@ One module per file format, and private modules for what the formats share:
 ``gltf``                   glTF 2.0 blendshape sets: morph targets with ``targetNames`` (``pygltflib``, lazily)
 ``sequences``              sequences and blendshape sets by extension (:func:`read_sequence`,
                            :func:`read_blendshapes`, :class:`BlendshapeSet`, ...)
-``_atomic``                the output policy: :func:`atomic_write`, :func:`check_output_path`,
-                           :func:`check_outputs`, :func:`check_destination`, ``add_output_kind``
+``_atomic``                the output policy: :func:`atomic_write`, ``atomic_path`` (for writers that
+                           write only to a path), :func:`check_output_path`, :func:`check_outputs`,
+                           :func:`check_destination`, ``add_output_kind``
 ``_input``                 the input policy: ``read_regular``, ``open_regular``, ``check_npz_members``,
                            ``json_loads_bounded``, ``yaml_load_no_aliases`` and the size ceilings
 ``_text``                  the byte tokenizer and number parsing of the text formats
