@@ -1246,6 +1246,12 @@ def transfer_files(
 # ----------------------------------------------------------------------------------------------------
 
 
+def _joined(blocks: list[np.ndarray]) -> np.ndarray:
+    """The blocks of frames stacked along their first axis; the one block itself when there is one
+    (a whole sequence read or solved in one batch is not copied)."""
+    return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+
+
 def _read_pose_inputs(paths: list[Path], corr) -> tuple[np.ndarray, list[str], float | None]:
     """Every pose of mesh files and one-file sequences, in order: frames, names, a sequence's fps."""
     from .io.sequences import is_sequence_file, read_sequence_with_info
@@ -1271,7 +1277,7 @@ def _read_pose_inputs(paths: list[Path], corr) -> tuple[np.ndarray, list[str], f
         if n in seen:
             raise InputError(f"two poses are named {n!r}: frame and file names must differ")
         seen[n] = True
-    return np.concatenate(blocks), names, fps
+    return _joined(blocks), names, fps
 
 
 def _sequence_meta(corr, pose_paths, formulation: str, weighting: str) -> dict:
@@ -1371,7 +1377,7 @@ def transfer_sequence(
         Y.append(dt.transfer(X[todo[s : s + batch_size]], constraints))
         for i, r in zip(todo[s : s + batch_size], dt.last_replaced):
             replaced[names[i]] = _say_replaced(say, names[i], int(r))
-    Y = np.concatenate(Y)
+    Y = _joined(Y)
     solve_s = time.perf_counter() - t
     t = time.perf_counter()
     writer_import_s = 0.0
