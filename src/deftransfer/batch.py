@@ -1,7 +1,8 @@
 """The workflow layer for many jobs: a library of clips onto several characters, locally or on Dask.
 
 ``deftransfer batch JOBS -o OUTDIR`` (:func:`run_batch`) reads a jobs file (:func:`read_jobs`), each
-job a correspondence file, pose files and an output sub-folder, checks all of it before any work,
+job a correspondence file, poses (mesh files and one-file sequences, every frame a pose) and an
+output (a sub-folder, or one sequence file), checks all of it before any work,
 cuts every job's poses into chunks and solves the chunks on a pool of worker processes
 (:mod:`dask.distributed`: an embedded ``LocalCluster`` or an existing scheduler) or, with
 ``workers=0``, one after the other in this process, through the same function
@@ -16,18 +17,30 @@ exist are skipped, so an interrupted batch is resumed by running it again. A job
 out to be bad (a pose that does not parse, a correspondence that does not load) fails alone; the
 others run to the end, and ``OUTDIR/batch-summary.json`` lists every job with its counts and
 timings.
+
+A task reads only its own frames of a sequence: the byte range of its frames in an ``.npz``
+archive's ``points`` member (a zip member cannot be memory-mapped, but an uncompressed one can be
+read from an offset), the chunk's time samples of a USD mesh. A job whose output is one sequence
+file (``.npz``, ``.usd``, ``.usda``, ``.usdc``) is solved in chunks like any other; each task writes
+its frames into a part (``.<name>.parts/frames-<start>-<stop>.npz`` next to the output, atomically)
+and this process, the one writer, joins the parts into the file once all are there (atomically,
+with the provenance ``deftransfer transfer`` writes) and removes them. Parts left by an interrupted
+run are reused by the next.
 """
 
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import threading
 import time
+import zipfile
 from collections import Counter, OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -37,9 +50,12 @@ from typing import Any
 
 import numpy as np
 
+from ._checks import check_coordinate_range
 from .errors import DeftransferError, InputError, MissingDependencyError
+from .io.npzseq import check_names, default_names
+from .io.sequences import SEQUENCE_EXTENSIONS, is_sequence_file
 from .linalg import BACKENDS
-from .pipeline import _plan_outputs, _quiet, _read_checked_poses, _transfer_solver
+from .pipeline import _plan_outputs, _quiet, _read_checked_poses, _sequence_meta, _transfer_solver
 from .transfer import FORMULATIONS, WEIGHTINGS
 
 __all__ = [
@@ -77,15 +93,26 @@ class BatchJob:
     index : int
         0-based position in the jobs file.
     output : str
-        The output sub-folder, normalized, relative to the output folder.
+        The output sub-folder or sequence file, normalized, relative to the output folder.
     correspondence : str
         The correspondence file (resolved against the jobs file's folder).
     sha256 : str
         SHA-256 of the correspondence file's bytes when the batch was planned.
     poses, outputs : tuple of str
-        Pose files (globs expanded, in order) and the file each is written to.
+        Per pose, the file it is read from (globs expanded, in order; a sequence file once per
+        frame) and, for a folder output, the file it is written to (empty for a sequence output).
     formulation, weighting, backend, ext : str
         Transfer options (see :class:`~deftransfer.transfer.DeformationTransfer`) and output format.
+    frames : tuple of int
+        Per pose, its frame in the sequence file ``poses[i]``, or -1 for a mesh file.
+    names : tuple of str
+        Per pose, its name: the mesh file's stem or the sequence's frame name.
+    file : str or None
+        The one sequence file a sequence output writes (None for a folder output).
+    fps : float
+        Frame rate of a sequence output: the first input sequence's, else 24.
+    stamps : tuple of (str, int, int)
+        (path, size, modification time in ns) of every input sequence when the batch was planned.
     """
 
     index: int
@@ -98,6 +125,11 @@ class BatchJob:
     weighting: str = "uniform"
     backend: str | None = None
     ext: str = "obj"
+    frames: tuple[int, ...] = ()
+    names: tuple[str, ...] = ()
+    file: str | None = None
+    fps: float = 24.0
+    stamps: tuple[tuple[str, int, int], ...] = ()
 
     @property
     def solver_key(self) -> str:
@@ -107,7 +139,11 @@ class BatchJob:
 
 @dataclass(frozen=True)
 class _Chunk:
-    """A piece of a job sent to a worker: paths and options only (factors cannot be pickled)."""
+    """A piece of a job sent to a worker: paths and options only (factors cannot be pickled).
+
+    ``frames[i]`` is pose ``i``'s frame in the sequence file ``poses[i]`` (-1: a mesh file); a chunk
+    of a sequence output writes all its poses into the one file ``part`` instead of ``outputs``.
+    """
 
     job: int
     correspondence: str
@@ -118,6 +154,9 @@ class _Chunk:
     poses: tuple[str, ...]
     outputs: tuple[str, ...]
     overwrite: bool = False
+    frames: tuple[int, ...] = ()
+    part: str | None = None
+    stamps: tuple[tuple[str, int, int], ...] = ()
 
     @property
     def solver_key(self) -> str:
@@ -183,6 +222,12 @@ def _output_name(value: Any, out_dir: Path, label: str) -> str:
         raise InputError(f"{label}: 'output' {value!r} is not a sub-folder of the output folder")
     if norm.split(os.sep)[0] == SUMMARY_NAME:
         raise InputError(f"{label}: 'output' {value!r} is the name of the batch summary")
+    ext = os.path.splitext(norm)[1]
+    if ext and ext.lower() not in SEQUENCE_EXTENSIONS:
+        raise InputError(
+            f"{label}: 'output' {value!r} ends in {ext!r}: a folder name has no extension, a one-file "
+            f"output ends in {', '.join(SEQUENCE_EXTENSIONS)}"
+        )
     root = os.path.realpath(out_dir)
     if not os.path.realpath(os.path.join(root, norm)).startswith(root + os.sep):
         raise InputError(f"{label}: 'output' {value!r} leads out of the output folder (through a symlink)")
@@ -206,8 +251,9 @@ def _pose_args(value: Any, base: Path, label: str) -> list[str]:
     return [os.path.join(base, os.path.expanduser(p)) for p in items]
 
 
-def _parse_job(i: int, raw: Any, base: Path, out_dir: Path, shown: str) -> BatchJob:
-    """One entry of the ``jobs`` list, checked against the file system."""
+def _parse_job(i: int, raw: Any, base: Path, out_dir: Path, shown: str, cache: dict) -> BatchJob:
+    """One entry of the ``jobs`` list, checked against the file system (``cache``: loaded
+    correspondences, by path, for the jobs with sequences)."""
     from .io import expand_pose_args
 
     label = f"{shown}: job {i + 1}"
@@ -232,26 +278,273 @@ def _parse_job(i: int, raw: Any, base: Path, out_dir: Path, shown: str) -> Batch
     weighting = _option(raw, "weighting", WEIGHTINGS, "uniform", label)
     backend = _option(raw, "backend", (None, *BACKENDS), None, label)
     ext = _option(raw, "format", _FORMATS, "obj", label)
+    if is_sequence_file(output) and "format" in raw:
+        raise InputError(f"{label}: 'format' is for a folder output; {output!r} is one sequence file")
     try:
-        poses = expand_pose_args(_pose_args(raw["poses"], base, label))
-        outputs = _plan_outputs(SimpleNamespace(path=corr), poses, out_dir / output, ext)
+        paths = expand_pose_args(_pose_args(raw["poses"], base, label))
         sha = _file_sha256(corr)
+        inputs = _job_inputs(paths, corr, cache)
+        outputs, file = _job_outputs(paths, inputs, corr, out_dir / output, ext)
     except InputError as exc:
         raise InputError(f"{label}: {exc}") from None
     except OSError as exc:
-        raise InputError(f"{label}: cannot read correspondence {corr}: {exc.strerror or exc}") from None
+        raise InputError(f"{label}: cannot read {exc.filename or corr}: {exc.strerror or exc}") from None
     return BatchJob(
         i,
         output,
         corr,
         sha,
-        tuple(map(str, poses)),
-        tuple(map(str, outputs)),
+        inputs["poses"],
+        outputs,
         formulation,
         weighting,
         backend,
         ext,
+        frames=inputs["frames"],
+        names=inputs["names"],
+        file=file,
+        fps=inputs["fps"],
+        stamps=inputs["stamps"],
     )
+
+
+def _job_inputs(paths: list[Path], corr_path: str, cache: dict) -> dict:
+    """Every pose of a job's files, in order: ``poses`` (the file of each), ``frames``, ``names``,
+    the sequences' ``stamps`` and the output ``fps``; each sequence checked against the
+    correspondence's source mesh (vertex count and faces), its frames not yet read."""
+    poses, frames, names, stamps, fps = [], [], [], [], None
+    for p in paths:
+        if not is_sequence_file(p):
+            poses.append(str(p))
+            frames.append(-1)
+            names.append(p.stem)
+            continue
+        head = _sequence_header(p)
+        _check_against_source(p, head, _cached_correspondence(corr_path, cache))
+        st = os.stat(p)
+        poses += [str(p)] * head.n_frames
+        frames += range(head.n_frames)
+        names += head.names
+        stamps.append((str(p), st.st_size, st.st_mtime_ns))
+        fps = head.fps if fps is None else fps
+    return {
+        "poses": tuple(poses),
+        "frames": tuple(frames),
+        "names": tuple(names),
+        "stamps": tuple(stamps),
+        "fps": 24.0 if fps is None else fps,
+    }
+
+
+def _job_outputs(paths: list[Path], inputs: dict, corr: str, out: Path, ext: str) -> tuple[tuple, str | None]:
+    """A folder output's file per pose (the names ``deftransfer transfer`` gives them), or a
+    sequence output's one file: not an input, a folder, a link or a device; distinct frame names."""
+    from .io import check_destination
+
+    if not is_sequence_file(out):
+        names = list(inputs["names"]) if inputs["stamps"] else None
+        planned = _plan_outputs(SimpleNamespace(path=corr), paths, out, ext, names=names)
+        return tuple(map(str, planned)), None
+    check_names(inputs["names"], len(inputs["names"]), f"output {out}", "pose")
+    real = os.path.realpath(out)
+    for p in [*paths, corr]:
+        if os.path.realpath(p) == real:
+            raise InputError(f"cannot write {out}: it is also an input ({p})")
+    check_destination(out)
+    return (), str(out)
+
+
+# ----------------------------------------------------------------------------------------------------
+# one-file sequences: what planning reads (counts, faces, names) and what a task reads (its frames)
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _SequenceHeader:
+    """What planning needs of a sequence file, without its frames."""
+
+    n_frames: int
+    n_vertices: int
+    F: np.ndarray
+    names: list[str]
+    fps: float
+
+
+def _cached_correspondence(path: str, cache: dict):
+    """The correspondence file at ``path``, loaded once per :func:`read_jobs`."""
+    from .io import load_correspondence
+
+    key = os.path.realpath(path)
+    if key not in cache:
+        cache[key] = load_correspondence(path)
+    return cache[key]
+
+
+def _check_against_source(path: Path, head: _SequenceHeader, corr) -> None:
+    """A sequence's vertex count and faces must be the correspondence's source mesh's."""
+    n, F = corr.V_src.shape[0], corr.F_src
+    if head.n_vertices != n:
+        raise InputError(
+            f"{path} has {head.n_vertices} vertices per frame but the correspondence's source mesh has {n}"
+        )
+    if head.F.shape != F.shape:
+        raise InputError(
+            f"{path} has {head.F.shape[0]} faces but the correspondence's source mesh has {F.shape[0]}"
+        )
+    diff = (head.F != F).any(axis=1)
+    if diff.any():
+        k = int(np.argmax(diff))
+        raise InputError(
+            f"{path}: face {k} is {tuple(head.F[k].tolist())} but the correspondence's source mesh has "
+            f"{tuple(F[k].tolist())}"
+        )
+
+
+def _npy_header(f, shown: str) -> tuple[tuple, bool, np.dtype]:
+    """Shape, Fortran order and dtype of the ``.npy`` stream ``f``, left at the start of its data."""
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    else:
+        raise InputError(
+            f"cannot read sequence {shown}: 'points' is in .npy format {version}, not 1.0 or 2.0"
+        )
+    if dtype.hasobject:
+        raise InputError(f"cannot read sequence {shown}: it holds pickled objects, which are never loaded")
+    if len(shape) != 3 or shape[2] != 3 or shape[0] == 0 or dtype.kind not in "fiu":
+        raise InputError(
+            f"cannot read sequence {shown}: 'points' should be (T, n, 3) numbers with T ≥ 1, got {dtype} {shape}"
+        )
+    return shape, fortran, dtype
+
+
+def _npz_open(shown: str, read):
+    """``read(zipfile, npz)`` on the archive, its failures as one-line InputErrors naming it."""
+    try:
+        with zipfile.ZipFile(shown) as zf, np.load(shown, allow_pickle=False) as z:
+            for key in ("points", "faces"):
+                if key not in z.files:
+                    raise InputError(
+                        f"cannot read sequence {shown}: no '{key}' array (it has {sorted(z.files)})"
+                    )
+            return read(zf, z)
+    except InputError:
+        raise
+    except FileNotFoundError:
+        raise InputError(f"cannot read sequence {shown}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"cannot read sequence {shown}: it is a folder") from None
+    except (ValueError, OSError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"cannot read sequence {shown}: not a numpy .npz archive ({msg})") from None
+
+
+def _npz_header(zf, z, shown: str) -> _SequenceHeader:
+    with zf.open("points.npy") as f:
+        shape, _, _ = _npy_header(f, shown)
+    F = np.asarray(z["faces"])
+    if F.ndim != 2 or F.shape[1] != 3 or F.dtype.kind not in "iu":
+        raise InputError(
+            f"cannot read sequence {shown}: 'faces' should be (m, 3) integers, got {F.dtype} {F.shape}"
+        )
+    T = shape[0]
+    names = check_names(z["names"].reshape(-1).tolist() if "names" in z.files else default_names(T), T, shown)
+    fps = z["fps"] if "fps" in z.files else np.array(24.0)
+    if fps.size != 1 or fps.dtype.kind not in "fiu":
+        raise InputError(f"cannot read sequence {shown}: 'fps' should be one number")
+    return _SequenceHeader(T, shape[1], F.astype(np.int64), names, float(fps.reshape(-1)[0]))
+
+
+def _npz_frames(zf, z, shown: str, start: int, stop: int) -> np.ndarray:
+    """Frames ``start:stop`` of the archive's ``points``: only their bytes are read (the member is
+    read from an offset; a compressed one is decompressed up to there)."""
+    with zf.open("points.npy") as f:
+        shape, fortran, dtype = _npy_header(f, shown)
+        if stop > shape[0]:
+            raise InputError(
+                f"cannot read sequence {shown}: it has {shape[0]} frames, frame {stop - 1} asked"
+            )
+        if fortran:  # a Fortran-ordered stack has no contiguous frames: read it whole
+            return np.array(z["points"][start:stop], dtype=np.float64)
+        frame = shape[1] * 3 * dtype.itemsize
+        f.seek(start * frame, os.SEEK_CUR)
+        data = f.read((stop - start) * frame)
+    if len(data) != (stop - start) * frame:
+        raise InputError(f"cannot read sequence {shown}: 'points' is truncated")
+    return np.frombuffer(data, dtype).reshape(stop - start, shape[1], 3).astype(np.float64)
+
+
+def _usd_header(shown: str) -> _SequenceHeader:
+    from .io.usd import _find_mesh, _mesh_faces, _open_stage, _plain, _points, _pxr
+
+    Usd = _pxr()[2]
+    stage = _open_stage(shown)
+    mesh = _find_mesh(stage, shown, "sequence")
+    F = _mesh_faces(mesh, shown)
+    attr = mesh.GetPointsAttr()
+    times = list(attr.GetTimeSamples())
+    first = _points(attr, times[0] if times else Usd.TimeCode.Default(), shown, f"mesh {mesh.GetPath()}")
+    meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
+    T = len(times) or 1
+    names = [str(s) for s in meta.get("frameNames", [])]
+    names = check_names(names if len(names) == T else default_names(T), T, shown)
+    return _SequenceHeader(T, first.shape[0], F, names, float(stage.GetTimeCodesPerSecond()))
+
+
+def _usd_frames(shown: str, start: int, stop: int) -> np.ndarray:
+    """The points of time samples ``start:stop`` only (a crate file's other samples stay unread)."""
+    from .io.usd import _find_mesh, _open_stage, _points, _pxr
+
+    Usd = _pxr()[2]
+    mesh = _find_mesh(_open_stage(shown), shown, "sequence")
+    attr = mesh.GetPointsAttr()
+    times = list(attr.GetTimeSamples()) or [Usd.TimeCode.Default()]
+    if stop > len(times):
+        raise InputError(f"cannot read sequence {shown}: it has {len(times)} frames, frame {stop - 1} asked")
+    P = [_points(attr, t, shown, f"mesh {mesh.GetPath()} at time {t}") for t in times[start:stop]]
+    if any(x.shape != P[0].shape for x in P):
+        raise InputError(
+            f"cannot read sequence {shown}: mesh {mesh.GetPath()} changes its vertex count over time"
+        )
+    return np.stack(P)
+
+
+def _sequence_header(path: str | os.PathLike) -> _SequenceHeader:
+    """Frame and vertex counts, faces, frame names and rate of a sequence file, its frames unread."""
+    shown = os.fspath(path)
+    if Path(shown).suffix.lower() == ".npz":
+        return _npz_open(shown, lambda zf, z: _npz_header(zf, z, shown))
+    from .io.usd import _guard
+
+    return _guard(_usd_header, shown)
+
+
+def _read_frames(path: str, start: int, stop: int, corr, stamp: tuple[int, int] | None) -> np.ndarray:
+    """Frames ``start:stop`` (k, n, 3) float64 of a sequence file, checked: the file is the one the
+    batch was planned with (size and time), the vertex count is the source's, every value finite and
+    in range."""
+    st = os.stat(path)
+    if stamp is not None and (st.st_size, st.st_mtime_ns) != tuple(stamp):
+        raise InputError(
+            f"{path} changed after the batch was planned (its size or time differs); run the batch again"
+        )
+    if Path(path).suffix.lower() == ".npz":
+        X = _npz_open(path, lambda zf, z: _npz_frames(zf, z, path, start, stop))
+    else:
+        from .io.usd import _guard
+
+        X = _guard(lambda s: _usd_frames(s, start, stop), path)
+    n = corr.V_src.shape[0]
+    if X.shape[1] != n:
+        raise InputError(f"{path} has {X.shape[1]} vertices per frame but the source rest pose has {n}")
+    if not np.isfinite(X).all():
+        t, i = np.argwhere(~np.isfinite(X).all(axis=2))[0]
+        raise InputError(f"{path}: frame {start + int(t)} vertex {int(i)} is not finite")
+    for t, Xt in enumerate(X):
+        check_coordinate_range(Xt, f"{path} frame {start + t}")
+    return X
 
 
 def read_jobs(path: str | os.PathLike, out_dir: str | os.PathLike) -> list[BatchJob]:
@@ -300,8 +593,8 @@ def read_jobs(path: str | os.PathLike, out_dir: str | os.PathLike) -> list[Batch
     raw = doc["jobs"]
     if not isinstance(raw, list) or not raw:
         raise InputError(f"{shown}: 'jobs' should be a non-empty list of jobs, got {raw!r}")
-    base = path.parent
-    jobs = [_parse_job(i, r, base, out_dir, shown) for i, r in enumerate(raw)]
+    base, cache = path.parent, {}
+    jobs = [_parse_job(i, r, base, out_dir, shown, cache) for i, r in enumerate(raw)]
     seen: dict[str, BatchJob] = {}
     for j in jobs:
         seen.setdefault(j.output, j)
@@ -340,31 +633,90 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+#: A part of a sequence output: frames ``start`` (inclusive) to ``stop`` (exclusive), 0-based.
+_PART = re.compile(r"^frames-(?P<start>\d+)-(?P<stop>\d+)\.npz$")
+
+
+def _parts_dir(file: str) -> str:
+    """The folder of a sequence output's parts: ``.<name>.parts`` next to it."""
+    folder, name = os.path.split(file)
+    return os.path.join(folder, f".{name}.parts")
+
+
+def _part_path(file: str, start: int, stop: int) -> str:
+    return os.path.join(_parts_dir(file), f"frames-{start:06d}-{stop:06d}.npz")
+
+
+def _existing_parts(file: str) -> dict[int, list[int]]:
+    """The complete parts of a sequence output on disk: first frame → the stops of the parts there."""
+    try:
+        entries = os.listdir(_parts_dir(file))
+    except OSError:
+        return {}
+    parts: dict[int, list[int]] = {}
+    for e in entries:
+        m = _PART.match(e)
+        if m:
+            parts.setdefault(int(m.group("start")), []).append(int(m.group("stop")))
+    return parts
+
+
+def _tile(n: int, chunk_size: int, parts: dict[int, list[int]]) -> tuple[list, list]:
+    """Frames 0..n-1 as parts that exist (from frame 0 on, the longest at each start) and ranges of at
+    most ``chunk_size`` frames still to solve, ending where a usable part begins."""
+    kept, todo, s = [], [], 0
+    while s < n:
+        ends = [e for e in parts.get(s, ()) if s < e <= n]
+        if ends:
+            kept.append((s, max(ends)))
+            s = max(ends)
+            continue
+        e = min([s + chunk_size, n, *(t for t in parts if t > s)])
+        todo.append((s, e))
+        s = e
+    return kept, todo
+
+
 def _remove_stale_temporaries(jobs: Sequence[BatchJob]) -> int:
     """Delete the temporary files a killed writer left next to planned outputs; return how many.
 
-    Only files named like :func:`~deftransfer.io.atomic_write`'s temporaries of a planned output,
-    whose writing process no longer runs on this machine, are removed.
+    Only files named like :func:`~deftransfer.io.atomic_write`'s temporaries of a planned output
+    (or of a part of a sequence output), whose writing process no longer runs on this machine, are
+    removed.
     """
-    removed = 0
+    places = []
     for job in jobs:
-        if not job.outputs:
-            continue
-        folder = os.path.dirname(job.outputs[0])
-        names = {os.path.basename(o) for o in job.outputs}
+        if job.file is not None:
+            places += [
+                (os.path.dirname(job.file), {os.path.basename(job.file)}),
+                (_parts_dir(job.file), None),
+            ]
+        elif job.outputs:
+            places.append((os.path.dirname(job.outputs[0]), {os.path.basename(o) for o in job.outputs}))
+    removed = 0
+    for folder, names in places:
         try:
             entries = os.listdir(folder)
         except OSError:
             continue
         for e in entries:
             m = _TEMPORARY.match(e)
-            if m and m.group("name") in names and not _pid_alive(int(m.group("pid"))):
+            mine = m and (m.group("name") in names if names is not None else _PART.match(m.group("name")))
+            if mine and not _pid_alive(int(m.group("pid"))):
                 try:
                     os.unlink(os.path.join(folder, e))
                     removed += 1
                 except OSError:
                     pass
     return removed
+
+
+def _remove_used_parts(jobs: Sequence[BatchJob], overwrite: bool) -> None:
+    """Parts no run will use: those of a sequence output that is complete (an interrupted run joined
+    them but did not remove them), and, with ``overwrite``, all."""
+    for job in jobs:
+        if job.file is not None and (overwrite or os.path.exists(job.file)):
+            shutil.rmtree(_parts_dir(job.file), ignore_errors=True)
 
 
 def plan_chunks(
@@ -386,32 +738,53 @@ def plan_chunks(
         Grouped by solver (correspondence and options), then in job order, so that a worker tends
         to finish with one factor before it needs the next.
     skipped : list of int
-        Per job, the outputs that exist already (0 with ``overwrite``).
+        Per job, the outputs that exist already (0 with ``overwrite``); a sequence output counts all
+        its poses once the file exists. Poses in the parts of an unfinished sequence output are in
+        neither (they are reused, not planned again).
     """
     if chunk_size < 1:
         raise InputError(f"chunk size should be at least 1, got {chunk_size}")
     order = {k: n for n, k in enumerate(dict.fromkeys(j.solver_key for j in jobs))}
     chunks, skipped = [], []
     for job in sorted(jobs, key=lambda j: (order[j.solver_key], j.index)):
-        todo = [(p, o) for p, o in zip(job.poses, job.outputs) if overwrite or not os.path.exists(o)]
-        for s in range(0, len(todo), chunk_size):
-            part = todo[s : s + chunk_size]
-            chunks.append(
-                _Chunk(
-                    job.index,
-                    job.correspondence,
-                    job.sha256,
-                    job.formulation,
-                    job.weighting,
-                    job.backend,
-                    tuple(p for p, _ in part),
-                    tuple(o for _, o in part),
-                    overwrite,
-                )
-            )
+        chunks += [_chunk(job, part, overwrite) for part in _job_parts(job, chunk_size, overwrite)]
     for job in jobs:
-        skipped.append(0 if overwrite else sum(os.path.exists(o) for o in job.outputs))
+        if job.file is not None:
+            skipped.append(len(job.poses) if not overwrite and os.path.exists(job.file) else 0)
+        else:
+            skipped.append(0 if overwrite else sum(os.path.exists(o) for o in job.outputs))
     return chunks, skipped
+
+
+def _job_parts(job: BatchJob, chunk_size: int, overwrite: bool) -> list[tuple[list[int], str | None]]:
+    """A job's chunks as (pose indices, part file or None)."""
+    if job.file is None:
+        todo = [i for i, o in enumerate(job.outputs) if overwrite or not os.path.exists(o)]
+        return [(todo[s : s + chunk_size], None) for s in range(0, len(todo), chunk_size)]
+    if not overwrite and os.path.exists(job.file):
+        return []
+    _, todo = _tile(len(job.poses), chunk_size, {} if overwrite else _existing_parts(job.file))
+    return [(list(range(s, e)), _part_path(job.file, s, e)) for s, e in todo]
+
+
+def _chunk(job: BatchJob, part: tuple[list[int], str | None], overwrite: bool) -> _Chunk:
+    idx, file = part
+    frames = job.frames or (-1,) * len(job.poses)
+    used = {job.poses[i] for i in idx}
+    return _Chunk(
+        job.index,
+        job.correspondence,
+        job.sha256,
+        job.formulation,
+        job.weighting,
+        job.backend,
+        tuple(job.poses[i] for i in idx),
+        () if file is not None else tuple(job.outputs[i] for i in idx),
+        overwrite,
+        frames=tuple(frames[i] for i in idx),
+        part=file,
+        stamps=tuple(st for st in job.stamps if st[0] in used),
+    )
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -430,20 +803,25 @@ def _worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def _solver_for(chunk: _Chunk) -> tuple[Any, Any, float, float]:
-    """(correspondence, solver, load s, factor s) for ``chunk``, from this process's cache if there."""
+def _checked_correspondence(path: str, sha256: str):
+    """The correspondence file, if its bytes are still those the batch was planned with."""
     from .io import load_correspondence
 
+    if _file_sha256(path) != sha256:
+        raise InputError(
+            f"{path} changed after the batch was planned (its SHA-256 differs); run the batch again"
+        )
+    return load_correspondence(path)
+
+
+def _solver_for(chunk: _Chunk) -> tuple[Any, Any, float, float]:
+    """(correspondence, solver, load s, factor s) for ``chunk``, from this process's cache if there."""
     key = chunk.solver_key
     if key in _SOLVERS:
         _SOLVERS.move_to_end(key)
         return (*_SOLVERS[key], 0.0, 0.0)
     t0 = time.perf_counter()
-    if _file_sha256(chunk.correspondence) != chunk.sha256:
-        raise InputError(
-            f"{chunk.correspondence} changed after the batch was planned (its SHA-256 differs); run the batch again"
-        )
-    corr = load_correspondence(chunk.correspondence)
+    corr = _checked_correspondence(chunk.correspondence, chunk.sha256)
     t1 = time.perf_counter()
     dt = _transfer_solver(corr, chunk.formulation, chunk.weighting, chunk.backend, _quiet)
     t2 = time.perf_counter()
@@ -454,21 +832,56 @@ def _solver_for(chunk: _Chunk) -> tuple[Any, Any, float, float]:
     return corr, dt, t1 - t0, t2 - t1
 
 
-def _read_chunk(todo: list[tuple[str, str]], corr, res: dict) -> tuple[list[np.ndarray], list[str]]:
-    """The chunk's poses, read together; if one is bad, one by one, the bad ones counted as failed."""
+def _read_chunk(chunk: _Chunk, todo: list[int], corr, res: dict) -> tuple[list[np.ndarray], list[int]]:
+    """The poses ``todo`` (indices into the chunk) and those of them that were read: consecutive mesh
+    files together, consecutive frames of one sequence as one range; a bad pose fails alone."""
+    frames = chunk.frames or (-1,) * len(chunk.poses)
+    X, kept = [], []
+    for path, group in itertools.groupby(todo, key=lambda i: chunk.poses[i] if frames[i] >= 0 else None):
+        idx = list(group)
+        if path is None:
+            Xg, ok = _read_meshes([chunk.poses[i] for i in idx], corr, res)
+        else:
+            stamp = next((st[1:] for st in chunk.stamps if st[0] == path), None)
+            Xg, ok = _read_sequence_frames(path, [frames[i] for i in idx], corr, stamp, res)
+        X += Xg
+        kept += [i for i, good in zip(idx, ok) if good]
+    return X, kept
+
+
+def _read_meshes(paths: list[str], corr, res: dict) -> tuple[list[np.ndarray], list[bool]]:
+    """Mesh files read together; if one is bad, one by one, the bad ones counted as failed."""
     try:
-        X = _read_checked_poses([p for p, _ in todo], corr)
-        return list(X), [o for _, o in todo]
+        return list(_read_checked_poses(paths, corr)), [True] * len(paths)
     except _INPUT_ERRORS:
         pass
-    poses, outputs = [], []
-    for p, o in todo:
+    X, ok = [], []
+    for p in paths:
         try:
-            poses.append(_read_checked_poses([p], corr)[0])
-            outputs.append(o)
+            X.append(_read_checked_poses([p], corr)[0])
+            ok.append(True)
         except _INPUT_ERRORS as exc:
             _fail(res, 1, exc)
-    return poses, outputs
+            ok.append(False)
+    return X, ok
+
+
+def _read_sequence_frames(path: str, frames: list[int], corr, stamp, res: dict) -> tuple[list, list[bool]]:
+    """Frames of one sequence file, read as one range; if that fails, frame by frame."""
+    try:
+        X = _read_frames(path, frames[0], frames[-1] + 1, corr, stamp)
+        return [X[f - frames[0]] for f in frames], [True] * len(frames)
+    except _INPUT_ERRORS:
+        pass
+    X, ok = [], []
+    for f in frames:
+        try:
+            X.append(_read_frames(path, f, f + 1, corr, stamp)[0])
+            ok.append(True)
+        except _INPUT_ERRORS as exc:
+            _fail(res, 1, exc)
+            ok.append(False)
+    return X, ok
 
 
 def _fail(res: dict, n: int, exc: BaseException | str) -> None:
@@ -477,11 +890,16 @@ def _fail(res: dict, n: int, exc: BaseException | str) -> None:
     res["errors"].append(msg)
 
 
+def _chunk_todo(chunk: _Chunk) -> list[int]:
+    """The chunk's poses whose output is missing (all, or none, for a part)."""
+    if chunk.part is not None:
+        return [] if not chunk.overwrite and os.path.exists(chunk.part) else list(range(len(chunk.poses)))
+    return [i for i, o in enumerate(chunk.outputs) if chunk.overwrite or not os.path.exists(o)]
+
+
 def _solve_chunk(chunk: _Chunk, res: dict) -> None:
     """Skip, read, solve and write one chunk, filling ``res`` (counts, reasons, timings)."""
-    from .io import write_mesh
-
-    todo = [(p, o) for p, o in zip(chunk.poses, chunk.outputs) if chunk.overwrite or not os.path.exists(o)]
+    todo = _chunk_todo(chunk)
     res["skipped"] = len(chunk.poses) - len(todo)
     if not todo:
         return
@@ -492,9 +910,12 @@ def _solve_chunk(chunk: _Chunk, res: dict) -> None:
         return
     res["factorizations"] = {chunk.solver_key: _FACTORIZATIONS[chunk.solver_key]}
     t0 = time.perf_counter()
-    X, outputs = _read_chunk(todo, corr, res)
+    X, kept = _read_chunk(chunk, todo, corr, res)
     t1 = time.perf_counter()
     res["read_s"] = t1 - t0
+    if chunk.part is not None and len(kept) < len(todo):
+        res["failed"] += len(kept)  # a part holds all its frames or is not written
+        return
     if not X:
         return
     try:
@@ -504,14 +925,31 @@ def _solve_chunk(chunk: _Chunk, res: dict) -> None:
         return
     t2 = time.perf_counter()
     res["solve_s"] = t2 - t1
-    for o, Yi in zip(outputs, Y):
+    _write_chunk(chunk, kept, Y, corr.F_tgt, res)
+    res["write_s"] = time.perf_counter() - t2
+
+
+def _write_chunk(chunk: _Chunk, kept: list[int], Y: np.ndarray, F: np.ndarray, res: dict) -> None:
+    """Each pose to its own file, or all of them into the chunk's part; each file atomic."""
+    from .io import atomic_write, write_mesh
+
+    if chunk.part is not None:
+        try:
+            os.makedirs(os.path.dirname(chunk.part), exist_ok=True)
+            with atomic_write(chunk.part, "wb") as f:
+                np.savez(f, points=Y)
+            res["written"] += len(kept)
+        except _INPUT_ERRORS as exc:
+            _fail(res, len(kept), f"cannot write {chunk.part}: {' '.join(str(exc).split())}")
+        return
+    for i, Yi in zip(kept, Y):
+        o = chunk.outputs[i]
         try:
             os.makedirs(os.path.dirname(o), exist_ok=True)
-            write_mesh(o, Yi, corr.F_tgt)
+            write_mesh(o, Yi, F)
             res["written"] += 1
         except _INPUT_ERRORS as exc:
             _fail(res, 1, f"cannot write {o}: {' '.join(str(exc).split())}")
-    res["write_s"] = time.perf_counter() - t2
 
 
 def _new_result(chunk: _Chunk) -> dict:
@@ -549,7 +987,7 @@ def _run_chunk(chunk: _Chunk) -> dict:
 # results
 # ----------------------------------------------------------------------------------------------------
 
-_TIMINGS = ("load_s", "factor_s", "read_s", "solve_s", "write_s")
+_TIMINGS = ("load_s", "factor_s", "read_s", "solve_s", "write_s", "assemble_s")
 
 
 @dataclass(frozen=True)
@@ -564,12 +1002,20 @@ class JobResult:
     written, skipped, failed : int
         Outputs written by this run, found complete already, not written because of an error.
         ``written + skipped + failed == n_poses`` once the job has run to its end.
+        For a sequence output, ``written`` is every pose of the file this run wrote and
+        ``skipped`` all of them or none.
     errors : tuple of str
         The first reasons of failure.
     timings : dict
         Worker seconds summed over the job's chunks: ``load_s`` (correspondence), ``factor_s``
         (assembly and factorization, where a worker built the solver for this job's chunk),
-        ``read_s``, ``solve_s``, ``write_s``.
+        ``read_s``, ``solve_s``, ``write_s``; and ``assemble_s``, this process's seconds joining a
+        sequence output's parts into its file.
+    reused : int
+        Poses of a sequence output taken from the parts an earlier, unfinished run left.
+    in_parts : int
+        Poses of a sequence output solved into parts but not yet in its file (the run was
+        interrupted or another pose failed); the next run reuses them.
     """
 
     output: str
@@ -580,6 +1026,8 @@ class JobResult:
     failed: int
     errors: tuple[str, ...]
     timings: dict
+    reused: int = 0
+    in_parts: int = 0
 
     @property
     def status(self) -> str:
@@ -649,45 +1097,143 @@ class BatchResult:
 
 
 class _Tally:
-    """Chunk results folded into per-job counts as they arrive."""
+    """Chunk results folded into per-job counts as they arrive.
 
-    def __init__(self, jobs: Sequence[BatchJob], skipped: Sequence[int]):
+    A sequence output's solved poses wait in ``pending`` (they are in parts) until the file is
+    written (:meth:`assembled`); then they, and the parts reused from an earlier run, are written.
+    """
+
+    def __init__(self, jobs: Sequence[BatchJob], skipped: Sequence[int], planned: Sequence[int]):
         self.jobs = list(jobs)
         self.counts = [{"written": 0, "skipped": s, "failed": 0} for s in skipped]
         self.timings = [dict.fromkeys(_TIMINGS, 0.0) for _ in jobs]
         self.errors: list[list[str]] = [[] for _ in jobs]
         self.factorizations: dict[str, dict[str, int]] = {}
+        self.pending = [0] * len(self.jobs)
+        self.reused = [len(j.poses) - s - p for j, s, p in zip(jobs, skipped, planned)]
         self.n_done = sum(s == len(j.poses) for j, s in zip(jobs, skipped))
 
-    def add(self, res: dict) -> None:
+    def add(self, res: dict) -> bool:
+        """Fold one chunk's result in; True if it completes the parts of a sequence output."""
         j = res["job"]
-        # a chunk's own "skipped" are outputs that appeared after planning; the plan counted the rest
-        for k in ("written", "skipped", "failed"):
-            self.counts[j][k] += res[k]
-        self.n_done += sum(self.counts[j].values()) == len(self.jobs[j].poses)
+        c, n = self.counts[j], len(self.jobs[j].poses)
+        if self.jobs[j].file is None:
+            # a chunk's own "skipped" are outputs that appeared after planning; the plan counted the rest
+            for k in ("written", "skipped", "failed"):
+                c[k] += res[k]
+            self.n_done += sum(c.values()) == n
+        else:
+            self.pending[j] += res["written"] + res["skipped"]
+            c["failed"] += res["failed"]
+            self.n_done += c["failed"] > 0 and self.pending[j] + self.reused[j] + c["failed"] == n
         for k in _TIMINGS:
             self.timings[j][k] += res[k]
         self.errors[j].extend(res["errors"][: _MAX_ERRORS - len(self.errors[j])])
         mine = self.factorizations.setdefault(res["worker"], {})
-        for key, n in res["factorizations"].items():
-            mine[key] = max(n, mine.get(key, 0))
+        for key, n_fact in res["factorizations"].items():
+            mine[key] = max(n_fact, mine.get(key, 0))
+        return self.ready(j)
+
+    def ready(self, j: int) -> bool:
+        """A sequence output whose every pose is in a part and whose file is not written yet."""
+        c, n = self.counts[j], len(self.jobs[j].poses)
+        unwritten = c["written"] == 0 and c["skipped"] == 0
+        return (
+            self.jobs[j].file is not None
+            and unwritten
+            and not c["failed"]
+            and self.pending[j] + self.reused[j] == n
+        )
+
+    def assembled(self, j: int, seconds: float) -> None:
+        self.counts[j]["written"] = self.pending[j] + self.reused[j]
+        self.pending[j] = 0
+        self.timings[j]["assemble_s"] += seconds
+        self.n_done += 1
+
+    def assembly_failed(self, j: int, reason: str) -> None:
+        self.counts[j]["failed"] = len(self.jobs[j].poses)
+        self.errors[j].insert(0, reason)
+        del self.errors[j][_MAX_ERRORS:]
+        self.n_done += 1
 
     def recount_from_disk(self) -> None:
         """After an interruption: ``written`` from the outputs on disk (tasks in flight when the run was
-        stopped may have written outputs whose results never came back)."""
-        for job, c in zip(self.jobs, self.counts):
-            c["written"] = max(c["written"], sum(os.path.exists(o) for o in job.outputs) - c["skipped"])
+        stopped may have written outputs whose results never came back), a sequence output's
+        ``pending`` from its parts."""
+        for j, (job, c) in enumerate(zip(self.jobs, self.counts)):
+            if job.file is None:
+                c["written"] = max(c["written"], sum(os.path.exists(o) for o in job.outputs) - c["skipped"])
+            elif not (c["written"] or c["skipped"]):
+                kept, _ = _tile(len(job.poses), 1, _existing_parts(job.file))
+                self.pending[j] = max(self.pending[j], sum(e - s for s, e in kept) - self.reused[j])
 
     def jobs_done(self) -> int:
         """Jobs with every pose written, skipped or failed."""
         return self.n_done
 
     def result(self, **kw) -> BatchResult:
-        jobs = tuple(
-            JobResult(job.output, job.correspondence, len(job.poses), **c, errors=tuple(e), timings=t)
-            for job, c, e, t in zip(self.jobs, self.counts, self.errors, self.timings)
-        )
-        return BatchResult(jobs=jobs, factorizations=self.factorizations, **kw)
+        jobs = []
+        for j, (job, c, e, t) in enumerate(zip(self.jobs, self.counts, self.errors, self.timings)):
+            waiting = 0 if c["written"] or c["skipped"] else self.pending[j] + self.reused[j]
+            jobs.append(
+                JobResult(
+                    job.output,
+                    job.correspondence,
+                    len(job.poses),
+                    **c,
+                    errors=tuple(e),
+                    timings=t,
+                    reused=self.reused[j] if job.file is not None and c["written"] else 0,
+                    in_parts=waiting,
+                )
+            )
+        return BatchResult(jobs=tuple(jobs), factorizations=self.factorizations, **kw)
+
+
+def _assemble(job: BatchJob) -> float:
+    """Join a sequence output's parts into its file (atomically, with ``deftransfer transfer``'s
+    provenance), then remove them; returns the seconds it took."""
+    from .io.sequences import write_sequence
+
+    t0 = time.perf_counter()
+    file, n = job.file, len(job.poses)
+    kept, missing = _tile(n, n, _existing_parts(file))
+    if missing:
+        raise InputError(f"cannot write {file}: frames {missing[0][0]} to {missing[0][1] - 1} are in no part")
+    corr = _checked_correspondence(job.correspondence, job.sha256)
+    blocks = []
+    for s, e in kept:
+        part = _part_path(file, s, e)
+        with np.load(part, allow_pickle=False) as z:
+            Y = z["points"] if "points" in z.files else None
+        if Y is None or Y.shape != (e - s, *corr.V_tgt.shape) or Y.dtype != np.float64:
+            raise InputError(f"cannot write {file}: the part {part} is not {e - s} target poses; remove it")
+        blocks.append(Y)
+    meta = _sequence_meta(corr, list(dict.fromkeys(job.poses)), job.formulation, job.weighting)
+    os.makedirs(os.path.dirname(file), exist_ok=True)
+    write_sequence(
+        file,
+        np.concatenate(blocks),
+        corr.F_tgt,
+        list(job.names),
+        fps=job.fps,
+        start_frame=1.0,
+        V_rest=corr.V_tgt,
+        meta=meta,
+    )
+    shutil.rmtree(_parts_dir(file), ignore_errors=True)
+    return time.perf_counter() - t0
+
+
+def _assemble_job(tally: _Tally, j: int, say: Log) -> None:
+    job = tally.jobs[j]
+    try:
+        tally.assembled(j, _assemble(job))
+    except (*_INPUT_ERRORS, ValueError, zipfile.BadZipFile) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        tally.assembly_failed(j, reason)
+        say(f"job {j + 1} ({job.output!r}) failed: {reason}")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -888,6 +1434,7 @@ def run_batch(
     summary = out / SUMMARY_NAME
     check_output_path(summary, inputs=(jobs_file,), kind="json")
     stale = _remove_stale_temporaries(jobs)
+    _remove_used_parts(jobs, overwrite)
     return _execute(jobs, chunks, skipped, summary, n_workers, scheduler, stale, overwrite, t0, say, progress)
 
 
@@ -897,7 +1444,10 @@ def _execute(
     """Run the planned chunks, fold their results, write the summary (also when interrupted)."""
     from .io import write_json
 
-    tally = _Tally(jobs, skipped)
+    planned = Counter()
+    for c in chunks:
+        planned[c.job] += len(c.poses)
+    tally = _Tally(jobs, skipped, [planned[j.index] for j in jobs])
     total = sum(len(c.poses) for c in chunks)
     where = f"on {scheduler}" if scheduler else (f"on {n_workers} local workers" if n_workers else "serially")
     say(
@@ -909,7 +1459,8 @@ def _execute(
     failed_jobs: set[int] = set()
 
     def on_result(res: dict) -> None:
-        tally.add(res)
+        if tally.add(res):
+            _assemble_job(tally, res["job"], say)
         done[0] += res["n_poses"]
         if res["failed"] and res["job"] not in failed_jobs:
             failed_jobs.add(res["job"])
@@ -919,6 +1470,9 @@ def _execute(
 
     start_s, run_s, interrupted = 0.0, 0.0, True
     try:
+        for j in range(len(jobs)):  # sequence outputs whose every pose is in a part already
+            if tally.ready(j):
+                _assemble_job(tally, j, say)
         if n_workers == 0 and scheduler is None:
             t1 = time.perf_counter()
             for c in chunks:
