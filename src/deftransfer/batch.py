@@ -498,7 +498,8 @@ def _usd_frames(shown: str, start: int, stop: int) -> np.ndarray:
     from .io.usd import _find_mesh, _open_stage, _points, _pxr
 
     Usd = _pxr()[2]
-    mesh = _find_mesh(_open_stage(shown), shown, "sequence")
+    stage = _open_stage(shown)  # kept: the prims are valid while their stage lives
+    mesh = _find_mesh(stage, shown, "sequence")
     attr = mesh.GetPointsAttr()
     times = list(attr.GetTimeSamples()) or [Usd.TimeCode.Default()]
     if stop > len(times):
@@ -711,12 +712,44 @@ def _remove_stale_temporaries(jobs: Sequence[BatchJob]) -> int:
     return removed
 
 
-def _remove_used_parts(jobs: Sequence[BatchJob], overwrite: bool) -> None:
-    """Parts no run will use: those of a sequence output that is complete (an interrupted run joined
-    them but did not remove them), and, with ``overwrite``, all."""
+def _part_key(solver_key: str, poses: Sequence[str], frames: Sequence[int], stamps: Sequence) -> str:
+    """What a part was solved from (solver, poses, frames, the sequences' size and time), hashed:
+    a part is reused only by a run that would solve the very same."""
+    used = set(poses)
+    text = json.dumps([solver_key, list(poses), list(frames), [list(st) for st in stamps if st[0] in used]])
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _job_part_key(job: BatchJob, start: int, stop: int) -> str:
+    frames = job.frames or (-1,) * len(job.poses)
+    return _part_key(job.solver_key, job.poses[start:stop], frames[start:stop], job.stamps)
+
+
+def _part_key_on_disk(part: str) -> str | None:
+    try:
+        with np.load(part, allow_pickle=False) as z:
+            return str(z["key"]) if "key" in z.files else None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
+
+
+def _remove_unusable_parts(jobs: Sequence[BatchJob], overwrite: bool) -> None:
+    """Parts no run will use: all of a sequence output that is complete (an interrupted run joined
+    them but did not remove them) or is to be overwritten, and those solved from other inputs."""
     for job in jobs:
-        if job.file is not None and (overwrite or os.path.exists(job.file)):
+        if job.file is None:
+            continue
+        if overwrite or os.path.exists(job.file):
             shutil.rmtree(_parts_dir(job.file), ignore_errors=True)
+            continue
+        for start, stops in _existing_parts(job.file).items():
+            for stop in stops:
+                part = _part_path(job.file, start, stop)
+                if stop > len(job.poses) or _part_key_on_disk(part) != _job_part_key(job, start, stop):
+                    try:
+                        os.unlink(part)
+                    except OSError:
+                        pass
 
 
 def plan_chunks(
@@ -890,6 +923,10 @@ def _fail(res: dict, n: int, exc: BaseException | str) -> None:
     res["errors"].append(msg)
 
 
+def _chunk_source(chunk: _Chunk) -> tuple:
+    return chunk.solver_key, chunk.poses, chunk.frames or (-1,) * len(chunk.poses), chunk.stamps
+
+
 def _chunk_todo(chunk: _Chunk) -> list[int]:
     """The chunk's poses whose output is missing (all, or none, for a part)."""
     if chunk.part is not None:
@@ -937,7 +974,7 @@ def _write_chunk(chunk: _Chunk, kept: list[int], Y: np.ndarray, F: np.ndarray, r
         try:
             os.makedirs(os.path.dirname(chunk.part), exist_ok=True)
             with atomic_write(chunk.part, "wb") as f:
-                np.savez(f, points=Y)
+                np.savez(f, points=Y, key=np.array(_part_key(*_chunk_source(chunk))))
             res["written"] += len(kept)
         except _INPUT_ERRORS as exc:
             _fail(res, len(kept), f"cannot write {chunk.part}: {' '.join(str(exc).split())}")
@@ -1206,9 +1243,11 @@ def _assemble(job: BatchJob) -> float:
     for s, e in kept:
         part = _part_path(file, s, e)
         with np.load(part, allow_pickle=False) as z:
-            Y = z["points"] if "points" in z.files else None
-        if Y is None or Y.shape != (e - s, *corr.V_tgt.shape) or Y.dtype != np.float64:
-            raise InputError(f"cannot write {file}: the part {part} is not {e - s} target poses; remove it")
+            Y = z["points"] if "points" in z.files and "key" in z.files else None
+            key = str(z["key"]) if Y is not None else None
+        shape_ok = Y is not None and Y.shape == (e - s, *corr.V_tgt.shape) and Y.dtype == np.float64
+        if not shape_ok or key != _job_part_key(job, s, e):
+            raise InputError(f"cannot write {file}: the part {part} is not this job's frames {s} to {e - 1}")
         blocks.append(Y)
     meta = _sequence_meta(corr, list(dict.fromkeys(job.poses)), job.formulation, job.weighting)
     os.makedirs(os.path.dirname(file), exist_ok=True)
@@ -1425,8 +1464,9 @@ def run_batch(
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output folder {out} exists and is not a folder")
+    if chunk_size < 1:
+        raise InputError(f"chunk size should be at least 1, got {chunk_size}")
     jobs = read_jobs(jobs_file, out)
-    chunks, skipped = plan_chunks(jobs, chunk_size, overwrite)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -1434,7 +1474,8 @@ def run_batch(
     summary = out / SUMMARY_NAME
     check_output_path(summary, inputs=(jobs_file,), kind="json")
     stale = _remove_stale_temporaries(jobs)
-    _remove_used_parts(jobs, overwrite)
+    _remove_unusable_parts(jobs, overwrite)
+    chunks, skipped = plan_chunks(jobs, chunk_size, overwrite)
     return _execute(jobs, chunks, skipped, summary, n_workers, scheduler, stale, overwrite, t0, say, progress)
 
 
