@@ -1,13 +1,16 @@
 """Throughput of ``deftransfer batch``: a synthetic library onto two characters, 1 and 2 local workers.
 
-    python scripts/bench_batch.py [--out DIR] [--clips 50] [--frames 48] [--repeats 2]
-                                  [--correspondence X.npz] [--format ply] [--work DIR]
+    python scripts/bench_batch.py [--out DIR] [--clips 50] [--frames 48] [--repeats 2] [--read-only]
+                                  [--correspondence X.npz] [--format ply|obj|off|npz|usdc|usda] [--work DIR]
 
 The library: the bundled 48-frame horse gallop (written once as binary PLY) repeated as ``--clips``
 clips, each transferred onto the camel and onto a midpoint-subdivided camel (4× the triangles;
 its correspondence is the camel's with every camel triangle replaced by its four children), so
 ``2 × clips`` jobs of ``frames`` poses. The camel correspondence is ``--correspondence`` (a file
-from ``deftransfer correspond``) or, without it, the bundled horse → camel triangle pairs.
+from ``deftransfer correspond``) or, without it, the bundled horse → camel triangle pairs. With a
+sequence format (``npz``, ``usdc``, ``usda``) the gallop is one sequence file and every job writes
+one sequence file (``<target>/clip-NNN.<format>``): frames read by range, parts joined by the main
+process; the report then adds what reading one chunk's frames costs against reading the whole file.
 
 Each repeat runs the whole batch on a local Dask cluster of 1 worker and of 2 workers, interleaved
 (1, 2, 1, 2, ...), into an emptied output folder. Throughput is poses per second, end to end
@@ -17,6 +20,10 @@ and write); the ratio 2 ÷ 1 worker is the median over the repeats. Before and a
 machine's own ceiling for that ratio: the work two pure-Python loops on two CPUs do against one
 loop on one CPU (2.0 on two free cores). From the batch summaries: the per-job overheads (worker start,
 correspondence load and factorization per worker, and per pose: read, solve, write).
+
+``--read-only`` measures only the reading: the last 64 frames (one task's chunk) of a ``--frames``
+gallop against the whole file, in each sequence format, in fresh processes (seconds and how far
+the peak resident set rises), into ``bench_batch_read.json`` and ``bench_batch_read.md``.
 
 Writes ``bench_batch.json`` and ``bench_batch.md`` to --out; the library and the outputs go to
 --work (default: a temporary folder, removed at the end). Data: Sumner & Popović 2004.
@@ -39,22 +46,35 @@ import numpy as np
 
 from bench import subdivide
 
+#: Formats written as one sequence file per job (the others: one mesh file per pose).
+SEQUENCE_FORMATS = ("npz", "usdc", "usda")
+
 
 def _subdivided_pairs(pairs: np.ndarray, n_faces_tgt: int) -> np.ndarray:
     """Pairs onto a once-subdivided target: :func:`bench.subdivide` puts face f's children at f + k·m."""
     return np.concatenate([np.c_[pairs[:, 0], pairs[:, 1] + k * n_faces_tgt] for k in range(4)])
 
 
+def _frames(gallop, frames: int) -> np.ndarray:
+    """The first ``frames`` frames of the gallop, repeated as often as needed."""
+    G = np.asarray(gallop)
+    return G[np.arange(frames) % len(G)]
+
+
 def build_library(work: Path, clips: int, frames: int, fmt: str, correspondence: Path | None) -> Path:
     """The poses, the two correspondences and the jobs file in ``work``; returns the jobs file."""
     from deftransfer import datasets
     from deftransfer.io import load_correspondence, save_correspondence, write_mesh
+    from deftransfer.io.sequences import write_sequence
 
     h = datasets.load_horse()
-    gallop = work / "gallop"
-    gallop.mkdir(parents=True, exist_ok=True)
-    for i, V in enumerate(np.asarray(h.gallop)[:frames], start=1):
-        write_mesh(gallop / f"gallop-{i:02d}.ply", V, h.F)
+    if fmt in SEQUENCE_FORMATS:
+        write_sequence(work / f"gallop.{fmt}", _frames(h.gallop, frames), h.F)
+    else:
+        gallop = work / "gallop"
+        gallop.mkdir(parents=True, exist_ok=True)
+        for i, V in enumerate(_frames(h.gallop, frames), start=1):
+            write_mesh(gallop / f"gallop-{i:02d}.ply", V, h.F)
     if correspondence is not None:
         c = load_correspondence(correspondence)
         Vs, Fs, Vt, Ft, pairs = c.V_src, c.F_src, c.V_tgt, c.F_tgt, c.pairs
@@ -73,11 +93,23 @@ def build_library(work: Path, clips: int, frames: int, fmt: str, correspondence:
         _subdivided_pairs(pairs, Ft.shape[0]),
         {"bench": "subdivided"},
     )
-    jobs = [
-        {"correspondence": f"{t}.npz", "poses": "gallop/*.ply", "output": f"{t}/clip-{c:03d}", "format": fmt}
-        for t in ("camel", "camel-sub")
-        for c in range(clips)
-    ]
+    if fmt in SEQUENCE_FORMATS:
+        jobs = [
+            {"correspondence": f"{t}.npz", "poses": f"gallop.{fmt}", "output": f"{t}/clip-{c:03d}.{fmt}"}
+            for t in ("camel", "camel-sub")
+            for c in range(clips)
+        ]
+    else:
+        jobs = [
+            {
+                "correspondence": f"{t}.npz",
+                "poses": "gallop/*.ply",
+                "output": f"{t}/clip-{c:03d}",
+                "format": fmt,
+            }
+            for t in ("camel", "camel-sub")
+            for c in range(clips)
+        ]
     (work / "jobs.json").write_text(json.dumps({"jobs": jobs}))
     return work / "jobs.json"
 
@@ -163,6 +195,7 @@ def overheads(runs: list[dict], target_keys: dict) -> dict:
                     "read_per_pose_s": t["read_s"] / t["poses"],
                     "solve_per_pose_s": t["solve_s"] / t["poses"],
                     "write_per_pose_s": t["write_s"] / t["poses"],
+                    "assemble_per_pose_s": t.get("assemble_s", 0.0) / t["poses"],
                 }
             )
         out[target] = {k: statistics.median(row[k] for row in rows) for k in rows[0]}
@@ -195,10 +228,102 @@ def report(res: dict) -> str:
         "|---|" + "---|" * len(res["targets"]),
     ]
     o = res["overheads"]
-    for k in ("load_s", "factor_s", "read_per_pose_s", "solve_per_pose_s", "write_per_pose_s"):
+    keys = ["load_s", "factor_s", "read_per_pose_s", "solve_per_pose_s", "write_per_pose_s"]
+    for k in keys + (["assemble_per_pose_s"] if res["format"] in SEQUENCE_FORMATS else []):
         L.append(f"| {k} | " + " | ".join(f"{1000 * o[t][k]:.1f} ms" for t in res["targets"]) + " |")
     L += ["", f"Worker start (local cluster of the run): {o['worker_start_s']:.1f} s.", ""]
+    r = res.get("sequence_read")
+    if r:
+        L += [
+            f"Reading frames {r['frames'][0]}–{r['frames'][1] - 1} of the {res['frames']}-frame {res['format']} "
+            f"gallop as a task does: {1000 * r['range_s']:.1f} ms, peak resident set +{r['range_peak_mib']:.1f} MiB; "
+            f"the whole file: {1000 * r['whole_s']:.1f} ms, +{r['whole_peak_mib']:.1f} MiB "
+            f"(fresh processes, medians of {r['repeats']}).",
+            "",
+        ]
     return "\n".join(L)
+
+
+#: Run in a fresh process: read frames ``start:stop`` of a sequence file as a batch task does
+#: ("range") or the whole file ("whole"); print the seconds and how far the peak resident set
+#: (USD's own C++ allocations included) rose above the resident set before the read (Linux: the
+#: peak is reset through /proc/self/clear_refs first).
+_READ_PROBE = """
+import sys, time
+def kib(key):
+    return int(open("/proc/self/status").read().split(key + ":")[1].split()[0])
+from pxr import Sdf, Usd, UsdGeom, Vt
+import numpy as np
+from deftransfer.batch import _read_frames
+from deftransfer.io.sequences import load_sequence
+path, how, start, stop, n = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+corr = type("Source", (), {"V_src": np.empty((n, 3))})
+open("/proc/self/clear_refs", "w").write("5")
+base = kib("VmRSS")
+t = time.perf_counter()
+X = _read_frames(path, start, stop, corr, None) if how == "range" else load_sequence(path)[0]
+t = time.perf_counter() - t
+print(t, (kib("VmHWM") - base) / 1024, X.shape[0])
+"""
+
+
+def sequence_read(path: Path, frames: int, chunk: int = 64, repeats: int = 3) -> dict:
+    """Seconds and peak-memory growth of reading the last ``chunk`` frames of a sequence file the way
+    a batch task does, against reading the whole file (:func:`deftransfer.io.sequences.load_sequence`),
+    each in a fresh process; medians of ``repeats``."""
+    import subprocess
+
+    from deftransfer.batch import _sequence_header
+
+    start, n = max(0, frames - chunk), _sequence_header(path).n_vertices
+    out: dict = {"frames": [start, frames], "repeats": repeats}
+    for how in ("range", "whole"):
+        rows = []
+        for _ in range(repeats):
+            argv = [sys.executable, "-c", _READ_PROBE, str(path), how, str(start), str(frames), str(n)]
+            line = subprocess.run(argv, check=True, capture_output=True, text=True).stdout.split()
+            rows.append((float(line[0]), float(line[1])))
+        out[f"{how}_s"] = statistics.median(r[0] for r in rows)
+        out[f"{how}_peak_mib"] = statistics.median(r[1] for r in rows)
+    return out
+
+
+def read_only(out: Path, frames: int) -> int:
+    """``--read-only``: :func:`sequence_read` on the gallop (``frames`` frames) in every sequence format,
+    and in a compressed ``.npz`` (which this project never writes)."""
+    from deftransfer import datasets
+    from deftransfer.io import write_json
+    from deftransfer.io.sequences import write_sequence
+
+    h = datasets.load_horse()
+    X = _frames(h.gallop, frames)
+    rows = {}
+    with tempfile.TemporaryDirectory(prefix="bench_batch-read-") as tmp:
+        for fmt in SEQUENCE_FORMATS:
+            write_sequence(Path(tmp) / f"g.{fmt}", X, h.F)
+            rows[fmt] = sequence_read(Path(tmp) / f"g.{fmt}", frames)
+        np.savez_compressed(Path(tmp) / "c.npz", points=X, faces=h.F)
+        rows["npz (compressed)"] = sequence_read(Path(tmp) / "c.npz", frames)
+    L = [
+        f"# Reading one task's frames of a {frames}-frame horse sequence ({len(h.V)} vertices)",
+        "",
+        f"Frames {rows['npz']['frames'][0]}–{frames - 1} as a batch task reads them, against the whole file; "
+        "fresh processes, medians of 3; peak resident set above the one before the read.",
+        "",
+        "| format | chunk ms | chunk peak MiB | whole ms | whole peak MiB |",
+        "|---|---|---|---|---|",
+    ]
+    for fmt, r in rows.items():
+        L.append(
+            f"| {fmt} | {1000 * r['range_s']:.1f} | {r['range_peak_mib']:.1f} | {1000 * r['whole_s']:.1f} | "
+            f"{r['whole_peak_mib']:.1f} |"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "bench_batch_read.json", {"frames": frames, "n_vertices": len(h.V), "formats": rows})
+    text = "\n".join(L) + "\n"
+    (out / "bench_batch_read.md").write_text(text)
+    print(text)
+    return 0
 
 
 def main(argv=None) -> int:
@@ -207,10 +332,17 @@ def main(argv=None) -> int:
     ap.add_argument("--clips", type=int, default=50)
     ap.add_argument("--frames", type=int, default=48)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--format", choices=("obj", "ply", "off"), default="ply")
+    ap.add_argument("--format", choices=("obj", "ply", "off", *SEQUENCE_FORMATS), default="ply")
     ap.add_argument("--correspondence", type=Path, help="horse → camel correspondence file")
     ap.add_argument("--work", type=Path, help="folder for the library and the outputs (default: temporary)")
+    ap.add_argument(
+        "--read-only",
+        action="store_true",
+        help="only measure reading one task's frames against the whole file, for every sequence format",
+    )
     args = ap.parse_args(argv)
+    if args.read_only:
+        return read_only(args.out, args.frames)
     if args.correspondence is not None and not args.correspondence.is_file():
         print(f"error: --correspondence {args.correspondence}: no such file", file=sys.stderr)
         return 2
@@ -238,6 +370,11 @@ def main(argv=None) -> int:
                     flush=True,
                 )
         capacity_after = parallel_capacity()
+        seq_read = (
+            sequence_read(work / f"gallop.{args.format}", args.frames)
+            if args.format in SEQUENCE_FORMATS
+            else None
+        )
     finally:
         if args.work is None:
             shutil.rmtree(work, ignore_errors=True)
@@ -257,6 +394,7 @@ def main(argv=None) -> int:
         "ratio_end_to_end": statistics.median(b["poses_per_s"] / a["poses_per_s"] for a, b in zip(one, two)),
         "overheads": overheads(runs, target_keys),
         "parallel_capacity": [capacity_before, capacity_after],
+        "sequence_read": seq_read,
         "machine": {
             "machine": platform.machine(),
             "python": platform.python_version(),

@@ -457,10 +457,27 @@ def _npz_header(zf, z, shown: str) -> _SequenceHeader:
     return _SequenceHeader(T, shape[1], F.astype(np.int64), names, float(fps.reshape(-1)[0]))
 
 
+def _stored_member(zf: zipfile.ZipFile, name: str):
+    """A raw file object at the start of an uncompressed, unencrypted member's data (so that a seek
+    within it costs nothing), or None for a compressed one."""
+    info = zf.getinfo(name)
+    if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 0x1:
+        return None
+    raw = open(zf.filename, "rb")  # noqa: SIM115 (closed by the caller)
+    raw.seek(info.header_offset)
+    local = raw.read(30)  # the local file header: its name and extra field lengths at bytes 26-29
+    if len(local) != 30 or local[:4] != b"PK\x03\x04":
+        raw.close()
+        raise InputError(f"cannot read sequence {zf.filename}: a damaged zip entry '{name}'")
+    raw.seek(int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little"), os.SEEK_CUR)
+    return raw
+
+
 def _npz_frames(zf, z, shown: str, start: int, stop: int) -> np.ndarray:
-    """Frames ``start:stop`` of the archive's ``points``: only their bytes are read (the member is
-    read from an offset; a compressed one is decompressed up to there)."""
-    with zf.open("points.npy") as f:
+    """Frames ``start:stop`` of the archive's ``points``: only their bytes are read (an uncompressed
+    member from its offset in the file; a compressed one decompressed up to there, in bounded steps)."""
+    f = _stored_member(zf, "points.npy") or zf.open("points.npy")
+    with f:
         shape, fortran, dtype = _npy_header(f, shown)
         if stop > shape[0]:
             raise InputError(
@@ -493,15 +510,36 @@ def _usd_header(shown: str) -> _SequenceHeader:
     return _SequenceHeader(T, first.shape[0], F, names, float(stage.GetTimeCodesPerSecond()))
 
 
+#: USD stages this process opened for tasks: (path, size, mtime) → (stage, mesh, time codes). A text
+#: layer is parsed whole when opened, so each worker parses a file once, not once per chunk.
+_STAGES: OrderedDict[tuple, tuple] = OrderedDict()
+MAX_CACHED_STAGES = 2
+
+
+def _usd_stage(shown: str) -> tuple:
+    """(stage, mesh, time codes) of a sequence file, from this process's cache if the file is unchanged."""
+    from .io.usd import _find_mesh, _open_stage, _pxr
+
+    st = os.stat(shown)
+    key = (os.path.realpath(shown), st.st_size, st.st_mtime_ns)
+    if key in _STAGES:
+        _STAGES.move_to_end(key)
+        return _STAGES[key]
+    stage = _open_stage(shown)  # kept with the mesh: prims are valid while their stage lives
+    mesh = _find_mesh(stage, shown, "sequence")
+    times = list(mesh.GetPointsAttr().GetTimeSamples()) or [_pxr()[2].TimeCode.Default()]
+    _STAGES[key] = (stage, mesh, times)
+    while len(_STAGES) > MAX_CACHED_STAGES:
+        _STAGES.popitem(last=False)
+    return _STAGES[key]
+
+
 def _usd_frames(shown: str, start: int, stop: int) -> np.ndarray:
     """The points of time samples ``start:stop`` only (a crate file's other samples stay unread)."""
-    from .io.usd import _find_mesh, _open_stage, _points, _pxr
+    from .io.usd import _points
 
-    Usd = _pxr()[2]
-    stage = _open_stage(shown)  # kept: the prims are valid while their stage lives
-    mesh = _find_mesh(stage, shown, "sequence")
+    _, mesh, times = _usd_stage(shown)
     attr = mesh.GetPointsAttr()
-    times = list(attr.GetTimeSamples()) or [Usd.TimeCode.Default()]
     if stop > len(times):
         raise InputError(f"cannot read sequence {shown}: it has {len(times)} frames, frame {stop - 1} asked")
     P = [_points(attr, t, shown, f"mesh {mesh.GetPath()} at time {t}") for t in times[start:stop]]
