@@ -311,3 +311,70 @@ def test_bad_sequence_jobs_exit_2_with_nothing_run(lib, tmp_path, capsys, case):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: {bad}: job ")
     assert (sorted(os.listdir(out)) if out.exists() else None) == before
+
+
+@pytest.mark.slow
+def test_a_killed_batch_of_sequence_outputs_resumes_from_its_parts(tmp_path):
+    pytest.importorskip("dask.distributed")
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from _meshes import bend, icosphere
+
+    Vs, Fs = icosphere(3)
+    save_correspondence(
+        tmp_path / "c.npz",
+        Vs,
+        Fs,
+        *icosphere(3, (1.2, 0.7, 0.5)),
+        np.c_[np.arange(len(Fs)), np.arange(len(Fs))],
+        {},
+    )
+    jobs = []
+    for k in range(4):
+        X = np.stack([bend(Vs, 0.4 * np.sin(1 + i + 3 * k)) for i in range(60)])
+        write_sequence(tmp_path / f"clip-{k}.npz", X, Fs)
+        jobs.append({"correspondence": "c.npz", "poses": f"clip-{k}.npz", "output": f"wide/clip-{k}.npz"})
+    jobs_file = write_jobs(tmp_path / "jobs.json", jobs)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "deftransfer.cli", "batch", str(jobs_file), "-o", str(out), "--chunk", "3"]
+    proc = subprocess.Popen([*cmd, "--workers", "2"], stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while (
+            time.monotonic() < deadline and proc.poll() is None and len(list(out.rglob("frames-*.npz"))) < 6
+        ):
+            time.sleep(0.01)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    for _ in range(200):  # every process of the group has gone
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.05)
+    files = [out / "wide" / f"clip-{k}.npz" for k in range(4)]
+    assert not all(f.exists() for f in files)
+    in_parts = 0
+    for f in files:
+        if not f.exists():
+            for p in (f.parent / f".{f.name}.parts").glob("frames-*.npz"):
+                a, b = (int(x) for x in p.stem.split("-")[1:])
+                in_parts += b - a
+    assert in_parts > 0
+    r = subprocess.run([*cmd, "--workers", "0", "-q"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / db.SUMMARY_NAME).read_text())
+    assert s["ok"] and sum(j["reused"] for j in s["jobs"]) == in_parts
+    fresh = db.run_batch(jobs_file, tmp_path / "fresh", workers=0, chunk_size=3)
+    assert fresh.ok
+    for f in files:
+        a, b = load_sequence(f), load_sequence(tmp_path / "fresh" / "wide" / f.name)
+        assert np.array_equal(a[0], b[0]) and a[2] == b[2]
+    no_temporaries(out)
