@@ -260,6 +260,7 @@ def _bad_jobs(lib: Path, tmp: Path) -> dict:
     corr = str(lib / "hc.npz")
     good = {"correspondence": corr, "poses": str(lib / "gallop.npz"), "output": "g.npz"}
     write_mesh(tmp / "gallop-00.ply", datasets.load_horse().V, datasets.load_horse().F)
+    (tmp / "junk.usda").write_text("not a layer\n")
     return {
         "missing": ([{**good, "poses": str(tmp / "none.npz")}], r"none.npz: no such file"),
         "not a sequence": ([{**good, "poses": corr}], r"hc.npz: no 'points' array"),
@@ -292,17 +293,22 @@ def _bad_jobs(lib: Path, tmp: Path) -> dict:
             [{**good, "poses": str(lib / "gallop.npz"), "output": "gallop.npz"}],
             r"it is also an input",
         ),
+        "not usd": ([{**good, "poses": str(tmp / "junk.usda")}], r"junk.usda: not a USD layer"),
+        "folder is a file": ([{**good, "output": "f/g.npz"}], r"out/f is a file, not a folder"),
     }
 
 
 @pytest.mark.parametrize(
     "case",
     ["missing", "not a sequence", "wrong mesh", "usd wrong mesh", "extension", "same file", "format", "names"]
-    + ["folder names", "input"],
+    + ["folder names", "input", "not usd", "folder is a file"],
 )
 def test_bad_sequence_jobs_exit_2_with_nothing_run(lib, tmp_path, capsys, case):
     jobs, match = _bad_jobs(lib, tmp_path)[case]
     out = lib if case == "input" else tmp_path / "out"  # "input": the output would be the input sequence
+    if case == "folder is a file":
+        out.mkdir()
+        (out / "f").write_text("a file where the job's folder would be\n")
     bad = write_jobs(tmp_path / "bad.json", jobs)
     before = sorted(os.listdir(out)) if out.exists() else None
     with pytest.raises(db.InputError, match=match):

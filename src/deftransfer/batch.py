@@ -346,6 +346,9 @@ def _job_outputs(paths: list[Path], inputs: dict, corr: str, out: Path, ext: str
         planned = _plan_outputs(SimpleNamespace(path=corr), paths, out, ext, names=names)
         return tuple(map(str, planned)), None
     check_names(inputs["names"], len(inputs["names"]), f"output {out}", "pose")
+    blocked = next((d for d in out.parents if d.exists() and not d.is_dir()), None)
+    if blocked is not None:
+        raise InputError(f"cannot write {out}: {blocked} is a file, not a folder")
     real = os.path.realpath(out)
     for p in [*paths, corr]:
         if os.path.realpath(p) == real:
