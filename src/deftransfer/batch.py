@@ -597,10 +597,11 @@ def read_jobs(path: str | os.PathLike, out_dir: str | os.PathLike) -> list[Batch
     path : path
         A YAML (``.yaml``, ``.yml``; read with ``yaml.safe_load``) or JSON file, at most
         :data:`MAX_JOBS_BYTES`, holding a mapping with one key, ``jobs``: a list of jobs, each a
-        mapping with ``correspondence`` (a file from ``deftransfer correspond``), ``poses`` (a file,
-        a glob, or a list of them), ``output`` (a sub-folder of ``out_dir``) and optionally
-        ``formulation``, ``weighting``, ``backend`` and ``format``. Relative paths are relative to
-        the jobs file's folder.
+        mapping with ``correspondence`` (a file from ``deftransfer correspond``), ``poses`` (a mesh
+        file, a one-file sequence, a glob, or a list of them), ``output`` (a sub-folder of
+        ``out_dir``, or a sequence file below it: ``.npz``, ``.usd``, ``.usda``, ``.usdc``) and
+        optionally ``formulation``, ``weighting``, ``backend`` and ``format`` (folder outputs).
+        Relative paths are relative to the jobs file's folder.
     out_dir : path
         The batch's output folder (it need not exist yet).
 
@@ -614,7 +615,9 @@ def read_jobs(path: str | os.PathLike, out_dir: str | os.PathLike) -> list[Batch
         Naming the jobs file and the job: a file that cannot be read or parsed, an unknown or
         missing key, a bad option, a missing correspondence, a pattern that matches nothing, two
         poses of a job with one output name, an output that would replace an input, that leaves
-        ``out_dir``, or that is another job's output or inside it.
+        ``out_dir``, that is another job's output or inside it, or whose extension is not a
+        sequence's; a sequence input that is missing, not a sequence, or not of the
+        correspondence's source mesh (vertex count, faces).
 
     Examples
     --------
