@@ -13,6 +13,7 @@ import pytest
 from deftransfer import batch as db
 from deftransfer import datasets
 from deftransfer.cli import main
+from deftransfer.errors import InputError
 from deftransfer.geometry import bounding_box_diagonal
 from deftransfer.io import read_mesh, save_correspondence, write_mesh
 from deftransfer.io.sequences import load_sequence, write_sequence
@@ -274,7 +275,7 @@ def _bad_jobs(lib: Path, tmp: Path) -> dict:
         ),
         "extension": (
             [{**good, "output": "g.obj"}],
-            r"'output' 'g.obj' ends in '.obj': a folder name has no",
+            r"'output' 'g.obj' ends in '.obj', a file format that batch does not write",
         ),
         "same file": (
             [good, {**good, "poses": str(lib / "gallop.usdc")}],
@@ -384,3 +385,15 @@ def test_a_killed_batch_of_sequence_outputs_resumes_from_its_parts(tmp_path):
         a, b = load_sequence(f), load_sequence(tmp_path / "fresh" / "wide" / f.name)
         assert np.array_equal(a[0], b[0]) and a[2] == b[2]
     no_temporaries(out)
+
+
+@pytest.mark.parametrize("name", ["take.v2", "clips/run.001", "g.npz", "g.usdc"])
+def test_dotted_folder_names_and_sequence_files_are_outputs(tmp_path, name):
+    """A name with a dot that is not a file format's extension is a folder; a sequence extension a file."""
+    assert db._output_name(name, tmp_path, "job 1") == os.path.normpath(name)
+
+
+@pytest.mark.parametrize("name", ["g.obj", "g.PLY", "clips/g.glb", "g.abc"])
+def test_outputs_named_like_other_files_are_refused(tmp_path, name):
+    with pytest.raises(InputError, match="a file format that batch does not write"):
+        db._output_name(name, tmp_path, "job 1")

@@ -52,6 +52,7 @@ import numpy as np
 
 from ._checks import check_coordinate_range
 from .errors import DeftransferError, InputError, MissingDependencyError
+from .io import MESH_EXTENSIONS
 from .io.npzseq import check_names, default_names
 from .io.sequences import SEQUENCE_EXTENSIONS, is_sequence_file
 from .linalg import BACKENDS
@@ -211,6 +212,13 @@ def _load_document(path: Path) -> Any:
         raise InputError(f"{shown}: {where}invalid YAML: {getattr(exc, 'problem', None) or exc}") from None
 
 
+#: Extensions of mesh and scene files that an ``output`` cannot be: a name ending in one of these would
+#: otherwise become a folder silently (``clip.obj/``). Other dotted names (``take.v2``) are folders.
+_FILE_EXTENSIONS = frozenset(MESH_EXTENSIONS) | frozenset(
+    ".glb .gltf .abc .fbx .stl .dae .vtk .json .yaml .yml".split()
+)
+
+
 def _output_name(value: Any, out_dir: Path, label: str) -> str:
     """A job's ``output``: a relative folder name that stays inside ``out_dir`` (symlinks resolved)."""
     if not isinstance(value, str) or not value.strip():
@@ -223,10 +231,11 @@ def _output_name(value: Any, out_dir: Path, label: str) -> str:
     if norm.split(os.sep)[0] == SUMMARY_NAME:
         raise InputError(f"{label}: 'output' {value!r} is the name of the batch summary")
     ext = os.path.splitext(norm)[1]
-    if ext and ext.lower() not in SEQUENCE_EXTENSIONS:
+    if ext.lower() in _FILE_EXTENSIONS:
         raise InputError(
-            f"{label}: 'output' {value!r} ends in {ext!r}: a folder name has no extension, a one-file "
-            f"output ends in {', '.join(SEQUENCE_EXTENSIONS)}"
+            f"{label}: 'output' {value!r} ends in {ext!r}, a file format that batch does not write: a "
+            f"folder name does not end in a file extension, a one-file output ends in "
+            f"{', '.join(SEQUENCE_EXTENSIONS)}"
         )
     root = os.path.realpath(out_dir)
     if not os.path.realpath(os.path.join(root, norm)).startswith(root + os.sep):
