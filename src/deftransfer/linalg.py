@@ -2,13 +2,15 @@
 
 Backends, each optional but scipy:
 
-* ``"cholespy"``: CHOLMOD through cholespy. The default for :class:`CholeskyFactor`: its
-  back-substitution at the transfer's block sizes is the fastest measured here.
-* ``"cholmod"``: CHOLMOD's supernodal factorization, called through ctypes in the library that
-  cvxopt's wheel ships (:class:`_CholmodFactor`). Its symbolic analysis is kept, so that
-  :meth:`CholeskyFactor.refactor` with the same pattern redoes only the numeric factorization, the
-  fastest factorization measured here; all right-hand sides go to one solve. The correspondence,
-  which factors once per weight level and solves three columns, prefers it.
+* ``"cholmod"``: CHOLMOD called through ctypes in the library that cvxopt's wheel ships
+  (:class:`_CholmodFactor`), the default for :class:`CholeskyFactor`. CHOLMOD chooses a simplicial
+  or a supernodal factorization from the flops per nonzero of L (simplicial for the transfer's
+  systems, supernodal for the correspondence's denser one). Its symbolic analysis is kept, so that
+  :meth:`CholeskyFactor.refactor` with the same pattern redoes only the numeric factorization; all
+  right-hand sides go to one solve, through blocked transpositions into and out of CHOLMOD's
+  column-major layout. The fastest factorization and back-substitution measured here.
+* ``"cholespy"``: CHOLMOD through cholespy (simplicial, from scratch on every factorization); the
+  default when cvxopt's CHOLMOD is missing.
 * ``"igl"``: libigl's ``min_quad_with_fixed`` (Eigen's simplicial Cholesky), precomputed once and
   solved for all right-hand sides at once; libigl is a dependency, so it is always available.
 * ``"scipy"``: SuperLU with a symmetric ordering; always available, slowest.
@@ -55,10 +57,14 @@ _CHOLESPY_BLOCK = 16
 _CHOLMOD_MAJOR = 3
 _COMMON_BYTES = 1 << 16  # more than sizeof(cholmod_common) (about 2.6 kB), zeroed
 _OFF_SUPERNODAL = 48  # int Common->supernodal
+_OFF_FINAL_LL = 60  # int Common->final_ll (a simplicial factor as LLᵀ: a pivot <= 0 stops it)
 _OFF_PRINT = 144  # int Common->print
 _OFF_MINOR = 8  # size_t L->minor (= n unless the factorization stopped at a non-positive pivot)
 _OFF_COLCOUNT, _OFF_NSUPER, _OFF_XSIZE = 24, 104, 120  # int *L->ColCount, size_t L->nsuper, L->xsize
-_CHOLMOD_SUPERNODAL, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 2, 0, 1, 0, 0
+_OFF_NZMAX, _OFF_IS_SUPER = 40, 184  # size_t L->nzmax (simplicial entries), int L->is_super
+_CHOLMOD_AUTO, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 1, 0, 1, 0, 0
+#: Rows per block of the transpositions into and out of CHOLMOD's column-major layout.
+_TRANSPOSE_ROWS = 512
 
 
 class _Sparse(ctypes.Structure):
@@ -122,9 +128,12 @@ def _load_cholmod():
     ints = (
         np.frombuffer(common, np.int32, 1, _OFF_SUPERNODAL)[0],
         np.frombuffer(common, np.int32, 1, _OFF_PRINT)[0],
+        np.frombuffer(common, np.int32, 1, _OFF_FINAL_LL)[0],
     )
     lib.cholmod_finish(common)
-    if version[0] != _CHOLMOD_MAJOR or not (head[1] == head[2] == 1.2 and head[5] == 40.0 and ints == (1, 3)):
+    if version[0] != _CHOLMOD_MAJOR or not (
+        head[1] == head[2] == 1.2 and head[5] == 40.0 and ints == (1, 3, 0)
+    ):
         raise ImportError(f"CHOLMOD {tuple(version)} does not have the layout this module expects")
     vp, dp = ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)
     lib.cholmod_analyze.restype = vp
@@ -166,7 +175,7 @@ def check_backend(backend: str | None) -> str:
     return backend
 
 
-def default_backend(prefer: tuple = ("cholespy", "cholmod", "scipy")) -> str:
+def default_backend(prefer: tuple = ("cholmod", "cholespy", "scipy")) -> str:
     """The first importable backend of ``prefer``."""
     return next(b for b in prefer if _AVAILABLE[b])
 
@@ -180,6 +189,15 @@ def _canonical_csc(K: sp.spmatrix) -> sp.csc_matrix:
     return K
 
 
+def _transposed(A: np.ndarray) -> np.ndarray:
+    """``np.ascontiguousarray(A.T)`` for a 2-D array, block by block of rows so that each block is
+    read and written while it is in cache (bit-identical: the same values are copied)."""
+    out = np.empty((A.shape[1], A.shape[0]), order="C", dtype=A.dtype)
+    for i in range(0, A.shape[0], _TRANSPOSE_ROWS):
+        out[:, i : i + _TRANSPOSE_ROWS] = A[i : i + _TRANSPOSE_ROWS].T
+    return out
+
+
 def _free_cholmod(common, handles: dict) -> None:
     """Free a factor's CHOLMOD objects and its workspace (the finalizer of :class:`_CholmodFactor`)."""
     lib = _CHOLMOD
@@ -190,18 +208,21 @@ def _free_cholmod(common, handles: dict) -> None:
 
 
 class _CholmodFactor:
-    """A supernodal CHOLMOD factor ``P K Pᵀ = L Lᵀ`` held through ctypes.
+    """A CHOLMOD factor ``P K Pᵀ = L Lᵀ`` (simplicial or supernodal) held through ctypes.
 
-    The symbolic analysis (fill-reducing ordering, supernodes) is redone only when the pattern of K
-    changes. :meth:`solve` hands all right-hand sides to one ``cholmod_solve2``, which runs through
-    each supernode once with dense triangular solves and products on the whole block of columns,
-    and reuses its workspace from one call to the next.
+    CHOLMOD's symbolic analysis picks the kind (``Common->supernodal = CHOLMOD_AUTO``: supernodal
+    when the flops per nonzero of L reach ``supernodal_switch``, 40), and it is redone only when
+    the pattern of K changes. :meth:`solve` hands all right-hand sides to one ``cholmod_solve2``
+    (a supernodal factor: one pass over each supernode with dense kernels on the whole block of
+    columns; a simplicial one: four columns at a time) and reuses its workspace from one call to
+    the next.
     """
 
     def __init__(self):
         self._common = ctypes.create_string_buffer(_COMMON_BYTES)
         _CHOLMOD.cholmod_start(self._common)
-        ctypes.c_int.from_buffer(self._common, _OFF_SUPERNODAL).value = _CHOLMOD_SUPERNODAL
+        ctypes.c_int.from_buffer(self._common, _OFF_SUPERNODAL).value = _CHOLMOD_AUTO
+        ctypes.c_int.from_buffer(self._common, _OFF_FINAL_LL).value = 1
         ctypes.c_int.from_buffer(self._common, _OFF_PRINT).value = 0  # errors are raised, not printed
         self._h = {k: ctypes.c_void_p() for k in ("L", "X", "Y", "E")}
         self._finalizer = weakref.finalize(self, _free_cholmod, self._common, self._h)
@@ -242,17 +263,21 @@ class _CholmodFactor:
             raise MemoryError("CHOLMOD's numeric factorization failed (out of memory)")
 
     def structure(self) -> dict:
-        """``nnz_L`` (entries of L: the column counts of the analysis), ``n_supernodes`` and
-        ``stored`` (entries held in the supernodes' dense blocks, explicit zeros included)."""
+        """``nnz_L`` (entries of L: the column counts of the analysis), ``supernodal`` (the kind of
+        factor), ``n_supernodes`` (0 for a simplicial factor) and ``stored`` (entries held: the
+        supernodes' dense blocks with their explicit zeros, or the simplicial columns)."""
         L = self._h["L"].value
         counts = np.ctypeslib.as_array(
             (ctypes.c_int * self.n).from_address(ctypes.c_void_p.from_address(L + _OFF_COLCOUNT).value)
         )
-        n_super = ctypes.c_size_t.from_address(L + _OFF_NSUPER).value
+        supernodal = bool(ctypes.c_int.from_address(L + _OFF_IS_SUPER).value)
+        n_super = ctypes.c_size_t.from_address(L + _OFF_NSUPER).value if supernodal else 0
+        stored = ctypes.c_size_t.from_address(L + (_OFF_XSIZE if supernodal else _OFF_NZMAX)).value
         return {
             "nnz_L": int(counts.sum()),
+            "supernodal": supernodal,
             "n_supernodes": int(n_super),
-            "stored": int(ctypes.c_size_t.from_address(L + _OFF_XSIZE).value),
+            "stored": int(stored),
         }
 
     def solve(self, B: np.ndarray) -> np.ndarray:
@@ -260,7 +285,7 @@ class _CholmodFactor:
         n, k = B.shape
         if k == 0:
             return np.empty((n, 0))
-        Bt = np.ascontiguousarray(B.T)  # (k, n) C order = (n, k) column-major, as CHOLMOD wants it
+        Bt = _transposed(B)  # (k, n) C order = (n, k) column-major, as CHOLMOD wants it
         D = _Dense(n, k, n * k, n, Bt.ctypes.data, None, _CHOLMOD_REAL, _CHOLMOD_DOUBLE)
         h = self._h
         with self._lock:  # ctypes releases the GIL during the call
@@ -272,7 +297,7 @@ class _CholmodFactor:
                 raise MemoryError("CHOLMOD's solve failed (out of memory)")
             Xd = _Dense.from_address(h["X"].value)
             Xt = np.ctypeslib.as_array((ctypes.c_double * (n * k)).from_address(Xd.x)).reshape(k, n)
-            return Xt.T.copy()  # always a copy: a view would change with the next solve
+            return _transposed(Xt)  # always a copy: a view would change with the next solve
 
 
 class CholeskyFactor:
