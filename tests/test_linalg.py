@@ -135,3 +135,46 @@ def test_solves_from_several_threads_agree_with_sequential(backend, rng):
     with ThreadPoolExecutor(max_workers=4) as pool:
         par = list(pool.map(f.solve, Bs))
     assert all(np.array_equal(a, b) for a, b in zip(seq, par))
+
+
+@needs_cholmod
+@pytest.mark.parametrize("k", [8, 9, 47])
+def test_cholmod_split_solve_equals_one_block_and_spsolve(k, rng, monkeypatch):
+    """A block split over two workspaces and threads gives the one-block solve: bit for bit with a
+    simplicial factor (four columns at a time either way), to round-off with a supernodal one (its
+    BLAS kernels block by the number of columns); and scipy's spsolve to round-off."""
+    import os
+
+    import scipy.sparse.linalg as spla
+
+    from deftransfer import linalg
+
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one CPU: the solve is never split")
+    monkeypatch.setattr(linalg, "_SPLIT_ENTRIES", 1)
+    for K in (_spd(400, 13, 0.004), _spd(300, 17, 0.05)):
+        f = CholeskyFactor(K, "cholmod")
+        assert len(f._cholmod.spans(k)) == 2
+        B = rng.normal(size=(K.shape[0], k))
+        X = f.solve(B)
+        one = CholeskyFactor(K, "cholmod")
+        monkeypatch.setattr(one._cholmod, "spans", lambda k: [(0, k)])
+        X1 = one.solve(B)
+        if f._cholmod.structure()["supernodal"]:
+            assert np.abs(X - X1).max() <= 1e-13 * np.abs(X1).max()
+        else:
+            assert np.array_equal(X, X1)
+        ref = spla.spsolve(K, B)
+        assert np.abs(X - ref).max() <= 1e-10 * np.abs(ref).max()
+
+
+@needs_cholmod
+def test_cholmod_chooses_simplicial_for_a_sparse_factor_and_supernodal_for_a_dense_one(rng):
+    """CHOLMOD's own choice (flops per nonzero of L): a tridiagonal matrix gets a simplicial factor,
+    a dense one a supernodal factor."""
+    n = 200
+    tri = sp.diags([-np.ones(n - 1), 4.0 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1]).tocsc()
+    assert not CholeskyFactor(tri, "cholmod")._cholmod.structure()["supernodal"]
+    A = rng.normal(size=(n, n))
+    dense = CholeskyFactor(sp.csc_matrix(A @ A.T + n * np.eye(n)), "cholmod")._cholmod.structure()
+    assert dense["supernodal"] and dense["n_supernodes"] >= 1

@@ -23,6 +23,7 @@ raises :class:`NotPositiveDefiniteError`, whatever the backend.
 from __future__ import annotations
 
 import ctypes
+import os
 import threading
 import weakref
 from pathlib import Path
@@ -65,6 +66,10 @@ _OFF_NZMAX, _OFF_IS_SUPER = 40, 184  # size_t L->nzmax (simplicial entries), int
 _CHOLMOD_AUTO, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 1, 0, 1, 0, 0
 #: Rows per block of the transpositions into and out of CHOLMOD's column-major layout.
 _TRANSPOSE_ROWS = 512
+#: A solve is split in two halves, solved at once on two threads, from this many columns per half
+#: and this many entries (n·k) in all (docs/performance-solver.md has the measurements).
+_SPLIT_MIN_COLUMNS, _SPLIT_ENTRIES = 4, 100_000
+_POOL = None
 
 
 class _Sparse(ctypes.Structure):
@@ -189,22 +194,48 @@ def _canonical_csc(K: sp.spmatrix) -> sp.csc_matrix:
     return K
 
 
-def _transposed(A: np.ndarray) -> np.ndarray:
-    """``np.ascontiguousarray(A.T)`` for a 2-D array, block by block of rows so that each block is
-    read and written while it is in cache (bit-identical: the same values are copied)."""
-    out = np.empty((A.shape[1], A.shape[0]), order="C", dtype=A.dtype)
+def _transposed(A: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``A.T`` copied into ``out`` (a new C-ordered array if None), for a 2-D array, block by block of
+    rows so that each block is read and written while it is in cache (bit-identical: the same values
+    are copied)."""
+    if out is None:
+        out = np.empty((A.shape[1], A.shape[0]), dtype=A.dtype)
     for i in range(0, A.shape[0], _TRANSPOSE_ROWS):
         out[:, i : i + _TRANSPOSE_ROWS] = A[i : i + _TRANSPOSE_ROWS].T
     return out
 
 
-def _free_cholmod(common, handles: dict) -> None:
-    """Free a factor's CHOLMOD objects and its workspace (the finalizer of :class:`_CholmodFactor`)."""
+def _solve_pool():
+    """The thread that solves the second half of the columns of a split solve (started on first use)."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deftransfer-solve")
+    return _POOL
+
+
+def _new_slot() -> dict:
+    """A ``cholmod_common`` with this module's settings and a solve's workspace (X, Y, E), with the
+    lock that gives one solve at a time the use of them."""
+    common = ctypes.create_string_buffer(_COMMON_BYTES)
+    _CHOLMOD.cholmod_start(common)
+    ctypes.c_int.from_buffer(common, _OFF_SUPERNODAL).value = _CHOLMOD_AUTO
+    ctypes.c_int.from_buffer(common, _OFF_FINAL_LL).value = 1
+    ctypes.c_int.from_buffer(common, _OFF_PRINT).value = 0  # errors are raised, not printed
+    slot = {k: ctypes.c_void_p() for k in ("X", "Y", "E")}
+    slot.update(common=common, lock=threading.Lock())
+    return slot
+
+
+def _free_cholmod(L, slots: list) -> None:
+    """Free a factor's CHOLMOD objects and its workspaces (the finalizer of :class:`_CholmodFactor`)."""
     lib = _CHOLMOD
-    lib.cholmod_free_factor(ctypes.byref(handles["L"]), common)
-    for key in ("X", "Y", "E"):
-        lib.cholmod_free_dense(ctypes.byref(handles[key]), common)
-    lib.cholmod_finish(common)
+    lib.cholmod_free_factor(ctypes.byref(L), slots[0]["common"])
+    for slot in slots:
+        for key in ("X", "Y", "E"):
+            lib.cholmod_free_dense(ctypes.byref(slot[key]), slot["common"])
+        lib.cholmod_finish(slot["common"])
 
 
 class _CholmodFactor:
@@ -212,22 +243,20 @@ class _CholmodFactor:
 
     CHOLMOD's symbolic analysis picks the kind (``Common->supernodal = CHOLMOD_AUTO``: supernodal
     when the flops per nonzero of L reach ``supernodal_switch``, 40), and it is redone only when
-    the pattern of K changes. :meth:`solve` hands all right-hand sides to one ``cholmod_solve2``
-    (a supernodal factor: one pass over each supernode with dense kernels on the whole block of
-    columns; a simplicial one: four columns at a time) and reuses its workspace from one call to
-    the next.
+    the pattern of K changes. :meth:`solve` hands the right-hand sides to ``cholmod_solve2`` (a
+    supernodal factor: one pass over each supernode with dense kernels on the whole block of
+    columns; a simplicial one: four columns at a time). A large block is split into two halves
+    solved at once, one on the calling thread and one on the module's solve thread, each with its
+    own ``cholmod_common`` and workspace (the factor is only read); each workspace is reused from
+    one call to the next.
     """
 
     def __init__(self):
-        self._common = ctypes.create_string_buffer(_COMMON_BYTES)
-        _CHOLMOD.cholmod_start(self._common)
-        ctypes.c_int.from_buffer(self._common, _OFF_SUPERNODAL).value = _CHOLMOD_AUTO
-        ctypes.c_int.from_buffer(self._common, _OFF_FINAL_LL).value = 1
-        ctypes.c_int.from_buffer(self._common, _OFF_PRINT).value = 0  # errors are raised, not printed
-        self._h = {k: ctypes.c_void_p() for k in ("L", "X", "Y", "E")}
-        self._finalizer = weakref.finalize(self, _free_cholmod, self._common, self._h)
+        self._slots = [_new_slot() for _ in range(2 if (os.cpu_count() or 1) > 1 else 1)]
+        self._common = self._slots[0]["common"]
+        self._L = ctypes.c_void_p()
+        self._finalizer = weakref.finalize(self, _free_cholmod, self._L, self._slots)
         self._pattern = None
-        self._lock = threading.Lock()  # one solve at a time: the workspace is shared
 
     def factor(self, K: sp.csc_matrix) -> None:
         """Factor K (canonical CSC, SPD); raise NotPositiveDefiniteError otherwise."""
@@ -249,14 +278,14 @@ class _CholmodFactor:
                 n, n, self._x.size, self._p.ctypes.data, self._i.ctypes.data, None, self._x.ctypes.data,
                 None, -1, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, 1, 1,
             )  # fmt: skip
-            _CHOLMOD.cholmod_free_factor(ctypes.byref(self._h["L"]), self._common)
-            self._h["L"].value = _CHOLMOD.cholmod_analyze(ctypes.byref(self._A), self._common)
-            if not self._h["L"]:
+            _CHOLMOD.cholmod_free_factor(ctypes.byref(self._L), self._common)
+            self._L.value = _CHOLMOD.cholmod_analyze(ctypes.byref(self._A), self._common)
+            if not self._L:
                 self._pattern = None
                 raise MemoryError("CHOLMOD's symbolic analysis failed (out of memory)")
         self.n = n
-        ok = _CHOLMOD.cholmod_factorize(ctypes.byref(self._A), self._h["L"], self._common)
-        minor = ctypes.c_size_t.from_address(self._h["L"].value + _OFF_MINOR).value
+        ok = _CHOLMOD.cholmod_factorize(ctypes.byref(self._A), self._L, self._common)
+        minor = ctypes.c_size_t.from_address(self._L.value + _OFF_MINOR).value
         if minor < n:
             raise NotPositiveDefiniteError(f"system matrix is not positive definite (column {minor})")
         if not ok:
@@ -266,7 +295,7 @@ class _CholmodFactor:
         """``nnz_L`` (entries of L: the column counts of the analysis), ``supernodal`` (the kind of
         factor), ``n_supernodes`` (0 for a simplicial factor) and ``stored`` (entries held: the
         supernodes' dense blocks with their explicit zeros, or the simplicial columns)."""
-        L = self._h["L"].value
+        L = self._L.value
         counts = np.ctypeslib.as_array(
             (ctypes.c_int * self.n).from_address(ctypes.c_void_p.from_address(L + _OFF_COLCOUNT).value)
         )
@@ -280,24 +309,44 @@ class _CholmodFactor:
             "stored": int(stored),
         }
 
+    def spans(self, k: int) -> list:
+        """The column ranges a solve of k columns is split into: two (the first a multiple of four
+        columns) when there are two workspaces and at least ``_SPLIT_ENTRIES`` entries, else one."""
+        if len(self._slots) < 2 or k < 2 * _SPLIT_MIN_COLUMNS or self.n * k < _SPLIT_ENTRIES:
+            return [(0, k)]
+        h = 4 * ((k + 7) // 8)
+        return [(0, h), (h, k)]
+
     def solve(self, B: np.ndarray) -> np.ndarray:
-        """X with K X = B, B (n, k) float64; one pass over the factor for all k columns."""
+        """X with K X = B, B (n, k) float64; the columns in one or two blocks (:meth:`spans`)."""
         n, k = B.shape
-        if k == 0:
-            return np.empty((n, 0))
-        Bt = _transposed(B)  # (k, n) C order = (n, k) column-major, as CHOLMOD wants it
+        X = np.empty((n, k))
+        spans = self.spans(k) if k else []
+        if len(spans) == 2:
+            fut = _solve_pool().submit(self._solve_block, self._slots[1], B, X, *spans[1])
+            try:
+                self._solve_block(self._slots[0], B, X, *spans[0])
+            finally:
+                fut.result()
+        elif spans:
+            self._solve_block(self._slots[0], B, X, 0, k)
+        return X
+
+    def _solve_block(self, slot: dict, B: np.ndarray, X: np.ndarray, a: int, b: int) -> None:
+        """``X[:, a:b]`` solved for ``B[:, a:b]`` with the workspace of ``slot``, in one pass."""
+        n, k = self.n, b - a
+        Bt = _transposed(B[:, a:b])  # (k, n) C order = (n, k) column-major, as CHOLMOD wants it
         D = _Dense(n, k, n * k, n, Bt.ctypes.data, None, _CHOLMOD_REAL, _CHOLMOD_DOUBLE)
-        h = self._h
-        with self._lock:  # ctypes releases the GIL during the call
+        with slot["lock"]:  # ctypes releases the GIL during the call
             ok = _CHOLMOD.cholmod_solve2(
-                _CHOLMOD_A, h["L"], ctypes.byref(D), None, ctypes.byref(h["X"]), None,
-                ctypes.byref(h["Y"]), ctypes.byref(h["E"]), self._common,
+                _CHOLMOD_A, self._L, ctypes.byref(D), None, ctypes.byref(slot["X"]), None,
+                ctypes.byref(slot["Y"]), ctypes.byref(slot["E"]), slot["common"],
             )  # fmt: skip
             if not ok:
                 raise MemoryError("CHOLMOD's solve failed (out of memory)")
-            Xd = _Dense.from_address(h["X"].value)
+            Xd = _Dense.from_address(slot["X"].value)
             Xt = np.ctypeslib.as_array((ctypes.c_double * (n * k)).from_address(Xd.x)).reshape(k, n)
-            return _transposed(Xt)  # always a copy: a view would change with the next solve
+            _transposed(Xt, X[:, a:b])  # copied out: the workspace changes with the next solve
 
 
 class CholeskyFactor:
