@@ -201,30 +201,45 @@ def job_naive(level: int, pairs_file: str, n_poses: int) -> dict:
     }
 
 
-def job_limit(level: int, pairs_file: str) -> dict:
-    """Size of the Cholesky factor (CHOLMOD via cvxopt, AMD ordering) and the time to stream it."""
-    import cvxopt
-    import cvxopt.cholmod
-    import scipy.sparse as sp
+def job_cli(level: int, pairs_file: str, repeats: int, out_dir: str) -> dict:
+    """The CLI on the gallop: ``deftransfer transfer corr.npz gallop.npz -o out.npz --stats s.json``,
+    each run a fresh process; its own ``factor_s`` and ``per_pose_s`` and the whole command's wall
+    clock, medians over ``repeats`` runs. The inputs are written once into ``out_dir``."""
+    from deftransfer.io import save_correspondence, write_sequence
 
+    Vs, Fs, Vt, Ft, _, X = _data(level, True)
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    corr, seq, stats, res = d / "corr.npz", d / "gallop.npz", d / "stats.json", d / "out.npz"
+    save_correspondence(corr, Vs, Fs, Vt, Ft, np.load(pairs_file, allow_pickle=False), {})
+    write_sequence(seq, X, Fs)
+    runs = []
+    for _ in range(repeats):
+        cmd = [sys.executable, "-m", "deftransfer", "transfer", str(corr), str(seq), "-o", str(res)]
+        t = time.perf_counter()
+        subprocess.run([*cmd, "--stats", str(stats), "--overwrite", "-q"], check=True, capture_output=True)
+        wall = time.perf_counter() - t
+        st = json.loads(stats.read_text())
+        runs.append({"command_s": wall, "factor_s": st["factor_s"], "per_pose_s": st["per_pose_s"]})
+    for f in (corr, seq, stats, res):
+        f.unlink(missing_ok=True)
+    med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+    return {"level": level, "faces_tgt": int(Ft.shape[0]), "n_poses": int(X.shape[0]), **med, "runs": runs}
+
+
+def job_limit(level: int, pairs_file: str) -> dict:
+    """Size of the transfer's Cholesky factor (the cholmod backend: CHOLMOD's AMD ordering, its own
+    choice of a simplicial or supernodal factor) and the time to stream the stored entries once."""
+    from deftransfer.linalg import CholeskyFactor
     from deftransfer.transfer import DeformationTransfer
 
     Vs, Fs, Vt, Ft, _, _ = _data(level, False)
     P = np.load(pairs_file, allow_pickle=False)
     dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, backend="cholmod")
-    low = sp.tril(dt.system.anchored()).tocoo()
-    A = cvxopt.spmatrix(
-        cvxopt.matrix(low.data),
-        cvxopt.matrix(low.row.astype(np.int64)),
-        cvxopt.matrix(low.col.astype(np.int64)),
-        size=low.shape,
-    )
-    cvxopt.cholmod.options["supernodal"] = 2
-    Fs_ = cvxopt.cholmod.symbolic(A, uplo="L")
-    cvxopt.cholmod.numeric(A, Fs_)
-    L = cvxopt.cholmod.getfactor(Fs_)
-    nnz = len(L)
-    nbytes = nnz * 12  # a double and an int32 row index per nonzero
+    K = dt.system.anchored()
+    st = CholeskyFactor(K, "cholmod")._cholmod.structure()
+    nnz = st["nnz_L"]
+    nbytes = st["stored"] * 12  # a double and an int32 row index per stored entry
     buf = np.ones(nbytes // 8)
     ts = []
     for _ in range(7):
@@ -234,8 +249,10 @@ def job_limit(level: int, pairs_file: str) -> dict:
     stream = float(np.median(ts))
     return {
         "level": level,
-        "n": int(A.size[0]),
+        "n": int(K.shape[0]),
         "nnz_L": int(nnz),
+        "stored": int(st["stored"]),
+        "supernodal": st["supernodal"],
         "factor_mib": nbytes / 2**20,
         "stream_once_s": stream,
         "bandwidth_gib_s": nbytes / stream / 2**30,
@@ -247,6 +264,36 @@ def _child(*args) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--job", *map(str, args)]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+#: The issue's goals for the transfer: (what, faces of the target, key of the row, limit in seconds).
+GOALS = (
+    ("per pose, 48-frame gallop (public API)", 43814, "per_pose_s", 1.2e-3),
+    ("setup = assembly + factorization", 43814, "setup_s", 0.15),
+    ("per pose (701k faces)", 701024, "per_pose_s", 0.10),
+    ("setup (701k faces)", 701024, "setup_s", 6.0),
+)
+
+
+def _goals(res: dict, default: list) -> list:
+    """The table of the goals: measured against each limit (the default formulation and backend)."""
+    out = ["", "## Against the goals", "", "| goal | limit | measured | met |", "|---|---|---|---|"]
+    rows = [
+        (what, lim, next((r[key] for r in default if r["faces_tgt"] == f), None))
+        for what, f, key, lim in GOALS
+    ]
+    for c in res["cli"]:
+        rows.append(("CLI `--stats` per_pose_s, 48 frames", 3e-3, c["per_pose_s"]))
+        rows.append(("CLI `--stats` factor_s", 0.2, c["factor_s"]))
+        rows.append(("CLI, whole command (fresh process: imports, reading, writing)", None, c["command_s"]))
+    for what, lim, got in rows:
+        if got is None:
+            continue
+        shown = f"{got * 1000:.2f} ms" if got < 1 else f"{got:.2f} s"
+        limit = "–" if lim is None else (f"{lim * 1000:g} ms" if lim < 1 else f"{lim:g} s")
+        met = "–" if lim is None else ("yes" if got <= lim else "**no**")
+        out.append(f"| {what} | {limit} | {shown} | {met} |")
+    return out
 
 
 def _slope(x, y) -> float:
@@ -265,21 +312,25 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.job:
         kind, *rest = args.job
-        fn = {"correspond": job_correspond, "transfer": job_transfer, "naive": job_naive, "limit": job_limit}[
-            kind
-        ]
+        jobs = {
+            "correspond": job_correspond,
+            "transfer": job_transfer,
+            "naive": job_naive,
+            "limit": job_limit,
+        }
+        fn = {**jobs, "cli": job_cli}[kind]
         conv = [int(a) if a.lstrip("-").isdigit() else a for a in rest]
         print(json.dumps(fn(*conv)))
         return 0
 
     from deftransfer.io import atomic_write
-    from deftransfer.linalg import available_backends
+    from deftransfer.linalg import available_backends, default_backend
     from deftransfer.transfer import FORMULATIONS
 
     levels = [0, 1] if args.quick else args.levels
     repeats = 1 if args.quick else args.repeats
     args.out.mkdir(parents=True, exist_ok=True)
-    res: dict = {"correspond": [], "transfer": [], "naive": [], "limit": []}
+    res: dict = {"correspond": [], "transfer": [], "naive": [], "limit": [], "cli": []}
 
     def say(msg):
         print(msg, file=sys.stderr, flush=True)
@@ -288,7 +339,7 @@ def main(argv=None) -> int:
         pf = str(args.out / f"bench_pairs_L{L}.npy")
         say(f"level {L}: correspondence ...")
         res["correspond"].append(_child("correspond", L, pf))
-        configs = [("gradient", "cholespy")]
+        configs = [("gradient", default_backend())]
         if not args.quick and L < 2:
             configs = [(f, b) for f in FORMULATIONS for b in available_backends()]
         for f, b in configs:
@@ -297,10 +348,13 @@ def main(argv=None) -> int:
         say(f"level {L}: factor size ...")
         res["limit"].append(_child("limit", L, pf))
         if L == 0:
+            say("level 0: the CLI on the gallop ...")
+            res["cli"].append(_child("cli", 0, pf, repeats, str(args.out / "cli_L0")))
             say("level 0: naive baseline ...")
             res["naive"].append(_child("naive", 0, pf, args.naive_poses))
 
-    default = [r for r in res["transfer"] if r["formulation"] == "gradient" and r["backend"] == "cholespy"]
+    best = default_backend()
+    default = [r for r in res["transfer"] if r["formulation"] == "gradient" and r["backend"] == best]
     faces = [r["faces_tgt"] for r in default]
     res["exponents"] = {
         "correspondence": _slope(
@@ -338,34 +392,36 @@ def main(argv=None) -> int:
         "",
         "## Transfer (48-frame gallop)",
         "",
-        "| target faces | formulation | backend | unknowns | assembly | factorization | per pose | first batch, per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| target faces | formulation | backend | unknowns | setup | assembly | factorization | per pose | first batch, per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     naive = res["naive"][0]["per_pose_s"] if res["naive"] else None
     for r in res["transfer"]:
         ratio = f"{naive / r['per_pose_s']:.0f}×" if naive and r["level"] == 0 else "–"
         L.append(
-            f"| {r['faces_tgt']} | {r['formulation']} | {r['backend']} | {r['n_unknowns']} | {r['assembly_s'] * 1000:.0f} ms | "
+            f"| {r['faces_tgt']} | {r['formulation']} | {r['backend']} | {r['n_unknowns']} | {r['setup_s'] * 1000:.0f} ms | {r['assembly_s'] * 1000:.0f} ms | "
             f"{r['factor_s'] * 1000:.0f} ms | {r['per_pose_s'] * 1000:.2f} ms | {r['first_batch_per_pose_s'] * 1000:.2f} ms | "
             f"{r['rhs_per_pose_s'] * 1000:.2f} ms | "
             f"{r['solve_per_pose_s'] * 1000:.2f} ms | {r['peak_rss_mib']:.0f} MiB | {ratio} |"
         )
     if naive:
         L.append(
-            f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | – | – | – | {naive * 1000:.0f} ms | – | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |"
+            f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | – | – | – | – | {naive * 1000:.0f} ms | – | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |"
         )
     L += [
         "",
         "## The limit: streaming the Cholesky factor",
         "",
-        "| target faces | unknowns | nnz(L) | factor size | stream once | back-substitution per right-hand side (measured) |",
-        "|---|---|---|---|---|---|",
+        "| target faces | unknowns | factor | nnz(L) | stored | factor size | stream once | back-substitution per right-hand side (measured) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r, d in zip(res["limit"], default):
+        kind = "supernodal" if r["supernodal"] else "simplicial"
         L.append(
-            f"| {d['faces_tgt']} | {r['n']} | {r['nnz_L']} | {r['factor_mib']:.0f} MiB | {r['stream_once_s'] * 1000:.2f} ms | "
-            f"{d['solve_per_pose_s'] / 3 * 1000:.2f} ms |"
+            f"| {d['faces_tgt']} | {r['n']} | {kind} | {r['nnz_L']} | {r['stored']} | {r['factor_mib']:.0f} MiB | "
+            f"{r['stream_once_s'] * 1000:.2f} ms | {d['solve_per_pose_s'] / 3 * 1000:.2f} ms |"
         )
+    L += _goals(res, default)
     ex = res["exponents"]
     L += ["", "## Growth exponents (time ∝ target faces^k)", "", "| stage | k |", "|---|---|"]
     L += [f"| {k} | {v:.2f} |" for k, v in ex.items()]

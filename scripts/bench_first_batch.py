@@ -4,16 +4,17 @@
 
 Each run is a fresh process that sets up the horse→camel transfer (bundled data and triangle pairs),
 then transfers the 48-frame gallop three times in a row (``DeformationTransfer.transfer``). The parts
-of a transfer are timed by wrapping them: the stacking of the source poses (``_stacked``: deformation
-gradients' inputs), the right-hand side (``_rhs``), the back-substitution (the factor's ``solve``) and
-the placement (``_place``), each as wall clock and as CPU time of the calling thread. Variants, each in
-its own processes:
+of a transfer are timed by wrapping them: the stacking of the source poses (``_stacked``: the
+vertices and fourth-vertex offsets), the whole right-hand side (``_prepare``: the stacking, the sparse
+product and the robust check), the back-substitution (the factor's ``solve``) and the scatter,
+placement and output (``_finish``), each as wall clock and as CPU time of the calling thread. Variants,
+each in its own processes:
 
-* ``plain``: nothing before the first batch;
-* ``warm-pool``: the transfer's thread pool started first (one no-op task per worker);
-* ``warm-solve``: one solve of zeros with the batch's number of columns first (the back-substitution's
-  workspace and the BLAS threads started and faulted in);
-* ``warm-both``: both.
+* ``cold``: the set-up's warm-up (:func:`deftransfer._kernels.warm_up`: the allocator's mmap
+  threshold raised, the thread pool started) switched off;
+* ``plain``: the library as it is, nothing else before the first batch;
+* ``warm-solve``: as ``plain``, and one solve of zeros with a chunk's number of columns first (the
+  back-substitution's workspace allocated and faulted in).
 
 Writes ``first_batch.json`` and ``first_batch.md`` (medians over ``--runs`` processes).
 """
@@ -30,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-PARTS = ("_stacked", "_rhs", "solve", "_place")
+PARTS = ("_stacked", "_prepare", "solve", "_finish")
 
 
 def _wrap(obj, name, log):
@@ -48,21 +49,20 @@ def _wrap(obj, name, log):
 def worker(backend: str, variant: str) -> dict:
     """One process: set up, optionally warm up, transfer the gallop three times, return the timings."""
     t0 = time.perf_counter()
-    from deftransfer import datasets, transfer
+    from deftransfer import _kernels, datasets, transfer
     from deftransfer.transfer import DeformationTransfer
 
     h, c = datasets.load_horse(), datasets.load_camel()
     X = np.array(h.gallop)
     t_import = time.perf_counter() - t0
+    if variant == "cold":
+        _kernels._WARMED = True  # as if done already: warm_up returns at once
     dt = DeformationTransfer(h.V, h.F, c.V, c.F, datasets.triangle_pairs_horse_camel(), backend=backend)
     fac = dt._factor_for(np.zeros(0, np.int64)).fac
-    if variant in ("warm-pool", "warm-both"):
-        pool = transfer._pool()
-        list(pool.map(lambda _: None, range(pool._max_workers)))
-    if variant in ("warm-solve", "warm-both"):
-        fac.solve(np.zeros((fac.n, 3 * X.shape[0])))
+    if variant == "warm-solve":
+        fac.solve(np.zeros((fac.n, 3 * transfer._PIPELINE_POSES)))
     log: dict = {}
-    for name in ("_stacked", "_rhs", "_place"):
+    for name in ("_stacked", "_prepare", "_finish"):
         _wrap(dt, name, log)
     _wrap(fac, "solve", log)
     batches = []
@@ -78,7 +78,8 @@ def worker(backend: str, variant: str) -> dict:
 
 
 def _run(backend, variant) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parent))
+    path = [str(Path(__file__).resolve().parent), os.environ.get("PYTHONPATH", "")]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in path if p))
     cmd = [sys.executable, __file__, "--worker", backend, variant]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -129,7 +130,7 @@ def main(argv=None) -> int:
     if a.runs < 1:
         print(f"error: --runs should be at least 1, got {a.runs}")
         return 2
-    variants = ("plain", "warm-pool", "warm-solve", "warm-both")
+    variants = ("cold", "plain", "warm-solve")
     configs = [(b, v) for b in a.backends.split(",") for v in variants]
     raw: dict = {}
     for _ in range(a.runs):  # interleaved: every configuration once per round

@@ -27,7 +27,12 @@ MAX_RUNS = 64
 #: |c|² below this (or not finite) and the fourth vertex is recomputed on rescaled edges.
 _TINY = 2.0**-900
 
+#: The block that raises glibc's dynamic mmap threshold to nearly its maximum (32 MiB, chunk header
+#: included) when it is freed.
+_MMAP_MAX = 32 * 2**20 - 2**16
+
 _POOL = None
+_WARMED = False
 
 
 def pool():
@@ -38,6 +43,25 @@ def pool():
 
         _POOL = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)))
     return _POOL
+
+
+def warm_up() -> None:
+    """Make the first batch of a process find the allocator and the threads as later batches do;
+    once per process.
+
+    glibc serves a large block by mmap until the first free of such a block raises its mmap
+    threshold (dynamically, up to 32 MiB): until then every work array of a batch is fresh memory,
+    which the kernel faults in and zeroes on first touch, and freed at once. One 32 MiB block
+    allocated and freed, never touched, raises the threshold now; the work arrays of the first batch
+    then come from the heap and are reused from chunk to chunk, as in later batches. The module's
+    thread pool is started too. With another allocator the block costs nothing either.
+    """
+    global _WARMED
+    if _WARMED:
+        return
+    _WARMED = True
+    np.empty(_MMAP_MAX // 8)  # mmapped, never touched, freed at once: the threshold rises
+    list(pool().map(int, range(pool()._max_workers)))
 
 
 def vertex_major(X: np.ndarray) -> np.ndarray:

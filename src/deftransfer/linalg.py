@@ -257,6 +257,8 @@ class _CholmodFactor:
         self._L = ctypes.c_void_p()
         self._finalizer = weakref.finalize(self, _free_cholmod, self._L, self._slots)
         self._pattern = None
+        if len(self._slots) > 1:
+            _solve_pool().submit(int)  # the solve thread starts now, not in the first solve
 
     def factor(self, K: sp.csc_matrix) -> None:
         """Factor K (canonical CSC, SPD); raise NotPositiveDefiniteError otherwise."""

@@ -361,11 +361,11 @@ def _target_blocks(V_tgt, F_tgt, pt, deg_t, formulation):
     return geo._local_frame_coefficients(Vinv), ids
 
 
-def _source_blocks(V_src, F_src, ps, deg_s):
+def _source_blocks(V_src, F_src, ps, Vinv_src):
     """Per pair i, the block ``S_i`` (k, 3, 4) with ``S_{s_i}[c, :]ᵀ = S_i [x1, x2, x3, e]_c`` over
     the source triangle's vertices and its fourth-vertex offset ``e = v4 − v1``, and their columns
-    in the stacked source ``[X; E]`` (k, 4)."""
-    Vinv = geo.inverse_frames(V_src, F_src, deg_s)[ps]
+    in the stacked source ``[X; E]`` (k, 4); ``Vinv_src`` (m_s, 3, 3) the source's inverse rest frames."""
+    Vinv = Vinv_src[ps]
     a1, a2, a3 = Vinv[:, 0, :], Vinv[:, 1, :], Vinv[:, 2, :]
     S = np.stack([-(a1 + a2), a1, a2, a3], axis=-1)
     cols = np.concatenate([F_src[ps], (V_src.shape[0] + ps)[:, None]], axis=1)
@@ -386,7 +386,9 @@ def _scale_columns(M: sp.csr_matrix, d: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((M.data * d[M.indices], M.indices, M.indptr), shape=M.shape)
 
 
-def _assemble(V_src, F_src, V_tgt, F_tgt, P, label, deg_s, deg_t, formulation, weighting, face_weights=None):
+def _assemble(
+    V_src, F_src, V_tgt, F_tgt, P, label, Vinv_src, deg_t, formulation, weighting, face_weights=None
+):
     """The normal equations (Sumner & Popović 2004, eq. 10) from per-pair blocks.
 
     With ``C_i`` the target block and ``S_i`` the source block of pair i (weight ``w_i``), the
@@ -394,7 +396,8 @@ def _assemble(V_src, F_src, V_tgt, F_tgt, P, label, deg_s, deg_t, formulation, w
     ``B = Σ_i w_i C_iᵀ S_i`` over the real pairs and ``b0 = Σ_i w_i C_iᵀ`` over the pairs held to
     the identity; ``face_weights`` (m_t,), if given, multiplies each pair's weight by its target
     face's. ``A`` and the stacked source blocks are written directly as CSR arrays and each
-    sum is one sparse product, which adds the terms in pair order. Returns a
+    sum is one sparse product, which adds the terms in pair order. ``Vinv_src`` (m_s, 3, 3): the
+    source's inverse rest frames (:func:`geometry.inverse_frames`). Returns a
     :class:`TransferSystem` with ``free`` left empty (the anchors are fixed by :func:`_factor`).
     """
     n_s, m_s, n_t = V_src.shape[0], F_src.shape[0], V_tgt.shape[0]
@@ -418,7 +421,7 @@ def _assemble(V_src, F_src, V_tgt, F_tgt, P, label, deg_s, deg_t, formulation, w
     At = A.T.tocsr()
     K = (At @ A).tocsc()
     real = ps < m_s
-    S, scols = _source_blocks(V_src, F_src, np.where(real, ps, 0), deg_s)
+    S, scols = _source_blocks(V_src, F_src, np.where(real, ps, 0), Vinv_src)
     B = (_scale_columns(At, sw * np.repeat(real, 3)) @ _block_rows(S, scols, n_s + m_s)).tocsr()
     AtW = _scale_columns(At, sw)
     b0 = np.zeros((N, 3))
@@ -692,20 +695,22 @@ class DeformationTransfer:
         self._n_comp, self._label = _components(F_tgt, n_t, self.pairs, deg_t, fill_unmatched)
         _check_in_energy(rest_vertices, self._label)
         self._held = _held_vertices(F_tgt, self.pairs, m_s, self._label, rest_vertices, hold_regions)
-        args = (V_src, F_src, V_tgt, F_tgt, self.pairs, self._label, deg_s, deg_t)
+        Vinv_src = geo.inverse_frames(V_src, F_src, deg_s)  # shared by the assembly and the robust check
+        args = (V_src, F_src, V_tgt, F_tgt, self.pairs, self._label, Vinv_src, deg_t)
         system = _assemble(*args, formulation, weighting, face_weights)
         self._placement = _placement(V_src, F_src, V_tgt, F_tgt, self.pairs, self._label, self._n_comp)
         self._verts = np.flatnonzero(self._label >= 0)  # target vertices that are unknowns
         self._isolated = np.flatnonzero(self._label < 0)  # target vertices on no usable triangle
         self._anchors = _anchors(self._label, system.unknowns)
         self._backend_request, self._factors, self._system = backend, OrderedDict(), system
-        self._robust = _robust_setup(V_src, F_src, deg_s, robust_params) if robust else None
+        self._robust = _robust_setup(V_src, F_src, deg_s, Vinv_src, robust_params) if robust else None
         self._stabilize = _check_stabilize(stabilize, V_src.shape[0])
-        self._rigid = _rigid_setup(V_src, F_src, deg_s, self.pairs, rigid_faces)
+        self._rigid = _rigid_setup(V_src, F_src, Vinv_src, self.pairs, rigid_faces)
         #: Per pose of the last :meth:`transfer` call: source gradients replaced as implausible.
         self.last_replaced = np.zeros(0, np.int64)
         t1 = time.perf_counter()
         base = self._factor_for(self._held)  # the factor of a plain transfer, now
+        kn.warm_up()  # the first batch of the process costs what later ones do (docs/performance.md)
         self._system = replace(system, free=base.free_rows)
         self.report = self._make_report(given, extra, deg_s, deg_t, n_dropped, base, t0, t1)
 
@@ -978,7 +983,7 @@ class _RigidSetup(NamedTuple):
     in_part: np.ndarray
 
 
-def _rigid_setup(V_src, F_src, deg_s, pairs, rigid_faces):
+def _rigid_setup(V_src, F_src, Vinv_src, pairs, rigid_faces):
     if not rigid_faces:
         return None
     in_part = np.zeros(pairs.shape[0], bool)
@@ -987,7 +992,7 @@ def _rigid_setup(V_src, F_src, deg_s, pairs, rigid_faces):
         rows = np.flatnonzero(np.isin(pairs[:, 1], faces))
         in_part[rows] = True
         parts.append((rows, pairs[rows, 0]))
-    return _RigidSetup(parts, V_src.shape[0], F_src, geo.inverse_frames(V_src, F_src, deg_s), in_part)
+    return _RigidSetup(parts, V_src.shape[0], F_src, Vinv_src, in_part)
 
 
 def _rigid_correction(rs: _RigidSetup, XE, AtW, R) -> None:
@@ -1092,15 +1097,14 @@ class _RobustSetup(NamedTuple):
     border: tuple  # (band faces, face adjacency) of the border-patch rule; the band may be empty
 
 
-def _robust_setup(V_src, F_src, deg_s, params) -> _RobustSetup:
+def _robust_setup(V_src, F_src, deg_s, Vinv_src, params) -> _RobustSetup:
     da0 = geo.double_areas(V_src, F_src)
     da0 = np.where(deg_s, np.nan, da0)  # a degenerate rest face is never a candidate (it is left out)
     nb = rb.ring_neighbours(F_src, V_src.shape[0])
     params = params or rb.RobustParams()
     band = rb.border_band(V_src, F_src, params)
     adj = geo.face_adjacency(F_src, V_src.shape[0]) if band.size else np.zeros((0, 2), np.int64)
-    Vinv = geo.inverse_frames(V_src, F_src, deg_s)
-    return _RobustSetup(V_src.shape[0], F_src, Vinv, da0, nb, params, (band, adj))
+    return _RobustSetup(V_src.shape[0], F_src, Vinv_src, da0, nb, params, (band, adj))
 
 
 def _robust_correction(setup: _RobustSetup, XE, pairs, AtW, R, skip=None) -> np.ndarray:
