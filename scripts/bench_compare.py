@@ -7,8 +7,9 @@ a shared machine hits them alike): the installed package (label ``installed``) a
 NAME=DIR``, a folder whose ``deftransfer`` package is imported instead (say the ``src`` folder of a
 checkout of an older commit). A process times, through the public API only, on the bundled horse and
 camel: the correspondence from the 107 bundled markers (``compute_correspondence``), the transfer's
-setup (``DeformationTransfer``: assembly and factorization) and the steady state per pose (the median
-of five 48-frame gallop batches on the set-up solver). Prints the medians over the rounds and their
+setup (``DeformationTransfer``: assembly and factorization), the first 48-frame gallop batch of the
+process per pose, and the steady state per pose (the median of five more batches on the set-up
+solver), wall clock, with the CPU time (all threads) of the steady state beside it. Prints the medians over the rounds and their
 ratios to the first ``--src`` variant; writes ``bench_compare.json`` and ``bench_compare.md``.
 
 Data: the bundled horse and camel of Sumner & Popović 2004 (research use; cite the paper).
@@ -25,7 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-METRICS = ("correspondence_s", "setup_s", "per_pose_ms")
+METRICS = ("correspondence_s", "setup_s", "first_batch_ms", "per_pose_ms", "per_pose_cpu_ms")
 
 
 def worker() -> dict:
@@ -46,16 +47,21 @@ def worker() -> dict:
     t = time.perf_counter()
     dt = DeformationTransfer(h.V, h.F, c.V, c.F, pairs)
     setup_s = time.perf_counter() - t
+    t = time.perf_counter()
     dt.transfer(X)  # the first batch: not the steady state
-    batches = []
+    first_s = time.perf_counter() - t
+    batches, cpu = [], []
     for _ in range(5):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         dt.transfer(X)
         batches.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
     return {
         "correspondence_s": corr_s,
         "setup_s": setup_s,
+        "first_batch_ms": 1000 * first_s / X.shape[0],
         "per_pose_ms": 1000 * statistics.median(batches) / X.shape[0],
+        "per_pose_cpu_ms": 1000 * statistics.median(cpu) / X.shape[0],
         "n_pairs": int(pairs.shape[0]),
         "package": __import__("deftransfer").__file__,
     }
@@ -72,14 +78,19 @@ def _run(src: str | None) -> dict:
 
 
 def _table(names, med, ref) -> str:
-    rows = ["| variant | correspondence | setup | per pose (steady state) |", "|---|---|---|---|"]
+    rows = [
+        "| variant | correspondence | setup | first batch, per pose | per pose (steady state) | its CPU |",
+        "|---|---|---|---|---|---|",
+    ]
     for n in names:
         m = med[n]
         ratio = {k: m[k] / med[ref][k] for k in METRICS} if ref else None
         cells = [
             f"{m['correspondence_s']:.3f} s",
             f"{1000 * m['setup_s']:.0f} ms",
+            f"{m['first_batch_ms']:.2f} ms",
             f"{m['per_pose_ms']:.2f} ms",
+            f"{m['per_pose_cpu_ms']:.2f} ms",
         ]
         if ratio and n != ref:
             cells = [f"{c} ({ratio[k]:.2f}×)" for c, k in zip(cells, METRICS)]

@@ -294,3 +294,33 @@ def test_scatter_by_runs_equals_fancy_indexing(rng, monkeypatch):
     assert other._factor_for(np.zeros(0, np.int64)).runs is None
     assert np.array_equal(other.transfer(poses, constraints=(idx, pos)), a)
     assert np.array_equal(other.transfer(poses), b)
+
+
+def test_unmatched_set_depths_equal_the_whole_graph_search():
+    """The depths of the unmatched sets, searched on the unmatched faces and their border only, equal
+    a shortest-path search from every matched face over the whole face graph, bit for bit: on the
+    camel with a deep region (a ball of faces) and scattered single faces left unmatched."""
+    from scipy.sparse.csgraph import connected_components, dijkstra
+
+    from deftransfer import datasets
+    from deftransfer.transfer import _set_depths
+
+    c = datasets.load_camel()
+    V, F = c.V, c.F
+    P = datasets.triangle_pairs_horse_camel()
+    cen = V[F].mean(axis=1)
+    drop = (np.linalg.norm(cen - cen[1000], axis=1) < 0.15 * geo.bounding_box_diagonal(V)) | (
+        np.arange(F.shape[0]) % 997 == 0
+    )
+    P = P[~drop[P[:, 1]]]
+    usable = np.ones(F.shape[0], bool)
+    faces = np.flatnonzero(~np.isin(np.arange(F.shape[0]), P[:, 1]))
+    got = _set_depths(V, F, faces, usable)
+    adj = geo.face_adjacency(F, V.shape[0])
+    w = np.linalg.norm(cen[adj[:, 0]] - cen[adj[:, 1]], axis=1) + 1e-300
+    G = sp.csr_matrix((w, (adj[:, 0], adj[:, 1])), shape=(F.shape[0],) * 2)
+    d = dijkstra(G, directed=False, indices=np.unique(P[:, 1]), min_only=True)[faces]
+    _, lab = connected_components(G[faces][:, faces], directed=False)
+    want = np.array([d[lab == lab[i]].max() - d[lab == lab[i]].min() for i in range(faces.size)])
+    assert faces.size > 100 and want.max() > 0.1 * geo.bounding_box_diagonal(V)  # a region and gaps
+    assert np.array_equal(got, want)

@@ -265,27 +265,45 @@ def _regions(V_tgt, F_tgt, P, extra, usable_tgt, region_depth):
     sharing an edge, length the distance of their centroids). A set's depth is how far it reaches
     beyond its first ring, ``max d − min d`` over the set (a lone missing face has depth 0 however
     coarse the mesh); a set deeper than ``region_depth · √(target area)`` is a region, any other
-    set a gap."""
+    set a gap (the depths: :func:`_set_depths`)."""
+    depth = _set_depths(V_tgt, F_tgt, extra[:, 1], usable_tgt)
+    scale = np.sqrt(0.5 * geo.double_areas(V_tgt, F_tgt)[usable_tgt].sum())
+    return depth > region_depth * scale
+
+
+def _set_depths(V_tgt, F_tgt, faces, usable_tgt):
+    """The depth ``max d − min d`` of the connected set of unmatched faces that each of ``faces``
+    (the unmatched usable faces) lies in, (len(faces),), with d the shortest-path distance from the
+    matched faces (every other usable face) on the face graph (see :func:`_regions`).
+
+    The shortest paths are searched on the unmatched faces and the matched faces that border them
+    only: a path from a matched face leaves the matched faces for the last time at a border face, so
+    the distances are those on the whole face graph, bit for bit."""
     from scipy.sparse.csgraph import connected_components, dijkstra
 
     m = F_tgt.shape[0]
     adj = geo.face_adjacency(F_tgt, V_tgt.shape[0])
     adj = adj[usable_tgt[adj[:, 0]] & usable_tgt[adj[:, 1]]]
-    cen = V_tgt[F_tgt].mean(axis=1)
-    w = np.linalg.norm(cen[adj[:, 0]] - cen[adj[:, 1]], axis=1) + 1e-300
-    G = sp.csr_matrix((w, (adj[:, 0], adj[:, 1])), shape=(m, m))
-    d = dijkstra(G, directed=False, indices=geo.unique_ints(P[:, 1]), min_only=True)
-    faces = extra[:, 1]
-    sub = G[faces][:, faces]
+    local = np.full(m, -1, np.int64)
+    local[faces] = np.arange(faces.size)
+    adj = adj[(local[adj[:, 0]] >= 0) | (local[adj[:, 1]] >= 0)]  # the edges that touch an unmatched face
+    border = geo.unique_ints(adj[local[adj] < 0])
+    local[border] = faces.size + np.arange(border.size)
+    nodes = np.r_[faces, border]
+    cen = V_tgt[F_tgt[nodes]].mean(axis=1)
+    a, b = local[adj[:, 0]], local[adj[:, 1]]
+    w = np.linalg.norm(cen[a] - cen[b], axis=1) + 1e-300
+    G = sp.csr_matrix((w, (a, b)), shape=(nodes.size, nodes.size))
+    d = dijkstra(G, directed=False, indices=faces.size + np.arange(border.size), min_only=True)
+    d = d if border.size else np.full(nodes.size, np.inf)
+    sub = G[: faces.size][:, : faces.size]
     _, lab = connected_components(sub, directed=False)
-    df = np.where(np.isfinite(d[faces]), d[faces], np.inf)
+    df = np.where(np.isfinite(d[: faces.size]), d[: faces.size], np.inf)
     hi = np.zeros(lab.max() + 1)
     lo = np.full(lab.max() + 1, np.inf)
     np.maximum.at(hi, lab, df)
     np.minimum.at(lo, lab, df)
-    depth = hi - lo
-    scale = np.sqrt(0.5 * geo.double_areas(V_tgt, F_tgt)[usable_tgt].sum())
-    return depth[lab] > region_depth * scale
+    return (hi - lo)[lab]
 
 
 def _energy_pairs(V_tgt, F_tgt, P, deg_t, m_s, fill_unmatched, unmatched, region_depth):
