@@ -209,12 +209,13 @@ def _usable_pairs(V_src, F_src, V_tgt, F_tgt, pairs):
     return P, deg_s, deg_t, int((~ok).sum())
 
 
-def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
+def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index, adj=None):
     """Give every usable target face without a pair the source face of its nearest matched face.
 
     Breadth-first over faces that share an edge, level by level (a Python loop over levels, not over
     faces); ties go to the neighbour with the lowest face index, so the result is deterministic.
-    Faces that no matched face reaches get ``identity_index`` (the identity transform).
+    Faces that no matched face reaches get ``identity_index`` (the identity transform). ``adj``: the
+    face adjacency (:func:`geometry.face_adjacency`), if the caller has it.
 
     Returns the extra pairs (e, 2) and how many of them are identity pairs.
     """
@@ -228,7 +229,7 @@ def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
     todo = usable_tgt & (partner < 0)
     if not todo.any():
         return np.zeros((0, 2), np.int64), 0
-    adj = geo.face_adjacency(F_tgt, n_tgt)
+    adj = geo.face_adjacency(F_tgt, n_tgt) if adj is None else adj
     adj = adj[usable_tgt[adj[:, 0]] & usable_tgt[adj[:, 1]]]
     unmatched = np.flatnonzero(todo)
     filled = np.full(m, -1, np.int64)
@@ -257,7 +258,7 @@ def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
     return extra, n_identity
 
 
-def _regions(V_tgt, F_tgt, P, extra, usable_tgt, region_depth):
+def _regions(V_tgt, F_tgt, P, extra, usable_tgt, region_depth, adj=None):
     """Which filled faces (rows of ``extra``) lie in a *region* rather than a *gap*: a boolean mask.
 
     The unmatched usable faces fall into connected sets over shared edges. Each face's depth ``d``
@@ -265,16 +266,17 @@ def _regions(V_tgt, F_tgt, P, extra, usable_tgt, region_depth):
     sharing an edge, length the distance of their centroids). A set's depth is how far it reaches
     beyond its first ring, ``max d − min d`` over the set (a lone missing face has depth 0 however
     coarse the mesh); a set deeper than ``region_depth · √(target area)`` is a region, any other
-    set a gap (the depths: :func:`_set_depths`)."""
-    depth = _set_depths(V_tgt, F_tgt, extra[:, 1], usable_tgt)
+    set a gap (the depths: :func:`_set_depths`; ``adj`` as there)."""
+    depth = _set_depths(V_tgt, F_tgt, extra[:, 1], usable_tgt, adj)
     scale = np.sqrt(0.5 * geo.double_areas(V_tgt, F_tgt)[usable_tgt].sum())
     return depth > region_depth * scale
 
 
-def _set_depths(V_tgt, F_tgt, faces, usable_tgt):
+def _set_depths(V_tgt, F_tgt, faces, usable_tgt, adj=None):
     """The depth ``max d − min d`` of the connected set of unmatched faces that each of ``faces``
     (the unmatched usable faces) lies in, (len(faces),), with d the shortest-path distance from the
-    matched faces (every other usable face) on the face graph (see :func:`_regions`).
+    matched faces (every other usable face) on the face graph (see :func:`_regions`); ``adj``: the
+    face adjacency (:func:`geometry.face_adjacency`), if the caller has it.
 
     The shortest paths are searched on the unmatched faces and the matched faces that border them
     only: a path from a matched face leaves the matched faces for the last time at a border face, so
@@ -282,7 +284,7 @@ def _set_depths(V_tgt, F_tgt, faces, usable_tgt):
     from scipy.sparse.csgraph import connected_components, dijkstra
 
     m = F_tgt.shape[0]
-    adj = geo.face_adjacency(F_tgt, V_tgt.shape[0])
+    adj = geo.face_adjacency(F_tgt, V_tgt.shape[0]) if adj is None else adj
     adj = adj[usable_tgt[adj[:, 0]] & usable_tgt[adj[:, 1]]]
     local = np.full(m, -1, np.int64)
     local[faces] = np.arange(faces.size)
@@ -312,11 +314,14 @@ def _energy_pairs(V_tgt, F_tgt, P, deg_t, m_s, fill_unmatched, unmatched, region
     Returns ``(pairs, extra)`` with the added pairs apart."""
     extra = np.zeros((0, 2), np.int64)
     if fill_unmatched:
-        extra, _ = _fill_unmatched(F_tgt, V_tgt.shape[0], P, ~deg_t, identity_index=m_s)
+        matched = np.zeros(F_tgt.shape[0], bool)
+        matched[P[:, 1]] = True
+        adj = geo.face_adjacency(F_tgt, V_tgt.shape[0]) if np.any(~deg_t & ~matched) else None
+        extra, _ = _fill_unmatched(F_tgt, V_tgt.shape[0], P, ~deg_t, identity_index=m_s, adj=adj)
         if unmatched == "identity":
             extra[:, 0] = m_s
         elif unmatched == "auto" and np.any(extra[:, 0] < m_s):
-            extra[_regions(V_tgt, F_tgt, P, extra, ~deg_t, region_depth), 0] = m_s
+            extra[_regions(V_tgt, F_tgt, P, extra, ~deg_t, region_depth, adj), 0] = m_s
     return np.concatenate([P, extra]), extra
 
 
