@@ -150,7 +150,8 @@ def _markdown(doc) -> str:
     ]
     for name, s in doc["systems"].items():
         out += [f"## {name}: n = {s['n']}, nnz(K) = {s['nnz_K']}, nnz(L) = {s['nnz_L']} "
-                f"({s['n_supernodes']} supernodes, {s['stored']} stored)", ""]  # fmt: skip
+                f"({'supernodal' if s.get('supernodal') else 'simplicial'} factor of the cholmod backend, "
+                f"{s['n_supernodes']} supernodes, {s['stored']} stored)", ""]  # fmt: skip
         head = "| backend | factor ms | refactor ms | " + " | ".join(f"k={k} ms/col" for k in cols)
         out += [head + " | GFlop/s at k=max |", "|" + "---|" * (len(cols) + 4)]
         for r in s["backends"]:
