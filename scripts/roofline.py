@@ -13,7 +13,8 @@ then the back-substitution of each Cholesky backend on the camel transfer system
 scripts/bench_solve.py) for blocks of k right-hand sides: flops 4·nnz(L) per column (nnz(L) of
 CHOLMOD's analysis), and the roofline bound ``min(GEMM peak, I · bandwidth)`` with the arithmetic
 intensity ``I = 4·nnz(L)·k / (12·nnz(L)·2 + 8·n·k·4)`` flop/byte (the factor's values and row indices
-read on each of the two sweeps, the block of right-hand sides read and written on each). Writes
+read on each of the two sweeps, the block of right-hand sides read and written on each), with the
+default backend's rate as a fraction of that bound. Writes
 ``roofline.json`` and ``roofline.md``.
 """
 
@@ -124,14 +125,23 @@ def _markdown(doc) -> str:
     nnz, n = s["nnz_L"], s["n"]
     cols = doc["columns"]
     out += [f"n = {n}, nnz(L) = {nnz}: {4 * nnz / 1e6:.2f} MFlop per right-hand side.", ""]
-    out += ["| k | intensity flop/B | bound GFlop/s (1 thread) | " + " | ".join(s["per_column_s"]) + " |"]
-    out += ["|---|---|---|" + "---|" * len(s["per_column_s"])]
+    best = doc.get("default_backend")
+    ratio_head = f" | {best} ÷ bound" if best in s["per_column_s"] else ""
+    out += [
+        "| k | intensity flop/B | bound GFlop/s (1 thread) | "
+        + " | ".join(s["per_column_s"])
+        + ratio_head
+        + " |"
+    ]
+    out += ["|---|---|---|" + "---|" * (len(s["per_column_s"]) + bool(ratio_head))]
     for k in cols:
         inten, bound = _bound(nnz, n, k, d["1"]["gemm_gflops"], d["triad_gbs"])
         cells = [
             f"{4 * nnz / v[str(k)] / 1e9:.2f} GF/s ({1e3 * v[str(k)]:.3f} ms)"
             for v in s["per_column_s"].values()
         ]
+        if ratio_head:
+            cells.append(f"{4 * nnz / s['per_column_s'][best][str(k)] / 1e9 / bound:.2f}")
         out.append(f"| {k} | {inten:.2f} | {bound:.1f} | " + " | ".join(cells) + " |")
     return "\n".join(out) + "\n"
 
@@ -151,12 +161,15 @@ def main(argv=None) -> int:
             f"error: --columns should be positive whole numbers and --repeats ≥ 1, got {a.columns!r}, {a.repeats}"
         )
         return 2
+    from deftransfer.linalg import default_backend
+
     rng = np.random.default_rng(0)
     doc = {
         "columns": columns,
         "repeats": a.repeats,
         "cpus": os.cpu_count(),
         "loadavg_at_start": os.getloadavg(),
+        "default_backend": default_backend(),
     }
     doc["dense"] = dense_rates(a.repeats, rng)
     doc["backsub"] = backsub(columns, a.repeats, rng)
