@@ -142,7 +142,8 @@ def test_solves_from_several_threads_agree_with_sequential(backend, rng):
 def test_cholmod_split_solve_equals_one_block_and_spsolve(k, rng, monkeypatch):
     """A block split over two workspaces and threads gives the one-block solve: bit for bit with a
     simplicial factor (four columns at a time either way), to round-off with a supernodal one (its
-    BLAS kernels block by the number of columns); and scipy's spsolve to round-off."""
+    BLAS kernels block by the number of columns; only split when asked to here); and scipy's spsolve
+    to round-off."""
     import os
 
     import scipy.sparse.linalg as spla
@@ -154,13 +155,17 @@ def test_cholmod_split_solve_equals_one_block_and_spsolve(k, rng, monkeypatch):
     monkeypatch.setattr(linalg, "_SPLIT_ENTRIES", 1)
     for K in (_spd(400, 13, 0.004), _spd(300, 17, 0.05)):
         f = CholeskyFactor(K, "cholmod")
-        assert len(f._cholmod.spans(k)) == 2
+        supernodal = f._cholmod.structure()["supernodal"]
+        assert len(f._cholmod.spans(k)) == (1 if supernodal else 2)
+        if supernodal:
+            h = 4 * ((k + 7) // 8)
+            monkeypatch.setattr(f._cholmod, "spans", lambda k, h=h: [(0, h), (h, k)])
         B = rng.normal(size=(K.shape[0], k))
         X = f.solve(B)
         one = CholeskyFactor(K, "cholmod")
         monkeypatch.setattr(one._cholmod, "spans", lambda k: [(0, k)])
         X1 = one.solve(B)
-        if f._cholmod.structure()["supernodal"]:
+        if supernodal:
             assert np.abs(X - X1).max() <= 1e-13 * np.abs(X1).max()
         else:
             assert np.array_equal(X, X1)

@@ -313,8 +313,11 @@ class _CholmodFactor:
 
     def spans(self, k: int) -> list:
         """The column ranges a solve of k columns is split into: two (the first a multiple of four
-        columns) when there are two workspaces and at least ``_SPLIT_ENTRIES`` entries, else one."""
-        if len(self._slots) < 2 or k < 2 * _SPLIT_MIN_COLUMNS or self.n * k < _SPLIT_ENTRIES:
+        columns) for a simplicial factor when there are two workspaces and at least
+        ``_SPLIT_ENTRIES`` entries, else one. A supernodal factor is not split: each half would
+        stream the whole factor, and its dense kernels gain from more columns."""
+        small = k < 2 * _SPLIT_MIN_COLUMNS or self.n * k < _SPLIT_ENTRIES
+        if len(self._slots) < 2 or small or ctypes.c_int.from_address(self._L.value + _OFF_IS_SUPER).value:
             return [(0, k)]
         h = 4 * ((k + 7) // 8)
         return [(0, h), (h, k)]
