@@ -576,7 +576,8 @@ class DeformationTransfer:
     weighting : {"uniform", "area"}
         Weight of each pair's term: equal (the paper) or the target triangle's area / mean area.
     backend : {"cholespy", "cholmod", "igl", "scipy"}, optional
-        Sparse Cholesky backend (:mod:`deftransfer.linalg`); cholespy when importable.
+        Sparse Cholesky backend (:mod:`deftransfer.linalg`); by default ``"cholmod"`` when cvxopt's
+        CHOLMOD loads, else cholespy (:func:`linalg.default_backend`).
     fill_unmatched : bool
         Give target triangles without a partner a term (default): see ``unmatched``. If False, an
         uncovered target vertex is an error.
