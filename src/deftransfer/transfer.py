@@ -546,6 +546,11 @@ def _factor(system, label, n_comp, anchors, fixed_verts, backend) -> _Factor:
     )
 
 
+def _chunk_poses(n_t: int, n_unknowns: int) -> int:
+    """Poses per chunk that keep a chunk's right-hand sides within ``_CHUNK_BYTES`` (at least one)."""
+    return max(1, _CHUNK_BYTES // (24 * max(n_t, n_unknowns)))
+
+
 def _rhs(XE: np.ndarray, B: sp.csr_matrix, b0: np.ndarray) -> np.ndarray:
     """``B [X; E] + b0`` (= ``B_x X + B_e E + b_0``) for stacked poses XE (n_s + m_s, 3, T):
     (rows of B, 3T), column c·T + t."""
@@ -735,6 +740,7 @@ class DeformationTransfer:
         t1 = time.perf_counter()
         base = self._factor_for(self._held)  # the factor of a plain transfer, now
         kn.warm_up()  # the first batch of the process costs what later ones do (docs/performance.md)
+        base.fac.warm(3 * min(_chunk_poses(n_t, system.n_unknowns), _PIPELINE_POSES))  # in the background
         self._system = replace(system, free=base.free_rows)
         self.report = self._make_report(given, extra, deg_s, deg_t, n_dropped, base, t0, t1)
 
@@ -858,7 +864,7 @@ class DeformationTransfer:
         idx, pos = self._with_held(idx, pos, T)
         f = self._factor_for(idx)
         self.last_replaced = np.zeros(T, np.int64)
-        chunk = max(1, _CHUNK_BYTES // (24 * max(self.V_tgt.shape[0], self._system.n_unknowns)))
+        chunk = _chunk_poses(self.V_tgt.shape[0], self._system.n_unknowns)
         if T > _PIPELINE_POSES:
             chunk = min(chunk, _PIPELINE_POSES)
         spans = [(s, min(s + chunk, T)) for s in range(0, T, chunk)]
