@@ -198,3 +198,20 @@ def test_scaled_pose_transfers_to_the_scaled_result(s, rng):
     assert np.isfinite(got).all()
     err = geo.translation_free_errors(got / s, dt.transfer(W))
     assert err.max() <= 1e-12 * geo.bounding_box_diagonal(Vt)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e100, 1e-100, 1e140])
+def test_coordinate_major_offsets_bit_identical_to_vertex_major(rng, monkeypatch, scale):
+    """The coordinate-major kernel gives the vertex-major one's offsets bit for bit, over several
+    blocks on threads, at ordinary and at extreme coordinates (where both rescale the edges), and
+    with a degenerate face and a NaN vertex (NaN where the vertex-major kernel has NaN)."""
+    X, F = _poses(rng)
+    X = scale * X
+    X[0, F[1]] = X[0, F[1, 0]]  # face 1 collapsed to a point in pose 0: offset 0
+    X[1, F[2, 0], 0] = np.nan
+    ref = kn.fourth_vertex_offsets_vm(kn.vertex_major(X), F)
+    monkeypatch.setattr(kn, "_CM_FACES", 7)
+    out = np.full_like(ref, 7.0)
+    kn.fourth_vertex_offsets_cm(X, F, out)
+    assert F.shape[0] > 7 and np.array_equal(out, ref, equal_nan=True)
+    assert np.isnan(ref).any() and (ref[1, :, 0] == 0.0).all()

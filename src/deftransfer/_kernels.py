@@ -24,6 +24,9 @@ _BLOCK_DOUBLES = 150_000
 _TRANSPOSE_ROWS = 256
 #: More runs than this and the scatter is one fancy-indexed copy instead of a loop of slice copies.
 MAX_RUNS = 64
+#: Faces per block of :func:`fourth_vertex_offsets_cm` (rows of this many values: fewer numpy calls
+#: than smaller blocks, the arrays still in cache; docs/performance.md).
+_CM_FACES = 1024
 #: |c|² below this (or not finite) and the fourth vertex is recomputed on rescaled edges.
 _TINY = 2.0**-900
 
@@ -116,6 +119,63 @@ def fourth_vertex_offsets_blocked(Xm: np.ndarray, F: np.ndarray, out: np.ndarray
         out[s : s + B] = fourth_vertex_offsets_vm(Xm, F[s : s + B])
 
     list(pool().map(job, range(0, m, B)))
+    return out
+
+
+def _offsets_cm_block(Xc: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """The offsets of faces F (b, 3) for coordinate-major poses Xc (3, T, n), as (3, T, b): the
+    operations of :func:`fourth_vertex_offsets_vm` in the same order, on contiguous (T, b) rows."""
+    c = Xc[:, :, F[:, 0]]  # v1, then the cross product
+    e1 = Xc[:, :, F[:, 1]]
+    e2 = Xc[:, :, F[:, 2]]
+    e1 -= c
+    e2 -= c
+    x1, y1, z1 = e1
+    x2, y2, z2 = e2
+    t = np.empty_like(x1)
+    np.multiply(y1, z2, out=c[0])
+    np.multiply(z1, y2, out=t)
+    c[0] -= t
+    np.multiply(z1, x2, out=c[1])
+    np.multiply(x1, z2, out=t)
+    c[1] -= t
+    np.multiply(x1, y2, out=c[2])
+    np.multiply(y1, x2, out=t)
+    c[2] -= t
+    with np.errstate(over="ignore", under="ignore"):
+        n2 = c[0] * c[0]
+        n2 += np.multiply(c[1], c[1], out=t)
+        n2 += np.multiply(c[2], c[2], out=t)
+    norm = np.sqrt(np.sqrt(n2))  # |c|^(1/2)
+    scale = np.zeros_like(norm)
+    np.divide(1.0, norm, out=scale, where=norm > 0)
+    c *= scale
+    if n2.size and not (n2.min() >= _TINY and n2.max() <= 1.0 / _TINY):  # a NaN fails both
+        tt, f = np.nonzero(~((n2 >= _TINY) & (n2 <= 1.0 / _TINY)))  # out of range, zero or not finite
+        c[:, tt, f] = _rescaled_offsets(e1[:, tt, f].T, e2[:, tt, f].T).T
+    return c
+
+
+def fourth_vertex_offsets_cm(X: np.ndarray, F: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """:func:`fourth_vertex_offsets_vm` of ``vertex_major(X)`` for poses X (T, n, 3), written into
+    ``out`` (m, 3, T); bit-identical to it.
+
+    The poses are copied once coordinate-major, (3, T, n), and each block of :data:`_CM_FACES`
+    faces is computed on contiguous rows of that many values (in the vertex-major layout every
+    numpy call runs over rows of only T values), on the module's threads, then written transposed
+    into its rows of ``out``.
+    """
+    Xc = np.ascontiguousarray(X.transpose(2, 0, 1))
+    B = _CM_FACES
+
+    def job(s):
+        out[s : s + B] = _offsets_cm_block(Xc, F[s : s + B]).transpose(2, 0, 1)
+
+    starts = range(0, F.shape[0], B)
+    if len(starts) > 1:
+        list(pool().map(job, starts))
+    elif F.shape[0]:
+        job(0)
     return out
 
 

@@ -821,7 +821,7 @@ class DeformationTransfer:
         n_s, m_s, T = X.shape[1], self.F_src.shape[0], X.shape[0]
         XE = np.empty((n_s + m_s, 3, T))
         XE[:n_s] = X.transpose(1, 2, 0)
-        kn.fourth_vertex_offsets_blocked(XE[:n_s], self.F_src, out=XE[n_s:])
+        kn.fourth_vertex_offsets_cm(X, self.F_src, out=XE[n_s:])
         return XE
 
     def transfer(self, V_src_def, constraints=None) -> np.ndarray:
