@@ -180,6 +180,10 @@ def kernels(pairs_file: str, repeats: int) -> list[dict]:
         XE[:n_s] = X.transpose(1, 2, 0)
         kn.fourth_vertex_offsets_blocked(XE[:n_s], F, XE[n_s:])
 
+    def stacked_cm():
+        XE[:n_s] = X.transpose(1, 2, 0)
+        kn.fourth_vertex_offsets_cm(X, F, XE[n_s:])
+
     sysm, n_t = dt.system, c.V.shape[0]
     Y = dt.solve(dt.rhs(X))
     rows = np.flatnonzero(sysm.unknowns[sysm.free] < n_t)
@@ -210,6 +214,13 @@ def kernels(pairs_file: str, repeats: int) -> list[dict]:
             stacked_plain,
             "vertex-major, blocks on threads",
             stacked_blocked,
+        ),
+        (
+            "fourth vertices + vertex-major [X; E]",
+            "vertex-major, blocks on threads",
+            stacked_blocked,
+            "coordinate-major, blocks on threads",
+            stacked_cm,
         ),
         (
             "scatter of the solution",

@@ -210,8 +210,8 @@ def test_coordinate_major_offsets_bit_identical_to_vertex_major(rng, monkeypatch
     X[0, F[1]] = X[0, F[1, 0]]  # face 1 collapsed to a point in pose 0: offset 0
     X[1, F[2, 0], 0] = np.nan
     ref = kn.fourth_vertex_offsets_vm(kn.vertex_major(X), F)
-    monkeypatch.setattr(kn, "_CM_FACES", 7)
+    monkeypatch.setattr(kn, "_CM_VALUES", 1)  # blocks of 64 faces, the least
     out = np.full_like(ref, 7.0)
     kn.fourth_vertex_offsets_cm(X, F, out)
-    assert F.shape[0] > 7 and np.array_equal(out, ref, equal_nan=True)
+    assert F.shape[0] > 64 and np.array_equal(out, ref, equal_nan=True)
     assert np.isnan(ref).any() and (ref[1, :, 0] == 0.0).all()

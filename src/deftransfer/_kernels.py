@@ -24,9 +24,9 @@ _BLOCK_DOUBLES = 150_000
 _TRANSPOSE_ROWS = 256
 #: More runs than this and the scatter is one fancy-indexed copy instead of a loop of slice copies.
 MAX_RUNS = 64
-#: Faces per block of :func:`fourth_vertex_offsets_cm` (rows of this many values: fewer numpy calls
-#: than smaller blocks, the arrays still in cache; docs/performance.md).
-_CM_FACES = 1024
+#: Values per row block of :func:`fourth_vertex_offsets_cm` (faces per block × poses): fewer numpy
+#: calls than smaller blocks, the arrays still in cache (docs/performance.md).
+_CM_VALUES = 16384
 #: |c|² below this (or not finite) and the fourth vertex is recomputed on rescaled edges.
 _TINY = 2.0**-900
 
@@ -160,13 +160,13 @@ def fourth_vertex_offsets_cm(X: np.ndarray, F: np.ndarray, out: np.ndarray) -> n
     """:func:`fourth_vertex_offsets_vm` of ``vertex_major(X)`` for poses X (T, n, 3), written into
     ``out`` (m, 3, T); bit-identical to it.
 
-    The poses are copied once coordinate-major, (3, T, n), and each block of :data:`_CM_FACES`
+    The poses are copied once coordinate-major, (3, T, n), and each block of ``_CM_VALUES / T``
     faces is computed on contiguous rows of that many values (in the vertex-major layout every
     numpy call runs over rows of only T values), on the module's threads, then written transposed
     into its rows of ``out``.
     """
     Xc = np.ascontiguousarray(X.transpose(2, 0, 1))
-    B = _CM_FACES
+    B = max(64, _CM_VALUES // max(1, X.shape[0]))
 
     def job(s):
         out[s : s + B] = _offsets_cm_block(Xc, F[s : s + B]).transpose(2, 0, 1)
