@@ -384,7 +384,8 @@ class CholeskyFactor:
     Parameters
     ----------
     K : (n, n) scipy.sparse matrix
-        Symmetric positive definite. Only its lower triangle is read by the cholespy backend.
+        Symmetric positive definite. Only its lower triangle is read by the cholmod and cholespy
+        backends.
     backend : {"cholespy", "cholmod", "igl", "scipy"}, optional
         Default: :func:`default_backend`.
 
