@@ -165,6 +165,7 @@ def test_cholmod_split_solve_equals_one_block_and_spsolve(k, rng, monkeypatch):
         one = CholeskyFactor(K, "cholmod")
         monkeypatch.setattr(one._cholmod, "spans", lambda k: [(0, k)])
         X1 = one.solve(B)
+        assert np.array_equal(f.solve(B, split=False), X1)  # one block on request
         if supernodal:
             assert np.abs(X - X1).max() <= 1e-13 * np.abs(X1).max()
         else:

@@ -346,11 +346,12 @@ class _CholmodFactor:
         h = 4 * ((k + 7) // 8)
         return [(0, h), (h, k)]
 
-    def solve(self, B: np.ndarray) -> np.ndarray:
-        """X with K X = B, B (n, k) float64; the columns in one or two blocks (:meth:`spans`)."""
+    def solve(self, B: np.ndarray, split: bool = True) -> np.ndarray:
+        """X with K X = B, B (n, k) float64; the columns in one or two blocks (:meth:`spans`; one
+        block if not ``split``)."""
         n, k = B.shape
         X = np.empty((n, k))
-        spans = self.spans(k) if k else []
+        spans = (self.spans(k) if split else [(0, k)]) if k else []
         if len(spans) == 2:
             fut = _solve_pool().submit(self._solve_block, self._slots[1], B, X, *spans[1])
             try:
@@ -476,8 +477,11 @@ class CholeskyFactor:
             raise ValueError(f"matrix should be {self.n}×{self.n}, got {K.shape}")
         self._factor(K)
 
-    def solve(self, B: np.ndarray) -> np.ndarray:
-        """Solve ``K X = B``; ``B`` is (n,) or (n, k). Returns a new array of the same shape."""
+    def solve(self, B: np.ndarray, split: bool = True) -> np.ndarray:
+        """Solve ``K X = B``; ``B`` is (n,) or (n, k). Returns a new array of the same shape.
+
+        ``split=False`` keeps the ``"cholmod"`` backend's solve on the calling thread (a caller
+        whose other threads keep the cores busy already); the result is the same."""
         B = np.ascontiguousarray(B, dtype=np.float64)
         if B.shape[0] != self.n:
             raise ValueError(f"right-hand side should have {self.n} rows, got {B.shape}")
@@ -495,7 +499,7 @@ class CholeskyFactor:
                 X[:, j : j + _CHOLESPY_BLOCK] = Xj
             return X
         if self.backend == "cholmod":
-            return self._cholmod.solve(B.reshape(self.n, -1)).reshape(B.shape)
+            return self._cholmod.solve(B.reshape(self.n, -1), split).reshape(B.shape)
         if self.backend == "igl":
             import igl
 

@@ -872,7 +872,8 @@ class DeformationTransfer:
         prepare = partial(self._prepare, X, f, idx, pos)
         finish = partial(self._finish, f, idx, out)
         if len(spans) > 1 and self._system.n_unknowns <= _PIPELINE_MAX_UNKNOWNS:
-            kn.pipelined(spans, prepare, f.fac.solve, finish)
+            # Both cores are busy already (a chunk's solve beside the next one's right-hand side).
+            kn.pipelined(spans, prepare, partial(f.fac.solve, split=False), finish)
         else:
             for span in spans:
                 state, R = prepare(span)
