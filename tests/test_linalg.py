@@ -200,3 +200,13 @@ def test_cholmod_warm_makes_the_workspaces_and_changes_no_result(rng):
     assert all(slot["X"] for slot in slots) and not any(slot["X"] for slot in g._cholmod._slots)
     B = rng.normal(size=(300, 12))
     assert np.array_equal(f.solve(B), g.solve(B))
+
+
+@needs_cholmod
+def test_cholmod_warm_of_one_block_makes_the_first_workspace_only():
+    from deftransfer import linalg
+
+    f = CholeskyFactor(_spd(300, 29), "cholmod")
+    f.warm(12, split=False)
+    linalg._solve_pool().submit(int).result()
+    assert f._cholmod._slots[0]["X"] and all(not s["X"] for s in f._cholmod._slots[1:])

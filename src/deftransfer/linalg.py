@@ -273,13 +273,14 @@ class _CholmodFactor:
                 held.enter_context(slot["lock"])
             self._factor(K)
 
-    def warm(self, k: int) -> None:
+    def warm(self, k: int, split: bool = True) -> None:
         """Allocate and fault in the solve's workspaces for blocks of k columns, in the background:
-        one solve of zeros per block of :meth:`spans` on the solve thread, so that the first real
-        solve of k columns finds them ready (it waits for the lock while they are being made)."""
+        one solve of zeros per block of :meth:`spans` (one block if not ``split``, as
+        :meth:`solve`) on the solve thread, so that the first real solve of k columns finds them
+        ready (it waits for the lock while they are being made)."""
         if not _CHOLMOD_WARM or k <= 0 or self.n * k > _WARM_MAX_ENTRIES:
             return
-        for slot, (a, b) in zip(self._slots, self.spans(k)):
+        for slot, (a, b) in zip(self._slots, self.spans(k) if split else [(0, k)]):
             _solve_pool().submit(self._warm_block, slot, b - a)
 
     def _warm_block(self, slot: dict, k: int) -> None:
@@ -462,12 +463,12 @@ class CholeskyFactor:
             if not np.all(d > 0) or not np.all(np.isfinite(d)):
                 raise NotPositiveDefiniteError("system matrix is not positive definite (non-positive pivot)")
 
-    def warm(self, k: int) -> None:
-        """Prepare, in the background, for solves of k columns: the ``"cholmod"`` backend allocates
-        and faults in its workspaces (one solve of zeros per block on the solve thread); the other
-        backends do nothing. The results of later solves do not change."""
+    def warm(self, k: int, split: bool = True) -> None:
+        """Prepare, in the background, for solves of k columns (``split`` as in :meth:`solve`): the
+        ``"cholmod"`` backend allocates and faults in its workspaces (one solve of zeros per block
+        on the solve thread); the other backends do nothing. Later solves give the same results."""
         if self._cholmod is not None:
-            self._cholmod.warm(k)
+            self._cholmod.warm(k, split)
 
     def refactor(self, K: sp.spmatrix) -> None:
         """Factor a new matrix with the same sparsity pattern, reusing the symbolic analysis where the
