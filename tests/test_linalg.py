@@ -203,10 +203,15 @@ def test_cholmod_warm_makes_the_workspaces_and_changes_no_result(rng):
 
 
 @needs_cholmod
-def test_cholmod_warm_of_one_block_makes_the_first_workspace_only():
+def test_cholmod_warm_of_one_block_makes_the_first_workspace_only(monkeypatch):
+    """``warm(k, split=False)`` makes the workspace of the one-block solve only, where ``spans``
+    would split the k columns."""
     from deftransfer import linalg
 
-    f = CholeskyFactor(_spd(300, 29), "cholmod")
+    monkeypatch.setattr(linalg, "_SPLIT_ENTRIES", 1)
+    f = CholeskyFactor(_spd(300, 29, 0.004), "cholmod")
+    if len(f._cholmod.spans(12)) < 2:
+        pytest.skip("one CPU or a supernodal factor: the solve is never split")
     f.warm(12, split=False)
     linalg._solve_pool().submit(int).result()
     assert f._cholmod._slots[0]["X"] and all(not s["X"] for s in f._cholmod._slots[1:])
