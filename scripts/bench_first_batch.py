@@ -10,9 +10,8 @@ product and the robust check), the back-substitution (the factor's ``solve``) an
 placement and output (``_finish``), each as wall clock and as CPU time of the calling thread. Variants,
 each in its own processes:
 
-* ``cold``: the set-up's warm-ups switched off (:func:`deftransfer._kernels.warm_up`: the
-  allocator's mmap threshold raised, the thread pool started; ``CholeskyFactor.warm``: the solve's
-  workspaces made in the background);
+* ``cold``: the set-up's warm-up (:func:`deftransfer._kernels.warm_up`: the allocator's mmap
+  threshold raised, the thread pool started) switched off;
 * ``plain``: the library as it is, nothing else before the first batch;
 * ``warm-solve``: as ``plain``, and one solve of zeros with a chunk's number of columns first (the
   back-substitution's workspace allocated and faulted in).
@@ -50,7 +49,7 @@ def _wrap(obj, name, log):
 def worker(backend: str, variant: str) -> dict:
     """One process: set up, optionally warm up, transfer the gallop three times, return the timings."""
     t0 = time.perf_counter()
-    from deftransfer import _kernels, datasets, linalg, transfer
+    from deftransfer import _kernels, datasets, transfer
     from deftransfer.transfer import DeformationTransfer
 
     h, c = datasets.load_horse(), datasets.load_camel()
@@ -58,7 +57,6 @@ def worker(backend: str, variant: str) -> dict:
     t_import = time.perf_counter() - t0
     if variant == "cold":
         _kernels._WARMED = True  # as if done already: warm_up returns at once
-        linalg._CHOLMOD_WARM = False
     dt = DeformationTransfer(h.V, h.F, c.V, c.F, datasets.triangle_pairs_horse_camel(), backend=backend)
     fac = dt._factor_for(np.zeros(0, np.int64)).fac
     if variant == "warm-solve":

@@ -184,34 +184,3 @@ def test_cholmod_chooses_simplicial_for_a_sparse_factor_and_supernodal_for_a_den
     A = rng.normal(size=(n, n))
     dense = CholeskyFactor(sp.csc_matrix(A @ A.T + n * np.eye(n)), "cholmod")._cholmod.structure()
     assert dense["supernodal"] and dense["n_supernodes"] >= 1
-
-
-@needs_cholmod
-def test_cholmod_warm_makes_the_workspaces_and_changes_no_result(rng):
-    """``warm(k)`` solves zeros in the background: afterwards each block's workspace exists, and a
-    solve gives what an unwarmed factor gives, bit for bit."""
-    from deftransfer import linalg
-
-    K = _spd(300, 23)
-    f, g = CholeskyFactor(K, "cholmod"), CholeskyFactor(K, "cholmod")
-    f.warm(12)
-    linalg._solve_pool().submit(int).result()  # one thread, first in first out: the warm-up is done
-    slots = f._cholmod._slots[: len(f._cholmod.spans(12))]
-    assert all(slot["X"] for slot in slots) and not any(slot["X"] for slot in g._cholmod._slots)
-    B = rng.normal(size=(300, 12))
-    assert np.array_equal(f.solve(B), g.solve(B))
-
-
-@needs_cholmod
-def test_cholmod_warm_of_one_block_makes_the_first_workspace_only(monkeypatch):
-    """``warm(k, split=False)`` makes the workspace of the one-block solve only, where ``spans``
-    would split the k columns."""
-    from deftransfer import linalg
-
-    monkeypatch.setattr(linalg, "_SPLIT_ENTRIES", 1)
-    f = CholeskyFactor(_spd(300, 29, 0.004), "cholmod")
-    if len(f._cholmod.spans(12)) < 2:
-        pytest.skip("one CPU or a supernodal factor: the solve is never split")
-    f.warm(12, split=False)
-    linalg._solve_pool().submit(int).result()
-    assert f._cholmod._slots[0]["X"] and all(not s["X"] for s in f._cholmod._slots[1:])

@@ -70,10 +70,6 @@ _TRANSPOSE_ROWS = 512
 #: A solve is split in two halves, solved at once on two threads, from this many columns per half
 #: and this many entries (n·k) in all (docs/performance-solver.md has the measurements).
 _SPLIT_MIN_COLUMNS, _SPLIT_ENTRIES = 4, 100_000
-#: :meth:`CholeskyFactor.warm` makes the solve's workspaces in the background (False: it does
-#: nothing), for blocks of at most this many entries (n·k): beyond, the solve of zeros costs more
-#: than the first touch it saves.
-_CHOLMOD_WARM, _WARM_MAX_ENTRIES = True, 2_000_000
 _POOL = None
 
 
@@ -273,19 +269,6 @@ class _CholmodFactor:
                 held.enter_context(slot["lock"])
             self._factor(K)
 
-    def warm(self, k: int, split: bool = True) -> None:
-        """Allocate and fault in the solve's workspaces for blocks of k columns, in the background:
-        one solve of zeros per block of :meth:`spans` (one block if not ``split``, as
-        :meth:`solve`) on the solve thread, so that the first real solve of k columns finds them
-        ready (it waits for the lock while they are being made)."""
-        if not _CHOLMOD_WARM or k <= 0 or self.n * k > _WARM_MAX_ENTRIES:
-            return
-        for slot, (a, b) in zip(self._slots, self.spans(k) if split else [(0, k)]):
-            _solve_pool().submit(self._warm_block, slot, b - a)
-
-    def _warm_block(self, slot: dict, k: int) -> None:
-        self._solve_block(slot, np.zeros((self.n, k)), np.empty((self.n, k)), 0, k)
-
     def _factor(self, K: sp.csc_matrix) -> None:
         n = K.shape[0]
         cols = np.repeat(np.arange(n, dtype=np.int32), np.diff(K.indptr))
@@ -462,13 +445,6 @@ class CholeskyFactor:
             d = self._lu.U.diagonal()
             if not np.all(d > 0) or not np.all(np.isfinite(d)):
                 raise NotPositiveDefiniteError("system matrix is not positive definite (non-positive pivot)")
-
-    def warm(self, k: int, split: bool = True) -> None:
-        """Prepare, in the background, for solves of k columns (``split`` as in :meth:`solve`): the
-        ``"cholmod"`` backend allocates and faults in its workspaces (one solve of zeros per block
-        on the solve thread); the other backends do nothing. Later solves give the same results."""
-        if self._cholmod is not None:
-            self._cholmod.warm(k, split)
 
     def refactor(self, K: sp.spmatrix) -> None:
         """Factor a new matrix with the same sparsity pattern, reusing the symbolic analysis where the

@@ -740,9 +740,6 @@ class DeformationTransfer:
         t1 = time.perf_counter()
         base = self._factor_for(self._held)  # the factor of a plain transfer, now
         kn.warm_up()  # the first batch of the process costs what later ones do (docs/performance.md)
-        # In the background: the workspace of a chunk of a large batch (overlapped chunks: one block).
-        pipelined = system.n_unknowns <= _PIPELINE_MAX_UNKNOWNS
-        base.fac.warm(3 * min(_chunk_poses(n_t, system.n_unknowns), _PIPELINE_POSES), not pipelined)
         self._system = replace(system, free=base.free_rows)
         self.report = self._make_report(given, extra, deg_s, deg_t, n_dropped, base, t0, t1)
 
