@@ -209,12 +209,13 @@ def _usable_pairs(V_src, F_src, V_tgt, F_tgt, pairs):
     return P, deg_s, deg_t, int((~ok).sum())
 
 
-def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
+def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index, adj=None):
     """Give every usable target face without a pair the source face of its nearest matched face.
 
     Breadth-first over faces that share an edge, level by level (a Python loop over levels, not over
     faces); ties go to the neighbour with the lowest face index, so the result is deterministic.
-    Faces that no matched face reaches get ``identity_index`` (the identity transform).
+    Faces that no matched face reaches get ``identity_index`` (the identity transform). ``adj``: the
+    face adjacency (:func:`geometry.face_adjacency`), if the caller has it.
 
     Returns the extra pairs (e, 2) and how many of them are identity pairs.
     """
@@ -228,7 +229,7 @@ def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
     todo = usable_tgt & (partner < 0)
     if not todo.any():
         return np.zeros((0, 2), np.int64), 0
-    adj = geo.face_adjacency(F_tgt, n_tgt)
+    adj = geo.face_adjacency(F_tgt, n_tgt) if adj is None else adj
     adj = adj[usable_tgt[adj[:, 0]] & usable_tgt[adj[:, 1]]]
     unmatched = np.flatnonzero(todo)
     filled = np.full(m, -1, np.int64)
@@ -257,7 +258,7 @@ def _fill_unmatched(F_tgt, n_tgt, pairs, usable_tgt, identity_index):
     return extra, n_identity
 
 
-def _regions(V_tgt, F_tgt, P, extra, usable_tgt, region_depth):
+def _regions(V_tgt, F_tgt, P, extra, usable_tgt, region_depth, adj=None):
     """Which filled faces (rows of ``extra``) lie in a *region* rather than a *gap*: a boolean mask.
 
     The unmatched usable faces fall into connected sets over shared edges. Each face's depth ``d``
@@ -265,27 +266,46 @@ def _regions(V_tgt, F_tgt, P, extra, usable_tgt, region_depth):
     sharing an edge, length the distance of their centroids). A set's depth is how far it reaches
     beyond its first ring, ``max d − min d`` over the set (a lone missing face has depth 0 however
     coarse the mesh); a set deeper than ``region_depth · √(target area)`` is a region, any other
-    set a gap."""
+    set a gap (the depths: :func:`_set_depths`; ``adj`` as there)."""
+    depth = _set_depths(V_tgt, F_tgt, extra[:, 1], usable_tgt, adj)
+    scale = np.sqrt(0.5 * geo.double_areas(V_tgt, F_tgt)[usable_tgt].sum())
+    return depth > region_depth * scale
+
+
+def _set_depths(V_tgt, F_tgt, faces, usable_tgt, adj=None):
+    """The depth ``max d − min d`` of the connected set of unmatched faces that each of ``faces``
+    (the unmatched usable faces) lies in, (len(faces),), with d the shortest-path distance from the
+    matched faces (every other usable face) on the face graph (see :func:`_regions`); ``adj``: the
+    face adjacency (:func:`geometry.face_adjacency`), if the caller has it.
+
+    The shortest paths are searched on the unmatched faces and the matched faces that border them
+    only: a path from a matched face leaves the matched faces for the last time at a border face, so
+    the distances are those on the whole face graph, bit for bit."""
     from scipy.sparse.csgraph import connected_components, dijkstra
 
     m = F_tgt.shape[0]
-    adj = geo.face_adjacency(F_tgt, V_tgt.shape[0])
+    adj = geo.face_adjacency(F_tgt, V_tgt.shape[0]) if adj is None else adj
     adj = adj[usable_tgt[adj[:, 0]] & usable_tgt[adj[:, 1]]]
-    cen = V_tgt[F_tgt].mean(axis=1)
-    w = np.linalg.norm(cen[adj[:, 0]] - cen[adj[:, 1]], axis=1) + 1e-300
-    G = sp.csr_matrix((w, (adj[:, 0], adj[:, 1])), shape=(m, m))
-    d = dijkstra(G, directed=False, indices=geo.unique_ints(P[:, 1]), min_only=True)
-    faces = extra[:, 1]
-    sub = G[faces][:, faces]
+    local = np.full(m, -1, np.int64)
+    local[faces] = np.arange(faces.size)
+    adj = adj[(local[adj[:, 0]] >= 0) | (local[adj[:, 1]] >= 0)]  # the edges that touch an unmatched face
+    border = geo.unique_ints(adj[local[adj] < 0])
+    local[border] = faces.size + np.arange(border.size)
+    nodes = np.r_[faces, border]
+    cen = V_tgt[F_tgt[nodes]].mean(axis=1)
+    a, b = local[adj[:, 0]], local[adj[:, 1]]
+    w = np.linalg.norm(cen[a] - cen[b], axis=1) + 1e-300
+    G = sp.csr_matrix((w, (a, b)), shape=(nodes.size, nodes.size))
+    d = dijkstra(G, directed=False, indices=faces.size + np.arange(border.size), min_only=True)
+    d = d if border.size else np.full(nodes.size, np.inf)
+    sub = G[: faces.size][:, : faces.size]
     _, lab = connected_components(sub, directed=False)
-    df = np.where(np.isfinite(d[faces]), d[faces], np.inf)
+    df = np.where(np.isfinite(d[: faces.size]), d[: faces.size], np.inf)
     hi = np.zeros(lab.max() + 1)
     lo = np.full(lab.max() + 1, np.inf)
     np.maximum.at(hi, lab, df)
     np.minimum.at(lo, lab, df)
-    depth = hi - lo
-    scale = np.sqrt(0.5 * geo.double_areas(V_tgt, F_tgt)[usable_tgt].sum())
-    return depth[lab] > region_depth * scale
+    return (hi - lo)[lab]
 
 
 def _energy_pairs(V_tgt, F_tgt, P, deg_t, m_s, fill_unmatched, unmatched, region_depth):
@@ -294,11 +314,14 @@ def _energy_pairs(V_tgt, F_tgt, P, deg_t, m_s, fill_unmatched, unmatched, region
     Returns ``(pairs, extra)`` with the added pairs apart."""
     extra = np.zeros((0, 2), np.int64)
     if fill_unmatched:
-        extra, _ = _fill_unmatched(F_tgt, V_tgt.shape[0], P, ~deg_t, identity_index=m_s)
+        matched = np.zeros(F_tgt.shape[0], bool)
+        matched[P[:, 1]] = True
+        adj = geo.face_adjacency(F_tgt, V_tgt.shape[0]) if np.any(~deg_t & ~matched) else None
+        extra, _ = _fill_unmatched(F_tgt, V_tgt.shape[0], P, ~deg_t, identity_index=m_s, adj=adj)
         if unmatched == "identity":
             extra[:, 0] = m_s
         elif unmatched == "auto" and np.any(extra[:, 0] < m_s):
-            extra[_regions(V_tgt, F_tgt, P, extra, ~deg_t, region_depth), 0] = m_s
+            extra[_regions(V_tgt, F_tgt, P, extra, ~deg_t, region_depth, adj), 0] = m_s
     return np.concatenate([P, extra]), extra
 
 
@@ -361,11 +384,11 @@ def _target_blocks(V_tgt, F_tgt, pt, deg_t, formulation):
     return geo._local_frame_coefficients(Vinv), ids
 
 
-def _source_blocks(V_src, F_src, ps, deg_s):
+def _source_blocks(V_src, F_src, ps, Vinv_src):
     """Per pair i, the block ``S_i`` (k, 3, 4) with ``S_{s_i}[c, :]ᵀ = S_i [x1, x2, x3, e]_c`` over
     the source triangle's vertices and its fourth-vertex offset ``e = v4 − v1``, and their columns
-    in the stacked source ``[X; E]`` (k, 4)."""
-    Vinv = geo.inverse_frames(V_src, F_src, deg_s)[ps]
+    in the stacked source ``[X; E]`` (k, 4); ``Vinv_src`` (m_s, 3, 3) the source's inverse rest frames."""
+    Vinv = Vinv_src[ps]
     a1, a2, a3 = Vinv[:, 0, :], Vinv[:, 1, :], Vinv[:, 2, :]
     S = np.stack([-(a1 + a2), a1, a2, a3], axis=-1)
     cols = np.concatenate([F_src[ps], (V_src.shape[0] + ps)[:, None]], axis=1)
@@ -386,7 +409,9 @@ def _scale_columns(M: sp.csr_matrix, d: np.ndarray) -> sp.csr_matrix:
     return sp.csr_matrix((M.data * d[M.indices], M.indices, M.indptr), shape=M.shape)
 
 
-def _assemble(V_src, F_src, V_tgt, F_tgt, P, label, deg_s, deg_t, formulation, weighting, face_weights=None):
+def _assemble(
+    V_src, F_src, V_tgt, F_tgt, P, label, Vinv_src, deg_t, formulation, weighting, face_weights=None
+):
     """The normal equations (Sumner & Popović 2004, eq. 10) from per-pair blocks.
 
     With ``C_i`` the target block and ``S_i`` the source block of pair i (weight ``w_i``), the
@@ -394,7 +419,8 @@ def _assemble(V_src, F_src, V_tgt, F_tgt, P, label, deg_s, deg_t, formulation, w
     ``B = Σ_i w_i C_iᵀ S_i`` over the real pairs and ``b0 = Σ_i w_i C_iᵀ`` over the pairs held to
     the identity; ``face_weights`` (m_t,), if given, multiplies each pair's weight by its target
     face's. ``A`` and the stacked source blocks are written directly as CSR arrays and each
-    sum is one sparse product, which adds the terms in pair order. Returns a
+    sum is one sparse product, which adds the terms in pair order. ``Vinv_src`` (m_s, 3, 3): the
+    source's inverse rest frames (:func:`geometry.inverse_frames`). Returns a
     :class:`TransferSystem` with ``free`` left empty (the anchors are fixed by :func:`_factor`).
     """
     n_s, m_s, n_t = V_src.shape[0], F_src.shape[0], V_tgt.shape[0]
@@ -418,7 +444,7 @@ def _assemble(V_src, F_src, V_tgt, F_tgt, P, label, deg_s, deg_t, formulation, w
     At = A.T.tocsr()
     K = (At @ A).tocsc()
     real = ps < m_s
-    S, scols = _source_blocks(V_src, F_src, np.where(real, ps, 0), deg_s)
+    S, scols = _source_blocks(V_src, F_src, np.where(real, ps, 0), Vinv_src)
     B = (_scale_columns(At, sw * np.repeat(real, 3)) @ _block_rows(S, scols, n_s + m_s)).tocsr()
     AtW = _scale_columns(At, sw)
     b0 = np.zeros((N, 3))
@@ -520,6 +546,11 @@ def _factor(system, label, n_comp, anchors, fixed_verts, backend) -> _Factor:
     )
 
 
+def _chunk_poses(n_t: int, n_unknowns: int) -> int:
+    """Poses per chunk that keep a chunk's right-hand sides within ``_CHUNK_BYTES`` (at least one)."""
+    return max(1, _CHUNK_BYTES // (24 * max(n_t, n_unknowns)))
+
+
 def _rhs(XE: np.ndarray, B: sp.csr_matrix, b0: np.ndarray) -> np.ndarray:
     """``B [X; E] + b0`` (= ``B_x X + B_e E + b_0``) for stacked poses XE (n_s + m_s, 3, T):
     (rows of B, 3T), column c·T + t."""
@@ -550,7 +581,8 @@ class DeformationTransfer:
     weighting : {"uniform", "area"}
         Weight of each pair's term: equal (the paper) or the target triangle's area / mean area.
     backend : {"cholespy", "cholmod", "igl", "scipy"}, optional
-        Sparse Cholesky backend (:mod:`deftransfer.linalg`); cholespy when importable.
+        Sparse Cholesky backend (:mod:`deftransfer.linalg`); by default ``"cholmod"`` when cvxopt's
+        CHOLMOD loads, else cholespy (:func:`linalg.default_backend`).
     fill_unmatched : bool
         Give target triangles without a partner a term (default): see ``unmatched``. If False, an
         uncovered target vertex is an error.
@@ -692,20 +724,22 @@ class DeformationTransfer:
         self._n_comp, self._label = _components(F_tgt, n_t, self.pairs, deg_t, fill_unmatched)
         _check_in_energy(rest_vertices, self._label)
         self._held = _held_vertices(F_tgt, self.pairs, m_s, self._label, rest_vertices, hold_regions)
-        args = (V_src, F_src, V_tgt, F_tgt, self.pairs, self._label, deg_s, deg_t)
+        Vinv_src = geo.inverse_frames(V_src, F_src, deg_s)  # shared by the assembly and the robust check
+        args = (V_src, F_src, V_tgt, F_tgt, self.pairs, self._label, Vinv_src, deg_t)
         system = _assemble(*args, formulation, weighting, face_weights)
         self._placement = _placement(V_src, F_src, V_tgt, F_tgt, self.pairs, self._label, self._n_comp)
         self._verts = np.flatnonzero(self._label >= 0)  # target vertices that are unknowns
         self._isolated = np.flatnonzero(self._label < 0)  # target vertices on no usable triangle
         self._anchors = _anchors(self._label, system.unknowns)
         self._backend_request, self._factors, self._system = backend, OrderedDict(), system
-        self._robust = _robust_setup(V_src, F_src, deg_s, robust_params) if robust else None
+        self._robust = _robust_setup(V_src, F_src, deg_s, Vinv_src, robust_params) if robust else None
         self._stabilize = _check_stabilize(stabilize, V_src.shape[0])
-        self._rigid = _rigid_setup(V_src, F_src, deg_s, self.pairs, rigid_faces)
+        self._rigid = _rigid_setup(V_src, F_src, Vinv_src, self.pairs, rigid_faces)
         #: Per pose of the last :meth:`transfer` call: source gradients replaced as implausible.
         self.last_replaced = np.zeros(0, np.int64)
         t1 = time.perf_counter()
         base = self._factor_for(self._held)  # the factor of a plain transfer, now
+        kn.warm_up()  # the first batch of the process costs what later ones do (docs/performance.md)
         self._system = replace(system, free=base.free_rows)
         self.report = self._make_report(given, extra, deg_s, deg_t, n_dropped, base, t0, t1)
 
@@ -786,7 +820,7 @@ class DeformationTransfer:
         n_s, m_s, T = X.shape[1], self.F_src.shape[0], X.shape[0]
         XE = np.empty((n_s + m_s, 3, T))
         XE[:n_s] = X.transpose(1, 2, 0)
-        kn.fourth_vertex_offsets_blocked(XE[:n_s], self.F_src, out=XE[n_s:])
+        kn.fourth_vertex_offsets_cm(X, self.F_src, out=XE[n_s:])
         return XE
 
     def transfer(self, V_src_def, constraints=None) -> np.ndarray:
@@ -829,7 +863,7 @@ class DeformationTransfer:
         idx, pos = self._with_held(idx, pos, T)
         f = self._factor_for(idx)
         self.last_replaced = np.zeros(T, np.int64)
-        chunk = max(1, _CHUNK_BYTES // (24 * max(self.V_tgt.shape[0], self._system.n_unknowns)))
+        chunk = _chunk_poses(self.V_tgt.shape[0], self._system.n_unknowns)
         if T > _PIPELINE_POSES:
             chunk = min(chunk, _PIPELINE_POSES)
         spans = [(s, min(s + chunk, T)) for s in range(0, T, chunk)]
@@ -837,7 +871,8 @@ class DeformationTransfer:
         prepare = partial(self._prepare, X, f, idx, pos)
         finish = partial(self._finish, f, idx, out)
         if len(spans) > 1 and self._system.n_unknowns <= _PIPELINE_MAX_UNKNOWNS:
-            kn.pipelined(spans, prepare, f.fac.solve, finish)
+            # Both cores are busy already (a chunk's solve beside the next one's right-hand side).
+            kn.pipelined(spans, prepare, partial(f.fac.solve, split=False), finish)
         else:
             for span in spans:
                 state, R = prepare(span)
@@ -978,7 +1013,7 @@ class _RigidSetup(NamedTuple):
     in_part: np.ndarray
 
 
-def _rigid_setup(V_src, F_src, deg_s, pairs, rigid_faces):
+def _rigid_setup(V_src, F_src, Vinv_src, pairs, rigid_faces):
     if not rigid_faces:
         return None
     in_part = np.zeros(pairs.shape[0], bool)
@@ -987,7 +1022,7 @@ def _rigid_setup(V_src, F_src, deg_s, pairs, rigid_faces):
         rows = np.flatnonzero(np.isin(pairs[:, 1], faces))
         in_part[rows] = True
         parts.append((rows, pairs[rows, 0]))
-    return _RigidSetup(parts, V_src.shape[0], F_src, geo.inverse_frames(V_src, F_src, deg_s), in_part)
+    return _RigidSetup(parts, V_src.shape[0], F_src, Vinv_src, in_part)
 
 
 def _rigid_correction(rs: _RigidSetup, XE, AtW, R) -> None:
@@ -1092,15 +1127,14 @@ class _RobustSetup(NamedTuple):
     border: tuple  # (band faces, face adjacency) of the border-patch rule; the band may be empty
 
 
-def _robust_setup(V_src, F_src, deg_s, params) -> _RobustSetup:
+def _robust_setup(V_src, F_src, deg_s, Vinv_src, params) -> _RobustSetup:
     da0 = geo.double_areas(V_src, F_src)
     da0 = np.where(deg_s, np.nan, da0)  # a degenerate rest face is never a candidate (it is left out)
     nb = rb.ring_neighbours(F_src, V_src.shape[0])
     params = params or rb.RobustParams()
     band = rb.border_band(V_src, F_src, params)
     adj = geo.face_adjacency(F_src, V_src.shape[0]) if band.size else np.zeros((0, 2), np.int64)
-    Vinv = geo.inverse_frames(V_src, F_src, deg_s)
-    return _RobustSetup(V_src.shape[0], F_src, Vinv, da0, nb, params, (band, adj))
+    return _RobustSetup(V_src.shape[0], F_src, Vinv_src, da0, nb, params, (band, adj))
 
 
 def _robust_correction(setup: _RobustSetup, XE, pairs, AtW, R, skip=None) -> np.ndarray:
