@@ -2,13 +2,15 @@
 
 Backends, each optional but scipy:
 
-* ``"cholespy"``: CHOLMOD through cholespy. The default for :class:`CholeskyFactor`: its
-  back-substitution at the transfer's block sizes is the fastest measured here.
-* ``"cholmod"``: CHOLMOD's supernodal factorization, called through ctypes in the library that
-  cvxopt's wheel ships (:class:`_CholmodFactor`). Its symbolic analysis is kept, so that
-  :meth:`CholeskyFactor.refactor` with the same pattern redoes only the numeric factorization, the
-  fastest factorization measured here; all right-hand sides go to one solve. The correspondence,
-  which factors once per weight level and solves three columns, prefers it.
+* ``"cholmod"``: CHOLMOD called through ctypes in the library that cvxopt's wheel ships
+  (:class:`_CholmodFactor`), the default for :class:`CholeskyFactor`. CHOLMOD chooses a simplicial
+  or a supernodal factorization from the flops per nonzero of L (simplicial for the transfer's
+  systems, supernodal for the correspondence's denser one). Its symbolic analysis is kept, so that
+  :meth:`CholeskyFactor.refactor` with the same pattern redoes only the numeric factorization; all
+  right-hand sides go to one solve, through blocked transpositions into and out of CHOLMOD's
+  column-major layout. The fastest factorization and back-substitution measured here.
+* ``"cholespy"``: CHOLMOD through cholespy (simplicial, from scratch on every factorization); the
+  default when cvxopt's CHOLMOD is missing.
 * ``"igl"``: libigl's ``min_quad_with_fixed`` (Eigen's simplicial Cholesky), precomputed once and
   solved for all right-hand sides at once; libigl is a dependency, so it is always available.
 * ``"scipy"``: SuperLU with a symmetric ordering; always available, slowest.
@@ -20,7 +22,9 @@ raises :class:`NotPositiveDefiniteError`, whatever the backend.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import os
 import threading
 import weakref
 from pathlib import Path
@@ -55,10 +59,18 @@ _CHOLESPY_BLOCK = 16
 _CHOLMOD_MAJOR = 3
 _COMMON_BYTES = 1 << 16  # more than sizeof(cholmod_common) (about 2.6 kB), zeroed
 _OFF_SUPERNODAL = 48  # int Common->supernodal
+_OFF_FINAL_LL = 60  # int Common->final_ll (a simplicial factor as LLᵀ: a pivot <= 0 stops it)
 _OFF_PRINT = 144  # int Common->print
 _OFF_MINOR = 8  # size_t L->minor (= n unless the factorization stopped at a non-positive pivot)
 _OFF_COLCOUNT, _OFF_NSUPER, _OFF_XSIZE = 24, 104, 120  # int *L->ColCount, size_t L->nsuper, L->xsize
-_CHOLMOD_SUPERNODAL, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 2, 0, 1, 0, 0
+_OFF_NZMAX, _OFF_IS_SUPER = 40, 184  # size_t L->nzmax (simplicial entries), int L->is_super
+_CHOLMOD_AUTO, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 1, 0, 1, 0, 0
+#: Rows per block of the transpositions into and out of CHOLMOD's column-major layout.
+_TRANSPOSE_ROWS = 512
+#: A solve is split in two halves, solved at once on two threads, from this many columns per half
+#: and this many entries (n·k) in all (docs/performance-solver.md has the measurements).
+_SPLIT_MIN_COLUMNS, _SPLIT_ENTRIES = 4, 100_000
+_POOL = None
 
 
 class _Sparse(ctypes.Structure):
@@ -122,9 +134,12 @@ def _load_cholmod():
     ints = (
         np.frombuffer(common, np.int32, 1, _OFF_SUPERNODAL)[0],
         np.frombuffer(common, np.int32, 1, _OFF_PRINT)[0],
+        np.frombuffer(common, np.int32, 1, _OFF_FINAL_LL)[0],
     )
     lib.cholmod_finish(common)
-    if version[0] != _CHOLMOD_MAJOR or not (head[1] == head[2] == 1.2 and head[5] == 40.0 and ints == (1, 3)):
+    if version[0] != _CHOLMOD_MAJOR or not (
+        head[1] == head[2] == 1.2 and head[5] == 40.0 and ints == (1, 3, 0)
+    ):
         raise ImportError(f"CHOLMOD {tuple(version)} does not have the layout this module expects")
     vp, dp = ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)
     lib.cholmod_analyze.restype = vp
@@ -166,7 +181,7 @@ def check_backend(backend: str | None) -> str:
     return backend
 
 
-def default_backend(prefer: tuple = ("cholespy", "cholmod", "scipy")) -> str:
+def default_backend(prefer: tuple = ("cholmod", "cholespy", "scipy")) -> str:
     """The first importable backend of ``prefer``."""
     return next(b for b in prefer if _AVAILABLE[b])
 
@@ -180,36 +195,81 @@ def _canonical_csc(K: sp.spmatrix) -> sp.csc_matrix:
     return K
 
 
-def _free_cholmod(common, handles: dict) -> None:
-    """Free a factor's CHOLMOD objects and its workspace (the finalizer of :class:`_CholmodFactor`)."""
+def _transposed(A: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``A.T`` copied into ``out`` (a new C-ordered array if None), for a 2-D array, block by block of
+    rows so that each block is read and written while it is in cache (bit-identical: the same values
+    are copied)."""
+    if out is None:
+        out = np.empty((A.shape[1], A.shape[0]), dtype=A.dtype)
+    for i in range(0, A.shape[0], _TRANSPOSE_ROWS):
+        out[:, i : i + _TRANSPOSE_ROWS] = A[i : i + _TRANSPOSE_ROWS].T
+    return out
+
+
+def _solve_pool():
+    """The thread that solves the second half of the columns of a split solve (started on first use)."""
+    global _POOL
+    if _POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="deftransfer-solve")
+    return _POOL
+
+
+def _new_slot() -> dict:
+    """A ``cholmod_common`` with this module's settings and a solve's workspace (X, Y, E), with the
+    lock that gives one solve at a time the use of them."""
+    common = ctypes.create_string_buffer(_COMMON_BYTES)
+    _CHOLMOD.cholmod_start(common)
+    ctypes.c_int.from_buffer(common, _OFF_SUPERNODAL).value = _CHOLMOD_AUTO
+    ctypes.c_int.from_buffer(common, _OFF_FINAL_LL).value = 1
+    ctypes.c_int.from_buffer(common, _OFF_PRINT).value = 0  # errors are raised, not printed
+    slot = {k: ctypes.c_void_p() for k in ("X", "Y", "E")}
+    slot.update(common=common, lock=threading.Lock())
+    return slot
+
+
+def _free_cholmod(L, slots: list) -> None:
+    """Free a factor's CHOLMOD objects and its workspaces (the finalizer of :class:`_CholmodFactor`)."""
     lib = _CHOLMOD
-    lib.cholmod_free_factor(ctypes.byref(handles["L"]), common)
-    for key in ("X", "Y", "E"):
-        lib.cholmod_free_dense(ctypes.byref(handles[key]), common)
-    lib.cholmod_finish(common)
+    lib.cholmod_free_factor(ctypes.byref(L), slots[0]["common"])
+    for slot in slots:
+        for key in ("X", "Y", "E"):
+            lib.cholmod_free_dense(ctypes.byref(slot[key]), slot["common"])
+        lib.cholmod_finish(slot["common"])
 
 
 class _CholmodFactor:
-    """A supernodal CHOLMOD factor ``P K Pᵀ = L Lᵀ`` held through ctypes.
+    """A CHOLMOD factor ``P K Pᵀ = L Lᵀ`` (simplicial or supernodal) held through ctypes.
 
-    The symbolic analysis (fill-reducing ordering, supernodes) is redone only when the pattern of K
-    changes. :meth:`solve` hands all right-hand sides to one ``cholmod_solve2``, which runs through
-    each supernode once with dense triangular solves and products on the whole block of columns,
-    and reuses its workspace from one call to the next.
+    CHOLMOD's symbolic analysis picks the kind (``Common->supernodal = CHOLMOD_AUTO``: supernodal
+    when the flops per nonzero of L reach ``supernodal_switch``, 40), and it is redone only when
+    the pattern of K changes. :meth:`solve` hands the right-hand sides to ``cholmod_solve2`` (a
+    supernodal factor: one pass over each supernode with dense kernels on the whole block of
+    columns; a simplicial one: four columns at a time). A large block is split into two halves
+    solved at once, one on the calling thread and one on the module's solve thread, each with its
+    own ``cholmod_common`` and workspace (the factor is only read); each workspace is reused from
+    one call to the next.
     """
 
     def __init__(self):
-        self._common = ctypes.create_string_buffer(_COMMON_BYTES)
-        _CHOLMOD.cholmod_start(self._common)
-        ctypes.c_int.from_buffer(self._common, _OFF_SUPERNODAL).value = _CHOLMOD_SUPERNODAL
-        ctypes.c_int.from_buffer(self._common, _OFF_PRINT).value = 0  # errors are raised, not printed
-        self._h = {k: ctypes.c_void_p() for k in ("L", "X", "Y", "E")}
-        self._finalizer = weakref.finalize(self, _free_cholmod, self._common, self._h)
+        self._slots = [_new_slot() for _ in range(2 if (os.cpu_count() or 1) > 1 else 1)]
+        self._common = self._slots[0]["common"]
+        self._L = ctypes.c_void_p()
+        self._finalizer = weakref.finalize(self, _free_cholmod, self._L, self._slots)
         self._pattern = None
-        self._lock = threading.Lock()  # one solve at a time: the workspace is shared
+        if len(self._slots) > 1:
+            _solve_pool().submit(int)  # the solve thread starts now, not in the first solve
 
     def factor(self, K: sp.csc_matrix) -> None:
-        """Factor K (canonical CSC, SPD); raise NotPositiveDefiniteError otherwise."""
+        """Factor K (canonical CSC, SPD); raise NotPositiveDefiniteError otherwise. Waits for the
+        solves in flight (each holds its workspace's lock)."""
+        with contextlib.ExitStack() as held:
+            for slot in self._slots:
+                held.enter_context(slot["lock"])
+            self._factor(K)
+
+    def _factor(self, K: sp.csc_matrix) -> None:
         n = K.shape[0]
         cols = np.repeat(np.arange(n, dtype=np.int32), np.diff(K.indptr))
         low = K.indices >= cols
@@ -228,51 +288,79 @@ class _CholmodFactor:
                 n, n, self._x.size, self._p.ctypes.data, self._i.ctypes.data, None, self._x.ctypes.data,
                 None, -1, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, 1, 1,
             )  # fmt: skip
-            _CHOLMOD.cholmod_free_factor(ctypes.byref(self._h["L"]), self._common)
-            self._h["L"].value = _CHOLMOD.cholmod_analyze(ctypes.byref(self._A), self._common)
-            if not self._h["L"]:
+            _CHOLMOD.cholmod_free_factor(ctypes.byref(self._L), self._common)
+            self._L.value = _CHOLMOD.cholmod_analyze(ctypes.byref(self._A), self._common)
+            if not self._L:
                 self._pattern = None
                 raise MemoryError("CHOLMOD's symbolic analysis failed (out of memory)")
         self.n = n
-        ok = _CHOLMOD.cholmod_factorize(ctypes.byref(self._A), self._h["L"], self._common)
-        minor = ctypes.c_size_t.from_address(self._h["L"].value + _OFF_MINOR).value
+        ok = _CHOLMOD.cholmod_factorize(ctypes.byref(self._A), self._L, self._common)
+        minor = ctypes.c_size_t.from_address(self._L.value + _OFF_MINOR).value
         if minor < n:
             raise NotPositiveDefiniteError(f"system matrix is not positive definite (column {minor})")
         if not ok:
             raise MemoryError("CHOLMOD's numeric factorization failed (out of memory)")
 
     def structure(self) -> dict:
-        """``nnz_L`` (entries of L: the column counts of the analysis), ``n_supernodes`` and
-        ``stored`` (entries held in the supernodes' dense blocks, explicit zeros included)."""
-        L = self._h["L"].value
+        """``nnz_L`` (entries of L: the column counts of the analysis), ``supernodal`` (the kind of
+        factor), ``n_supernodes`` (0 for a simplicial factor) and ``stored`` (entries held: the
+        supernodes' dense blocks with their explicit zeros, or the simplicial columns)."""
+        L = self._L.value
         counts = np.ctypeslib.as_array(
             (ctypes.c_int * self.n).from_address(ctypes.c_void_p.from_address(L + _OFF_COLCOUNT).value)
         )
-        n_super = ctypes.c_size_t.from_address(L + _OFF_NSUPER).value
+        supernodal = bool(ctypes.c_int.from_address(L + _OFF_IS_SUPER).value)
+        n_super = ctypes.c_size_t.from_address(L + _OFF_NSUPER).value if supernodal else 0
+        stored = ctypes.c_size_t.from_address(L + (_OFF_XSIZE if supernodal else _OFF_NZMAX)).value
         return {
             "nnz_L": int(counts.sum()),
+            "supernodal": supernodal,
             "n_supernodes": int(n_super),
-            "stored": int(ctypes.c_size_t.from_address(L + _OFF_XSIZE).value),
+            "stored": int(stored),
         }
 
-    def solve(self, B: np.ndarray) -> np.ndarray:
-        """X with K X = B, B (n, k) float64; one pass over the factor for all k columns."""
+    def spans(self, k: int) -> list:
+        """The column ranges a solve of k columns is split into: two (the first a multiple of four
+        columns) for a simplicial factor when there are two workspaces and at least
+        ``_SPLIT_ENTRIES`` entries, else one. A supernodal factor is not split: each half would
+        stream the whole factor, and its dense kernels gain from more columns."""
+        small = k < 2 * _SPLIT_MIN_COLUMNS or self.n * k < _SPLIT_ENTRIES
+        if len(self._slots) < 2 or small or ctypes.c_int.from_address(self._L.value + _OFF_IS_SUPER).value:
+            return [(0, k)]
+        h = 4 * ((k + 7) // 8)
+        return [(0, h), (h, k)]
+
+    def solve(self, B: np.ndarray, split: bool = True) -> np.ndarray:
+        """X with K X = B, B (n, k) float64; the columns in one or two blocks (:meth:`spans`; one
+        block if not ``split``)."""
         n, k = B.shape
-        if k == 0:
-            return np.empty((n, 0))
-        Bt = np.ascontiguousarray(B.T)  # (k, n) C order = (n, k) column-major, as CHOLMOD wants it
+        X = np.empty((n, k))
+        spans = (self.spans(k) if split else [(0, k)]) if k else []
+        if len(spans) == 2:
+            fut = _solve_pool().submit(self._solve_block, self._slots[1], B, X, *spans[1])
+            try:
+                self._solve_block(self._slots[0], B, X, *spans[0])
+            finally:
+                fut.result()
+        elif spans:
+            self._solve_block(self._slots[0], B, X, 0, k)
+        return X
+
+    def _solve_block(self, slot: dict, B: np.ndarray, X: np.ndarray, a: int, b: int) -> None:
+        """``X[:, a:b]`` solved for ``B[:, a:b]`` with the workspace of ``slot``, in one pass."""
+        n, k = self.n, b - a
+        Bt = _transposed(B[:, a:b])  # (k, n) C order = (n, k) column-major, as CHOLMOD wants it
         D = _Dense(n, k, n * k, n, Bt.ctypes.data, None, _CHOLMOD_REAL, _CHOLMOD_DOUBLE)
-        h = self._h
-        with self._lock:  # ctypes releases the GIL during the call
+        with slot["lock"]:  # ctypes releases the GIL during the call
             ok = _CHOLMOD.cholmod_solve2(
-                _CHOLMOD_A, h["L"], ctypes.byref(D), None, ctypes.byref(h["X"]), None,
-                ctypes.byref(h["Y"]), ctypes.byref(h["E"]), self._common,
+                _CHOLMOD_A, self._L, ctypes.byref(D), None, ctypes.byref(slot["X"]), None,
+                ctypes.byref(slot["Y"]), ctypes.byref(slot["E"]), slot["common"],
             )  # fmt: skip
             if not ok:
                 raise MemoryError("CHOLMOD's solve failed (out of memory)")
-            Xd = _Dense.from_address(h["X"].value)
+            Xd = _Dense.from_address(slot["X"].value)
             Xt = np.ctypeslib.as_array((ctypes.c_double * (n * k)).from_address(Xd.x)).reshape(k, n)
-            return Xt.T.copy()  # always a copy: a view would change with the next solve
+            _transposed(Xt, X[:, a:b])  # copied out: the workspace changes with the next solve
 
 
 class CholeskyFactor:
@@ -281,7 +369,8 @@ class CholeskyFactor:
     Parameters
     ----------
     K : (n, n) scipy.sparse matrix
-        Symmetric positive definite. Only its lower triangle is read by the cholespy backend.
+        Symmetric positive definite. Only its lower triangle is read by the cholmod and cholespy
+        backends.
     backend : {"cholespy", "cholmod", "igl", "scipy"}, optional
         Default: :func:`default_backend`.
 
@@ -365,8 +454,11 @@ class CholeskyFactor:
             raise ValueError(f"matrix should be {self.n}×{self.n}, got {K.shape}")
         self._factor(K)
 
-    def solve(self, B: np.ndarray) -> np.ndarray:
-        """Solve ``K X = B``; ``B`` is (n,) or (n, k). Returns a new array of the same shape."""
+    def solve(self, B: np.ndarray, split: bool = True) -> np.ndarray:
+        """Solve ``K X = B``; ``B`` is (n,) or (n, k). Returns a new array of the same shape.
+
+        ``split=False`` keeps the ``"cholmod"`` backend's solve on the calling thread (a caller
+        whose other threads keep the cores busy already); the result is the same."""
         B = np.ascontiguousarray(B, dtype=np.float64)
         if B.shape[0] != self.n:
             raise ValueError(f"right-hand side should have {self.n} rows, got {B.shape}")
@@ -384,7 +476,7 @@ class CholeskyFactor:
                 X[:, j : j + _CHOLESPY_BLOCK] = Xj
             return X
         if self.backend == "cholmod":
-            return self._cholmod.solve(B.reshape(self.n, -1)).reshape(B.shape)
+            return self._cholmod.solve(B.reshape(self.n, -1), split).reshape(B.shape)
         if self.backend == "igl":
             import igl
 
