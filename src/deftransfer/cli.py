@@ -513,7 +513,13 @@ def _add_batch_parser(sub) -> None:
         "batch", help="many pose sets onto many targets from a jobs file, on local or Dask workers, resumable"
     )
     b.add_argument("jobs", type=Path, help="jobs file (.yaml, .yml, .json): see docs/batch.md")
-    b.add_argument("-o", "--output", type=Path, required=True, help="output folder (each job writes a sub-folder or one sequence file in it)")
+    b.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        required=True,
+        help="output folder (each job writes a sub-folder or one sequence file in it)",
+    )
     w = b.add_mutually_exclusive_group()
     w.add_argument(
         "--workers",
