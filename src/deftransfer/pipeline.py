@@ -1246,6 +1246,12 @@ def transfer_files(
 # ----------------------------------------------------------------------------------------------------
 
 
+def _joined(blocks: list[np.ndarray]) -> np.ndarray:
+    """The blocks of frames stacked along their first axis; the one block itself when there is one
+    (a whole sequence read or solved in one batch is not copied)."""
+    return blocks[0] if len(blocks) == 1 else np.concatenate(blocks)
+
+
 def _read_pose_inputs(paths: list[Path], corr) -> tuple[np.ndarray, list[str], float | None]:
     """Every pose of mesh files and one-file sequences, in order: frames, names, a sequence's fps."""
     from .io.sequences import is_sequence_file, read_sequence_with_info
@@ -1271,7 +1277,7 @@ def _read_pose_inputs(paths: list[Path], corr) -> tuple[np.ndarray, list[str], f
         if n in seen:
             raise InputError(f"two poses are named {n!r}: frame and file names must differ")
         seen[n] = True
-    return np.concatenate(blocks), names, fps
+    return _joined(blocks), names, fps
 
 
 def _sequence_meta(corr, pose_paths, formulation: str, weighting: str) -> dict:
@@ -1334,18 +1340,21 @@ def transfer_sequence(
     Returns
     -------
     dict
-        ``read_s``, ``factor_s``, ``solve_s``, ``per_pose_s``, ``write_s``, counts, ``output``,
+        ``read_s``, ``factor_s``, ``solve_s``, ``per_pose_s``, ``write_s`` (including
+        ``writer_import_s``, the import of the writer's library: pxr for USD), counts, ``output``,
         ``replaced`` (pose name → source gradients replaced by the robust check).
     """
     from .io import check_output_path
-    from .io.sequences import is_sequence_file, write_sequence
+    from .io.sequences import is_sequence_file, load_writer, output_kind, write_sequence
 
     say, out = log or _quiet, Path(output)
     single = is_sequence_file(out)
     stats: dict[str, Any] = {"formulation": formulation, "weighting": weighting, "output": str(out)}
     idle = {"n_poses": 0, "factor_s": 0.0, "per_pose_s": 0.0, "backend": None}
     if single:
-        check_output_path(out, inputs=[*pose_paths, *inputs, getattr(corr, "path", None)])
+        check_output_path(
+            out, inputs=[*pose_paths, *inputs, getattr(corr, "path", None)], kind=output_kind(out)
+        )
         if stats_path and os.path.realpath(stats_path) == os.path.realpath(out):
             raise InputError(f"cannot write {stats_path}: it is also the output; choose another name")
         if out.exists() and not overwrite:
@@ -1368,10 +1377,13 @@ def transfer_sequence(
         Y.append(dt.transfer(X[todo[s : s + batch_size]], constraints))
         for i, r in zip(todo[s : s + batch_size], dt.last_replaced):
             replaced[names[i]] = _say_replaced(say, names[i], int(r))
-    Y = np.concatenate(Y)
+    Y = _joined(Y)
     solve_s = time.perf_counter() - t
     t = time.perf_counter()
+    writer_import_s = 0.0
     if single:
+        load_writer(out)
+        writer_import_s = time.perf_counter() - t
         meta = _sequence_meta(corr, pose_paths, formulation, weighting)
         rate = fps if fps is not None else (seq_fps or 24.0)
         write_sequence(
@@ -1387,6 +1399,7 @@ def transfer_sequence(
         solve_s=solve_s,
         per_pose_s=solve_s / len(todo),
         write_s=time.perf_counter() - t,
+        writer_import_s=writer_import_s,
         backend=dt.report.backend,
         report=asdict(dt.report),
         replaced=replaced,
@@ -1493,7 +1506,14 @@ def blendshapes_files(
     ``V_tgt + (DT(V_src + D_k) − V_tgt)``, the neutral written is the correspondence's target rest.
     """
     from .io import check_output_path, load_correspondence
-    from .io.sequences import DEFAULT_SPARSE_TOL, BlendshapeSet, read_blendshapes, set_kind, write_blendshapes
+    from .io.sequences import (
+        DEFAULT_SPARSE_TOL,
+        BlendshapeSet,
+        output_kind,
+        read_blendshapes,
+        set_kind,
+        write_blendshapes,
+    )
 
     say, out = log or _quiet, Path(output)
     if stats_path:
@@ -1501,7 +1521,7 @@ def blendshapes_files(
     corr = load_correspondence(correspondence)
     stats: dict[str, Any] = {"output": str(out), "formulation": formulation, "weighting": weighting}
     if set_kind(out) != "folder":
-        check_output_path(out, inputs=(correspondence, source_set))
+        check_output_path(out, inputs=(correspondence, source_set), kind=output_kind(out))
         if out.exists() and not overwrite:
             say(f"{out} exists already: skipping (use --overwrite to replace it)")
             return {**stats, "n_shapes": 0, "n_skipped": 1}

@@ -19,13 +19,16 @@ Provenance (source, correspondence, frame names) goes to the layer's ``customLay
 at most half a float32 ulp of its coordinates (relative 2⁻²⁴ ≈ 6e-8). Writing is atomic (:func:`~deftransfer.io.atomic_write`). Faces must be
 triangles; the mesh's transform is not applied (points are read in the mesh's own space).
 
-``pxr`` (the ``usd-core`` wheel) is imported on first use only.
+A sequence file that is one plain layer (no sublayers, composition arcs, variants or inactive
+prims; one animated triangle mesh, as :func:`write_usd_sequence` writes) is read from its specs
+(``Sdf``), which is what a stage would compose from it; any other file is read through a composed
+``Usd.Stage``. ``pxr`` (the ``usd-core`` wheel) is imported on first use only, and ``pxr.Usd`` only
+when a stage is needed.
 """
 
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any
@@ -34,11 +37,12 @@ import numpy as np
 
 from .._checks import as_mesh
 from ..errors import InputError, MissingDependencyError
-from ._atomic import atomic_write, check_output_path
+from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
 from .npzseq import check_names, default_names
 
 __all__ = [
     "USD_EXTENSIONS",
+    "OUTPUT_KIND",
     "DEFAULT_SPARSE_TOL",
     "write_usd_sequence",
     "read_usd_sequence",
@@ -50,6 +54,19 @@ __all__ = [
 USD_EXTENSIONS = (".usd", ".usda", ".usdc")
 #: Default sparsity threshold of blendshape offsets, × the neutral's bounding-box diagonal.
 DEFAULT_SPARSE_TOL = 1e-6
+#: The output kind (:func:`~deftransfer.io.check_output_path`) of a USD layer.
+OUTPUT_KIND = "usd"
+#: How a USD layer starts: the binary crate's magic, or the text format's header.
+_CRATE_MAGIC, _USDA_HEADER = b"PXR-USDC", b"#usda "
+
+
+def _looks_like_usd(fh) -> bool:
+    """Whether the open file starts as a USD layer does (crate or text): what a USD output may replace."""
+    head = fh.read(8)
+    return head == _CRATE_MAGIC or head.startswith(_USDA_HEADER)
+
+
+add_output_kind(OUTPUT_KIND, _looks_like_usd, "a USD layer")
 
 
 def _pxr():
@@ -99,24 +116,24 @@ def _plain(v: Any):
 
 
 def _export_atomic(layer, path: str | os.PathLike) -> None:
-    """Write ``layer`` to ``path`` all-or-nothing (through :func:`~deftransfer.io.atomic_write`).
+    """Write ``layer`` to ``path`` all-or-nothing.
 
-    A text layer is exported to a string; a binary (crate) layer, which USD writes only to a path, is
-    exported to a private temporary folder first and its bytes copied into the atomic write.
+    A text layer is exported to a string and written through :func:`~deftransfer.io.atomic_write`; a
+    binary (crate) layer, which USD writes only to a path, is exported straight to the temporary file
+    of :func:`~deftransfer.io._atomic.atomic_path` (named with the destination's extension, which
+    chooses USD's format), which is then fsync'ed and renamed onto ``path``.
     """
     shown = os.fspath(path)
     check_output_path(shown)
     ext = Path(shown).suffix.lower()
     if ext == ".usda":
         data = layer.ExportToString().encode("utf-8")
-    else:
-        with tempfile.TemporaryDirectory(prefix="deftransfer-usd-") as tmp:
-            scratch = Path(tmp) / f"layer{ext}"
-            if not layer.Export(os.fspath(scratch)):
-                raise InputError(f"cannot write {shown}: USD could not export the layer")
-            data = scratch.read_bytes()
-    with atomic_write(shown, "wb") as f:
-        f.write(data)
+        with atomic_write(shown, "wb") as f:
+            f.write(data)
+        return
+    with atomic_path(shown, suffix=ext) as tmp:
+        if not layer.Export(tmp):
+            raise InputError(f"cannot write {shown}: USD could not export the layer")
 
 
 def _new_layer(root_type: str, meta: dict | None):
@@ -159,6 +176,17 @@ def _define_mesh(root, name: str, V: np.ndarray, F: np.ndarray):
     pts = _attribute(mesh, "points", "Point3fArray", _vec3f(Vt, V))
     ext = _attribute(mesh, "extent", "Float3Array", _vec3f(Vt, np.stack([V.min(axis=0), V.max(axis=0)])))
     return mesh, pts, ext
+
+
+def _extents(X: np.ndarray) -> np.ndarray:
+    """Every frame's extent, (T, n, 3) → (T, 2, 3): the minimum and the maximum over the vertices.
+
+    Reduced one coordinate at a time, so that each reduction runs along the n vertices (reducing
+    the (T, n, 3) stack over its middle axis at once makes numpy's inner loop the 3 coordinates).
+    """
+    lo = np.stack([X[:, :, c].min(axis=1) for c in range(3)], axis=1)
+    hi = np.stack([X[:, :, c].max(axis=1) for c in range(3)], axis=1)
+    return np.stack([lo, hi], axis=1)
 
 
 def write_usd_sequence(
@@ -212,7 +240,7 @@ def write_usd_sequence(
     layer, root = _new_layer("Xform", {**(meta or {}), "frameNames": names})
     _, pts, ext = _define_mesh(root, mesh_name, V0, F)
     X32 = X.astype(np.float32)
-    box = np.stack([X32.min(axis=1), X32.max(axis=1)], axis=1)  # (T, 2, 3): every frame's extent at once
+    box = _extents(X32)
     for t in range(X.shape[0]):
         code = float(start_frame) + t
         layer.SetTimeSample(pts.path, code, Vt.Vec3fArray.FromNumpy(X32[t]))
@@ -226,7 +254,7 @@ def write_usd_sequence(
 
 def _guard(read, shown: str):
     """``read(shown)``, with what a malformed layer makes USD or numpy raise as one-line InputErrors."""
-    _, Tf, _, _, _, _ = _pxr()
+    _, Tf, _ = _sdf()
     try:
         return read(shown)
     except InputError:
@@ -341,13 +369,34 @@ def read_usd_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, 
 
 
 def _read_sequence(shown: str):
-    """:func:`read_usd_sequence` on a path."""
+    """:func:`read_usd_sequence` on a path: a plain layer through :func:`_layer_sequence`, anything
+    else (or anything that layer reading does not accept) through the stage."""
+    if not os.path.isfile(shown):
+        raise InputError(f"cannot read {shown}: no such file")
+    X, F, samples, fps, custom = _layer_sequence(shown) or _stage_sequence(shown)
+    as_mesh(X[0], F, shown)
+    meta = _plain(dict(custom.get("deftransfer", {})))
+    names = [str(s) for s in meta.pop("frameNames", [])]
+    T = X.shape[0]
+    names = check_names(names if len(names) == T else default_names(T), T, shown)
+    info = {
+        "fps": float(fps),
+        "start_frame": float(samples[0]) if samples else 1.0,
+        "times": [float(t) for t in samples],
+        "meta": meta,
+    }
+    return X, F, names, info
+
+
+def _stage_sequence(shown: str):
+    """The sequence as the composed stage has it: frames, faces, time samples, fps, customLayerData."""
     _, _, Usd, _, _, _ = _pxr()
     stage = _open_stage(shown)
     mesh = _find_mesh(stage, shown, "sequence")
     F = _mesh_faces(mesh, shown)
     attr = mesh.GetPointsAttr()
-    times = list(attr.GetTimeSamples()) or [Usd.TimeCode.Default()]
+    samples = list(attr.GetTimeSamples())
+    times = samples or [Usd.TimeCode.Default()]
     frames = [_points(attr, t, shown, f"mesh {mesh.GetPath()} at time {t}") for t in times]
     n = frames[0].shape[0]
     for t, P in zip(times, frames):
@@ -356,20 +405,81 @@ def _read_sequence(shown: str):
                 f"cannot read {shown}: mesh {mesh.GetPath()} changes its topology over time "
                 f"({P.shape[0]} points at time {t}, {n} at the first)"
             )
-    X = np.stack(frames)
-    as_mesh(X[0], F, shown)
-    meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
-    names = [str(s) for s in meta.pop("frameNames", [])]
-    names = check_names(
-        names if len(names) == len(frames) else default_names(len(frames)), len(frames), shown
-    )
-    info = {
-        "fps": float(stage.GetTimeCodesPerSecond()),
-        "start_frame": float(times[0]) if attr.GetNumTimeSamples() else 1.0,
-        "times": [float(t) for t in attr.GetTimeSamples()],
-        "meta": meta,
-    }
-    return X, F, names, info
+    custom = stage.GetRootLayer().customLayerData
+    return np.stack(frames), F, samples, stage.GetTimeCodesPerSecond(), custom
+
+
+#: What a prim of a plain layer may carry: no composition arc (references, payloads, inherits,
+#: specializes, variants), no ``active`` / ``instanceable`` / clips: nothing a stage would compose.
+_PLAIN_PRIM_INFO = frozenset(
+    {"specifier", "typeName", "kind", "documentation", "comment", "customData", "hidden"}
+)
+_PLAIN_TYPES = frozenset({"", "Xform", "Scope", "Mesh"})
+
+
+def _plain_meshes(layer) -> list | None:
+    """The ``Mesh`` prim specs of a layer a stage would show as it is, or None if it is not one: it
+    has sublayers, or a prim that is not a ``def`` of a plain type with plain metadata."""
+    Sdf, _, _ = _sdf()
+    if layer.subLayerPaths:
+        return None
+    meshes, todo = [], list(layer.rootPrims)
+    while todo:
+        p = todo.pop()
+        if p.specifier != Sdf.SpecifierDef or p.typeName not in _PLAIN_TYPES or len(p.variantSets):
+            return None
+        if not set(p.ListInfoKeys()) <= _PLAIN_PRIM_INFO:
+            return None
+        meshes += [p] if p.typeName == "Mesh" else []
+        todo.extend(p.nameChildren)
+    return meshes
+
+
+def _spec_values(layer, attr) -> list:
+    """An attribute spec's default value (if authored) and its time samples in time order."""
+    vals = [attr.default] if attr.HasDefaultValue() else []
+    return vals + [layer.QueryTimeSample(attr.path, t) for t in layer.ListTimeSamplesForPath(attr.path)]
+
+
+def _layer_sequence(shown: str):
+    """What :func:`_stage_sequence` returns, read from the layer's specs without a stage (no schema
+    registry, no composition; ``Usd`` is not imported) when the file is one plain layer with one
+    animated triangle mesh whose values are all well formed; None otherwise, and then the stage
+    reads the file (and words any error)."""
+    Sdf, Tf, _ = _sdf()
+    try:
+        layer = Sdf.Layer.FindOrOpen(shown)
+    except Tf.ErrorException:
+        return None
+    meshes = None if layer is None else _plain_meshes(layer)
+    if not meshes:
+        return None
+    animated = [
+        m
+        for m in meshes
+        if "points" in m.attributes and layer.ListTimeSamplesForPath(m.attributes["points"].path)
+    ]
+    if len(animated or meshes) != 1:
+        return None
+    mesh = (animated or meshes)[0]
+    types = {"points": "point3f[]", "faceVertexCounts": "int[]", "faceVertexIndices": "int[]"}
+    attrs = [mesh.attributes[k] if k in mesh.attributes else None for k in types]
+    if any(a is None or str(a.typeName) != t for a, t in zip(attrs, types.values())):
+        return None
+    counts, index = (_spec_values(layer, a) for a in attrs[1:])
+    if len(counts) != 1 or len(index) != 1:  # one value each: the topology does not change
+        return None
+    counts, index = np.asarray(counts[0], np.int64), np.asarray(index[0], np.int64)
+    if counts.size == 0 or (counts != 3).any() or index.size != 3 * counts.size:
+        return None
+    samples = list(layer.ListTimeSamplesForPath(attrs[0].path))
+    values = [layer.QueryTimeSample(attrs[0].path, t) for t in samples] or [attrs[0].default]
+    if any(v is None for v in values) or len({len(v) for v in values}) != 1:
+        return None
+    X = np.stack([np.asarray(v, dtype=np.float64).reshape(-1, 3) for v in values])
+    if not np.isfinite(X).all():
+        return None
+    return X, index.reshape(-1, 3), samples, layer.timeCodesPerSecond, layer.customLayerData
 
 
 def _sparse(D: np.ndarray, tol: float) -> np.ndarray:
