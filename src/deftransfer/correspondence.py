@@ -21,6 +21,8 @@ References
 
 from __future__ import annotations
 
+import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -329,17 +331,48 @@ _AABB_PARALLEL_MIN = 10001
 _KD_PARALLEL_MIN = 4096
 
 
+def _aabb_threads() -> int:
+    """How many threads libigl's ``parallel_for`` starts: ``IGL_NUM_THREADS`` if set, else the CPUs."""
+    try:
+        n = int(os.environ.get("IGL_NUM_THREADS", "0"))
+    except ValueError:
+        n = 0
+    return n if n > 0 else os.cpu_count() or 1
+
+
+def _padded_positions(k: int, n: int, threads: int) -> np.ndarray:
+    """Where to put k queries in a batch of n ≥ k rows so that each of libigl's thread slices gets
+    an equal share of them, (k,) int64 ascending.
+
+    ``igl::parallel_for`` hands thread t the rows ``[t·s, (t+1)·s)`` with ``s = round((n + 1) / threads)``;
+    the rows left over are padding.
+    """
+    s = max(int(math.floor((n + 1) / threads + 0.5)), 1)
+    starts = np.arange(0, n, s)
+    room = np.diff(np.r_[starts, n])
+    share = np.minimum(np.diff(np.linspace(0, k, starts.size + 1).round().astype(np.int64)), room)
+    for i in range(starts.size):  # what a short last slice cannot hold goes to the first with room
+        extra = min(k - int(share.sum()), int(room[i] - share[i]))
+        share[i] += extra
+    return np.concatenate([st + np.arange(c) for st, c in zip(starts, share)]).astype(np.int64)
+
+
 def _aabb_query(tree, V, F, P):
     """``tree.squared_distance`` for points P, padded to the size at which libigl uses its threads.
 
-    Padding a smaller batch with copies of its first point (dropped again) lets libigl spread it over
-    the cores, which is faster than the serial query (docs/performance.md).
+    A smaller batch is spread evenly over libigl's thread slices (:func:`_padded_positions`) and
+    the rows between filled with copies of its first point (dropped again): libigl then shares the
+    batch between the cores, which is faster than the serial query (docs/performance.md).
     """
     k = P.shape[0]
     if 0 < k < _AABB_PARALLEL_MIN:
-        P = np.concatenate([P, np.broadcast_to(P[:1], (_AABB_PARALLEL_MIN - k, 3))])
-    d2, I, C = tree.squared_distance(V, F, np.ascontiguousarray(P))
-    return d2[:k], I[:k], C[:k]
+        pos = _padded_positions(k, _AABB_PARALLEL_MIN, _aabb_threads())
+        Q = np.empty((_AABB_PARALLEL_MIN, 3))
+        Q[:] = P[0]
+        Q[pos] = P
+        d2, I, C = tree.squared_distance(V, F, Q)
+        return d2[pos], I[pos], C[pos]
+    return tree.squared_distance(V, F, np.ascontiguousarray(P, dtype=np.float64))
 
 
 def _face_rings(incidence: sp.csr_matrix, F: np.ndarray, faces: np.ndarray, cap: int = 12) -> np.ndarray:
