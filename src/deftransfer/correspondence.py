@@ -25,6 +25,7 @@ import math
 import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import igl
@@ -505,7 +506,11 @@ class CorrespondenceSolver:
         On the target's face centroids (the fallback of the closest-point queries; the matching
         reuses it).
     setup_s : float
-        Time of the setup (operators, normal matrix, target queries).
+        Time of the setup (operators, normal matrix, target queries), wall clock; the first
+        factorization and solve (w_C = 0) run during it, on a second thread, and are timed in the
+        first :class:`IterationStats` as well.
+    backend : str
+        The factorization backend (:mod:`deftransfer.linalg`).
 
     Notes
     -----
@@ -559,17 +564,23 @@ class CorrespondenceSolver:
             self._b0 = b0[self._free] - self._Kfc @ self._marker_pos
             self._K0 = K0[self._free][:, self._free].tocsc()
         self._K0.sort_indices()
-        self._diag_pos = _diagonal_positions(self._K0)
-        self._incid = _incidence(F_src, n)
-        # Surface queries on the target: built once (the target does not move).
-        self._tree = igl.AABB()
-        self._tree.init(V_tgt, F_tgt)
-        self._tn = geo.face_normals(V_tgt, F_tgt)
-        self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False)
-        self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
-        # Free-row index of each vertex (-1 if eliminated).
-        self._row = -np.ones(self.N, np.int64)
-        self._row[self._free] = np.arange(self._free.size)
+        # The first factorization and solve (w_C = 0) run on a second thread while this one builds
+        # the target's query structures: CHOLMOD, called through ctypes, does not hold the GIL.
+        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(1) as ex:
+            first = ex.submit(_factor_and_solve, self._K0, self._b0, default_backend(_FACTOR_PREFERENCE))
+            self._diag_pos = _diagonal_positions(self._K0)
+            self._incid = _incidence(F_src, n)
+            # Surface queries on the target: built once (the target does not move).
+            self._tree = igl.AABB()
+            self._tree.init(V_tgt, F_tgt)
+            self._tn = geo.face_normals(V_tgt, F_tgt)
+            self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False)
+            self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
+            # Free-row index of each vertex (-1 if eliminated).
+            self._row = -np.ones(self.N, np.int64)
+            self._row[self._free] = np.arange(self._free.size)
+            self._first = first.result()
+        self.backend = self._first[0].backend
         self.setup_s = time.perf_counter() - t0
 
     def _full(self, y: np.ndarray) -> np.ndarray:
@@ -653,13 +664,12 @@ class CorrespondenceSolver:
         stats = []
         clock = time.perf_counter
         t0 = clock()
-        fac = CholeskyFactor(self._K0, default_backend(_FACTOR_PREFERENCE))
-        t1 = clock()
-        self.backend = fac.backend
-        x = self._full(fac.solve(self._b0))
-        t2 = clock()
+        # The factor and solution of w_C = 0 from the setup (a second run factors K0 again).
+        fac, y, t_fac, t_sol = self._first or _factor_and_solve(self._K0, self._b0, self.backend)
+        self._first = None
+        x = self._full(y)
         e = self.energies(x) if progress else _NO_ENERGIES
-        stats.append(IterationStats(0, 0.0, 0, *e, 0.0, float("nan"), clock() - t0, 0.0, t1 - t0, t2 - t1))
+        stats.append(IterationStats(0, 0.0, 0, *e, 0.0, float("nan"), t_fac + t_sol, 0.0, t_fac, t_sol))
         if progress:
             progress(stats[-1])
         rows_of = self._row[np.arange(self.n)]
@@ -704,6 +714,15 @@ class CorrespondenceSolver:
                 if progress:
                     progress(stats[-1])
         return x[: self.n].copy(), stats
+
+
+def _factor_and_solve(K: sp.csc_matrix, b: np.ndarray, backend: str):
+    """Factor K and solve ``K y = b``: (factor, y, seconds factoring, seconds solving)."""
+    t0 = time.perf_counter()
+    fac = CholeskyFactor(K, backend)
+    t1 = time.perf_counter()
+    y = fac.solve(b)
+    return fac, y, t1 - t0, time.perf_counter() - t1
 
 
 def _regularized_lstsq(dF: np.ndarray, f: np.ndarray, rel: float = 1e-2) -> np.ndarray:

@@ -484,8 +484,9 @@ def nearest_compatible_faces(cq, nq, tree, nr, radius: float, candidates: int):
     radius : float
         Largest centroid distance.
     candidates : int
-        Nearest centroids examined per query (the 8 nearest first, then, for the queries still
-        without a partner, the ``candidates`` nearest).
+        Nearest centroids examined per query (the nearest first, then, for the queries still
+        without a partner, the 8 nearest, then the ``candidates`` nearest: most queries are done
+        after the first, the cheapest query of the tree).
 
     Returns
     -------
@@ -502,7 +503,7 @@ def nearest_compatible_faces(cq, nq, tree, nr, radius: float, candidates: int):
     found = np.zeros(q, bool)
     idx = np.zeros(q, np.int64)
     todo = np.arange(q)
-    for k in sorted({min(8, candidates), candidates}):
+    for k in sorted({1, min(8, candidates), candidates}):
         if not todo.size:
             break
         k = min(k, nr.shape[0])
