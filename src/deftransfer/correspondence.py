@@ -271,7 +271,9 @@ def _vertex_normals(V: np.ndarray, F: np.ndarray, incidence: sp.csr_matrix | Non
     ``incidence`` is the (n, m) vertex-face incidence matrix (see :func:`_incidence`), reused when
     the normals of the same mesh are needed many times.
     """
-    c = geo.cross_rows(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    # np.take of whole rows gathers several times faster than fancy indexing (docs/performance.md).
+    A, B, C = (np.take(V, F[:, j], axis=0) for j in range(3))
+    c = geo.cross_rows(B - A, C - A)
     N = (_incidence(F, V.shape[0]) if incidence is None else incidence) @ c
     norm = np.linalg.norm(N, axis=1, keepdims=True)
     np.divide(N, norm, out=N, where=norm > 0)
@@ -326,10 +328,11 @@ def _closest_points_on_triangles(P, A, B, C):
 #: libigl's AABB answers a batch of queries on several threads only above this many points.
 _AABB_PARALLEL_MIN = 10001
 
-#: Centroid-tree queries of fewer points than this run on the calling thread: for the few hundred
-#: points whose closest face is not valid, starting scipy's worker threads costs more than the query
-#: (docs/performance-solver.md).
-_KD_PARALLEL_MIN = 4096
+#: Centroid-tree queries asking for fewer neighbours than this (points × k) run on the calling
+#: thread: for the few hundred points whose closest face is not valid on the horse, starting scipy's
+#: worker threads costs more than the query; for the thousands at 700k faces, both cores pay
+#: (docs/performance-solver.md, docs/performance.md).
+_KD_PARALLEL_WORK = 32768
 
 
 def _aabb_threads() -> int:
@@ -457,7 +460,7 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
     round-off, and the answer must not.
     """
     _, I, C = _aabb_query(tree, V, F, P)
-    valid = np.einsum("ij,ij->i", face_normals[I], N) > 0
+    valid = np.einsum("ij,ij->i", np.take(face_normals, I, axis=0), N) > 0
     face = np.where(valid, I, -1)
     bad = np.flatnonzero(~valid)
     # Most invalid queries find a valid face around the closest one or among the 8 nearest; the
@@ -466,7 +469,7 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         if not bad.size:
             break
         k = min(k, F.shape[0])
-        _, cand = centroid_tree.query(P[bad], k=k, workers=-1 if bad.size >= _KD_PARALLEL_MIN else 1)
+        _, cand = centroid_tree.query(P[bad], k=k, workers=-1 if bad.size * k >= _KD_PARALLEL_WORK else 1)
         cand = cand.reshape(bad.size, k)
         if stage == 0 and incidence is not None:
             cand = np.concatenate([_face_rings(incidence, F, I[bad]), cand], axis=1)
@@ -574,7 +577,9 @@ class CorrespondenceSolver:
             self._tree = igl.AABB()
             self._tree.init(V_tgt, F_tgt)
             self._tn = geo.face_normals(V_tgt, F_tgt)
-            self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False)
+            # Unshrunk node boxes: the fallback's queries, off the surface, run a third faster
+            # (docs/performance.md).
+            self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False, compact_nodes=False)
             self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
             # Free-row index of each vertex (-1 if eliminated).
             self._row = -np.ones(self.N, np.int64)
