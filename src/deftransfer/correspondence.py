@@ -778,8 +778,27 @@ def _boundary_edges(F: np.ndarray) -> np.ndarray:
     return np.stack([once // (int(F.max()) + 1), once % (int(F.max()) + 1)], axis=1)
 
 
+def _faces_within(
+    P: np.ndarray, radius: np.ndarray, V: np.ndarray, F: np.ndarray, centroid_tree
+) -> np.ndarray:
+    """The faces of (V, F) that may hold a point within ``radius[i]`` of ``P[i]`` for some i, sorted.
+
+    A face with centroid ``g`` and corners at most ``r`` from it has all its points within ``r`` of
+    ``g``; so it can come within ``radius`` of ``p`` only if ``|p − g| ≤ radius + max r``.
+    ``centroid_tree`` is a cKDTree on the face centroids, in face order.
+    """
+    g = centroid_tree.data
+    r = np.sqrt(max(float(np.max(np.sum((np.take(V, F[:, j], axis=0) - g) ** 2, axis=1))) for j in range(3)))
+    near = centroid_tree.query_ball_point(P, radius + r, workers=-1, return_sorted=False)
+    return geo.unique_ints(np.concatenate([np.asarray(x, dtype=np.int64) for x in near]))
+
+
 def projects_on_boundary(
-    P: np.ndarray, V: np.ndarray, F: np.ndarray, d_max: np.ndarray | None = None
+    P: np.ndarray,
+    V: np.ndarray,
+    F: np.ndarray,
+    d_max: np.ndarray | None = None,
+    centroid_tree=None,
 ) -> np.ndarray:
     """Which points' closest point on the surface (V, F) lies on its boundary.
 
@@ -792,6 +811,10 @@ def projects_on_boundary(
     d_max : (q,) float64, optional
         An upper bound of each point's distance to the surface (e.g. the distance to some point of
         it); only the points that can then be nearest to the boundary are queried.
+    centroid_tree : scipy.spatial.cKDTree, optional
+        On the face centroids of (V, F), in face order. With it and ``d_max``, the closest points are
+        looked for only among the faces that can come within ``d_max`` of a queried point
+        (:func:`_faces_within`), the same answer as on the whole surface.
 
     Returns
     -------
@@ -823,12 +846,19 @@ def projects_on_boundary(
     if d_max is not None:
         ell = float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).max())
         bverts = geo.unique_ints(E.ravel())
-        d_b, _ = cKDTree(V[bverts]).query(P)
-        q = np.flatnonzero(d_b <= d_max + 0.5 * ell)
+        B, reach = V[bverts], d_max + 0.5 * ell
+        # Only points within reach of the boundary vertices' bounding box can be within reach of one.
+        lo, hi = B.min(axis=0), B.max(axis=0)
+        q = np.flatnonzero(np.all((P >= lo - reach[:, None]) & (P <= hi + reach[:, None]), axis=1))
+        d_b, _ = cKDTree(B).query(P[q], workers=-1)
+        q = q[d_b <= reach[q]]
         if q.size == 0:
             return out
-    _, I, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P[q]), V, F)
-    T = F[np.asarray(I, dtype=np.int64).ravel()]
+    faces = np.arange(F.shape[0])
+    if d_max is not None and centroid_tree is not None:
+        faces = _faces_within(P[q], d_max[q], V, F, centroid_tree)
+    _, I, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P[q]), V, F[faces])
+    T = F[faces[np.asarray(I, dtype=np.int64).ravel()]]
     L = np.asarray(igl.barycentric_coordinates(np.ascontiguousarray(C), V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]))
     n = V.shape[0]
     bkeys = E[:, 0] * n + E[:, 1]
@@ -885,9 +915,11 @@ def match_triangles(
 
     # Unbalanced trees: faster to build, as fast to query (docs/performance.md).
     ia, ja = one_way(ca, na, cKDTree(cb, balanced_tree=False) if tree_b is None else tree_b, nb)
-    ib, jb = one_way(cb, nb, cKDTree(ca, balanced_tree=False), na)
+    tree_a = cKDTree(ca, balanced_tree=False)
+    ib, jb = one_way(cb, nb, tree_a, na)
     if reject_boundary and ib.size:
-        keep = ~projects_on_boundary(cb[ib], V_a, F_a, d_max=np.linalg.norm(cb[ib] - ca[jb], axis=1))
+        d = np.linalg.norm(cb[ib] - ca[jb], axis=1)
+        keep = ~projects_on_boundary(cb[ib], V_a, F_a, d_max=d, centroid_tree=tree_a)
         ib, jb = ib[keep], jb[keep]
     pairs = geo.unique_pairs(np.r_[np.c_[ia, ja], np.c_[jb, ib]], F_b.shape[0])
     return (pairs, *pair_coverage(pairs, F_a.shape[0], F_b.shape[0]))
