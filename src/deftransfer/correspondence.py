@@ -874,7 +874,15 @@ def projects_on_boundary(
 
 
 def match_triangles(
-    V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16, tree_b=None, reject_boundary: bool = False
+    V_a,
+    F_a,
+    V_b,
+    F_b,
+    threshold: float,
+    candidates: int = 16,
+    tree_b=None,
+    reject_boundary: bool = False,
+    normals_b: np.ndarray | None = None,
 ):
     """Match triangles of two overlapping surfaces both ways by closest compatible centroid.
 
@@ -887,10 +895,13 @@ def match_triangles(
     candidates : int
         How many nearest centroids to examine for a compatible one.
     tree_b : scipy.spatial.cKDTree, optional
-        On the centroids of (V_b, F_b), if one is at hand.
+        On the centroids of (V_b, F_b), in face order, if one is at hand (its points are then the
+        centroids).
     reject_boundary : bool
         Drop a triangle of b's match when its centroid's closest point on (V_a, F_a) lies on a's
         boundary (:func:`projects_on_boundary`): that triangle lies beyond a's edge.
+    normals_b : (m_b, 3) float64, optional
+        The unit face normals of (V_b, F_b) (:func:`deftransfer.geometry.face_normals`), if at hand.
 
     Returns
     -------
@@ -906,8 +917,10 @@ def match_triangles(
     compatible triangle of a; the union of both lists, without duplicates, is the correspondence
     (Sumner & Popović 2004, §5).
     """
-    ca, cb = V_a[F_a].mean(axis=1), V_b[F_b].mean(axis=1)
-    na, nb = geo.face_normals(V_a, F_a), geo.face_normals(V_b, F_b)
+    ca = V_a[F_a].mean(axis=1)
+    cb = V_b[F_b].mean(axis=1) if tree_b is None else tree_b.data
+    na = geo.face_normals(V_a, F_a)
+    nb = geo.face_normals(V_b, F_b) if normals_b is None else normals_b
 
     def one_way(cq, nq, tree, nr):
         found, j = _nearest_compatible(cq, nq, tree, nr, threshold, int(candidates))
@@ -1085,6 +1098,7 @@ def compute_correspondence(
         params.candidates,
         tree_b=solver.centroid_tree,
         reject_boundary=params.reject_boundary,
+        normals_b=solver._tn,
     )
     timings = {"setup_s": solver.setup_s, "solve_s": t2 - t1, "match_s": time.perf_counter() - t2}
     V_def = Vd_w * diag + centre
