@@ -354,10 +354,15 @@ def _padded_positions(k: int, n: int, threads: int) -> np.ndarray:
     s = max(int(math.floor((n + 1) / threads + 0.5)), 1)
     starts = np.arange(0, n, s)
     room = np.diff(np.r_[starts, n])
-    share = np.minimum(np.diff(np.linspace(0, k, starts.size + 1).round().astype(np.int64)), room)
-    for i in range(starts.size):  # what a short last slice cannot hold goes to the first with room
-        extra = min(k - int(share.sum()), int(room[i] - share[i]))
-        share[i] += extra
+    share = np.zeros_like(room)
+    left = k
+    while left > 0:  # fill the slices evenly, each up to its length (a short last slice fills first)
+        open_ = np.flatnonzero(share < room)
+        per = max(left // open_.size, 1)
+        for i in open_:
+            add = min(per, int(room[i] - share[i]), left)
+            share[i] += add
+            left -= add
     return np.concatenate([st + np.arange(c) for st, c in zip(starts, share)]).astype(np.int64)
 
 
@@ -403,11 +408,12 @@ def _closest_valid_among(P, N, V, F, face_normals, cand):
     candidates that pass the normal test.
     """
     b, k = cand.shape
-    ok = np.einsum("ikj,ij->ik", face_normals[cand], N) > 0
+    ok = np.einsum("ikj,ij->ik", np.take(face_normals, cand, axis=0), N) > 0
     r, c = np.nonzero(ok)
     cf = cand[r, c]
-    CP = _closest_points_on_triangles(P[r], V[F[cf, 0]], V[F[cf, 1]], V[F[cf, 2]])
-    D = CP - P[r]
+    Pr = np.take(P, r, axis=0)
+    CP = _closest_points_on_triangles(Pr, *(np.take(V, np.take(F[:, j], cf), axis=0) for j in range(3)))
+    D = CP - Pr
     d2 = np.full((b, k), np.inf)
     d2[r, c] = np.einsum("ij,ij->i", D, D)
     j = np.argmin(d2, axis=1)
