@@ -1,14 +1,18 @@
 """How every stage's cost grows with the mesh size: horse → camel and subdivided copies.
 
     python scripts/bench.py [--quick] [--out DIR] [--levels 0 1 2] [--repeats N]
+                            [--correspondence-runs N] [--correspondence-only]
 
 Sizes: the paper's horse (16,843 faces) and camel (43,814), and copies made by midpoint subdivision
 (each level ×4 faces: camel 175k and 700k). Midpoint subdivision is linear in the vertex positions,
 so the same operator subdivides every gallop frame and the markers keep their vertex indices.
 Every measurement runs in a fresh process, so its peak resident memory is its own. In one run:
 
-- correspondence (markers → triangle pairs, the defaults): total time, peak memory, and the parts
-  summed over iterations (closest points, factorizations, solves) plus setup and matching;
+- correspondence (markers → triangle pairs, the defaults): total time (wall clock and CPU), peak
+  memory, and the parts summed over iterations (closest points, factorizations, solves) plus setup
+  and matching; the medians of --correspondence-runs fresh processes (default 3), the largest peak;
+  the first factorization runs on a second thread during the setup, so setup and factorizations
+  overlap;
 - transfer of the 48-frame gallop: assembly, factorization, and per pose (amortized over the batch,
   on a set-up solver; the first batch of a fresh solver separately) split into right-hand side and
   back-substitution; peak memory; for every formulation and backend (cholespy, CHOLMOD through cvxopt,
@@ -87,7 +91,9 @@ def job_correspond(level: int, out_pairs: str) -> dict:
 
     Vs, Fs, Vt, Ft, M, _ = _data(level, False)
     base = _rss_mib()
+    cpu = time.process_time()
     res = compute_correspondence(Vs, Fs, Vt, Ft, M)
+    cpu = time.process_time() - cpu
     np.save(out_pairs, res.pairs)
     it = res.iterations
     return {
@@ -95,6 +101,7 @@ def job_correspond(level: int, out_pairs: str) -> dict:
         "faces_src": int(Fs.shape[0]),
         "faces_tgt": int(Ft.shape[0]),
         "time_s": res.time_s,
+        "cpu_s": cpu,
         "setup_s": res.timings["setup_s"],
         "closest_s": float(sum(s.closest_s for s in it)),
         "factor_s": float(sum(s.factor_s for s in it)),
@@ -105,6 +112,19 @@ def job_correspond(level: int, out_pairs: str) -> dict:
         "peak_rss_mib": _rss_mib(),
         "data_rss_mib": base,
     }
+
+
+#: The times of a correspondence run, of which :func:`correspond_runs` reports the medians.
+_CORRESPOND_TIMES = ("time_s", "cpu_s", "setup_s", "closest_s", "factor_s", "solve_s", "match_s")
+
+
+def correspond_runs(level: int, out_pairs: str, runs: int) -> dict:
+    """:func:`job_correspond` in ``runs`` fresh processes, one after the other: the medians of the
+    times, the largest peak memory, and every run's total (``time_all_s``)."""
+    rs = [_child("correspond", level, out_pairs) for _ in range(max(1, runs))]
+    med = {k: float(np.median([r[k] for r in rs])) for k in _CORRESPOND_TIMES}
+    peak = max(r["peak_rss_mib"] for r in rs)
+    return {**rs[0], **med, "peak_rss_mib": peak, "runs": len(rs), "time_all_s": [r["time_s"] for r in rs]}
 
 
 def time_transfer(make, X: np.ndarray, repeats: int, batches: int = 3) -> dict:
@@ -261,6 +281,8 @@ def main(argv=None) -> int:
     ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--naive-poses", type=int, default=3)
+    ap.add_argument("--correspondence-runs", type=int, default=3, help="fresh processes per correspondence")
+    ap.add_argument("--correspondence-only", action="store_true", help="skip the transfer measurements")
     ap.add_argument("--job", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.job:
@@ -287,7 +309,9 @@ def main(argv=None) -> int:
     for L in levels:
         pf = str(args.out / f"bench_pairs_L{L}.npy")
         say(f"level {L}: correspondence ...")
-        res["correspond"].append(_child("correspond", L, pf))
+        res["correspond"].append(correspond_runs(L, pf, args.correspondence_runs))
+        if args.correspondence_only:
+            continue
         configs = [("gradient", "cholespy")]
         if not args.quick and L < 2:
             configs = [(f, b) for f in FORMULATIONS for b in available_backends()]
@@ -326,13 +350,17 @@ def main(argv=None) -> int:
     L += [
         "## Correspondence (defaults)",
         "",
-        "| target faces | source faces | total | setup | closest points | factorizations | solves | matching | solves run | peak RSS |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"Medians of {args.correspondence_runs} fresh processes (every run's total in bench.json); the first "
+        "factorization overlaps the setup (a second thread).",
+        "",
+        "| target faces | source faces | total | CPU | setup | closest points | factorizations | solves | matching | solves run | peak RSS |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["correspond"]:
         L.append(
-            f"| {r['faces_tgt']} | {r['faces_src']} | {r['time_s']:.2f} s | {r['setup_s']:.2f} s | {r['closest_s']:.2f} s | "
-            f"{r['factor_s']:.2f} s | {r['solve_s']:.2f} s | {r['match_s']:.2f} s | {r['n_solves']} | {r['peak_rss_mib']:.0f} MiB |"
+            f"| {r['faces_tgt']} | {r['faces_src']} | {r['time_s']:.2f} s | {r['cpu_s']:.2f} s | {r['setup_s']:.2f} s | "
+            f"{r['closest_s']:.2f} s | {r['factor_s']:.2f} s | {r['solve_s']:.2f} s | {r['match_s']:.2f} s | "
+            f"{r['n_solves']} | {r['peak_rss_mib']:.0f} MiB |"
         )
     L += [
         "",
