@@ -164,3 +164,13 @@ def test_solver_run_twice_gives_the_same_result(rng):
     assert np.allclose(x1, x2, rtol=0, atol=1e-12)
     assert len(st1) == len(st2) == 1 + sum(FAST.resolves)
     assert st1[0].factor_s > 0 and st2[0].factor_s > 0
+
+
+@pytest.mark.parametrize("k, threads, block", [(10, 2, 3), (12345, 2, 4096), (9000, 3, 1000), (5, 1, 4096)])
+def test_dealt_order_is_a_permutation_of_whole_blocks(k, threads, block):
+    order = corr._dealt_order(k, threads, block)
+    assert np.array_equal(np.sort(order), np.arange(k))
+    b = order // block
+    # Consecutive within a block, and the groups hold every threads-th block.
+    assert np.all((np.diff(order) == 1) | (np.diff(b) != 0))
+    assert np.all(np.diff(b % threads) >= 0)

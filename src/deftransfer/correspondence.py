@@ -366,22 +366,45 @@ def _padded_positions(k: int, n: int, threads: int) -> np.ndarray:
     return np.concatenate([st + np.arange(c) for st, c in zip(starts, share)]).astype(np.int64)
 
 
-def _aabb_query(tree, V, F, P):
-    """``tree.squared_distance`` for points P, padded to the size at which libigl uses its threads.
+#: Consecutive queries dealt to one thread slice together (:func:`_dealt_order`).
+_AABB_BLOCK = 4096
 
-    A smaller batch is spread evenly over libigl's thread slices (:func:`_padded_positions`) and
-    the rows between filled with copies of its first point (dropped again): libigl then shares the
-    batch between the cores, which is faster than the serial query (docs/performance.md).
+
+def _dealt_order(k: int, threads: int, block: int = _AABB_BLOCK) -> np.ndarray:
+    """A permutation of ``range(k)`` that deals blocks of ``block`` consecutive queries round-robin
+    to ``threads`` groups, the groups one after the other, (k,) int64.
+
+    libigl hands each thread one contiguous slice of the batch; a mesh's vertex order is spatially
+    coherent, so contiguous halves can differ in cost (one part of the source further from the
+    target than the other). Dealt blocks give each slice a sample of the whole mesh and keep the
+    coherence within a block, on which the tree's traversal relies (docs/performance.md).
     """
-    k = P.shape[0]
-    if 0 < k < _AABB_PARALLEL_MIN:
-        pos = _padded_positions(k, _AABB_PARALLEL_MIN, _aabb_threads())
-        Q = np.empty((_AABB_PARALLEL_MIN, 3))
-        Q[:] = P[0]
-        Q[pos] = P
-        d2, I, C = tree.squared_distance(V, F, Q)
-        return d2[pos], I[pos], C[pos]
-    return tree.squared_distance(V, F, np.ascontiguousarray(P, dtype=np.float64))
+    b = np.arange(k) // block
+    return np.argsort(b % max(threads, 1), kind="stable")
+
+
+def _aabb_query(tree, V, F, P):
+    """``tree.squared_distance`` for points P, laid out for libigl's threads.
+
+    The queries are dealt to the thread slices in blocks (:func:`_dealt_order`). A batch smaller
+    than libigl's parallel threshold is spread evenly over the slices (:func:`_padded_positions`),
+    the rows between filled with copies of its first point (dropped again): libigl then shares it
+    between the cores, which is faster than the serial query (docs/performance.md). The answers are
+    those of the plain query, in the order of P.
+    """
+    k, threads = P.shape[0], _aabb_threads()
+    if k == 0:
+        return tree.squared_distance(V, F, np.zeros((0, 3)))
+    order = _dealt_order(k, threads)
+    n = max(k, _AABB_PARALLEL_MIN)
+    pos = _padded_positions(k, n, threads) if k < n else np.arange(k)
+    Q = np.empty((n, 3))
+    Q[:] = P[order[0]]
+    Q[pos] = P[order]
+    d2, I, C = tree.squared_distance(V, F, Q)
+    out = np.empty(k), np.empty(k, dtype=I.dtype), np.empty((k, 3))
+    out[0][order], out[1][order], out[2][order] = d2[pos], I[pos], C[pos]
+    return out
 
 
 def _face_rings(incidence: sp.csr_matrix, F: np.ndarray, faces: np.ndarray, cap: int = 12) -> np.ndarray:
