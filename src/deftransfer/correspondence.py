@@ -602,17 +602,19 @@ class CorrespondenceSolver:
             first = ex.submit(_factor_and_solve, self._K0, self._b0, default_backend(_FACTOR_PREFERENCE))
             self._diag_pos = _diagonal_positions(self._K0)
             self._incid = _incidence(F_src, n)
+            # Free-row index of each vertex (-1 if eliminated).
+            self._row = -np.ones(self.N, np.int64)
+            self._row[self._free] = np.arange(self._free.size)
             # Surface queries on the target: built once (the target does not move).
-            self._tree = igl.AABB()
-            self._tree.init(V_tgt, F_tgt)
             self._tn = geo.face_normals(V_tgt, F_tgt)
             # Unshrunk node boxes: the fallback's queries, off the surface, run a third faster
             # (docs/performance.md).
             self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False, compact_nodes=False)
             self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
-            # Free-row index of each vertex (-1 if eliminated).
-            self._row = -np.ones(self.N, np.int64)
-            self._row[self._free] = np.arange(self._free.size)
+            # Last: libigl holds the GIL while it builds the tree, and the other thread needs it to
+            # prepare the factorization (its factorization proper does not).
+            self._tree = igl.AABB()
+            self._tree.init(V_tgt, F_tgt)
             self._first = first.result()
         self.backend = self._first[0].backend
         self.setup_s = time.perf_counter() - t0
