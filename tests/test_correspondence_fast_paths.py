@@ -174,3 +174,47 @@ def test_dealt_order_is_a_permutation_of_whole_blocks(k, threads, block):
     # Consecutive within a block, and the groups hold every threads-th block.
     assert np.all((np.diff(order) == 1) | (np.diff(b) != 0))
     assert np.all(np.diff(b % threads) >= 0)
+
+
+def _anderson_reference(Vq, G, hist_f, hist_g, m, rel=1e-2):
+    """Anderson type II from the whole history: differences and their product rebuilt each step."""
+    f = (G - Vq).ravel()
+    if hist_f and f @ f > hist_f[-1] @ hist_f[-1]:
+        hist_f.clear()
+        hist_g.clear()
+    hist_f.append(f)
+    hist_g.append(G.ravel())
+    if len(hist_f) > m + 1:
+        hist_f.pop(0)
+        hist_g.pop(0)
+    if len(hist_f) < 2:
+        return G
+    dF, dG = np.diff(np.array(hist_f), axis=0), np.diff(np.array(hist_g), axis=0)
+    Gm = dF @ dF.T
+    lam = rel * max(float(np.trace(Gm)), np.finfo(float).tiny)
+    gamma = np.linalg.solve(Gm + lam * np.eye(len(Gm)), dF @ f)
+    return (G.ravel() - dG.T @ gamma).reshape(G.shape)
+
+
+@pytest.mark.parametrize("m", [0, 1, 2, 5])
+def test_incremental_anderson_equals_the_history_rebuilt_every_step(m, rng):
+    s = CorrespondenceSolver.__new__(CorrespondenceSolver)
+    s.params = CorrespondenceParams(anderson=m)
+    hist = corr._AndersonHistory(m)
+    hf, hg = [], []
+    Vq_a = Vq_b = rng.normal(size=(40, 3))
+    restarts = 0
+    for it in range(25):
+        # A contracting map with a jump now and then (the history restarts on a growing residual).
+        G = 0.5 * Vq_a + 0.1 * rng.normal(size=(40, 3)) * (5.0 if it % 7 == 6 else 0.3**it)
+        before = len(hf)
+        a = s._accelerate(Vq_a, G, hist)
+        b = G if m <= 0 else _anderson_reference(Vq_b, G, hf, hg, m)
+        restarts += len(hf) < before
+        assert np.allclose(a, b, rtol=1e-10, atol=1e-13)
+        if m > 0:
+            assert len(hist.dF) == len(hf) - 1 and len(hist.dF) <= m
+            dF = np.diff(np.array(hf), axis=0)
+            assert np.allclose(hist.gram, dF @ dF.T, rtol=1e-12, atol=1e-300)
+        Vq_a = Vq_b = a
+    assert m <= 0 or restarts > 0

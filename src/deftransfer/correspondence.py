@@ -639,7 +639,7 @@ class CorrespondenceSolver:
         e_c = 0.0 if C is None else float(np.sum((x[: self.n][valid] - C[valid]) ** 2))
         return e_s, e_i, e_c
 
-    def _accelerate(self, Vq: np.ndarray, G: np.ndarray, hist_f: list, hist_g: list) -> np.ndarray:
+    def _accelerate(self, Vq: np.ndarray, G: np.ndarray, hist: _AndersonHistory) -> np.ndarray:
         """Next query positions for the fixed-point map ``G(Vq)`` (solve with the closest points of Vq).
 
         Anderson acceleration (type II, history ``params.anderson``): with residuals ``f = G − Vq``,
@@ -648,24 +648,17 @@ class CorrespondenceSolver:
         solves. The history restarts when the residual grows (a safeguard against the closest-point
         map's jumps). With ``anderson=0`` this is the plain iteration ``Vq ← G``.
         """
-        m = self.params.anderson
-        if m <= 0:
+        if self.params.anderson <= 0:
             return G
-        f = (G - Vq).ravel()
-        if hist_f and f @ f > hist_f[-1] @ hist_f[-1]:
-            hist_f.clear()
-            hist_g.clear()
-        hist_f.append(f)
-        hist_g.append(G.ravel())
-        if len(hist_f) > m + 1:
-            hist_f.pop(0)
-            hist_g.pop(0)
-        if len(hist_f) < 2:
+        g = G.ravel()
+        f = g - Vq.ravel()
+        if not hist.push(f, g):
             return G
-        dF = np.diff(np.array(hist_f), axis=0)
-        dG = np.diff(np.array(hist_g), axis=0)
-        gamma = _regularized_lstsq(dF, f)
-        return (G.ravel() - dG.T @ gamma).reshape(G.shape)
+        gamma = _regularized_solve(hist.gram, np.array([d @ f for d in hist.dF]))
+        out = g.copy()
+        for c, d in zip(gamma, hist.dG):
+            out -= c * d
+        return out.reshape(G.shape)
 
     def solve(self, progress: Callable[[IterationStats], None] | None = None):
         """Run the schedule; return the deformed source vertices (n_s, 3) and the iteration stats.
@@ -711,8 +704,7 @@ class CorrespondenceSolver:
         rows_of = self._row[np.arange(self.n)]
         for level, wc in enumerate(pr.w_C, start=1):
             Vq = x[: self.n]  # where the closest points are queried
-            hist_f: list = []
-            hist_g: list = []
+            hist = _AndersonHistory(pr.anderson)
             for r in range(pr.resolves[level - 1]):
                 t0 = clock()
                 Cn, valid = self._closest(Vq)
@@ -735,7 +727,7 @@ class CorrespondenceSolver:
                 b[rows] += wc * C[active]
                 x = self._full(fac.solve(b))
                 t3 = clock()
-                Vq = self._accelerate(Vq, x[: self.n], hist_f, hist_g)
+                Vq = self._accelerate(Vq, x[: self.n], hist)
                 e = self.energies(x, C, active & valid) if progress else _NO_ENERGIES
                 dist = (
                     float(np.mean(np.linalg.norm(x[: self.n][active] - C[active], axis=1)))
@@ -761,8 +753,46 @@ def _factor_and_solve(K: sp.csc_matrix, b: np.ndarray, backend: str):
     return fac, y, t1 - t0, time.perf_counter() - t1
 
 
-def _regularized_lstsq(dF: np.ndarray, f: np.ndarray, rel: float = 1e-2) -> np.ndarray:
-    """``argmin_γ ‖f − dFᵀ γ‖² + λ‖γ‖²`` with ``λ = rel · tr(dF dFᵀ)``, via the small normal equations.
+class _AndersonHistory:
+    """The last ``m`` differences of the residuals ``ΔF`` and of the map's values ``ΔG`` of an
+    Anderson iteration (:meth:`CorrespondenceSolver._accelerate`), with their Gram matrix
+    ``ΔF ΔFᵀ`` kept up to date one row at a time (each step costs O(m) dot products, not a rebuild
+    of the history and its product)."""
+
+    def __init__(self, m: int):
+        self.m = int(m)
+        self.dF: list = []
+        self.dG: list = []
+        self.gram = np.zeros((0, 0))
+        self._last = None  # (f, g, f·f) of the previous step
+
+    def push(self, f: np.ndarray, g: np.ndarray) -> bool:
+        """Add a step's residual f and value g (1-D); False if there is no difference to use yet.
+
+        The history restarts when the residual grows: ``f·f`` above the previous step's.
+        """
+        ff = float(f @ f)
+        if self._last is not None and ff > self._last[2]:
+            self.dF, self.dG, self.gram, self._last = [], [], np.zeros((0, 0)), None
+        if self._last is not None:
+            df, dg = f - self._last[0], g - self._last[1]
+            row = np.array([d @ df for d in self.dF] + [df @ df])
+            k = len(self.dF)
+            gram = np.empty((k + 1, k + 1))
+            gram[:k, :k], gram[k, :], gram[:, k] = self.gram, row, row
+            self.dF.append(df)
+            self.dG.append(dg)
+            self.gram = gram
+            if k + 1 > self.m:
+                del self.dF[0], self.dG[0]
+                self.gram = self.gram[1:, 1:]
+        self._last = (f, g, ff)
+        return bool(self.dF)
+
+
+def _regularized_solve(gram: np.ndarray, r: np.ndarray, rel: float = 1e-2) -> np.ndarray:
+    """``argmin_γ ‖f − ΔFᵀ γ‖² + λ‖γ‖²`` from the Gram matrix ``gram = ΔF ΔFᵀ`` and ``r = ΔF f``,
+    with ``λ = rel · tr(ΔF ΔFᵀ)``: the small normal equations ``(gram + λ I) γ = r``.
 
     The Tikhonov term damps the extrapolation along nearly dependent directions of the history.
     Without it (a plain least squares, or a much smaller ``rel``) the accelerated iteration
@@ -770,9 +800,8 @@ def _regularized_lstsq(dF: np.ndarray, f: np.ndarray, rel: float = 1e-2) -> np.n
     it does not beyond round-off (tests/test_properties.py; the accuracy cost is in
     docs/correspondence.md).
     """
-    Gm = dF @ dF.T
-    lam = rel * max(float(np.trace(Gm)), np.finfo(float).tiny)
-    return np.linalg.solve(Gm + lam * np.eye(Gm.shape[0]), dF @ f)
+    lam = rel * max(float(np.trace(gram)), np.finfo(float).tiny)
+    return np.linalg.solve(gram + lam * np.eye(gram.shape[0]), r)
 
 
 def _diagonal_positions(K: sp.csc_matrix) -> np.ndarray:
