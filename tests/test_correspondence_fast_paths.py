@@ -218,3 +218,30 @@ def test_incremental_anderson_equals_the_history_rebuilt_every_step(m, rng):
             assert np.allclose(hist.gram, dF @ dF.T, rtol=1e-12, atol=1e-300)
         Vq_a = Vq_b = a
     assert m <= 0 or restarts > 0
+
+
+def test_morton_order_is_a_permutation_along_the_curve(rng):
+    P = rng.random((500, 3))
+    o = corr._morton_order(P, bits=4)
+    assert np.array_equal(np.sort(o), np.arange(500))
+    # Points of one octant of the bounding box come together, the octants in the order of the key's
+    # top bits (z, y, x: the last coordinate's bit is the most significant).
+    top = np.floor((P[o] - P.min(0)) / (P.max(0) - P.min(0)).max() * 2).astype(int).clip(0, 1)
+    oct_ = top[:, 2] << 2 | top[:, 1] << 1 | top[:, 0]
+    assert np.all(np.diff(oct_) >= 0)
+    assert np.array_equal(corr._morton_order(np.zeros((3, 3))), [0, 1, 2])
+
+
+def test_sorted_aabb_answers_like_libigls_in_the_meshs_numbering(rng):
+    V, F = icosphere(3, (1.0, 0.8, 0.6))
+    V = V + 1e-3 * rng.normal(size=V.shape)  # no two faces equally near a query
+    V0, F0 = V.copy(), F.copy()
+    tree = igl.AABB()
+    tree.init(V, F)
+    sorted_tree = corr._SortedAABB(V, F)
+    P = rng.normal(size=(3000, 3))
+    d2, I, C = sorted_tree.squared_distance(V, F, P)
+    r2, rI, rC = tree.squared_distance(V, F, P)
+    assert np.allclose(d2, r2, rtol=1e-12, atol=1e-15) and np.allclose(C, rC, rtol=0, atol=1e-12)
+    assert np.array_equal(I, rI) and I.dtype == np.int64
+    assert np.array_equal(V, V0) and np.array_equal(F, F0)

@@ -366,6 +366,49 @@ def _padded_positions(k: int, n: int, threads: int) -> np.ndarray:
     return np.concatenate([st + np.arange(c) for st, c in zip(starts, share)]).astype(np.int64)
 
 
+def _morton_order(P: np.ndarray, bits: int = 10) -> np.ndarray:
+    """The points P (k, 3) sorted along a Morton (Z-order) curve over their bounding box, (k,) int64.
+
+    Each coordinate is quantised to ``bits`` bits; the key interleaves their bits. Ties keep their
+    order.
+    """
+    lo = P.min(axis=0)
+    span = max(float((P.max(axis=0) - lo).max()), np.finfo(float).tiny)
+    X = np.minimum((P - lo) / span * (2**bits), 2**bits - 1).astype(np.uint64)
+    key = np.zeros(P.shape[0], np.uint64)
+    for b in range(bits):
+        for a in range(3):
+            key |= ((X[:, a] >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b + a)
+    return np.argsort(key, kind="stable").astype(np.int64)
+
+
+class _SortedAABB:
+    """libigl's AABB on a copy of a mesh whose vertices and faces are sorted along a Morton curve,
+    answering in the mesh's own face numbers.
+
+    The tree's leaves then reach the vertices and faces they need in nearby memory: on 700k faces
+    the queries take 15 % less CPU (docs/performance.md). :meth:`squared_distance` has the signature
+    of ``igl.AABB.squared_distance``; its V and F must be the mesh given here (they are not read).
+    """
+
+    def __init__(self, V: np.ndarray, F: np.ndarray):
+        vo = _morton_order(V)
+        rank = np.empty_like(vo)
+        rank[vo] = np.arange(vo.size)
+        Fs = rank[F]
+        fo = _morton_order(np.take(V, F, axis=0).mean(axis=1))
+        self._V = np.ascontiguousarray(V[vo])
+        self._F = np.ascontiguousarray(Fs[fo])
+        self._face = fo
+        self._tree = igl.AABB()
+        self._tree.init(self._V, self._F)
+
+    def squared_distance(self, V, F, P):
+        """Squared distances (k,), closest faces of (V, F) (k,) int64 and closest points (k, 3)."""
+        d2, I, C = self._tree.squared_distance(self._V, self._F, P)
+        return d2, self._face[I], C
+
+
 #: Consecutive queries dealt to one thread slice together (:func:`_dealt_order`).
 _AABB_BLOCK = 4096
 
@@ -459,7 +502,8 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         Unit normals at the query points.
     V, F : the surface.
     tree : igl.AABB
-        Initialised on (V, F).
+        Initialised on (V, F) (or anything with its ``squared_distance``, such as the Morton-sorted
+        copy the solver uses).
     face_normals : (m, 3) float64
         Unit normals of (V, F).
     centroid_tree : scipy.spatial.cKDTree
@@ -613,8 +657,7 @@ class CorrespondenceSolver:
             self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
             # Last: libigl holds the GIL while it builds the tree, and the other thread needs it to
             # prepare the factorization (its factorization proper does not).
-            self._tree = igl.AABB()
-            self._tree.init(V_tgt, F_tgt)
+            self._tree = _SortedAABB(V_tgt, F_tgt)
             self._first = first.result()
         self.backend = self._first[0].backend
         self.setup_s = time.perf_counter() - t0
