@@ -646,6 +646,7 @@ class CorrespondenceSolver:
             first = ex.submit(_factor_and_solve, self._K0, self._b0, default_backend(_FACTOR_PREFERENCE))
             self._diag_pos = _diagonal_positions(self._K0)
             self._incid = _incidence(F_src, n)
+            self._order = _morton_order(V_src)  # the order of the closest-point queries
             # Free-row index of each vertex (-1 if eliminated).
             self._row = -np.ones(self.N, np.int64)
             self._row[self._free] = np.arange(self._free.size)
@@ -717,10 +718,16 @@ class CorrespondenceSolver:
             return self._solve(progress)
 
     def _closest(self, V: np.ndarray):
-        """Closest valid target points of the deformed source vertices V (n_s, 3)."""
-        C, _, valid = closest_valid_points(
-            V,
-            _vertex_normals(V, self.F_src, self._incid),
+        """Closest valid target points of the deformed source vertices V (n_s, 3).
+
+        The vertices are queried in the Morton order of the source's rest pose (``_order``): each
+        answer is the same in any order, and nearby queries in a row walk the same part of the
+        target's trees (docs/performance.md).
+        """
+        o = self._order
+        Co, _, valid_o = closest_valid_points(
+            np.take(V, o, axis=0),
+            np.take(_vertex_normals(V, self.F_src, self._incid), o, axis=0),
             self.V_tgt,
             self.F_tgt,
             self._tree,
@@ -729,6 +736,8 @@ class CorrespondenceSolver:
             self.params.candidates,
             self._tgt_incid,
         )
+        C, valid = np.empty_like(Co), np.empty_like(valid_o)
+        C[o], valid[o] = Co, valid_o
         return C, valid
 
     def _solve(self, progress):
@@ -1026,8 +1035,13 @@ def match_triangles(
     nb = geo.face_normals(V_b, F_b) if normals_b is None else normals_b
 
     def one_way(cq, nq, tree, nr):
-        found, j = _nearest_compatible(cq, nq, tree, nr, threshold, int(candidates))
-        return np.flatnonzero(found), j[found]
+        # Queried in Morton order (the same answers; nearby queries in a row walk the same part of
+        # the tree: docs/performance.md), returned in the order of the query faces.
+        o = _morton_order(cq)
+        found, j = _nearest_compatible(cq[o], nq[o], tree, nr, threshold, int(candidates))
+        i, j = o[found], j[found]
+        s = np.argsort(i)
+        return i[s], j[s]
 
     # Unbalanced trees: faster to build, as fast to query (docs/performance.md).
     ia, ja = one_way(ca, na, cKDTree(cb, balanced_tree=False) if tree_b is None else tree_b, nb)
