@@ -245,3 +245,16 @@ def test_sorted_aabb_answers_like_libigls_in_the_meshs_numbering(rng):
     assert np.allclose(d2, r2, rtol=1e-12, atol=1e-15) and np.allclose(C, rC, rtol=0, atol=1e-12)
     assert np.array_equal(I, rI) and I.dtype == np.int64
     assert np.array_equal(V, V0) and np.array_equal(F, F0)
+
+
+def test_first_factorization_on_a_second_thread_gives_the_same_result(rng, monkeypatch):
+    V, F = icosphere(3, (1.0, 0.7, 0.5))
+    Vt = bend(V, 0.3)
+    M = np.c_[(idx := rng.choice(V.shape[0], 12, replace=False)), idx]
+    inline = CorrespondenceSolver(V, F, Vt, F, M, FAST)
+    monkeypatch.setattr(corr, "_OVERLAP_MIN_UNKNOWNS", 0)
+    threaded = CorrespondenceSolver(V, F, Vt, F, M, FAST)
+    assert np.array_equal(inline._first[1], threaded._first[1])
+    xa, _ = inline.solve()
+    xb, _ = threaded.solve()
+    assert np.array_equal(xa, xb)

@@ -409,6 +409,9 @@ class _SortedAABB:
         return d2, self._face[I], C
 
 
+#: Unknowns from which the setup factors on a second thread (:class:`CorrespondenceSolver`).
+_OVERLAP_MIN_UNKNOWNS = 100_000
+
 #: Consecutive queries dealt to one thread slice together (:func:`_dealt_order`).
 _AABB_BLOCK = 4096
 
@@ -582,9 +585,9 @@ class CorrespondenceSolver:
         On the target's face centroids (the fallback of the closest-point queries; the matching
         reuses it).
     setup_s : float
-        Time of the setup (operators, normal matrix, target queries), wall clock; the first
-        factorization and solve (w_C = 0) run during it, on a second thread, and are timed in the
-        first :class:`IterationStats` as well.
+        Time of the setup (operators, normal matrix, target queries), wall clock. The first
+        factorization and solve (w_C = 0) run during it (on a second thread from 100,000
+        unknowns) and are timed in the first :class:`IterationStats` as well.
     backend : str
         The factorization backend (:mod:`deftransfer.linalg`).
 
@@ -640,10 +643,13 @@ class CorrespondenceSolver:
             self._b0 = b0[self._free] - self._Kfc @ self._marker_pos
             self._K0 = K0[self._free][:, self._free].tocsc()
         self._K0.sort_indices()
-        # The first factorization and solve (w_C = 0) run on a second thread while this one builds
-        # the target's query structures: CHOLMOD, called through ctypes, does not hold the GIL.
+        # On a large system the first factorization and solve (w_C = 0) run on a second thread while
+        # this one builds the target's query structures: CHOLMOD, called through ctypes, does not hold
+        # the GIL. On a small one the overlap gains nothing (docs/performance.md).
+        backend = default_backend(_FACTOR_PREFERENCE)
+        overlap = self._K0.shape[0] >= _OVERLAP_MIN_UNKNOWNS
         with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(1) as ex:
-            first = ex.submit(_factor_and_solve, self._K0, self._b0, default_backend(_FACTOR_PREFERENCE))
+            first = ex.submit(_factor_and_solve, self._K0, self._b0, backend) if overlap else None
             self._diag_pos = _diagonal_positions(self._K0)
             self._incid = _incidence(F_src, n)
             self._order = _morton_order(V_src)  # the order of the closest-point queries
@@ -659,7 +665,7 @@ class CorrespondenceSolver:
             # Last: libigl holds the GIL while it builds the tree, and the other thread needs it to
             # prepare the factorization (its factorization proper does not).
             self._tree = _SortedAABB(V_tgt, F_tgt)
-            self._first = first.result()
+            self._first = first.result() if overlap else _factor_and_solve(self._K0, self._b0, backend)
         self.backend = self._first[0].backend
         self.setup_s = time.perf_counter() - t0
 
