@@ -21,8 +21,11 @@ References
 
 from __future__ import annotations
 
+import math
+import os
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import igl
@@ -268,7 +271,9 @@ def _vertex_normals(V: np.ndarray, F: np.ndarray, incidence: sp.csr_matrix | Non
     ``incidence`` is the (n, m) vertex-face incidence matrix (see :func:`_incidence`), reused when
     the normals of the same mesh are needed many times.
     """
-    c = geo.cross_rows(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    # np.take of whole rows gathers several times faster than fancy indexing (docs/performance.md).
+    A, B, C = (np.take(V, F[:, j], axis=0) for j in range(3))
+    c = geo.cross_rows(B - A, C - A)
     N = (_incidence(F, V.shape[0]) if incidence is None else incidence) @ c
     norm = np.linalg.norm(N, axis=1, keepdims=True)
     np.divide(N, norm, out=N, where=norm > 0)
@@ -323,23 +328,129 @@ def _closest_points_on_triangles(P, A, B, C):
 #: libigl's AABB answers a batch of queries on several threads only above this many points.
 _AABB_PARALLEL_MIN = 10001
 
-#: Centroid-tree queries of fewer points than this run on the calling thread: for the few hundred
-#: points whose closest face is not valid, starting scipy's worker threads costs more than the query
-#: (docs/performance-solver.md).
-_KD_PARALLEL_MIN = 4096
+#: Centroid-tree queries asking for fewer neighbours than this (points × k) run on the calling
+#: thread: for the few hundred points whose closest face is not valid on the horse, starting scipy's
+#: worker threads costs more than the query; for the thousands at 700k faces, both cores pay
+#: (docs/performance-solver.md, docs/performance.md).
+_KD_PARALLEL_WORK = 32768
+
+
+def _aabb_threads() -> int:
+    """How many threads libigl's ``parallel_for`` starts: ``IGL_NUM_THREADS`` if set, else the CPUs."""
+    try:
+        n = int(os.environ.get("IGL_NUM_THREADS", "0"))
+    except ValueError:
+        n = 0
+    return n if n > 0 else os.cpu_count() or 1
+
+
+def _padded_positions(k: int, n: int, threads: int) -> np.ndarray:
+    """Where to put k queries in a batch of n ≥ k rows so that each of libigl's thread slices gets
+    an equal share of them, (k,) int64 ascending.
+
+    ``igl::parallel_for`` hands thread t the rows ``[t·s, (t+1)·s)`` with ``s = round((n + 1) / threads)``;
+    the rows left over are padding.
+    """
+    s = max(int(math.floor((n + 1) / threads + 0.5)), 1)
+    starts = np.arange(0, n, s)
+    room = np.diff(np.r_[starts, n])
+    share = np.zeros_like(room)
+    left = k
+    while left > 0:  # fill the slices evenly, each up to its length (a short last slice fills first)
+        open_ = np.flatnonzero(share < room)
+        per = max(left // open_.size, 1)
+        for i in open_:
+            add = min(per, int(room[i] - share[i]), left)
+            share[i] += add
+            left -= add
+    return np.concatenate([st + np.arange(c) for st, c in zip(starts, share)]).astype(np.int64)
+
+
+def _morton_order(P: np.ndarray, bits: int = 10) -> np.ndarray:
+    """The points P (k, 3) sorted along a Morton (Z-order) curve over their bounding box, (k,) int64.
+
+    Each coordinate is quantised to ``bits`` bits; the key interleaves their bits. Ties keep their
+    order.
+    """
+    lo = P.min(axis=0)
+    span = max(float((P.max(axis=0) - lo).max()), np.finfo(float).tiny)
+    X = np.minimum((P - lo) / span * (2**bits), 2**bits - 1).astype(np.uint64)
+    key = np.zeros(P.shape[0], np.uint64)
+    for b in range(bits):
+        for a in range(3):
+            key |= ((X[:, a] >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b + a)
+    return np.argsort(key, kind="stable").astype(np.int64)
+
+
+class _SortedAABB:
+    """libigl's AABB on a copy of a mesh whose vertices and faces are sorted along a Morton curve,
+    answering in the mesh's own face numbers.
+
+    The tree's leaves then reach the vertices and faces they need in nearby memory: on 700k faces
+    the queries take 15 % less CPU (docs/performance.md). :meth:`squared_distance` has the signature
+    of ``igl.AABB.squared_distance``; its V and F must be the mesh given here (they are not read).
+    """
+
+    def __init__(self, V: np.ndarray, F: np.ndarray):
+        vo = _morton_order(V)
+        rank = np.empty_like(vo)
+        rank[vo] = np.arange(vo.size)
+        Fs = rank[F]
+        fo = _morton_order(np.take(V, F, axis=0).mean(axis=1))
+        self._V = np.ascontiguousarray(V[vo])
+        self._F = np.ascontiguousarray(Fs[fo])
+        self._face = fo
+        self._tree = igl.AABB()
+        self._tree.init(self._V, self._F)
+
+    def squared_distance(self, V, F, P):
+        """Squared distances (k,), closest faces of (V, F) (k,) int64 and closest points (k, 3)."""
+        d2, I, C = self._tree.squared_distance(self._V, self._F, P)
+        return d2, self._face[I], C
+
+
+#: Unknowns from which the setup factors on a second thread (:class:`CorrespondenceSolver`).
+_OVERLAP_MIN_UNKNOWNS = 100_000
+
+#: Consecutive queries dealt to one thread slice together (:func:`_dealt_order`).
+_AABB_BLOCK = 4096
+
+
+def _dealt_order(k: int, threads: int, block: int = _AABB_BLOCK) -> np.ndarray:
+    """A permutation of ``range(k)`` that deals blocks of ``block`` consecutive queries round-robin
+    to ``threads`` groups, the groups one after the other, (k,) int64.
+
+    libigl hands each thread one contiguous slice of the batch; a mesh's vertex order is spatially
+    coherent, so contiguous halves can differ in cost (one part of the source further from the
+    target than the other). Dealt blocks give each slice a sample of the whole mesh and keep the
+    coherence within a block, on which the tree's traversal relies (docs/performance.md).
+    """
+    b = np.arange(k) // block
+    return np.argsort(b % max(threads, 1), kind="stable")
 
 
 def _aabb_query(tree, V, F, P):
-    """``tree.squared_distance`` for points P, padded to the size at which libigl uses its threads.
+    """``tree.squared_distance`` for points P, laid out for libigl's threads.
 
-    Padding a smaller batch with copies of its first point (dropped again) lets libigl spread it over
-    the cores, which is faster than the serial query (docs/performance.md).
+    The queries are dealt to the thread slices in blocks (:func:`_dealt_order`). A batch smaller
+    than libigl's parallel threshold is spread evenly over the slices (:func:`_padded_positions`),
+    the rows between filled with copies of its first point (dropped again): libigl then shares it
+    between the cores, which is faster than the serial query (docs/performance.md). The answers are
+    those of the plain query, in the order of P.
     """
-    k = P.shape[0]
-    if 0 < k < _AABB_PARALLEL_MIN:
-        P = np.concatenate([P, np.broadcast_to(P[:1], (_AABB_PARALLEL_MIN - k, 3))])
-    d2, I, C = tree.squared_distance(V, F, np.ascontiguousarray(P))
-    return d2[:k], I[:k], C[:k]
+    k, threads = P.shape[0], _aabb_threads()
+    if k == 0:
+        return tree.squared_distance(V, F, np.zeros((0, 3)))
+    order = _dealt_order(k, threads)
+    n = max(k, _AABB_PARALLEL_MIN)
+    pos = _padded_positions(k, n, threads) if k < n else np.arange(k)
+    Q = np.empty((n, 3))
+    Q[:] = P[order[0]]
+    Q[pos] = P[order]
+    d2, I, C = tree.squared_distance(V, F, Q)
+    out = np.empty(k), np.empty(k, dtype=I.dtype), np.empty((k, 3))
+    out[0][order], out[1][order], out[2][order] = d2[pos], I[pos], C[pos]
+    return out
 
 
 def _face_rings(incidence: sp.csr_matrix, F: np.ndarray, faces: np.ndarray, cap: int = 12) -> np.ndarray:
@@ -366,11 +477,12 @@ def _closest_valid_among(P, N, V, F, face_normals, cand):
     candidates that pass the normal test.
     """
     b, k = cand.shape
-    ok = np.einsum("ikj,ij->ik", face_normals[cand], N) > 0
+    ok = np.einsum("ikj,ij->ik", np.take(face_normals, cand, axis=0), N) > 0
     r, c = np.nonzero(ok)
     cf = cand[r, c]
-    CP = _closest_points_on_triangles(P[r], V[F[cf, 0]], V[F[cf, 1]], V[F[cf, 2]])
-    D = CP - P[r]
+    Pr = np.take(P, r, axis=0)
+    CP = _closest_points_on_triangles(Pr, *(np.take(V, np.take(F[:, j], cf), axis=0) for j in range(3)))
+    D = CP - Pr
     d2 = np.full((b, k), np.inf)
     d2[r, c] = np.einsum("ij,ij->i", D, D)
     j = np.argmin(d2, axis=1)
@@ -393,7 +505,8 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         Unit normals at the query points.
     V, F : the surface.
     tree : igl.AABB
-        Initialised on (V, F).
+        Initialised on (V, F) (or anything with its ``squared_distance``, such as the Morton-sorted
+        copy the solver uses).
     face_normals : (m, 3) float64
         Unit normals of (V, F).
     centroid_tree : scipy.spatial.cKDTree
@@ -423,7 +536,7 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
     round-off, and the answer must not.
     """
     _, I, C = _aabb_query(tree, V, F, P)
-    valid = np.einsum("ij,ij->i", face_normals[I], N) > 0
+    valid = np.einsum("ij,ij->i", np.take(face_normals, I, axis=0), N) > 0
     face = np.where(valid, I, -1)
     bad = np.flatnonzero(~valid)
     # Most invalid queries find a valid face around the closest one or among the 8 nearest; the
@@ -432,7 +545,7 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
         if not bad.size:
             break
         k = min(k, F.shape[0])
-        _, cand = centroid_tree.query(P[bad], k=k, workers=-1 if bad.size >= _KD_PARALLEL_MIN else 1)
+        _, cand = centroid_tree.query(P[bad], k=k, workers=-1 if bad.size * k >= _KD_PARALLEL_WORK else 1)
         cand = cand.reshape(bad.size, k)
         if stage == 0 and incidence is not None:
             cand = np.concatenate([_face_rings(incidence, F, I[bad]), cand], axis=1)
@@ -472,7 +585,11 @@ class CorrespondenceSolver:
         On the target's face centroids (the fallback of the closest-point queries; the matching
         reuses it).
     setup_s : float
-        Time of the setup (operators, normal matrix, target queries).
+        Time of the setup (operators, normal matrix, target queries), wall clock. The first
+        factorization and solve (w_C = 0) run during it (on a second thread from 100,000
+        unknowns) and are timed in the first :class:`IterationStats` as well.
+    backend : str
+        The factorization backend (:mod:`deftransfer.linalg`).
 
     Notes
     -----
@@ -526,17 +643,30 @@ class CorrespondenceSolver:
             self._b0 = b0[self._free] - self._Kfc @ self._marker_pos
             self._K0 = K0[self._free][:, self._free].tocsc()
         self._K0.sort_indices()
-        self._diag_pos = _diagonal_positions(self._K0)
-        self._incid = _incidence(F_src, n)
-        # Surface queries on the target: built once (the target does not move).
-        self._tree = igl.AABB()
-        self._tree.init(V_tgt, F_tgt)
-        self._tn = geo.face_normals(V_tgt, F_tgt)
-        self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False)
-        self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
-        # Free-row index of each vertex (-1 if eliminated).
-        self._row = -np.ones(self.N, np.int64)
-        self._row[self._free] = np.arange(self._free.size)
+        # On a large system the first factorization and solve (w_C = 0) run on a second thread while
+        # this one builds the target's query structures: CHOLMOD, called through ctypes, does not hold
+        # the GIL. On a small one the overlap gains nothing (docs/performance.md).
+        backend = default_backend(_FACTOR_PREFERENCE)
+        overlap = self._K0.shape[0] >= _OVERLAP_MIN_UNKNOWNS
+        with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(1) as ex:
+            first = ex.submit(_factor_and_solve, self._K0, self._b0, backend) if overlap else None
+            self._diag_pos = _diagonal_positions(self._K0)
+            self._incid = _incidence(F_src, n)
+            self._order = _morton_order(V_src)  # the order of the closest-point queries
+            # Free-row index of each vertex (-1 if eliminated).
+            self._row = -np.ones(self.N, np.int64)
+            self._row[self._free] = np.arange(self._free.size)
+            # Surface queries on the target: built once (the target does not move).
+            self._tn = geo.face_normals(V_tgt, F_tgt)
+            # Unshrunk node boxes: the fallback's queries, off the surface, run a third faster
+            # (docs/performance.md).
+            self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False, compact_nodes=False)
+            self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
+            # Last: libigl holds the GIL while it builds the tree, and the other thread needs it to
+            # prepare the factorization (its factorization proper does not).
+            self._tree = _SortedAABB(V_tgt, F_tgt)
+            self._first = first.result() if overlap else _factor_and_solve(self._K0, self._b0, backend)
+        self.backend = self._first[0].backend
         self.setup_s = time.perf_counter() - t0
 
     def _full(self, y: np.ndarray) -> np.ndarray:
@@ -559,7 +689,7 @@ class CorrespondenceSolver:
         e_c = 0.0 if C is None else float(np.sum((x[: self.n][valid] - C[valid]) ** 2))
         return e_s, e_i, e_c
 
-    def _accelerate(self, Vq: np.ndarray, G: np.ndarray, hist_f: list, hist_g: list) -> np.ndarray:
+    def _accelerate(self, Vq: np.ndarray, G: np.ndarray, hist: _AndersonHistory) -> np.ndarray:
         """Next query positions for the fixed-point map ``G(Vq)`` (solve with the closest points of Vq).
 
         Anderson acceleration (type II, history ``params.anderson``): with residuals ``f = G − Vq``,
@@ -568,24 +698,17 @@ class CorrespondenceSolver:
         solves. The history restarts when the residual grows (a safeguard against the closest-point
         map's jumps). With ``anderson=0`` this is the plain iteration ``Vq ← G``.
         """
-        m = self.params.anderson
-        if m <= 0:
+        if self.params.anderson <= 0:
             return G
-        f = (G - Vq).ravel()
-        if hist_f and f @ f > hist_f[-1] @ hist_f[-1]:
-            hist_f.clear()
-            hist_g.clear()
-        hist_f.append(f)
-        hist_g.append(G.ravel())
-        if len(hist_f) > m + 1:
-            hist_f.pop(0)
-            hist_g.pop(0)
-        if len(hist_f) < 2:
+        g = G.ravel()
+        f = g - Vq.ravel()
+        if not hist.push(f, g):
             return G
-        dF = np.diff(np.array(hist_f), axis=0)
-        dG = np.diff(np.array(hist_g), axis=0)
-        gamma = _regularized_lstsq(dF, f)
-        return (G.ravel() - dG.T @ gamma).reshape(G.shape)
+        gamma = _regularized_solve(hist.gram, np.array([d @ f for d in hist.dF]))
+        out = g.copy()
+        for c, d in zip(gamma, hist.dG):
+            out -= c * d
+        return out.reshape(G.shape)
 
     def solve(self, progress: Callable[[IterationStats], None] | None = None):
         """Run the schedule; return the deformed source vertices (n_s, 3) and the iteration stats.
@@ -601,10 +724,16 @@ class CorrespondenceSolver:
             return self._solve(progress)
 
     def _closest(self, V: np.ndarray):
-        """Closest valid target points of the deformed source vertices V (n_s, 3)."""
-        C, _, valid = closest_valid_points(
-            V,
-            _vertex_normals(V, self.F_src, self._incid),
+        """Closest valid target points of the deformed source vertices V (n_s, 3).
+
+        The vertices are queried in the Morton order of the source's rest pose (``_order``): each
+        answer is the same in any order, and nearby queries in a row walk the same part of the
+        target's trees (docs/performance.md).
+        """
+        o = self._order
+        Co, _, valid_o = closest_valid_points(
+            np.take(V, o, axis=0),
+            np.take(_vertex_normals(V, self.F_src, self._incid), o, axis=0),
             self.V_tgt,
             self.F_tgt,
             self._tree,
@@ -613,6 +742,8 @@ class CorrespondenceSolver:
             self.params.candidates,
             self._tgt_incid,
         )
+        C, valid = np.empty_like(Co), np.empty_like(valid_o)
+        C[o], valid[o] = Co, valid_o
         return C, valid
 
     def _solve(self, progress):
@@ -620,20 +751,18 @@ class CorrespondenceSolver:
         stats = []
         clock = time.perf_counter
         t0 = clock()
-        fac = CholeskyFactor(self._K0, default_backend(_FACTOR_PREFERENCE))
-        t1 = clock()
-        self.backend = fac.backend
-        x = self._full(fac.solve(self._b0))
-        t2 = clock()
+        # The factor and solution of w_C = 0 from the setup (a second run factors K0 again).
+        fac, y, t_fac, t_sol = self._first or _factor_and_solve(self._K0, self._b0, self.backend)
+        self._first = None
+        x = self._full(y)
         e = self.energies(x) if progress else _NO_ENERGIES
-        stats.append(IterationStats(0, 0.0, 0, *e, 0.0, float("nan"), clock() - t0, 0.0, t1 - t0, t2 - t1))
+        stats.append(IterationStats(0, 0.0, 0, *e, 0.0, float("nan"), t_fac + t_sol, 0.0, t_fac, t_sol))
         if progress:
             progress(stats[-1])
         rows_of = self._row[np.arange(self.n)]
         for level, wc in enumerate(pr.w_C, start=1):
             Vq = x[: self.n]  # where the closest points are queried
-            hist_f: list = []
-            hist_g: list = []
+            hist = _AndersonHistory(pr.anderson)
             for r in range(pr.resolves[level - 1]):
                 t0 = clock()
                 Cn, valid = self._closest(Vq)
@@ -656,7 +785,7 @@ class CorrespondenceSolver:
                 b[rows] += wc * C[active]
                 x = self._full(fac.solve(b))
                 t3 = clock()
-                Vq = self._accelerate(Vq, x[: self.n], hist_f, hist_g)
+                Vq = self._accelerate(Vq, x[: self.n], hist)
                 e = self.energies(x, C, active & valid) if progress else _NO_ENERGIES
                 dist = (
                     float(np.mean(np.linalg.norm(x[: self.n][active] - C[active], axis=1)))
@@ -673,8 +802,55 @@ class CorrespondenceSolver:
         return x[: self.n].copy(), stats
 
 
-def _regularized_lstsq(dF: np.ndarray, f: np.ndarray, rel: float = 1e-2) -> np.ndarray:
-    """``argmin_γ ‖f − dFᵀ γ‖² + λ‖γ‖²`` with ``λ = rel · tr(dF dFᵀ)``, via the small normal equations.
+def _factor_and_solve(K: sp.csc_matrix, b: np.ndarray, backend: str):
+    """Factor K and solve ``K y = b``: (factor, y, seconds factoring, seconds solving)."""
+    t0 = time.perf_counter()
+    fac = CholeskyFactor(K, backend)
+    t1 = time.perf_counter()
+    y = fac.solve(b)
+    return fac, y, t1 - t0, time.perf_counter() - t1
+
+
+class _AndersonHistory:
+    """The last ``m`` differences of the residuals ``ΔF`` and of the map's values ``ΔG`` of an
+    Anderson iteration (:meth:`CorrespondenceSolver._accelerate`), with their Gram matrix
+    ``ΔF ΔFᵀ`` kept up to date one row at a time (each step costs O(m) dot products, not a rebuild
+    of the history and its product)."""
+
+    def __init__(self, m: int):
+        self.m = int(m)
+        self.dF: list = []
+        self.dG: list = []
+        self.gram = np.zeros((0, 0))
+        self._last = None  # (f, g, f·f) of the previous step
+
+    def push(self, f: np.ndarray, g: np.ndarray) -> bool:
+        """Add a step's residual f and value g (1-D); False if there is no difference to use yet.
+
+        The history restarts when the residual grows: ``f·f`` above the previous step's.
+        """
+        ff = float(f @ f)
+        if self._last is not None and ff > self._last[2]:
+            self.dF, self.dG, self.gram, self._last = [], [], np.zeros((0, 0)), None
+        if self._last is not None:
+            df, dg = f - self._last[0], g - self._last[1]
+            row = np.array([d @ df for d in self.dF] + [df @ df])
+            k = len(self.dF)
+            gram = np.empty((k + 1, k + 1))
+            gram[:k, :k], gram[k, :], gram[:, k] = self.gram, row, row
+            self.dF.append(df)
+            self.dG.append(dg)
+            self.gram = gram
+            if k + 1 > self.m:
+                del self.dF[0], self.dG[0]
+                self.gram = self.gram[1:, 1:]
+        self._last = (f, g, ff)
+        return bool(self.dF)
+
+
+def _regularized_solve(gram: np.ndarray, r: np.ndarray, rel: float = 1e-2) -> np.ndarray:
+    """``argmin_γ ‖f − ΔFᵀ γ‖² + λ‖γ‖²`` from the Gram matrix ``gram = ΔF ΔFᵀ`` and ``r = ΔF f``,
+    with ``λ = rel · tr(ΔF ΔFᵀ)``: the small normal equations ``(gram + λ I) γ = r``.
 
     The Tikhonov term damps the extrapolation along nearly dependent directions of the history.
     Without it (a plain least squares, or a much smaller ``rel``) the accelerated iteration
@@ -682,9 +858,8 @@ def _regularized_lstsq(dF: np.ndarray, f: np.ndarray, rel: float = 1e-2) -> np.n
     it does not beyond round-off (tests/test_properties.py; the accuracy cost is in
     docs/correspondence.md).
     """
-    Gm = dF @ dF.T
-    lam = rel * max(float(np.trace(Gm)), np.finfo(float).tiny)
-    return np.linalg.solve(Gm + lam * np.eye(Gm.shape[0]), dF @ f)
+    lam = rel * max(float(np.trace(gram)), np.finfo(float).tiny)
+    return np.linalg.solve(gram + lam * np.eye(gram.shape[0]), r)
 
 
 def _diagonal_positions(K: sp.csc_matrix) -> np.ndarray:
@@ -721,8 +896,27 @@ def _boundary_edges(F: np.ndarray) -> np.ndarray:
     return np.stack([once // (int(F.max()) + 1), once % (int(F.max()) + 1)], axis=1)
 
 
+def _faces_within(
+    P: np.ndarray, radius: np.ndarray, V: np.ndarray, F: np.ndarray, centroid_tree
+) -> np.ndarray:
+    """The faces of (V, F) that may hold a point within ``radius[i]`` of ``P[i]`` for some i, sorted.
+
+    A face with centroid ``g`` and corners at most ``r`` from it has all its points within ``r`` of
+    ``g``; so it can come within ``radius`` of ``p`` only if ``|p − g| ≤ radius + max r``.
+    ``centroid_tree`` is a cKDTree on the face centroids, in face order.
+    """
+    g = centroid_tree.data
+    r = np.sqrt(max(float(np.max(np.sum((np.take(V, F[:, j], axis=0) - g) ** 2, axis=1))) for j in range(3)))
+    near = centroid_tree.query_ball_point(P, radius + r, workers=-1, return_sorted=False)
+    return geo.unique_ints(np.concatenate([np.asarray(x, dtype=np.int64) for x in near]))
+
+
 def projects_on_boundary(
-    P: np.ndarray, V: np.ndarray, F: np.ndarray, d_max: np.ndarray | None = None
+    P: np.ndarray,
+    V: np.ndarray,
+    F: np.ndarray,
+    d_max: np.ndarray | None = None,
+    centroid_tree=None,
 ) -> np.ndarray:
     """Which points' closest point on the surface (V, F) lies on its boundary.
 
@@ -735,6 +929,10 @@ def projects_on_boundary(
     d_max : (q,) float64, optional
         An upper bound of each point's distance to the surface (e.g. the distance to some point of
         it); only the points that can then be nearest to the boundary are queried.
+    centroid_tree : scipy.spatial.cKDTree, optional
+        On the face centroids of (V, F), in face order. With it and ``d_max``, the closest points are
+        looked for only among the faces that can come within ``d_max`` of a queried point
+        (:func:`_faces_within`), the same answer as on the whole surface.
 
     Returns
     -------
@@ -766,12 +964,19 @@ def projects_on_boundary(
     if d_max is not None:
         ell = float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).max())
         bverts = geo.unique_ints(E.ravel())
-        d_b, _ = cKDTree(V[bverts]).query(P)
-        q = np.flatnonzero(d_b <= d_max + 0.5 * ell)
+        B, reach = V[bverts], d_max + 0.5 * ell
+        # Only points within reach of the boundary vertices' bounding box can be within reach of one.
+        lo, hi = B.min(axis=0), B.max(axis=0)
+        q = np.flatnonzero(np.all((P >= lo - reach[:, None]) & (P <= hi + reach[:, None]), axis=1))
+        d_b, _ = cKDTree(B).query(P[q], workers=-1)
+        q = q[d_b <= reach[q]]
         if q.size == 0:
             return out
-    _, I, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P[q]), V, F)
-    T = F[np.asarray(I, dtype=np.int64).ravel()]
+    faces = np.arange(F.shape[0])
+    if d_max is not None and centroid_tree is not None:
+        faces = _faces_within(P[q], d_max[q], V, F, centroid_tree)
+    _, I, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P[q]), V, F[faces])
+    T = F[faces[np.asarray(I, dtype=np.int64).ravel()]]
     L = np.asarray(igl.barycentric_coordinates(np.ascontiguousarray(C), V[T[:, 0]], V[T[:, 1]], V[T[:, 2]]))
     n = V.shape[0]
     bkeys = E[:, 0] * n + E[:, 1]
@@ -787,7 +992,15 @@ def projects_on_boundary(
 
 
 def match_triangles(
-    V_a, F_a, V_b, F_b, threshold: float, candidates: int = 16, tree_b=None, reject_boundary: bool = False
+    V_a,
+    F_a,
+    V_b,
+    F_b,
+    threshold: float,
+    candidates: int = 16,
+    tree_b=None,
+    reject_boundary: bool = False,
+    normals_b: np.ndarray | None = None,
 ):
     """Match triangles of two overlapping surfaces both ways by closest compatible centroid.
 
@@ -800,10 +1013,13 @@ def match_triangles(
     candidates : int
         How many nearest centroids to examine for a compatible one.
     tree_b : scipy.spatial.cKDTree, optional
-        On the centroids of (V_b, F_b), if one is at hand.
+        On the centroids of (V_b, F_b), in face order, if one is at hand (its points are then the
+        centroids).
     reject_boundary : bool
         Drop a triangle of b's match when its centroid's closest point on (V_a, F_a) lies on a's
         boundary (:func:`projects_on_boundary`): that triangle lies beyond a's edge.
+    normals_b : (m_b, 3) float64, optional
+        The unit face normals of (V_b, F_b) (:func:`deftransfer.geometry.face_normals`), if at hand.
 
     Returns
     -------
@@ -819,18 +1035,27 @@ def match_triangles(
     compatible triangle of a; the union of both lists, without duplicates, is the correspondence
     (Sumner & Popović 2004, §5).
     """
-    ca, cb = V_a[F_a].mean(axis=1), V_b[F_b].mean(axis=1)
-    na, nb = geo.face_normals(V_a, F_a), geo.face_normals(V_b, F_b)
+    ca = V_a[F_a].mean(axis=1)
+    cb = V_b[F_b].mean(axis=1) if tree_b is None else tree_b.data
+    na = geo.face_normals(V_a, F_a)
+    nb = geo.face_normals(V_b, F_b) if normals_b is None else normals_b
 
     def one_way(cq, nq, tree, nr):
-        found, j = _nearest_compatible(cq, nq, tree, nr, threshold, int(candidates))
-        return np.flatnonzero(found), j[found]
+        # Queried in Morton order (the same answers; nearby queries in a row walk the same part of
+        # the tree: docs/performance.md), returned in the order of the query faces.
+        o = _morton_order(cq)
+        found, j = _nearest_compatible(cq[o], nq[o], tree, nr, threshold, int(candidates))
+        i, j = o[found], j[found]
+        s = np.argsort(i)
+        return i[s], j[s]
 
     # Unbalanced trees: faster to build, as fast to query (docs/performance.md).
     ia, ja = one_way(ca, na, cKDTree(cb, balanced_tree=False) if tree_b is None else tree_b, nb)
-    ib, jb = one_way(cb, nb, cKDTree(ca, balanced_tree=False), na)
+    tree_a = cKDTree(ca, balanced_tree=False)
+    ib, jb = one_way(cb, nb, tree_a, na)
     if reject_boundary and ib.size:
-        keep = ~projects_on_boundary(cb[ib], V_a, F_a, d_max=np.linalg.norm(cb[ib] - ca[jb], axis=1))
+        d = np.linalg.norm(cb[ib] - ca[jb], axis=1)
+        keep = ~projects_on_boundary(cb[ib], V_a, F_a, d_max=d, centroid_tree=tree_a)
         ib, jb = ib[keep], jb[keep]
     pairs = geo.unique_pairs(np.r_[np.c_[ia, ja], np.c_[jb, ib]], F_b.shape[0])
     return (pairs, *pair_coverage(pairs, F_a.shape[0], F_b.shape[0]))
@@ -996,6 +1221,7 @@ def compute_correspondence(
         params.candidates,
         tree_b=solver.centroid_tree,
         reject_boundary=params.reject_boundary,
+        normals_b=solver._tn,
     )
     timings = {"setup_s": solver.setup_s, "solve_s": t2 - t1, "match_s": time.perf_counter() - t2}
     V_def = Vd_w * diag + centre
