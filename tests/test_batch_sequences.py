@@ -16,7 +16,7 @@ from deftransfer.cli import main
 from deftransfer.errors import InputError
 from deftransfer.geometry import bounding_box_diagonal
 from deftransfer.io import read_mesh, save_correspondence, write_mesh
-from deftransfer.io.sequences import load_sequence, write_sequence
+from deftransfer.io.sequences import load_sequence, read_sequence_header, write_sequence
 
 N_FRAMES = 6
 #: USD stores float32: a coordinate read back differs from the float64 one by at most half an ulp.
@@ -69,7 +69,7 @@ def test_a_task_reads_exactly_its_frames(lib, tmp_path):
         for start, stop in ((0, 1), (2, 5), (5, 6)):
             assert np.array_equal(db._read_frames(path, start, stop, corr, None), full[start:stop])
     assert np.array_equal(db._read_frames(str(tmp_path / "z.npz"), 1, 4, corr, None), X[1:4])
-    head = db._sequence_header(lib / "gallop.usdc")
+    head = read_sequence_header(lib / "gallop.usdc")
     assert (head.n_frames, head.n_vertices, head.fps) == (N_FRAMES, len(h.V), 30.0)
     assert head.names[0] == "gallop-00" and np.array_equal(head.F, h.F)
     st = os.stat(lib / "gallop.npz")

@@ -461,3 +461,22 @@ def test_bad_set_files_exit_2_nothing_written(corr, capsys, make, match):
         code, _, err = run(capsys, "blendshapes", d / "c.npz", bad, "-o", out)
         assert code == 2 and err.startswith(f"error: cannot read {bad}") and match in err, err
         assert err.count("\n") == 1 and sorted(os.listdir(d)) == before
+
+
+@pytest.mark.parametrize("ext", [".npz", ".usda", ".usdc"])
+def test_header_and_frame_ranges_agree_with_the_whole_reader(tmp_path, ext):
+    """read_sequence_header / read_sequence_frames (what a batch task reads) against read_sequence."""
+    from deftransfer.io.sequences import read_sequence_frames, read_sequence_header
+
+    V, F = icosphere(1)
+    X = np.stack([bend(V, 0.2 * t) for t in range(5)])
+    path = tmp_path / f"s{ext}"
+    write_sequence(path, X, F, names=[f"f{t}" for t in range(5)], fps=30.0)
+    full, F_read, names, _ = load_sequence(path)
+    head = read_sequence_header(path)
+    assert (head.n_frames, head.n_vertices, head.fps) == (5, len(V), 30.0)
+    assert head.names == names and np.array_equal(head.F, F_read)
+    for a, b in ((0, 1), (1, 4), (4, 5), (0, 5)):
+        assert np.array_equal(read_sequence_frames(path, a, b), full[a:b])
+    with pytest.raises(InputError, match="it has 5 frames"):
+        read_sequence_frames(path, 3, 6)

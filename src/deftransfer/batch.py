@@ -53,8 +53,14 @@ import numpy as np
 from ._checks import check_coordinate_range
 from .errors import DeftransferError, InputError, MissingDependencyError
 from .io import MESH_EXTENSIONS
-from .io.npzseq import check_names, default_names
-from .io.sequences import SEQUENCE_EXTENSIONS, is_sequence_file
+from .io.npzseq import check_names
+from .io.sequences import (
+    SEQUENCE_EXTENSIONS,
+    SequenceHeader,
+    is_sequence_file,
+    read_sequence_frames,
+    read_sequence_header,
+)
 from .linalg import BACKENDS
 from .pipeline import _plan_outputs, _quiet, _read_checked_poses, _sequence_meta, _transfer_solver
 from .transfer import FORMULATIONS, WEIGHTINGS
@@ -328,7 +334,7 @@ def _job_inputs(paths: list[Path], corr_path: str, cache: dict) -> dict:
             frames.append(-1)
             names.append(p.stem)
             continue
-        head = _sequence_header(p)
+        head = read_sequence_header(p)
         _check_against_source(p, head, _cached_correspondence(corr_path, cache))
         st = os.stat(p)
         poses += [str(p)] * head.n_frames
@@ -371,17 +377,6 @@ def _job_outputs(paths: list[Path], inputs: dict, corr: str, out: Path, ext: str
 # ----------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _SequenceHeader:
-    """What planning needs of a sequence file, without its frames."""
-
-    n_frames: int
-    n_vertices: int
-    F: np.ndarray
-    names: list[str]
-    fps: float
-
-
 def _cached_correspondence(path: str, cache: dict):
     """The correspondence file at ``path``, loaded once per :func:`read_jobs`."""
     from .io import load_correspondence
@@ -392,7 +387,7 @@ def _cached_correspondence(path: str, cache: dict):
     return cache[key]
 
 
-def _check_against_source(path: Path, head: _SequenceHeader, corr) -> None:
+def _check_against_source(path: Path, head: SequenceHeader, corr) -> None:
     """A sequence's vertex count and faces must be the correspondence's source mesh's."""
     n, F = corr.V_src.shape[0], corr.F_src
     if head.n_vertices != n:
@@ -412,166 +407,6 @@ def _check_against_source(path: Path, head: _SequenceHeader, corr) -> None:
         )
 
 
-def _npy_header(f, shown: str) -> tuple[tuple, bool, np.dtype]:
-    """Shape, Fortran order and dtype of the ``.npy`` stream ``f``, left at the start of its data."""
-    version = np.lib.format.read_magic(f)
-    if version == (1, 0):
-        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-    elif version == (2, 0):
-        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-    else:
-        raise InputError(
-            f"cannot read sequence {shown}: 'points' is in .npy format {version}, not 1.0 or 2.0"
-        )
-    if dtype.hasobject:
-        raise InputError(f"cannot read sequence {shown}: it holds pickled objects, which are never loaded")
-    if len(shape) != 3 or shape[2] != 3 or shape[0] == 0 or dtype.kind not in "fiu":
-        raise InputError(
-            f"cannot read sequence {shown}: 'points' should be (T, n, 3) numbers with T ≥ 1, got {dtype} {shape}"
-        )
-    return shape, fortran, dtype
-
-
-def _npz_open(shown: str, read):
-    """``read(zipfile, npz)`` on the archive, its failures as one-line InputErrors naming it."""
-    try:
-        with zipfile.ZipFile(shown) as zf, np.load(shown, allow_pickle=False) as z:
-            for key in ("points", "faces"):
-                if key not in z.files:
-                    raise InputError(
-                        f"cannot read sequence {shown}: no '{key}' array (it has {sorted(z.files)})"
-                    )
-            return read(zf, z)
-    except InputError:
-        raise
-    except FileNotFoundError:
-        raise InputError(f"cannot read sequence {shown}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"cannot read sequence {shown}: it is a folder") from None
-    except (ValueError, OSError, KeyError, zipfile.BadZipFile, EOFError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise InputError(f"cannot read sequence {shown}: not a numpy .npz archive ({msg})") from None
-
-
-def _npz_header(zf, z, shown: str) -> _SequenceHeader:
-    with zf.open("points.npy") as f:
-        shape, _, _ = _npy_header(f, shown)
-    F = np.asarray(z["faces"])
-    if F.ndim != 2 or F.shape[1] != 3 or F.dtype.kind not in "iu":
-        raise InputError(
-            f"cannot read sequence {shown}: 'faces' should be (m, 3) integers, got {F.dtype} {F.shape}"
-        )
-    T = shape[0]
-    names = check_names(z["names"].reshape(-1).tolist() if "names" in z.files else default_names(T), T, shown)
-    fps = z["fps"] if "fps" in z.files else np.array(24.0)
-    if fps.size != 1 or fps.dtype.kind not in "fiu":
-        raise InputError(f"cannot read sequence {shown}: 'fps' should be one number")
-    return _SequenceHeader(T, shape[1], F.astype(np.int64), names, float(fps.reshape(-1)[0]))
-
-
-def _stored_member(zf: zipfile.ZipFile, name: str):
-    """A raw file object at the start of an uncompressed, unencrypted member's data (so that a seek
-    within it costs nothing), or None for a compressed one."""
-    info = zf.getinfo(name)
-    if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 0x1:
-        return None
-    raw = open(zf.filename, "rb")  # noqa: SIM115 (closed by the caller)
-    raw.seek(info.header_offset)
-    local = raw.read(30)  # the local file header: its name and extra field lengths at bytes 26-29
-    if len(local) != 30 or local[:4] != b"PK\x03\x04":
-        raw.close()
-        raise InputError(f"cannot read sequence {zf.filename}: a damaged zip entry '{name}'")
-    raw.seek(int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little"), os.SEEK_CUR)
-    return raw
-
-
-def _npz_frames(zf, z, shown: str, start: int, stop: int) -> np.ndarray:
-    """Frames ``start:stop`` of the archive's ``points``: only their bytes are read (an uncompressed
-    member from its offset in the file; a compressed one decompressed up to there, in bounded steps)."""
-    f = _stored_member(zf, "points.npy") or zf.open("points.npy")
-    with f:
-        shape, fortran, dtype = _npy_header(f, shown)
-        if stop > shape[0]:
-            raise InputError(
-                f"cannot read sequence {shown}: it has {shape[0]} frames, frame {stop - 1} asked"
-            )
-        if fortran:  # a Fortran-ordered stack has no contiguous frames: read it whole
-            return np.array(z["points"][start:stop], dtype=np.float64)
-        frame = shape[1] * 3 * dtype.itemsize
-        f.seek(start * frame, os.SEEK_CUR)
-        data = f.read((stop - start) * frame)
-    if len(data) != (stop - start) * frame:
-        raise InputError(f"cannot read sequence {shown}: 'points' is truncated")
-    return np.frombuffer(data, dtype).reshape(stop - start, shape[1], 3).astype(np.float64)
-
-
-def _usd_header(shown: str) -> _SequenceHeader:
-    from .io.usd import _find_mesh, _mesh_faces, _open_stage, _plain, _points, _pxr
-
-    Usd = _pxr()[2]
-    stage = _open_stage(shown)
-    mesh = _find_mesh(stage, shown, "sequence")
-    F = _mesh_faces(mesh, shown)
-    attr = mesh.GetPointsAttr()
-    times = list(attr.GetTimeSamples())
-    first = _points(attr, times[0] if times else Usd.TimeCode.Default(), shown, f"mesh {mesh.GetPath()}")
-    meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
-    T = len(times) or 1
-    names = [str(s) for s in meta.get("frameNames", [])]
-    names = check_names(names if len(names) == T else default_names(T), T, shown)
-    return _SequenceHeader(T, first.shape[0], F, names, float(stage.GetTimeCodesPerSecond()))
-
-
-#: USD stages this process opened for tasks: (path, size, mtime) → (stage, mesh, time codes). A text
-#: layer is parsed whole when opened, so each worker parses a file once, not once per chunk.
-_STAGES: OrderedDict[tuple, tuple] = OrderedDict()
-MAX_CACHED_STAGES = 2
-
-
-def _usd_stage(shown: str) -> tuple:
-    """(stage, mesh, time codes) of a sequence file, from this process's cache if the file is unchanged."""
-    from .io.usd import _find_mesh, _open_stage, _pxr
-
-    st = os.stat(shown)
-    key = (os.path.realpath(shown), st.st_size, st.st_mtime_ns)
-    if key in _STAGES:
-        _STAGES.move_to_end(key)
-        return _STAGES[key]
-    stage = _open_stage(shown)  # kept with the mesh: prims are valid while their stage lives
-    mesh = _find_mesh(stage, shown, "sequence")
-    times = list(mesh.GetPointsAttr().GetTimeSamples()) or [_pxr()[2].TimeCode.Default()]
-    _STAGES[key] = (stage, mesh, times)
-    while len(_STAGES) > MAX_CACHED_STAGES:
-        _STAGES.popitem(last=False)
-    return _STAGES[key]
-
-
-def _usd_frames(shown: str, start: int, stop: int) -> np.ndarray:
-    """The points of time samples ``start:stop`` only (a crate file's other samples stay unread)."""
-    from .io.usd import _points
-
-    _, mesh, times = _usd_stage(shown)
-    attr = mesh.GetPointsAttr()
-    if stop > len(times):
-        raise InputError(f"cannot read sequence {shown}: it has {len(times)} frames, frame {stop - 1} asked")
-    P = [_points(attr, t, shown, f"mesh {mesh.GetPath()} at time {t}") for t in times[start:stop]]
-    if any(x.shape != P[0].shape for x in P):
-        raise InputError(
-            f"cannot read sequence {shown}: mesh {mesh.GetPath()} changes its vertex count over time"
-        )
-    return np.stack(P)
-
-
-def _sequence_header(path: str | os.PathLike) -> _SequenceHeader:
-    """Frame and vertex counts, faces, frame names and rate of a sequence file, its frames unread."""
-    shown = os.fspath(path)
-    if Path(shown).suffix.lower() == ".npz":
-        return _npz_open(shown, lambda zf, z: _npz_header(zf, z, shown))
-    from .io.usd import _guard
-
-    return _guard(_usd_header, shown)
-
-
 def _read_frames(path: str, start: int, stop: int, corr, stamp: tuple[int, int] | None) -> np.ndarray:
     """Frames ``start:stop`` (k, n, 3) float64 of a sequence file, checked: the file is the one the
     batch was planned with (size and time), the vertex count is the source's, every value finite and
@@ -581,12 +416,7 @@ def _read_frames(path: str, start: int, stop: int, corr, stamp: tuple[int, int] 
         raise InputError(
             f"{path} changed after the batch was planned (its size or time differs); run the batch again"
         )
-    if Path(path).suffix.lower() == ".npz":
-        X = _npz_open(path, lambda zf, z: _npz_frames(zf, z, path, start, stop))
-    else:
-        from .io.usd import _guard
-
-        X = _guard(lambda s: _usd_frames(s, start, stop), path)
+    X = read_sequence_frames(path, start, stop)
     n = corr.V_src.shape[0]
     if X.shape[1] != n:
         raise InputError(f"{path} has {X.shape[1]} vertices per frame but the source rest pose has {n}")

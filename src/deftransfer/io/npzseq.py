@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -31,7 +32,16 @@ from .._checks import as_mesh
 from ..errors import InputError
 from ._atomic import add_output_kind, atomic_write
 
-__all__ = ["SEQUENCE_FORMAT", "OUTPUT_KIND", "read_npz_sequence", "write_npz_sequence", "default_names"]
+__all__ = [
+    "SEQUENCE_FORMAT",
+    "OUTPUT_KIND",
+    "SequenceHeader",
+    "read_npz_sequence",
+    "read_npz_header",
+    "read_npz_frames",
+    "write_npz_sequence",
+    "default_names",
+]
 
 #: Value of the ``format`` entry of a sequence archive.
 SEQUENCE_FORMAT = "deftransfer-sequence"
@@ -198,3 +208,123 @@ def read_npz_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, 
         except (ValueError, IndexError):
             raise InputError(f"cannot read sequence {shown}: 'meta' is not a JSON string") from None
     return X, F, names, info
+
+
+@dataclass(frozen=True)
+class SequenceHeader:
+    """What a sequence file says of itself without its frames: frame and vertex counts, the faces
+    (m, 3) int64, the frame names and the frame rate (:func:`read_npz_header`,
+    :func:`deftransfer.io.usd.read_usd_header`)."""
+
+    n_frames: int
+    n_vertices: int
+    F: np.ndarray
+    names: list[str]
+    fps: float
+
+
+def _npy_header(f, shown: str) -> tuple[tuple, bool, np.dtype]:
+    """Shape, Fortran order and dtype of the ``.npy`` stream ``f``, left at the start of its data."""
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    else:
+        raise InputError(
+            f"cannot read sequence {shown}: 'points' is in .npy format {version}, not 1.0 or 2.0"
+        )
+    if dtype.hasobject:
+        raise InputError(f"cannot read sequence {shown}: it holds pickled objects, which are never loaded")
+    if len(shape) != 3 or shape[2] != 3 or shape[0] == 0 or dtype.kind not in "fiu":
+        raise InputError(
+            f"cannot read sequence {shown}: 'points' should be (T, n, 3) numbers with T ≥ 1, got {dtype} {shape}"
+        )
+    return shape, fortran, dtype
+
+
+def _npz_open(shown: str, read):
+    """``read(zipfile, npz)`` on the archive, its failures as one-line InputErrors naming it."""
+    try:
+        with zipfile.ZipFile(shown) as zf, np.load(shown, allow_pickle=False) as z:
+            for key in ("points", "faces"):
+                if key not in z.files:
+                    raise InputError(
+                        f"cannot read sequence {shown}: no '{key}' array (it has {sorted(z.files)})"
+                    )
+            return read(zf, z)
+    except InputError:
+        raise
+    except FileNotFoundError:
+        raise InputError(f"cannot read sequence {shown}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"cannot read sequence {shown}: it is a folder") from None
+    except (ValueError, OSError, KeyError, zipfile.BadZipFile, EOFError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"cannot read sequence {shown}: not a numpy .npz archive ({msg})") from None
+
+
+def _npz_header(zf, z, shown: str) -> SequenceHeader:
+    with zf.open("points.npy") as f:
+        shape, _, _ = _npy_header(f, shown)
+    F = np.asarray(z["faces"])
+    if F.ndim != 2 or F.shape[1] != 3 or F.dtype.kind not in "iu":
+        raise InputError(
+            f"cannot read sequence {shown}: 'faces' should be (m, 3) integers, got {F.dtype} {F.shape}"
+        )
+    T = shape[0]
+    names = check_names(z["names"].reshape(-1).tolist() if "names" in z.files else default_names(T), T, shown)
+    fps = z["fps"] if "fps" in z.files else np.array(24.0)
+    if fps.size != 1 or fps.dtype.kind not in "fiu":
+        raise InputError(f"cannot read sequence {shown}: 'fps' should be one number")
+    return SequenceHeader(T, shape[1], F.astype(np.int64), names, float(fps.reshape(-1)[0]))
+
+
+def _stored_member(zf: zipfile.ZipFile, name: str):
+    """A raw file object at the start of an uncompressed, unencrypted member's data (so that a seek
+    within it costs nothing), or None for a compressed one."""
+    info = zf.getinfo(name)
+    if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 0x1:
+        return None
+    raw = open(zf.filename, "rb")  # noqa: SIM115 (closed by the caller)
+    raw.seek(info.header_offset)
+    local = raw.read(30)  # the local file header: its name and extra field lengths at bytes 26-29
+    if len(local) != 30 or local[:4] != b"PK\x03\x04":
+        raw.close()
+        raise InputError(f"cannot read sequence {zf.filename}: a damaged zip entry '{name}'")
+    raw.seek(int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little"), os.SEEK_CUR)
+    return raw
+
+
+def _npz_frames(zf, z, shown: str, start: int, stop: int) -> np.ndarray:
+    """Frames ``start:stop`` of the archive's ``points``: only their bytes are read (an uncompressed
+    member from its offset in the file; a compressed one decompressed up to there, in bounded steps)."""
+    f = _stored_member(zf, "points.npy") or zf.open("points.npy")
+    with f:
+        shape, fortran, dtype = _npy_header(f, shown)
+        if stop > shape[0]:
+            raise InputError(
+                f"cannot read sequence {shown}: it has {shape[0]} frames, frame {stop - 1} asked"
+            )
+        if fortran:  # a Fortran-ordered stack has no contiguous frames: read it whole
+            return np.array(z["points"][start:stop], dtype=np.float64)
+        frame = shape[1] * 3 * dtype.itemsize
+        f.seek(start * frame, os.SEEK_CUR)
+        data = f.read((stop - start) * frame)
+    if len(data) != (stop - start) * frame:
+        raise InputError(f"cannot read sequence {shown}: 'points' is truncated")
+    return np.frombuffer(data, dtype).reshape(stop - start, shape[1], 3).astype(np.float64)
+
+
+def read_npz_header(path: str | os.PathLike) -> SequenceHeader:
+    """The :class:`SequenceHeader` of a ``.npz`` sequence: its ``points`` array is not read (only its
+    ``.npy`` header), its ``faces``, ``names`` and ``fps`` are."""
+    shown = os.fspath(path)
+    return _npz_open(shown, lambda zf, z: _npz_header(zf, z, shown))
+
+
+def read_npz_frames(path: str | os.PathLike, start: int, stop: int) -> np.ndarray:
+    """Frames ``start:stop`` (k, n, 3) float64 of a ``.npz`` sequence, reading only their bytes where
+    the archive stores ``points`` uncompressed (as :func:`write_npz_sequence` does)."""
+    shown = os.fspath(path)
+    return _npz_open(shown, lambda zf, z: _npz_frames(zf, z, shown, start, stop))

@@ -28,7 +28,7 @@ from ..errors import InputError
 from . import gltf, npzseq, usd
 from ._dispatch import MESH_EXTENSIONS, read_mesh, write_mesh
 from .gltf import GLTF_EXTENSIONS, read_gltf_blendshapes, write_gltf_blendshapes
-from .npzseq import check_names, read_npz_sequence, write_npz_sequence
+from .npzseq import SequenceHeader, check_names, read_npz_sequence, write_npz_sequence
 from .poses import _natural_key, read_poses
 from .usd import (
     DEFAULT_SPARSE_TOL,
@@ -44,7 +44,10 @@ __all__ = [
     "SET_EXTENSIONS",
     "DEFAULT_SPARSE_TOL",
     "BlendshapeSet",
+    "SequenceHeader",
     "is_sequence_file",
+    "read_sequence_header",
+    "read_sequence_frames",
     "set_kind",
     "output_kind",
     "load_writer",
@@ -391,3 +394,20 @@ def write_blendshapes(
         )
         return {"format": "usd", **out}
     return {"format": ext, **_write_folder_set(Path(shown), bset, ext, overwrite)}
+
+
+def read_sequence_header(path: str | os.PathLike) -> SequenceHeader:
+    """Frame and vertex counts, faces, frame names and rate of a sequence file, its frames unread
+    (:func:`~deftransfer.io.npzseq.read_npz_header`, :func:`~deftransfer.io.usd.read_usd_header`)."""
+    if Path(path).suffix.lower() == ".npz":
+        return npzseq.read_npz_header(path)
+    return usd.read_usd_header(path)
+
+
+def read_sequence_frames(path: str | os.PathLike, start: int, stop: int) -> np.ndarray:
+    """Frames ``start:stop`` (k, n, 3) float64 of a sequence file, reading no more of it than the
+    format allows (:func:`~deftransfer.io.npzseq.read_npz_frames`,
+    :func:`~deftransfer.io.usd.read_usd_frames`)."""
+    if Path(path).suffix.lower() == ".npz":
+        return npzseq.read_npz_frames(path, start, stop)
+    return usd.read_usd_frames(path, start, stop)

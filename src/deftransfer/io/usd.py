@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import os
 import warnings
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,7 @@ import numpy as np
 from .._checks import as_mesh
 from ..errors import InputError, MissingDependencyError
 from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
-from .npzseq import check_names, default_names
+from .npzseq import SequenceHeader, check_names, default_names
 
 __all__ = [
     "USD_EXTENSIONS",
@@ -46,6 +47,9 @@ __all__ = [
     "DEFAULT_SPARSE_TOL",
     "write_usd_sequence",
     "read_usd_sequence",
+    "read_usd_header",
+    "read_usd_frames",
+    "MAX_CACHED_STAGES",
     "write_usd_blendshapes",
     "read_usd_blendshapes",
 ]
@@ -640,3 +644,67 @@ def _read_blendshapes(shown: str):
     D = np.stack([_shape_deltas(stage, t, V.shape[0], shown) for t in targets])
     meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
     return V, F, D, names, {"meta": meta}
+
+
+def _usd_header(shown: str) -> SequenceHeader:
+    Usd = _pxr()[2]
+    stage = _open_stage(shown)
+    mesh = _find_mesh(stage, shown, "sequence")
+    F = _mesh_faces(mesh, shown)
+    attr = mesh.GetPointsAttr()
+    times = list(attr.GetTimeSamples())
+    first = _points(attr, times[0] if times else Usd.TimeCode.Default(), shown, f"mesh {mesh.GetPath()}")
+    meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
+    T = len(times) or 1
+    names = [str(s) for s in meta.get("frameNames", [])]
+    names = check_names(names if len(names) == T else default_names(T), T, shown)
+    return SequenceHeader(T, first.shape[0], F, names, float(stage.GetTimeCodesPerSecond()))
+
+
+#: USD stages this process opened for tasks: (path, size, mtime) → (stage, mesh, time codes). A text
+#: layer is parsed whole when opened, so each worker parses a file once, not once per chunk.
+_STAGES: OrderedDict[tuple, tuple] = OrderedDict()
+MAX_CACHED_STAGES = 2
+
+
+def _usd_stage(shown: str) -> tuple:
+    """(stage, mesh, time codes) of a sequence file, from this process's cache if the file is unchanged."""
+    st = os.stat(shown)
+    key = (os.path.realpath(shown), st.st_size, st.st_mtime_ns)
+    if key in _STAGES:
+        _STAGES.move_to_end(key)
+        return _STAGES[key]
+    stage = _open_stage(shown)  # kept with the mesh: prims are valid while their stage lives
+    mesh = _find_mesh(stage, shown, "sequence")
+    times = list(mesh.GetPointsAttr().GetTimeSamples()) or [_pxr()[2].TimeCode.Default()]
+    _STAGES[key] = (stage, mesh, times)
+    while len(_STAGES) > MAX_CACHED_STAGES:
+        _STAGES.popitem(last=False)
+    return _STAGES[key]
+
+
+def _usd_frames(shown: str, start: int, stop: int) -> np.ndarray:
+    """The points of time samples ``start:stop`` only (a crate file's other samples stay unread)."""
+    _, mesh, times = _usd_stage(shown)
+    attr = mesh.GetPointsAttr()
+    if stop > len(times):
+        raise InputError(f"cannot read sequence {shown}: it has {len(times)} frames, frame {stop - 1} asked")
+    P = [_points(attr, t, shown, f"mesh {mesh.GetPath()} at time {t}") for t in times[start:stop]]
+    if any(x.shape != P[0].shape for x in P):
+        raise InputError(
+            f"cannot read sequence {shown}: mesh {mesh.GetPath()} changes its vertex count over time"
+        )
+    return np.stack(P)
+
+
+def read_usd_header(path: str | os.PathLike) -> SequenceHeader:
+    """The :class:`~deftransfer.io.npzseq.SequenceHeader` of a USD sequence (the first time sample's
+    points are read for the vertex count; the other samples are not)."""
+    return _guard(_usd_header, os.fspath(path))
+
+
+def read_usd_frames(path: str | os.PathLike, start: int, stop: int) -> np.ndarray:
+    """Time samples ``start:stop`` (k, n, 3) float64 of a USD sequence; the stage stays open in this
+    process's small cache (``MAX_CACHED_STAGES``), so that the next range of the same unchanged file
+    does not parse it again."""
+    return _guard(lambda s: _usd_frames(s, start, stop), os.fspath(path))
