@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _batchjobs import clear_worker_cache, wait_for_group_exit, write_jobs
 from _meshes import bend, icosphere
 from deftransfer import batch as db
 from deftransfer.cli import main
@@ -46,14 +47,7 @@ def make_library(root: Path, n_clips: int = 3, n_frames: int = 5, level: int = 2
 
 @pytest.fixture(autouse=True)
 def fresh_worker_cache():
-    """This process's solver cache starts empty (the libraries of different tests have equal hashes)."""
-    db._SOLVERS.clear()
-    db._FACTORIZATIONS.clear()
-
-
-def write_jobs(path: Path, jobs) -> Path:
-    path.write_text(json.dumps({"jobs": jobs}))
-    return path
+    clear_worker_cache()
 
 
 def outputs(out: Path) -> dict[str, np.ndarray]:
@@ -319,12 +313,7 @@ def test_killed_batch_resumes_with_nothing_lost_or_redone(tmp_path, sig, code):
         s = summary(out)
         assert s["interrupted"] and not s["ok"]
         assert s["totals"]["written"] == sum(1 for p in out.rglob("*.obj"))
-    for _ in range(200):  # every process of the group has gone
-        try:
-            os.killpg(proc.pid, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.05)
+    wait_for_group_exit(proc.pid)
     done = {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in out.rglob("*.obj")}
     assert 0 < len(done) < 480, len(done)
     r = subprocess.run([*cmd, "--workers", "0", "-q"], capture_output=True, text=True, timeout=300)

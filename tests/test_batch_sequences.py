@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _batchjobs import clear_worker_cache, wait_for_group_exit, write_jobs
 from deftransfer import batch as db
 from deftransfer import datasets
 from deftransfer.cli import main
@@ -43,13 +44,7 @@ def lib(tmp_path_factory) -> Path:
 
 @pytest.fixture(autouse=True)
 def fresh_worker_cache():
-    db._SOLVERS.clear()
-    db._FACTORIZATIONS.clear()
-
-
-def write_jobs(path: Path, jobs) -> Path:
-    path.write_text(json.dumps({"jobs": jobs}))
-    return path
+    clear_worker_cache()
 
 
 def no_temporaries(out: Path) -> None:
@@ -360,12 +355,7 @@ def test_a_killed_batch_of_sequence_outputs_resumes_from_its_parts(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    for _ in range(200):  # every process of the group has gone
-        try:
-            os.killpg(proc.pid, 0)
-        except ProcessLookupError:
-            break
-        time.sleep(0.05)
+    wait_for_group_exit(proc.pid)
     files = [out / "wide" / f"clip-{k}.npz" for k in range(4)]
     assert not all(f.exists() for f in files)
     in_parts = 0
