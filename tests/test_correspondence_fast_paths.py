@@ -258,3 +258,14 @@ def test_first_factorization_on_a_second_thread_gives_the_same_result(rng, monke
     xa, _ = inline.solve()
     xb, _ = threaded.solve()
     assert np.array_equal(xa, xb)
+
+
+def test_morton_keys_interleave_the_bits_of_each_point(rng):
+    # The order against keys built point by point from the binary digits of the quantised coordinates.
+    P = rng.random((300, 3)) * [2.0, 1.0, 0.5] - 0.3
+    bits = 10
+    X = np.minimum((P - P.min(0)) / (P.max(0) - P.min(0)).max() * 2**bits, 2**bits - 1).astype(int)
+    keys = [
+        int("".join(format(int(x), f"0{bits}b")[i] for i in range(bits) for x in row[::-1]), 2) for row in X
+    ]
+    assert np.array_equal(corr._morton_order(P, bits), np.argsort(keys, kind="stable"))

@@ -369,17 +369,26 @@ def _padded_positions(k: int, n: int, threads: int) -> np.ndarray:
 def _morton_order(P: np.ndarray, bits: int = 10) -> np.ndarray:
     """The points P (k, 3) sorted along a Morton (Z-order) curve over their bounding box, (k,) int64.
 
-    Each coordinate is quantised to ``bits`` bits; the key interleaves their bits. Ties keep their
-    order.
+    Each coordinate is quantised to ``bits`` bits (at most 16); the key interleaves their bits, bit b
+    of coordinate a at bit ``3 b + a``. Ties keep their order.
     """
     lo = P.min(axis=0)
     span = max(float((P.max(axis=0) - lo).max()), np.finfo(float).tiny)
-    X = np.minimum((P - lo) / span * (2**bits), 2**bits - 1).astype(np.uint64)
-    key = np.zeros(P.shape[0], np.uint64)
-    for b in range(bits):
-        for a in range(3):
-            key |= ((X[:, a] >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b + a)
+    X = np.minimum((P - lo) / span * (2**bits), 2**bits - 1).astype(np.intp)
+    spread = _spread_bits(bits)  # each quantised value looked up, not its bits shifted one by one
+    key = spread[X[:, 0]]
+    key |= spread[X[:, 1]] << np.uint64(1)
+    key |= spread[X[:, 2]] << np.uint64(2)
     return np.argsort(key, kind="stable").astype(np.int64)
+
+
+def _spread_bits(bits: int) -> np.ndarray:
+    """For every value v < 2**bits, v with bit b moved to bit 3 b, (2**bits,) uint64."""
+    v = np.arange(2**bits, dtype=np.uint64)
+    out = np.zeros_like(v)
+    for b in range(bits):
+        out |= ((v >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b)
+    return out
 
 
 class _SortedAABB:
