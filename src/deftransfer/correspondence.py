@@ -418,6 +418,22 @@ class _SortedAABB:
         return d2, self._face[I], C
 
 
+#: Target faces from which the closest-point queries use the Morton-sorted copy (:class:`_SortedAABB`):
+#: at 175k faces its queries take a third less time; at the camel's 43k they gain nothing and
+#: sorting costs more than building the tree (docs/performance-solver.md).
+_SORTED_AABB_MIN_FACES = 100_000
+
+
+def _target_aabb(V: np.ndarray, F: np.ndarray):
+    """The target's closest-point tree: :class:`_SortedAABB` from ``_SORTED_AABB_MIN_FACES`` faces,
+    else libigl's AABB on (V, F) itself (both answer ``squared_distance(V, F, P)`` in F's numbers)."""
+    if F.shape[0] >= _SORTED_AABB_MIN_FACES:
+        return _SortedAABB(V, F)
+    tree = igl.AABB()
+    tree.init(V, F)
+    return tree
+
+
 #: Unknowns from which the setup factors on a second thread (:class:`CorrespondenceSolver`).
 _OVERLAP_MIN_UNKNOWNS = 100_000
 
@@ -673,7 +689,7 @@ class CorrespondenceSolver:
             self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
             # Last: libigl holds the GIL while it builds the tree, and the other thread needs it to
             # prepare the factorization (its factorization proper does not).
-            self._tree = _SortedAABB(V_tgt, F_tgt)
+            self._tree = _target_aabb(V_tgt, F_tgt)
             self._first = first.result() if overlap else _factor_and_solve(self._K0, self._b0, backend)
         self.backend = self._first[0].backend
         self.setup_s = time.perf_counter() - t0
