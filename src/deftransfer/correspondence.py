@@ -369,17 +369,26 @@ def _padded_positions(k: int, n: int, threads: int) -> np.ndarray:
 def _morton_order(P: np.ndarray, bits: int = 10) -> np.ndarray:
     """The points P (k, 3) sorted along a Morton (Z-order) curve over their bounding box, (k,) int64.
 
-    Each coordinate is quantised to ``bits`` bits; the key interleaves their bits. Ties keep their
-    order.
+    Each coordinate is quantised to ``bits`` bits (at most 16); the key interleaves their bits, bit b
+    of coordinate a at bit ``3 b + a``. Ties keep their order.
     """
     lo = P.min(axis=0)
     span = max(float((P.max(axis=0) - lo).max()), np.finfo(float).tiny)
-    X = np.minimum((P - lo) / span * (2**bits), 2**bits - 1).astype(np.uint64)
-    key = np.zeros(P.shape[0], np.uint64)
-    for b in range(bits):
-        for a in range(3):
-            key |= ((X[:, a] >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b + a)
+    X = np.minimum((P - lo) / span * (2**bits), 2**bits - 1).astype(np.intp)
+    spread = _spread_bits(bits)  # each quantised value looked up, not its bits shifted one by one
+    key = spread[X[:, 0]]
+    key |= spread[X[:, 1]] << np.uint64(1)
+    key |= spread[X[:, 2]] << np.uint64(2)
     return np.argsort(key, kind="stable").astype(np.int64)
+
+
+def _spread_bits(bits: int) -> np.ndarray:
+    """For every value v < 2**bits, v with bit b moved to bit 3 b, (2**bits,) uint64."""
+    v = np.arange(2**bits, dtype=np.uint64)
+    out = np.zeros_like(v)
+    for b in range(bits):
+        out |= ((v >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b)
+    return out
 
 
 class _SortedAABB:
@@ -407,6 +416,22 @@ class _SortedAABB:
         """Squared distances (k,), closest faces of (V, F) (k,) int64 and closest points (k, 3)."""
         d2, I, C = self._tree.squared_distance(self._V, self._F, P)
         return d2, self._face[I], C
+
+
+#: Target faces from which the closest-point queries use the Morton-sorted copy (:class:`_SortedAABB`):
+#: at 175k faces its queries take a third less time; at the camel's 43k they gain nothing and
+#: sorting costs more than building the tree (docs/performance-solver.md).
+_SORTED_AABB_MIN_FACES = 100_000
+
+
+def _target_aabb(V: np.ndarray, F: np.ndarray):
+    """The target's closest-point tree: :class:`_SortedAABB` from ``_SORTED_AABB_MIN_FACES`` faces,
+    else libigl's AABB on (V, F) itself (both answer ``squared_distance(V, F, P)`` in F's numbers)."""
+    if F.shape[0] >= _SORTED_AABB_MIN_FACES:
+        return _SortedAABB(V, F)
+    tree = igl.AABB()
+    tree.init(V, F)
+    return tree
 
 
 #: Unknowns from which the setup factors on a second thread (:class:`CorrespondenceSolver`).
@@ -664,7 +689,7 @@ class CorrespondenceSolver:
             self._tgt_incid = _incidence(F_tgt, V_tgt.shape[0])
             # Last: libigl holds the GIL while it builds the tree, and the other thread needs it to
             # prepare the factorization (its factorization proper does not).
-            self._tree = _SortedAABB(V_tgt, F_tgt)
+            self._tree = _target_aabb(V_tgt, F_tgt)
             self._first = first.result() if overlap else _factor_and_solve(self._K0, self._b0, backend)
         self.backend = self._first[0].backend
         self.setup_s = time.perf_counter() - t0
