@@ -324,3 +324,27 @@ def test_unmatched_set_depths_equal_the_whole_graph_search():
     want = np.array([d[lab == lab[i]].max() - d[lab == lab[i]].min() for i in range(faces.size)])
     assert faces.size > 100 and want.max() > 0.1 * geo.bounding_box_diagonal(V)  # a region and gaps
     assert np.array_equal(got, want)
+
+
+def test_free_rows_of_atw_built_only_when_a_gradient_is_replaced(rng):
+    """AᵀW on the free rows (what a replaced source gradient changes the right-hand side by) is built
+    on the first pose with a flagged face, equals ``AtW[free].tocsc()`` exactly, and the transfer
+    is the same whether it was built before or during the batch."""
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    clean = np.stack([bend(Vs, a) for a in (0.2, -0.3)])
+    spiky = clean.copy()
+    spiky[1, 5] += 5.0  # one vertex far out: its faces are flagged and replaced
+    lazy = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    holder = lazy._factor_for(lazy._held).AtW
+    lazy.transfer(clean)
+    assert lazy.last_replaced.sum() == 0 and holder._csc is None
+    out = lazy.transfer(spiky)
+    assert lazy.last_replaced[1] > 0 and holder._csc is not None
+    want = lazy.system.AtW[lazy.system.free].tocsc()
+    got = holder()
+    assert got.shape == want.shape
+    for name in ("indptr", "indices", "data"):
+        assert np.array_equal(getattr(got, name), getattr(want, name))
+    eager = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    eager._factor_for(eager._held).AtW()
+    assert np.array_equal(eager.transfer(spiky), out)

@@ -193,7 +193,22 @@ class _Factor(NamedTuple):
     y_rows: np.ndarray  # rows of the solution that are target vertices ...
     y_verts: np.ndarray  # ... and which vertices they are
     runs: np.ndarray | None  # the same as (first row, first vertex, length) runs, if there are few
-    AtW: sp.csc_matrix | None  # AᵀW of all pairs, restricted to the free rows (changed targets)
+    AtW: _FreeRows | None  # AᵀW of all pairs on the free rows, built on first use (changed targets)
+
+
+class _FreeRows:
+    """The rows ``free_rows`` of a CSR matrix as a CSC matrix, ``M[free_rows].tocsc()``, built on the
+    first call and kept: only a batch whose source gradients are replaced (robust check, rigid
+    parts) needs it, so a setup whose batches replace none never builds it."""
+
+    def __init__(self, M: sp.csr_matrix, free_rows: np.ndarray):
+        self._M, self._rows, self._csc = M, free_rows, None
+
+    def __call__(self) -> sp.csc_matrix:
+        if self._csc is None:
+            self._csc = self._M[self._rows].tocsc()
+            self._M = self._rows = None
+        return self._csc
 
 
 # -- setup, step by step ---------------------------------------------------------------------------
@@ -452,7 +467,7 @@ def _assemble(
     if ident.size:  # the target of such a pair is the identity: c0 = I on its three rows
         c0 = np.zeros((3 * k, 3))
         c0[(3 * ident[:, None] + np.arange(3)).ravel(), np.tile(np.arange(3), ident.size)] = 1.0
-        b0 = _scale_columns(At, sw) @ c0
+        b0 = AtW @ c0
     return TransferSystem(K, B, b0, unknowns, np.zeros(0, np.int64), AtW)
 
 
@@ -542,7 +557,7 @@ def _factor(system, label, n_comp, anchors, fixed_verts, backend) -> _Factor:
         y_rows,
         y_verts,
         kn.runs(y_rows, y_verts),
-        None if system.AtW is None else system.AtW[free_rows].tocsc(),
+        None if system.AtW is None else _FreeRows(system.AtW, free_rows),
     )
 
 
@@ -889,7 +904,7 @@ class DeformationTransfer:
             skip = None if self._rigid is None else self._rigid.in_part
             self.last_replaced[a:b] = _robust_correction(self._robust, XE, self.pairs, f.AtW, R, skip)
         if self._rigid is not None:
-            _rigid_correction(self._rigid, XE, f.AtW, R)
+            _rigid_correction(self._rigid, XE, f.AtW(), R)
         P = None
         if idx.size:
             P = kn.vertex_major(pos[a:b]).reshape(idx.size, 3 * (b - a))
@@ -1141,8 +1156,9 @@ def _robust_correction(setup: _RobustSetup, XE, pairs, AtW, R, skip=None) -> np.
     """Add to R (free rows, columns c·T + t) the change of the right-hand side when each pose's
     flagged source gradients S are replaced by R' (:func:`_robust.robust_poses`): ``AᵀW Δc`` with
     ``Δc`` the rows of the pairs of the flagged faces, their blocks ``(R' − S)ᵀ``; pairs marked in
-    ``skip`` (those of rigid parts, which get their own target) are left alone. Returns the count
-    per pose."""
+    ``skip`` (those of rigid parts, which get their own target) are left alone; ``AtW()`` returns
+    AᵀW on the free rows (CSC), called only for a pose with a flagged face. Returns the count per
+    pose."""
     T = XE.shape[2]
     counts = np.zeros(T, np.int64)
     m_s = setup.F.shape[0]
@@ -1161,7 +1177,7 @@ def _robust_correction(setup: _RobustSetup, XE, pairs, AtW, R, skip=None) -> np.
             continue
         rows = (3 * sel[:, None] + np.arange(3)).ravel()
         D = (Rep - S)[where[pairs[sel, 0]]]
-        R[:, t::T] += AtW[:, rows] @ D.transpose(0, 2, 1).reshape(-1, 3)
+        R[:, t::T] += AtW()[:, rows] @ D.transpose(0, 2, 1).reshape(-1, 3)
     return counts
 
 
