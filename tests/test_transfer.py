@@ -348,3 +348,29 @@ def test_free_rows_of_atw_built_only_when_a_gradient_is_replaced(rng):
     eager = DeformationTransfer(Vs, Fs, Vt, Ft, P)
     eager._factor_for(eager._held).AtW()
     assert np.array_equal(eager.transfer(spiky), out)
+
+
+@pytest.mark.parametrize("two_parts", [False, True])
+def test_placement_operators_are_the_plain_centroid_means(rng, two_parts):
+    """``Mglob`` is the mean of the source centroids of all real pairs and ``Msrc`` that of each
+    component's real pairs, built here by a plain loop over the pairs (one component: the two are
+    the same operator)."""
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    if two_parts:  # a second, disjoint copy of the target, paired like the first
+        Vt, Ft = np.r_[Vt, Vt + 3.0], np.r_[Ft, Ft + Vt.shape[0]]
+        P = np.r_[P, P + [0, Ft.shape[0] // 2]]
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    pl, pairs, label = dt._placement, dt.pairs, dt._label
+    real = pairs[pairs[:, 0] < Fs.shape[0]]
+    glob = np.zeros(Vs.shape[0])
+    for s, _ in real:
+        glob[Fs[s]] += 1.0 / (3 * len(real))
+    assert np.allclose(pl.Mglob.toarray()[0], glob, rtol=0, atol=1e-15)
+    assert np.allclose(pl.Mglob_rest[0], glob @ Vs, rtol=0, atol=1e-14)
+    assert pl.Msrc.shape[0] == dt._n_comp == (2 if two_parts else 1)
+    for c in range(dt._n_comp):
+        mine = real[label[Ft[real[:, 1], 0]] == c]
+        want = np.zeros(Vs.shape[0])
+        for s, _ in mine:
+            want[Fs[s]] += 1.0 / (3 * len(mine))
+        assert np.allclose(pl.Msrc.toarray()[c], want, rtol=0, atol=1e-15)
