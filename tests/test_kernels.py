@@ -97,6 +97,29 @@ def test_pose_major_bit_identical_and_refuses_non_finite(rng, monkeypatch):
     assert not kn.pose_major(Xt, np.empty((T, n, 3)))
 
 
+def test_pose_major_runs_equals_scatter_shift_transpose(rng):
+    """The fused pass equals zeros, scatter by runs, shift and transposition, bit for bit (runs
+    longer than a block, vertices outside every run), and refuses a non-finite entry."""
+    n, T = 700, 5
+    rows = np.r_[np.arange(0, 300), np.arange(310, 500)]  # rows 300-309 are not vertices
+    verts = np.r_[np.arange(2, 302), np.arange(305, 495)]  # vertices 0, 1, 302-304, 495- in no run
+    Y = rng.normal(size=(520, 3 * T))
+    shift = rng.normal(size=3 * T)
+    rn = kn.runs(rows, verts)
+    Xt = np.zeros((n, 3 * T))
+    kn.scatter_rows(Xt, verts, Y, rows, rn)
+    Xt += shift
+    want = np.empty((T, n, 3))
+    assert kn.pose_major(Xt, want)
+    got = np.full((T, n, 3), np.nan)
+    assert kn.pose_major_runs(Y, rn, shift, got)
+    assert np.array_equal(got, want)
+    Y[rows[-1], 2] = np.inf
+    assert not kn.pose_major_runs(Y, rn, shift, got)
+    shift[0] = np.nan
+    assert not kn.pose_major_runs(Y[:0], np.zeros((0, 3), np.int64), shift, got)
+
+
 def test_pipelined_equals_the_plain_loop(rng):
     M = sp.random(40, 40, density=0.2, random_state=1) + sp.eye(40)
     spans = [(0, 3), (3, 5), (5, 9)]

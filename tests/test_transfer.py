@@ -374,3 +374,21 @@ def test_placement_operators_are_the_plain_centroid_means(rng, two_parts):
         for s, _ in mine:
             want[Fs[s]] += 1.0 / (3 * len(mine))
         assert np.allclose(pl.Msrc.toarray()[c], want, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("formulation", ["gradient", "paper"])
+def test_fused_finish_equals_scatter_then_place(rng, monkeypatch, formulation):
+    """On one component with no constraint, the scatter, placement shift and transposition in one
+    pass give exactly what the separate steps give (the paper formulation's solution has rows
+    that are no vertex)."""
+    import deftransfer.transfer as tr
+
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    poses = np.stack([bend(Vs, a) for a in np.linspace(-0.5, 0.5, 5)]) + [0.3, -0.2, 0.1]
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation=formulation)
+    f = dt._factor_for(dt._held)
+    assert dt._n_comp == 1 and f.runs is not None and dt._verts.size == Vt.shape[0]
+    fused = dt.transfer(poses)
+    monkeypatch.setattr(tr, "_FUSED_FINISH", False)
+    assert np.array_equal(fused, dt.transfer(poses))
+    assert np.isfinite(fused).all()

@@ -217,6 +217,34 @@ def pose_major(Xt: np.ndarray, out: np.ndarray) -> bool:
     return True
 
 
+def pose_major_runs(Y: np.ndarray, rn: np.ndarray, shift: np.ndarray, out: np.ndarray) -> bool:
+    """Write the rows of Y (N, 3T) given by the runs ``rn`` of :func:`runs`, plus ``shift`` (3T,),
+    pose-major into ``out`` (T, n, 3), the vertices outside the runs at ``0 + shift``; False if an
+    entry is not finite.
+
+    Equals (bit-identical) ``Xt = np.zeros((n, 3T))``, ``scatter_rows(Xt, ..., rn)``,
+    ``Xt += shift``, ``pose_major(Xt, out)``, without the (n, 3T) intermediate: each block of a run
+    is shifted, checked and transposed while it is in cache.
+    """
+    T, n = out.shape[0], out.shape[1]
+    covered = np.zeros(n, bool)
+    for r0, v0, length in rn:
+        covered[v0 : v0 + length] = True
+        for i in range(0, length, _TRANSPOSE_ROWS):
+            k = min(_TRANSPOSE_ROWS, length - i)
+            blk = Y[r0 + i : r0 + i + k] + shift
+            if not np.isfinite(blk).all():
+                return False
+            out[:, v0 + i : v0 + i + k, :] = blk.reshape(k, 3, T).transpose(2, 0, 1)
+    rest = np.flatnonzero(~covered)
+    if rest.size:
+        blk = np.zeros((rest.size, 3 * T)) + shift
+        if not np.isfinite(blk).all():
+            return False
+        out[:, rest, :] = blk.reshape(rest.size, 3, T).transpose(2, 0, 1)
+    return True
+
+
 def pipelined(spans, prepare, solve, finish) -> None:
     """``for s in spans: finish(s, prepare(s), solve(prepare(s)))`` with each solve on a thread.
 

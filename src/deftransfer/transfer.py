@@ -71,6 +71,8 @@ _CHUNK_BYTES = 64 * 2**20
 _PIPELINE_POSES = 16
 #: Overlap chunks only on systems up to this many unknowns (docs/performance.md has the measurements).
 _PIPELINE_MAX_UNKNOWNS = 50_000
+#: One pass for the scatter, placement shift and transposition of a batch where that applies.
+_FUSED_FINISH = True
 
 
 @dataclass(frozen=True)
@@ -194,6 +196,7 @@ class _Factor(NamedTuple):
     y_verts: np.ndarray  # ... and which vertices they are
     runs: np.ndarray | None  # the same as (first row, first vertex, length) runs, if there are few
     AtW: _FreeRows | None  # AᵀW of all pairs on the free rows, built on first use (changed targets)
+    Mtgt_y: sp.csr_matrix | None = None  # the placement's Mtgt on the rows of the solution (y_rows)
 
 
 class _FreeRows:
@@ -563,6 +566,15 @@ def _factor(system, label, n_comp, anchors, fixed_verts, backend) -> _Factor:
     )
 
 
+def _on_rows(M: sp.csr_matrix, verts: np.ndarray, rows: np.ndarray, B: sp.csr_matrix) -> sp.csr_matrix:
+    """M (C, n_t) on the solution's rows: column ``rows[j]`` of the result (C, rows of B) is column
+    ``verts[j]`` of M (``verts`` and ``rows`` both increasing, so each row keeps its entry order);
+    ``M_y @ Y`` is ``M @ Xt`` for Xt the solution Y scattered to the vertices, zero elsewhere."""
+    Mv = M[:, verts].tocsr()
+    Mv.sort_indices()
+    return sp.csr_matrix((Mv.data, rows[Mv.indices], Mv.indptr), shape=(M.shape[0], B.shape[0]))
+
+
 def _chunk_poses(n_t: int, n_unknowns: int) -> int:
     """Poses per chunk that keep a chunk's right-hand sides within ``_CHUNK_BYTES`` (at least one)."""
     return max(1, _CHUNK_BYTES // (24 * max(n_t, n_unknowns)))
@@ -800,6 +812,7 @@ class DeformationTransfer:
             fixed_verts,
             self._backend_request,
         )
+        entry = entry._replace(Mtgt_y=_on_rows(self._placement.Mtgt, entry.y_verts, entry.y_rows, entry.B))
         self._factors[key] = entry
         if len(self._factors) > _FACTOR_CACHE_SIZE:
             self._factors.popitem(last=False)
@@ -920,6 +933,23 @@ class DeformationTransfer:
         n_t, n_s = self.V_tgt.shape[0], self.V_src.shape[0]
         T = XE.shape[2]
         pl = self._placement
+        if (
+            _FUSED_FINISH
+            and not idx.size
+            and f.runs is not None
+            and self._n_comp == 1
+            and self._verts.size == n_t
+        ):
+            # One component, every vertex solved or an anchor: scatter, shift and transposition in one pass.
+            Xsm = XE[:n_s].reshape(n_s, 3 * T)
+            d_src = pl.Msrc @ Xsm - np.repeat(pl.Msrc_rest, T, axis=1)
+            shift = d_src - (f.Mtgt_y @ Y - np.repeat(pl.Mtgt_rest, T, axis=1))
+            a, b = span
+            if not kn.pose_major_runs(Y, f.runs, shift[0], out[a:b]):
+                raise FloatingPointError(
+                    "the transfer produced non-finite coordinates; refusing to return them"
+                )
+            return
         Xt = np.zeros((n_t, 3 * T))  # anchors stay at 0 until placed
         kn.scatter_rows(Xt, f.y_verts, Y, f.y_rows, f.runs)
         if idx.size:
