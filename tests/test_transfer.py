@@ -324,3 +324,71 @@ def test_unmatched_set_depths_equal_the_whole_graph_search():
     want = np.array([d[lab == lab[i]].max() - d[lab == lab[i]].min() for i in range(faces.size)])
     assert faces.size > 100 and want.max() > 0.1 * geo.bounding_box_diagonal(V)  # a region and gaps
     assert np.array_equal(got, want)
+
+
+def test_free_rows_of_atw_built_only_when_a_gradient_is_replaced(rng):
+    """AᵀW on the free rows (what a replaced source gradient changes the right-hand side by) is built
+    on the first pose with a flagged face, equals ``AtW[free].tocsc()`` exactly, and the transfer
+    is the same whether it was built before or during the batch."""
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    clean = np.stack([bend(Vs, a) for a in (0.2, -0.3)])
+    spiky = clean.copy()
+    spiky[1, 5] += 5.0  # one vertex far out: its faces are flagged and replaced
+    lazy = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    holder = lazy._factor_for(lazy._held).AtW
+    lazy.transfer(clean)
+    assert lazy.last_replaced.sum() == 0 and holder._csc is None
+    out = lazy.transfer(spiky)
+    assert lazy.last_replaced[1] > 0 and holder._csc is not None
+    want = lazy.system.AtW[lazy.system.free].tocsc()
+    got = holder()
+    assert got.shape == want.shape
+    for name in ("indptr", "indices", "data"):
+        assert np.array_equal(getattr(got, name), getattr(want, name))
+    eager = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    eager._factor_for(eager._held).AtW()
+    assert np.array_equal(eager.transfer(spiky), out)
+
+
+@pytest.mark.parametrize("two_parts", [False, True])
+def test_placement_operators_are_the_plain_centroid_means(rng, two_parts):
+    """``Mglob`` is the mean of the source centroids of all real pairs and ``Msrc`` that of each
+    component's real pairs, built here by a plain loop over the pairs (one component: the two are
+    the same operator)."""
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    if two_parts:  # a second, disjoint copy of the target, paired like the first
+        Vt, Ft = np.r_[Vt, Vt + 3.0], np.r_[Ft, Ft + Vt.shape[0]]
+        P = np.r_[P, P + [0, Ft.shape[0] // 2]]
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P)
+    pl, pairs, label = dt._placement, dt.pairs, dt._label
+    real = pairs[pairs[:, 0] < Fs.shape[0]]
+    glob = np.zeros(Vs.shape[0])
+    for s, _ in real:
+        glob[Fs[s]] += 1.0 / (3 * len(real))
+    assert np.allclose(pl.Mglob.toarray()[0], glob, rtol=0, atol=1e-15)
+    assert np.allclose(pl.Mglob_rest[0], glob @ Vs, rtol=0, atol=1e-14)
+    assert pl.Msrc.shape[0] == dt._n_comp == (2 if two_parts else 1)
+    for c in range(dt._n_comp):
+        mine = real[label[Ft[real[:, 1], 0]] == c]
+        want = np.zeros(Vs.shape[0])
+        for s, _ in mine:
+            want[Fs[s]] += 1.0 / (3 * len(mine))
+        assert np.allclose(pl.Msrc.toarray()[c], want, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("formulation", ["gradient", "paper"])
+def test_fused_finish_equals_scatter_then_place(rng, monkeypatch, formulation):
+    """On one component with no constraint, the scatter, placement shift and transposition in one
+    pass give exactly what the separate steps give (the paper formulation's solution has rows
+    that are no vertex)."""
+    import deftransfer.transfer as tr
+
+    Vs, Fs, Vt, Ft, P = sphere_to_blob(rng)
+    poses = np.stack([bend(Vs, a) for a in np.linspace(-0.5, 0.5, 5)]) + [0.3, -0.2, 0.1]
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, formulation=formulation)
+    f = dt._factor_for(dt._held)
+    assert dt._n_comp == 1 and f.runs is not None and dt._verts.size == Vt.shape[0]
+    fused = dt.transfer(poses)
+    monkeypatch.setattr(tr, "_FUSED_FINISH", False)
+    assert np.array_equal(fused, dt.transfer(poses))
+    assert np.isfinite(fused).all()

@@ -71,6 +71,8 @@ _CHUNK_BYTES = 64 * 2**20
 _PIPELINE_POSES = 16
 #: Overlap chunks only on systems up to this many unknowns (docs/performance.md has the measurements).
 _PIPELINE_MAX_UNKNOWNS = 50_000
+#: One pass for the scatter, placement shift and transposition of a batch where that applies.
+_FUSED_FINISH = True
 
 
 @dataclass(frozen=True)
@@ -193,7 +195,23 @@ class _Factor(NamedTuple):
     y_rows: np.ndarray  # rows of the solution that are target vertices ...
     y_verts: np.ndarray  # ... and which vertices they are
     runs: np.ndarray | None  # the same as (first row, first vertex, length) runs, if there are few
-    AtW: sp.csc_matrix | None  # AᵀW of all pairs, restricted to the free rows (changed targets)
+    AtW: _FreeRows | None  # AᵀW of all pairs on the free rows, built on first use (changed targets)
+    Mtgt_y: sp.csr_matrix | None = None  # the placement's Mtgt on the rows of the solution (y_rows)
+
+
+class _FreeRows:
+    """The rows ``free_rows`` of a CSR matrix as a CSC matrix, ``M[free_rows].tocsc()``, built on the
+    first call and kept: only a batch whose source gradients are replaced (robust check, rigid
+    parts) needs it, so a setup whose batches replace none never builds it."""
+
+    def __init__(self, M: sp.csr_matrix, free_rows: np.ndarray):
+        self._M, self._rows, self._csc = M, free_rows, None
+
+    def __call__(self) -> sp.csc_matrix:
+        if self._csc is None:
+            self._csc = self._M[self._rows].tocsc()
+            self._M = self._rows = None
+        return self._csc
 
 
 # -- setup, step by step ---------------------------------------------------------------------------
@@ -452,7 +470,7 @@ def _assemble(
     if ident.size:  # the target of such a pair is the identity: c0 = I on its three rows
         c0 = np.zeros((3 * k, 3))
         c0[(3 * ident[:, None] + np.arange(3)).ravel(), np.tile(np.arange(3), ident.size)] = 1.0
-        b0 = _scale_columns(At, sw) @ c0
+        b0 = AtW @ c0
     return TransferSystem(K, B, b0, unknowns, np.zeros(0, np.int64), AtW)
 
 
@@ -497,6 +515,8 @@ def _placement(V_src, F_src, V_tgt, F_tgt, P, label, n_comp) -> _Placement:
         vals = np.r_[vals, glob_vals]
         colsv = np.r_[colsv, F_src[sr].ravel()]
     Ms = _summed(rows, colsv, vals, (C, n_s))
+    if C == 1 and sr.size:  # one component with real pairs: its mean is the global one, entry for entry
+        return _Placement(Ms, Mt, Ms, Ms @ V_src, Mt @ V_tgt, Ms @ V_src)
     Mg = _summed(np.zeros(3 * sr.size, np.int64), F_src[sr].ravel(), glob_vals, (1, n_s))
     return _Placement(Ms, Mt, Mg, Ms @ V_src, Mt @ V_tgt, Mg @ V_src)
 
@@ -542,8 +562,17 @@ def _factor(system, label, n_comp, anchors, fixed_verts, backend) -> _Factor:
         y_rows,
         y_verts,
         kn.runs(y_rows, y_verts),
-        None if system.AtW is None else system.AtW[free_rows].tocsc(),
+        None if system.AtW is None else _FreeRows(system.AtW, free_rows),
     )
+
+
+def _on_rows(M: sp.csr_matrix, verts: np.ndarray, rows: np.ndarray, B: sp.csr_matrix) -> sp.csr_matrix:
+    """M (C, n_t) on the solution's rows: column ``rows[j]`` of the result (C, rows of B) is column
+    ``verts[j]`` of M (``verts`` and ``rows`` both increasing, so each row keeps its entry order);
+    ``M_y @ Y`` is ``M @ Xt`` for Xt the solution Y scattered to the vertices, zero elsewhere."""
+    Mv = M[:, verts].tocsr()
+    Mv.sort_indices()
+    return sp.csr_matrix((Mv.data, rows[Mv.indices], Mv.indptr), shape=(M.shape[0], B.shape[0]))
 
 
 def _chunk_poses(n_t: int, n_unknowns: int) -> int:
@@ -783,6 +812,7 @@ class DeformationTransfer:
             fixed_verts,
             self._backend_request,
         )
+        entry = entry._replace(Mtgt_y=_on_rows(self._placement.Mtgt, entry.y_verts, entry.y_rows, entry.B))
         self._factors[key] = entry
         if len(self._factors) > _FACTOR_CACHE_SIZE:
             self._factors.popitem(last=False)
@@ -889,7 +919,7 @@ class DeformationTransfer:
             skip = None if self._rigid is None else self._rigid.in_part
             self.last_replaced[a:b] = _robust_correction(self._robust, XE, self.pairs, f.AtW, R, skip)
         if self._rigid is not None:
-            _rigid_correction(self._rigid, XE, f.AtW, R)
+            _rigid_correction(self._rigid, XE, f.AtW(), R)
         P = None
         if idx.size:
             P = kn.vertex_major(pos[a:b]).reshape(idx.size, 3 * (b - a))
@@ -903,6 +933,23 @@ class DeformationTransfer:
         n_t, n_s = self.V_tgt.shape[0], self.V_src.shape[0]
         T = XE.shape[2]
         pl = self._placement
+        if (
+            _FUSED_FINISH
+            and not idx.size
+            and f.runs is not None
+            and self._n_comp == 1
+            and self._verts.size == n_t
+        ):
+            # One component, every vertex solved or an anchor: scatter, shift and transposition in one pass.
+            Xsm = XE[:n_s].reshape(n_s, 3 * T)
+            d_src = pl.Msrc @ Xsm - np.repeat(pl.Msrc_rest, T, axis=1)
+            shift = d_src - (f.Mtgt_y @ Y - np.repeat(pl.Mtgt_rest, T, axis=1))
+            a, b = span
+            if not kn.pose_major_runs(Y, f.runs, shift[0], out[a:b]):
+                raise FloatingPointError(
+                    "the transfer produced non-finite coordinates; refusing to return them"
+                )
+            return
         Xt = np.zeros((n_t, 3 * T))  # anchors stay at 0 until placed
         kn.scatter_rows(Xt, f.y_verts, Y, f.y_rows, f.runs)
         if idx.size:
@@ -1141,8 +1188,9 @@ def _robust_correction(setup: _RobustSetup, XE, pairs, AtW, R, skip=None) -> np.
     """Add to R (free rows, columns c·T + t) the change of the right-hand side when each pose's
     flagged source gradients S are replaced by R' (:func:`_robust.robust_poses`): ``AᵀW Δc`` with
     ``Δc`` the rows of the pairs of the flagged faces, their blocks ``(R' − S)ᵀ``; pairs marked in
-    ``skip`` (those of rigid parts, which get their own target) are left alone. Returns the count
-    per pose."""
+    ``skip`` (those of rigid parts, which get their own target) are left alone; ``AtW()`` returns
+    AᵀW on the free rows (CSC), called only for a pose with a flagged face. Returns the count per
+    pose."""
     T = XE.shape[2]
     counts = np.zeros(T, np.int64)
     m_s = setup.F.shape[0]
@@ -1161,7 +1209,7 @@ def _robust_correction(setup: _RobustSetup, XE, pairs, AtW, R, skip=None) -> np.
             continue
         rows = (3 * sel[:, None] + np.arange(3)).ravel()
         D = (Rep - S)[where[pairs[sel, 0]]]
-        R[:, t::T] += AtW[:, rows] @ D.transpose(0, 2, 1).reshape(-1, 3)
+        R[:, t::T] += AtW()[:, rows] @ D.transpose(0, 2, 1).reshape(-1, 3)
     return counts
 
 
