@@ -54,9 +54,9 @@ from ._checks import check_coordinate_range
 from .errors import DeftransferError, InputError, MissingDependencyError
 from .io import MESH_EXTENSIONS
 from .io.npzseq import check_names
+from .io.poses import check_same_mesh
 from .io.sequences import (
     SEQUENCE_EXTENSIONS,
-    SequenceHeader,
     is_sequence_file,
     read_sequence_frames,
     read_sequence_header,
@@ -335,7 +335,11 @@ def _job_inputs(paths: list[Path], corr_path: str, cache: dict) -> dict:
             names.append(p.stem)
             continue
         head = read_sequence_header(p)
-        _check_against_source(p, head, _cached_correspondence(corr_path, cache))
+        src = _cached_correspondence(corr_path, cache)
+        check_same_mesh(
+            str(p), head.n_vertices, head.F, len(src.V_src), src.F_src, "correspondence's source mesh",
+            "vertices per frame",
+        )  # fmt: skip
         st = os.stat(p)
         poses += [str(p)] * head.n_frames
         frames += range(head.n_frames)
@@ -385,26 +389,6 @@ def _cached_correspondence(path: str, cache: dict):
     if key not in cache:
         cache[key] = load_correspondence(path)
     return cache[key]
-
-
-def _check_against_source(path: Path, head: SequenceHeader, corr) -> None:
-    """A sequence's vertex count and faces must be the correspondence's source mesh's."""
-    n, F = corr.V_src.shape[0], corr.F_src
-    if head.n_vertices != n:
-        raise InputError(
-            f"{path} has {head.n_vertices} vertices per frame but the correspondence's source mesh has {n}"
-        )
-    if head.F.shape != F.shape:
-        raise InputError(
-            f"{path} has {head.F.shape[0]} faces but the correspondence's source mesh has {F.shape[0]}"
-        )
-    diff = (head.F != F).any(axis=1)
-    if diff.any():
-        k = int(np.argmax(diff))
-        raise InputError(
-            f"{path}: face {k} is {tuple(head.F[k].tolist())} but the correspondence's source mesh has "
-            f"{tuple(F[k].tolist())}"
-        )
 
 
 def _read_frames(path: str, start: int, stop: int, corr, stamp: tuple[int, int] | None) -> np.ndarray:

@@ -62,16 +62,7 @@ def read_poses(
     for t, p in enumerate(paths):
         shown = os.fspath(p)
         V, F = read_mesh(p, polygons=polygons)
-        if V.shape[0] != n:
-            raise InputError(f"{shown} has {V.shape[0]} vertices but the {ref} has {n}")
-        if F.shape[0] != F_rest.shape[0]:
-            raise InputError(f"{shown} has {F.shape[0]} faces but the {ref} has {F_rest.shape[0]}")
-        diff = (F != F_rest).any(axis=1)
-        if diff.any():
-            i = int(np.argmax(diff))
-            raise InputError(
-                f"{shown}: face {i} is {tuple(F[i].tolist())} but the {ref} has {tuple(F_rest[i].tolist())}"
-            )
+        check_same_mesh(shown, V.shape[0], F, n, F_rest, ref)
         out[t] = V
     return out
 
@@ -125,3 +116,24 @@ def expand_pose_args(args: Sequence[PathLike]) -> list[Path]:
             seen[key] = s
             out.append(Path(f))
     return out
+
+
+def check_same_mesh(
+    shown: str, n: int, F: np.ndarray, n_rest: int, F_rest: np.ndarray, ref: str, unit: str = "vertices"
+) -> None:
+    """Raise :class:`InputError` unless a pose (or a sequence's frames) has the rest mesh's vertex
+    count and the very same faces, in order.
+
+    ``shown`` names the file, ``ref`` the rest mesh in the messages (``"source rest pose"``),
+    ``unit`` the vertex count's unit (``"vertices per frame"`` for a sequence).
+    """
+    if n != n_rest:
+        raise InputError(f"{shown} has {n} {unit} but the {ref} has {n_rest}")
+    if F.shape[0] != F_rest.shape[0]:
+        raise InputError(f"{shown} has {F.shape[0]} faces but the {ref} has {F_rest.shape[0]}")
+    diff = (F != F_rest).any(axis=1)
+    if diff.any():
+        i = int(np.argmax(diff))
+        raise InputError(
+            f"{shown}: face {i} is {tuple(F[i].tolist())} but the {ref} has {tuple(F_rest[i].tolist())}"
+        )

@@ -29,7 +29,7 @@ from . import gltf, npzseq, usd
 from ._dispatch import MESH_EXTENSIONS, read_mesh, write_mesh
 from .gltf import GLTF_EXTENSIONS, read_gltf_blendshapes, write_gltf_blendshapes
 from .npzseq import SequenceHeader, check_names, read_npz_sequence, write_npz_sequence
-from .poses import _natural_key, read_poses
+from .poses import _natural_key, check_same_mesh, read_poses
 from .usd import (
     DEFAULT_SPARSE_TOL,
     USD_EXTENSIONS,
@@ -167,16 +167,7 @@ def read_sequence_with_info(
     V_rest, F_rest = as_mesh(V_rest, F_rest, ref)
     shown = os.fspath(path)
     X, F, frame_names, info = load_sequence(shown)
-    if X.shape[1] != V_rest.shape[0]:
-        raise InputError(f"{shown} has {X.shape[1]} vertices per frame but the {ref} has {V_rest.shape[0]}")
-    if F.shape != F_rest.shape:
-        raise InputError(f"{shown} has {F.shape[0]} faces but the {ref} has {F_rest.shape[0]}")
-    diff = (F != F_rest).any(axis=1)
-    if diff.any():
-        i = int(np.argmax(diff))
-        raise InputError(
-            f"{shown}: face {i} is {tuple(F[i].tolist())} but the {ref} has {tuple(F_rest[i].tolist())}"
-        )
+    check_same_mesh(shown, X.shape[1], F, V_rest.shape[0], F_rest, ref, "vertices per frame")
     return X, frame_names, info
 
 
