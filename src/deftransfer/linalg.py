@@ -8,7 +8,10 @@ Backends, each optional but scipy:
   systems, supernodal for the correspondence's denser one). Its symbolic analysis is kept, so that
   :meth:`CholeskyFactor.refactor` with the same pattern redoes only the numeric factorization; all
   right-hand sides go to one solve, through blocked transpositions into and out of CHOLMOD's
-  column-major layout. The fastest factorization and back-substitution measured here.
+  column-major layout. A simplicial factor is solved instead by the compiled kernel of
+  :mod:`deftransfer._native` where it builds: the same factor, copied once after each
+  factorization, each step of the two sweeps on a whole row of the C-ordered block (about twice
+  CHOLMOD's own rate on the camel). The fastest factorization and back-substitution measured here.
 * ``"cholespy"``: CHOLMOD through cholespy (simplicial, from scratch on every factorization); the
   default when cvxopt's CHOLMOD is missing.
 * ``"igl"``: libigl's ``min_quad_with_fixed`` (Eigen's simplicial Cholesky), precomputed once and
@@ -33,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from . import _native
 from .errors import InputError, NotPositiveDefiniteError
 
 __all__ = [
@@ -64,6 +68,7 @@ _OFF_PRINT = 144  # int Common->print
 _OFF_MINOR = 8  # size_t L->minor (= n unless the factorization stopped at a non-positive pivot)
 _OFF_COLCOUNT, _OFF_NSUPER, _OFF_XSIZE = 24, 104, 120  # int *L->ColCount, size_t L->nsuper, L->xsize
 _OFF_NZMAX, _OFF_IS_SUPER = 40, 184  # size_t L->nzmax (simplicial entries), int L->is_super
+_OFF_PERM, _OFF_P, _OFF_I, _OFF_X, _OFF_NZ, _OFF_IS_LL = 16, 48, 56, 64, 80, 180  # simplicial arrays, is_ll
 _CHOLMOD_AUTO, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 1, 0, 1, 0, 0
 #: Rows per block of the transpositions into and out of CHOLMOD's column-major layout.
 _TRANSPOSE_ROWS = 512
@@ -258,6 +263,7 @@ class _CholmodFactor:
         self._L = ctypes.c_void_p()
         self._finalizer = weakref.finalize(self, _free_cholmod, self._L, self._slots)
         self._pattern = None
+        self._simplicial = None
         if len(self._slots) > 1:
             _solve_pool().submit(int)  # the solve thread starts now, not in the first solve
 
@@ -300,6 +306,34 @@ class _CholmodFactor:
             raise NotPositiveDefiniteError(f"system matrix is not positive definite (column {minor})")
         if not ok:
             raise MemoryError("CHOLMOD's numeric factorization failed (out of memory)")
+        self._simplicial = self._simplicial_copy()
+
+    def _simplicial_copy(self):
+        """``(Lp, Li, Lx, perm)`` of a simplicial LLᵀ factor for the compiled solve: L packed as CSC
+        (int32, float64) and the ordering, copied into numpy arrays (so that a solve in flight keeps
+        them through a refactor); None for a supernodal factor or without the compiled kernels."""
+        L = self._L.value
+        if ctypes.c_int.from_address(L + _OFF_IS_SUPER).value or not _native.enabled():
+            return None
+        if not ctypes.c_int.from_address(L + _OFF_IS_LL).value:  # pragma: no cover - final_ll is set
+            return None
+        n, nzmax = self.n, ctypes.c_size_t.from_address(L + _OFF_NZMAX).value
+
+        def arr(off, ctype, count, dtype):
+            addr = ctypes.c_void_p.from_address(L + off).value
+            return np.frombuffer((ctype * count).from_address(addr), dtype)
+
+        i32 = ctypes.c_int
+        p, nz = arr(_OFF_P, i32, n + 1, np.int32), arr(_OFF_NZ, i32, n, np.int32)
+        Li, Lx = arr(_OFF_I, i32, nzmax, np.int32), arr(_OFF_X, ctypes.c_double, nzmax, np.float64)
+        Lp = np.zeros(n + 1, np.int32)
+        np.cumsum(nz, out=Lp[1:])
+        if np.array_equal(p[:n], Lp[:n]):  # packed already (columns in order, no gaps)
+            Li, Lx = Li[: Lp[n]].copy(), Lx[: Lp[n]].copy()
+        else:
+            take = np.repeat(p[:n].astype(np.int64) - Lp[:n], nz) + np.arange(Lp[n])
+            Li, Lx = Li[take], Lx[take]
+        return Lp, Li, Lx, arr(_OFF_PERM, i32, n, np.int32).copy()
 
     def structure(self) -> dict:
         """``nnz_L`` (entries of L: the column counts of the analysis), ``supernodal`` (the kind of
@@ -321,21 +355,41 @@ class _CholmodFactor:
 
     def spans(self, k: int) -> list:
         """The column ranges a solve of k columns is split into: two (the first a multiple of four
-        columns) for a simplicial factor when there are two workspaces and at least
+        columns, of eight for the compiled solve) for a simplicial factor when there are two workspaces and at least
         ``_SPLIT_ENTRIES`` entries, else one. A supernodal factor is not split: each half would
         stream the whole factor, and its dense kernels gain from more columns."""
         small = k < 2 * _SPLIT_MIN_COLUMNS or self.n * k < _SPLIT_ENTRIES
         if len(self._slots) < 2 or small or ctypes.c_int.from_address(self._L.value + _OFF_IS_SUPER).value:
             return [(0, k)]
-        h = 4 * ((k + 7) // 8)
+        h = 8 * ((k + 15) // 16) if self._simplicial is not None else 4 * ((k + 7) // 8)
         return [(0, h), (h, k)]
 
     def solve(self, B: np.ndarray, split: bool = True) -> np.ndarray:
         """X with K X = B, B (n, k) float64; the columns in one or two blocks (:meth:`spans`; one
-        block if not ``split``)."""
+        block if not ``split``). A simplicial factor is solved by the compiled kernel
+        (:func:`_native.kernels`, on B's rows as they are) when it is available, else by CHOLMOD."""
         n, k = B.shape
         X = np.empty((n, k))
         spans = (self.spans(k) if split else [(0, k)]) if k else []
+        simp = self._simplicial
+        kern = _native.kernels() if simp is not None else None
+        if kern is not None:
+            Lp, Li, Lx, perm = simp
+
+            def block(a, b):  # the permutation as two numpy copies, the solve in place between them
+                Y = B[perm, a:b]
+                kern.solve(Lp, Li, Lx, Y)
+                X[perm, a:b] = Y
+
+            if len(spans) == 2:
+                fut = _solve_pool().submit(block, *spans[1])
+                try:
+                    block(*spans[0])
+                finally:
+                    fut.result()
+            elif spans:
+                block(0, k)
+            return X
         if len(spans) == 2:
             fut = _solve_pool().submit(self._solve_block, self._slots[1], B, X, *spans[1])
             try:

@@ -1,0 +1,135 @@
+/* Compiled kernels of the transfer's per-pose work; see _native.py (which builds this file once per
+ * machine and calls it through ctypes) for what each computes and the numpy path it replaces.
+ *
+ * Layouts: a batch of T poses is vertex-major, (n, 3, T), so that the (n, 3T) matrix of the sparse
+ * products and of the back-substitution has column c*T + t for coordinate c of pose t. Every array
+ * is C-ordered; the Python side checks shapes, types and contiguity before each call.
+ *
+ * Compiled with -ffp-contract=off: no fused multiply-adds, so that stack, spmm and finish give the
+ * same bits as the numpy operations they replace (same operations, same order).
+ */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+
+#define TINY 0x1p-900
+#define HUGE_N2 0x1p900
+
+/* XE[v, c, t] = X[t, v, c] for v in [v0, v1); for faces f in [f0, f1) the fourth-vertex offsets
+ * XE[n + f, :, t] = c / sqrt(|c|), c = (x2 - x1) x (x3 - x1), 0 where |c| = 0. Returns how many
+ * (face, pose) with c != 0 have |c|^2 outside [2^-900, 2^900] or not finite: the caller then redoes
+ * the offsets on rescaled edges. */
+int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, double *XE,
+                 int64_t v0, int64_t v1, int64_t f0, int64_t f1)
+{
+    for (int64_t v = v0; v < v1; v++)
+        for (int64_t c = 0; c < 3; c++) {
+            double *dst = XE + (v * 3 + c) * T;
+            for (int64_t t = 0; t < T; t++) dst[t] = X[(t * n + v) * 3 + c];
+        }
+    int64_t bad = 0;
+    for (int64_t f = f0; f < f1; f++) {
+        const int64_t a = F[3 * f], b = F[3 * f + 1], d = F[3 * f + 2];
+        double *e = XE + (n + f) * 3 * T;
+        for (int64_t t = 0; t < T; t++) {
+            const double *P = X + t * n * 3;
+            const double ax = P[3 * a], ay = P[3 * a + 1], az = P[3 * a + 2];
+            const double x1 = P[3 * b] - ax, y1 = P[3 * b + 1] - ay, z1 = P[3 * b + 2] - az;
+            const double x2 = P[3 * d] - ax, y2 = P[3 * d + 1] - ay, z2 = P[3 * d + 2] - az;
+            const double cx = y1 * z2 - z1 * y2;
+            const double cy = z1 * x2 - x1 * z2;
+            const double cz = x1 * y2 - y1 * x2;
+            const double n2 = cx * cx + cy * cy + cz * cz;
+            if (!(n2 >= TINY && n2 <= HUGE_N2) && !(cx == 0.0 && cy == 0.0 && cz == 0.0)) bad++;
+            const double norm = sqrt(sqrt(n2));
+            const double s = norm > 0 ? 1.0 / norm : 0.0;
+            e[t] = cx * s;
+            e[T + t] = cy * s;
+            e[2 * T + t] = cz * s;
+        }
+    }
+    return bad;
+}
+
+/* Rows [r0, r1) of R = M XE + b0 (x) 1_T: R[r, c*T + t] = sum_q M[r, q] XE[q, c*T + t] (in the
+ * order of the row's entries, as scipy's CSR product sums them), then + b0[r, c] where b0[r, c] != 0.
+ * M in CSR (indptr, indices, data); XE (N, k), R (rows, k), k = 3T, b0 (rows, 3). */
+void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, const double *XE,
+             int64_t k, const double *b0, double *R, int64_t r0, int64_t r1)
+{
+    const int64_t T = k / 3;
+    for (int64_t r = r0; r < r1; r++) {
+        double *restrict out = R + r * k;
+        for (int64_t c = 0; c < k; c++) out[c] = 0.0;
+        for (int64_t q = indptr[r]; q < indptr[r + 1]; q++) {
+            const double m = data[q];
+            const double *restrict x = XE + indices[q] * k;
+            for (int64_t c = 0; c < k; c++) out[c] += m * x[c];
+        }
+        for (int64_t c = 0; c < 3; c++) {
+            const double b = b0[3 * r + c];
+            if (b != 0.0)
+                for (int64_t t = 0; t < T; t++) out[c * T + t] += b;
+        }
+    }
+}
+
+/* Y <- (L L^T)^-1 Y in place, Y (n, k), for a simplicial factor L in packed CSC (column j in
+ * Lp[j] .. Lp[j + 1] - 1, its diagonal first): forward L y = b column by column (y_j = b_j / L_jj,
+ * then b_i -= L_ij y_j below it), back L^T z = y row by row (z_j = (y_j - sum_i L_ij z_i) / L_jj),
+ * each step on a whole row of k columns. Returns -1 if the work row cannot be allocated. */
+int dt_solve(const int32_t *Lp, const int32_t *Li, const double *Lx, int64_t n, double *Y, int64_t k)
+{
+    double *restrict tj = malloc((size_t)(k > 0 ? k : 1) * sizeof(double));
+    if (!tj) return -1;
+    for (int64_t j = 0; j < n; j++) {
+        double *restrict yj = Y + j * k;
+        const double d = 1.0 / Lx[Lp[j]];
+        for (int64_t c = 0; c < k; c++) {
+            tj[c] = yj[c] * d;
+            yj[c] = tj[c];
+        }
+        for (int32_t q = Lp[j] + 1; q < Lp[j + 1]; q++) {
+            double *restrict yi = Y + (int64_t)Li[q] * k;
+            const double l = Lx[q];
+            for (int64_t c = 0; c < k; c++) yi[c] -= l * tj[c];
+        }
+    }
+    for (int64_t j = n - 1; j >= 0; j--) {
+        double *restrict yj = Y + j * k;
+        for (int64_t c = 0; c < k; c++) tj[c] = yj[c];
+        for (int32_t q = Lp[j] + 1; q < Lp[j + 1]; q++) {
+            const double *restrict yi = Y + (int64_t)Li[q] * k;
+            const double l = Lx[q];
+            for (int64_t c = 0; c < k; c++) tj[c] -= l * yi[c];
+        }
+        const double d = 1.0 / Lx[Lp[j]];
+        for (int64_t c = 0; c < k; c++) yj[c] = tj[c] * d;
+    }
+    free(tj);
+    return 0;
+}
+
+/* out[t, v, c] = y + shift[comp[v], c*T + t] for out (T, n, 3) and vertices with comp[v] >= 0 (the
+ * others are left as they are), y the solution Y[vrow[v], c*T + t] where vrow[v] >= 0, else the
+ * constrained position P[prow[v], c*T + t] where prow[v] >= 0, else 0. Returns 0 if an entry written
+ * is not finite, else 1. */
+int dt_finish(const double *Y, const int64_t *vrow, const double *P, const int64_t *prow,
+              const int64_t *comp, const double *shift, double *out, int64_t T, int64_t n)
+{
+    const int64_t k = 3 * T;
+    int ok = 1;
+    for (int64_t v = 0; v < n; v++) {
+        const int64_t g = comp[v];
+        if (g < 0) continue;
+        const double *s = shift + g * k;
+        const double *y = vrow[v] >= 0 ? Y + vrow[v] * k : (prow[v] >= 0 ? P + prow[v] * k : 0);
+        for (int64_t c = 0; c < 3; c++)
+            for (int64_t t = 0; t < T; t++) {
+                const double val = (y ? y[c * T + t] : 0.0) + s[c * T + t];
+                ok &= isfinite(val) ? 1 : 0;
+                out[(t * n + v) * 3 + c] = val;
+            }
+    }
+    return ok;
+}

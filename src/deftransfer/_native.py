@@ -1,0 +1,220 @@
+"""Compiled kernels of the transfer's per-pose work (C, through ctypes), used where a C compiler is.
+
+``_native.c`` (beside this file) holds four loops: the stacked source poses with their
+fourth-vertex offsets (:meth:`DeformationTransfer._stacked`), the right-hand side's sparse product
+(:func:`transfer._rhs`), the back-substitution of a simplicial Cholesky factor on a C-ordered block
+(:meth:`linalg.CholeskyFactor.solve`) and the scatter, placement and transposition of the solution
+(:meth:`DeformationTransfer._finish`). Each computes what the numpy (or CHOLMOD) path computes —
+stack, spmm and finish bit for bit (the same operations in the same order, no fused multiply-adds),
+the solve to round-off — and releases the GIL, so that two threads can run two chunks of poses at
+once. tests/test_native.py checks each against its numpy path; docs/performance.md has what they
+save.
+
+The file is compiled once per machine (``cc -O3 -march=native``, the compiler that built Python)
+into a cache directory, ``$DEFTRANSFER_CACHE_DIR`` or ``$XDG_CACHE_HOME/deftransfer`` (default
+``~/.cache/deftransfer``), under a name that hashes the source, the flags and the CPU, and loaded
+from there (about a millisecond) by every later process. Without a compiler, or with
+``DEFTRANSFER_NATIVE=0``, :func:`kernels` returns None and the numpy and CHOLMOD paths run; why is
+in :data:`load_error`.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shlex
+import subprocess
+import sysconfig
+import tempfile
+import threading
+import types
+from pathlib import Path
+
+import numpy as np
+
+#: Set ``DEFTRANSFER_NATIVE=0`` to run the numpy / CHOLMOD paths even where the kernels build.
+ENV = "DEFTRANSFER_NATIVE"
+#: Where the compiled library is kept (default: ``$XDG_CACHE_HOME/deftransfer``).
+CACHE_ENV = "DEFTRANSFER_CACHE_DIR"
+
+_SOURCE = Path(__file__).with_name("_native.c")
+_FLAGS = ("-O3", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno")
+_ARCH = ("-march=native",)  # dropped if the compiler refuses it
+_BUILD_TIMEOUT_S = 120
+
+_KERNELS = None
+_FAILED = False
+_LOCK = threading.Lock()
+#: Why the kernels are not available (None if they are, or were not tried yet).
+load_error: str | None = None
+
+
+def enabled() -> bool:
+    """False when ``DEFTRANSFER_NATIVE=0`` or the kernels failed to build in this process."""
+    return not _FAILED and os.environ.get(ENV, "1").strip() != "0"
+
+
+def kernels():
+    """The kernels (a namespace of the four functions below), built or loaded on first call; None
+    when :func:`enabled` is False or they cannot be built (the numpy paths run then)."""
+    global _KERNELS, _FAILED, load_error
+    if not enabled():
+        return None
+    if _KERNELS is None:
+        with _LOCK:
+            if _KERNELS is None and not _FAILED:
+                try:
+                    _KERNELS = _wrap(ctypes.CDLL(str(_library())))
+                except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+                    _FAILED, load_error = True, f"{type(exc).__name__}: {exc}"
+                    return None
+    return _KERNELS
+
+
+def load() -> bool:
+    """Build (or load) the kernels now; True if they are available."""
+    return kernels() is not None
+
+
+def _cpu_tag() -> str:
+    """What the compiled code depends on: the machine, and on Linux the CPU's feature flags."""
+    tag = platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as fh:
+            for line in fh:
+                if line.startswith(("flags", "Features")):
+                    return tag + line
+    except OSError:
+        pass
+    return tag + platform.processor()
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get(CACHE_ENV)
+    if base:
+        return Path(base)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "deftransfer"
+
+
+def _compiler() -> list[str]:
+    cc = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
+    return shlex.split(cc)[:1]  # the compiler itself, without the flags Python was built with
+
+
+def _library() -> Path:
+    """The compiled library: from the cache, or compiled into it now (atomically: a temporary file
+    renamed, so that processes building at once each see a whole library)."""
+    src = _SOURCE.read_bytes()
+    cc = _compiler()
+    key = hashlib.sha256(b"\0".join([src, " ".join(cc + list(_FLAGS)).encode(), _cpu_tag().encode()]))
+    name = f"native-{key.hexdigest()[:16]}.so"
+    for folder in (_cache_dir(), Path(tempfile.gettempdir()) / f"deftransfer-{os.getuid()}"):
+        lib = folder / name
+        if lib.is_file():
+            return lib
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError:
+            continue
+        if os.access(folder, os.W_OK):
+            _compile(cc, folder, lib)
+            return lib
+    raise RuntimeError("no writable cache directory for the compiled kernels")
+
+
+def _compile(cc: list[str], folder: Path, lib: Path) -> None:
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
+    os.close(fd)
+    try:
+        err = ""
+        for arch in (_ARCH, ()):
+            cmd = [*cc, *_FLAGS, *arch, str(_SOURCE), "-o", tmp, "-lm"]
+            run = subprocess.run(cmd, capture_output=True, text=True, timeout=_BUILD_TIMEOUT_S)
+            if run.returncode == 0:
+                os.replace(tmp, lib)
+                return
+            err = (run.stderr or run.stdout).strip().splitlines()[-1:] or [f"exit {run.returncode}"]
+            err = err[0]
+        raise RuntimeError(f"compiling {_SOURCE.name} failed: {err}")
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _c(a: np.ndarray, dtype, name: str) -> int:
+    """The address of ``a``'s data, after checking that it is C-contiguous of ``dtype``."""
+    if a.dtype != dtype or not a.flags.c_contiguous:
+        raise TypeError(
+            f"{name} should be C-contiguous {np.dtype(dtype)}, got {a.dtype} {a.flags.c_contiguous}"
+        )
+    return a.ctypes.data
+
+
+def _wrap(lib):
+    i64, vp, f8, i4 = ctypes.c_int64, ctypes.c_void_p, np.float64, np.int32
+    lib.dt_stack.restype = i64
+    lib.dt_stack.argtypes = [vp, i64, i64, vp, vp, i64, i64, i64, i64]
+    lib.dt_spmm.restype = None
+    lib.dt_spmm.argtypes = [vp, vp, vp, vp, i64, vp, vp, i64, i64]
+    lib.dt_solve.restype = ctypes.c_int
+    lib.dt_solve.argtypes = [vp, vp, vp, i64, vp, i64]
+    lib.dt_finish.restype = ctypes.c_int
+    lib.dt_finish.argtypes = [vp, vp, vp, vp, vp, vp, vp, i64, i64]
+
+    def stack(X, F, XE, v0, v1, f0, f1) -> int:
+        """For poses X (T, n, 3) and faces F (m, 3) int64: ``XE[v] = X[:, v, :]ᵀ`` for v in
+        [v0, v1) and ``XE[n + f]`` the fourth-vertex offsets ``c / sqrt(|c|)`` of faces [f0, f1)
+        (:func:`_kernels.fourth_vertex_offsets_cm`, bit for bit) into XE (n + m, 3, T); returns
+        how many (face, pose) need their offsets redone on rescaled edges (|c|² out of range)."""
+        T, n = X.shape[0], X.shape[1]
+        if X.shape[2] != 3 or XE.shape != (n + F.shape[0], 3, T) or F.shape[1:] != (3,):
+            raise ValueError("stack: shapes do not agree")
+        if not (0 <= v0 <= v1 <= n and 0 <= f0 <= f1 <= F.shape[0]):
+            raise ValueError("stack: range out of bounds")
+        return lib.dt_stack(_c(X, f8, "X"), T, n, _c(F, np.int64, "F"), _c(XE, f8, "XE"), v0, v1, f0, f1)
+
+    def spmm(indptr, indices, data, XE, b0, R, r0, r1) -> None:
+        """Rows [r0, r1) of ``R = M XE + b0 ⊗ 1ᵀ_T`` (M in CSR, int64 indices; XE (N, 3T), b0
+        (rows, 3)), summed as scipy's CSR product sums them."""
+        k = XE.shape[1]
+        if R.shape[1] != k or k % 3 or b0.shape != (R.shape[0], 3) or indptr.size != R.shape[0] + 1:
+            raise ValueError("spmm: shapes do not agree")
+        if not 0 <= r0 <= r1 <= R.shape[0]:
+            raise ValueError("spmm: range out of bounds")
+        lib.dt_spmm(
+            _c(indptr, np.int64, "indptr"), _c(indices, np.int64, "indices"), _c(data, f8, "data"),
+            _c(XE, f8, "XE"), k, _c(b0, f8, "b0"), _c(R, f8, "R"), r0, r1,
+        )  # fmt: skip
+
+    def solve(Lp, Li, Lx, Y) -> None:
+        """``Y ← (L Lᵀ)⁻¹ Y`` in place, Y (n, k), L simplicial in packed CSC (int32 Lp, Li; its
+        diagonal first in each column), on the factor's ordering."""
+        n, k = Y.shape
+        if Lp.size != n + 1 or Li.size < Lp[n] or Lx.size < Lp[n]:
+            raise ValueError("solve: the factor and the block do not agree")
+        if lib.dt_solve(_c(Lp, i4, "Lp"), _c(Li, i4, "Li"), _c(Lx, f8, "Lx"), n, _c(Y, f8, "Y"), k):
+            raise MemoryError("the back-substitution's work row could not be allocated")
+
+    def finish(Y, vrow, P, prow, comp, shift, out) -> bool:
+        """``out[t, v, c] = y + shift[comp[v], c·T + t]`` for out (T, n, 3) and the vertices with
+        ``comp[v] ≥ 0``, y the solution row ``vrow[v]`` of Y, else the constrained row ``prow[v]``
+        of P, else 0; False if an entry written is not finite."""
+        T, n = out.shape[0], out.shape[1]
+        k = 3 * T
+        if out.shape[2] != 3 or Y.shape[1] != k or P.shape[1] != k or shift.shape[1] != k:
+            raise ValueError("finish: shapes do not agree")
+        if vrow.size != n or prow.size != n or comp.size != n:
+            raise ValueError("finish: per-vertex maps do not agree with out")
+        if n and (vrow.max() >= Y.shape[0] or prow.max() >= P.shape[0] or comp.max() >= shift.shape[0]):
+            raise ValueError("finish: a row index is out of range")
+        return bool(
+            lib.dt_finish(
+                _c(Y, f8, "Y"), _c(vrow, np.int64, "vrow"), _c(P, f8, "P"), _c(prow, np.int64, "prow"),
+                _c(comp, np.int64, "comp"), _c(shift, f8, "shift"), _c(out, f8, "out"), T, n,
+            )
+        )  # fmt: skip
+
+    return types.SimpleNamespace(stack=stack, spmm=spmm, solve=solve, finish=finish)
