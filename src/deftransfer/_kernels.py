@@ -35,6 +35,7 @@ _TINY = 2.0**-900
 _MMAP_MAX = 32 * 2**20 - 2**16
 
 _POOL = None
+_SPAN_POOL = None
 _WARMED = False
 
 
@@ -46,6 +47,19 @@ def pool():
 
         _POOL = ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1)))
     return _POOL
+
+
+def span_pool():
+    """The threads that run whole chunks of a batch at once (created on first use, at most 8); apart
+    from :func:`pool`, so that a chunk's own kernels may still use that one."""
+    global _SPAN_POOL
+    if _SPAN_POOL is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _SPAN_POOL = ThreadPoolExecutor(
+            max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="deftransfer-chunk"
+        )
+    return _SPAN_POOL
 
 
 def warm_up() -> None:

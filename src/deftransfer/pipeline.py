@@ -1705,7 +1705,8 @@ def run_demo(out_dir: str | os.PathLike, log: Log | None = None) -> dict:
     horse, camel, res = _demo_correspondence(out, say)
     dt = DeformationTransfer(horse.V, horse.F, camel.V, camel.F, res.pairs)
     say(
-        f"transfer: factored {dt.report.n_unknowns} unknowns ({dt.report.backend}) in {dt.report.factor_s:.3f} s"
+        f"transfer: factored {dt.report.n_unknowns} unknowns ({dt.report.backend}, {dt.report.kernels} kernels) "
+        f"in {dt.report.factor_s:.3f} s"
     )
     t = time.perf_counter()
     gallop = dt.transfer(horse.gallop)
@@ -1728,6 +1729,7 @@ def run_demo(out_dir: str | os.PathLike, log: Log | None = None) -> dict:
         "factor_s": dt.report.factor_s,
         "per_pose_s": per_pose,
         "backend": dt.report.backend,
+        "kernels": dt.report.kernels,
         "rms_per_frame": rms.tolist(),
         "max_per_frame": mx.tolist(),
         "mean_rms": float(rms.mean()),

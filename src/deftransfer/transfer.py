@@ -35,6 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import _kernels as kn
+from . import _native
 from . import _robust as rb
 from . import geometry as geo
 from ._checks import InputError, as_index_pairs, as_mesh, as_poses, check_coordinate_range
@@ -73,6 +74,10 @@ _PIPELINE_POSES = 16
 _PIPELINE_MAX_UNKNOWNS = 50_000
 #: One pass for the scatter, placement shift and transposition of a batch where that applies.
 _FUSED_FINISH = True
+#: With the compiled kernels (:mod:`deftransfer._native`), on systems up to ``_PIPELINE_MAX_UNKNOWNS``
+#: unknowns, a batch is cut into chunks of this many poses and each chunk runs its whole pipeline
+#: (right-hand side, back-substitution, finish) on one of the threads of :func:`_kernels.span_pool`.
+_JIT_POSES = 8
 
 
 @dataclass(frozen=True)
@@ -110,6 +115,9 @@ class TransferReport:
         Setup time in seconds: assembly plus factorization.
     assembly_s : float
         The part of ``factor_s`` before the factorization (checks, fill, assembly, placement).
+    kernels : str
+        ``"native"`` when the per-pose work runs in the compiled kernels (:mod:`deftransfer._native`),
+        ``"numpy"`` when it runs in numpy and the backend's own solve.
     """
 
     formulation: str
@@ -128,6 +136,7 @@ class TransferReport:
     n_unknowns: int
     factor_s: float
     assembly_s: float = 0.0
+    kernels: str = "numpy"
 
 
 @dataclass(frozen=True)
@@ -197,6 +206,30 @@ class _Factor(NamedTuple):
     runs: np.ndarray | None  # the same as (first row, first vertex, length) runs, if there are few
     AtW: _FreeRows | None  # AᵀW of all pairs on the free rows, built on first use (changed targets)
     Mtgt_y: sp.csr_matrix | None = None  # the placement's Mtgt on the rows of the solution (y_rows)
+    native: _NativeArrays | None = None  # what the compiled kernels read, where they are used
+
+
+class _NativeArrays(NamedTuple):
+    """What the compiled kernels of :mod:`deftransfer._native` read, per factor: B as int64 CSR
+    arrays, b0 C-ordered, and per target vertex its row of the solution (-1: not solved)."""
+
+    Bp: np.ndarray
+    Bi: np.ndarray
+    Bx: np.ndarray
+    b0: np.ndarray
+    vrow: np.ndarray
+
+
+def _native_arrays(B: sp.csr_matrix, b0: np.ndarray, y_rows, y_verts, n_t: int) -> _NativeArrays:
+    vrow = np.full(n_t, -1, np.int64)
+    vrow[y_verts] = y_rows
+    return _NativeArrays(
+        B.indptr.astype(np.int64),
+        B.indices.astype(np.int64),
+        np.ascontiguousarray(B.data, dtype=np.float64),
+        np.ascontiguousarray(b0, dtype=np.float64),
+        vrow,
+    )
 
 
 class _FreeRows:
@@ -580,10 +613,16 @@ def _chunk_poses(n_t: int, n_unknowns: int) -> int:
     return max(1, _CHUNK_BYTES // (24 * max(n_t, n_unknowns)))
 
 
-def _rhs(XE: np.ndarray, B: sp.csr_matrix, b0: np.ndarray) -> np.ndarray:
+def _rhs(XE: np.ndarray, B: sp.csr_matrix, b0: np.ndarray, ja: _NativeArrays | None = None) -> np.ndarray:
     """``B [X; E] + b0`` (= ``B_x X + B_e E + b_0``) for stacked poses XE (n_s + m_s, 3, T):
-    (rows of B, 3T), column c·T + t."""
+    (rows of B, 3T), column c·T + t; by the compiled kernel when ``ja`` is given (the same sums in
+    the same order)."""
     T = XE.shape[2]
+    kern = _native.kernels() if ja is not None else None
+    if kern is not None:
+        R = np.empty((B.shape[0], 3 * T))
+        kern.spmm(ja.Bp, ja.Bi, ja.Bx, XE.reshape(XE.shape[0], 3 * T), ja.b0, R, 0, B.shape[0])
+        return R
     R = B @ XE.reshape(XE.shape[0], 3 * T)
     if b0.any():
         R += np.repeat(b0, T, axis=1)
@@ -742,6 +781,7 @@ class DeformationTransfer:
         rigid_faces, face_weights = _rigid_faces(rigid_parts, F_tgt, V_tgt.shape[0], face_weights)
         given = as_index_pairs(pairs, F_src.shape[0], F_tgt.shape[0], "pairs", ("source face", "target face"))
         self.V_src, self.F_src, self.V_tgt, self.F_tgt = V_src, F_src, V_tgt, F_tgt
+        self._F64 = np.array(F_src, dtype=np.int64)  # writable: the compiled kernels' one type
         self.formulation, self.weighting = formulation, weighting
         n_t = V_tgt.shape[0]
         P, deg_s, deg_t, n_dropped = _usable_pairs(V_src, F_src, V_tgt, F_tgt, given)
@@ -750,7 +790,8 @@ class DeformationTransfer:
         if rest_vertices is not None:
             pairs = _rest_faces(pairs, F_tgt, rest_vertices, deg_t, m_s)
         self.pairs = pairs
-        self._n_comp, self._label = _components(F_tgt, n_t, self.pairs, deg_t, fill_unmatched)
+        self._n_comp, label = _components(F_tgt, n_t, self.pairs, deg_t, fill_unmatched)
+        self._label = np.ascontiguousarray(label, dtype=np.int64)
         _check_in_energy(rest_vertices, self._label)
         self._held = _held_vertices(F_tgt, self.pairs, m_s, self._label, rest_vertices, hold_regions)
         Vinv_src = geo.inverse_frames(V_src, F_src, deg_s)  # shared by the assembly and the robust check
@@ -769,6 +810,7 @@ class DeformationTransfer:
         t1 = time.perf_counter()
         base = self._factor_for(self._held)  # the factor of a plain transfer, now
         kn.warm_up()  # the first batch of the process costs what later ones do (docs/performance.md)
+        _native.load()  # built once per machine, then loaded from the cache (docs/performance.md)
         self._system = replace(system, free=base.free_rows)
         self.report = self._make_report(given, extra, deg_s, deg_t, n_dropped, base, t0, t1)
 
@@ -791,6 +833,7 @@ class DeformationTransfer:
             n_unknowns=self._system.n_unknowns,
             factor_s=time.perf_counter() - t0,
             assembly_s=t1 - t0,
+            kernels="native" if base.native is not None and _native.kernels() is not None else "numpy",
         )
 
     @property
@@ -813,6 +856,9 @@ class DeformationTransfer:
             self._backend_request,
         )
         entry = entry._replace(Mtgt_y=_on_rows(self._placement.Mtgt, entry.y_verts, entry.y_rows, entry.B))
+        if _native.enabled():
+            n_t = self.V_tgt.shape[0]
+            entry = entry._replace(native=_native_arrays(entry.B, entry.b0, entry.y_rows, entry.y_verts, n_t))
         self._factors[key] = entry
         if len(self._factors) > _FACTOR_CACHE_SIZE:
             self._factors.popitem(last=False)
@@ -835,7 +881,7 @@ class DeformationTransfer:
         """
         X, _ = as_poses(X, self.V_src.shape[0], "X")
         f = self._factor_for(self._held)
-        R = _rhs(self._stacked(X), f.B, f.b0)
+        R = _rhs(self._stacked(X), f.B, f.b0, f.native)
         if self._held.size:  # held vertices are known: their coupling moves to the right-hand side
             R -= f.Kfc @ np.tile(self.V_tgt[self._held], (1, X.shape[0]))
         return R
@@ -849,7 +895,14 @@ class DeformationTransfer:
         source triangles, vertex-major, in one (n_s + m_s, 3, T) array (columns c·T + t)."""
         n_s, m_s, T = X.shape[1], self.F_src.shape[0], X.shape[0]
         XE = np.empty((n_s + m_s, 3, T))
-        XE[:n_s] = X.transpose(1, 2, 0)
+        kern = _native.kernels()
+        if kern is not None:
+            # Compiled: bit-identical to the numpy path, which redoes the offsets if any (face,
+            # pose) needs edges rescaled (|c|² out of range, or not finite).
+            if not kern.stack(np.ascontiguousarray(X), self._F64, XE, 0, n_s, 0, m_s):
+                return XE
+        else:
+            XE[:n_s] = X.transpose(1, 2, 0)
         kn.fourth_vertex_offsets_cm(X, self.F_src, out=XE[n_s:])
         return XE
 
@@ -900,7 +953,20 @@ class DeformationTransfer:
         out = np.empty((T, self.V_tgt.shape[0], 3))
         prepare = partial(self._prepare, X, f, idx, pos)
         finish = partial(self._finish, f, idx, out)
-        if len(spans) > 1 and self._system.n_unknowns <= _PIPELINE_MAX_UNKNOWNS:
+        workers = kn.span_pool()._max_workers
+        small = self._system.n_unknowns <= _PIPELINE_MAX_UNKNOWNS
+        if f.native is not None and T > 1 and small and workers > 1 and _native.kernels() is not None:
+            # Each chunk's whole pipeline on one thread, as many chunks at once as there are threads.
+            n_spans = workers * -(-T // (workers * _JIT_POSES))
+            step = -(-T // n_spans)
+            spans = [(s, min(s + step, T)) for s in range(0, T, step)]
+
+            def run(span):
+                state, R = prepare(span)
+                finish(span, state, f.fac.solve(R, split=False))
+
+            list(kn.span_pool().map(run, spans))
+        elif len(spans) > 1 and small:
             # Both cores are busy already (a chunk's solve beside the next one's right-hand side).
             kn.pipelined(spans, prepare, partial(f.fac.solve, split=False), finish)
         else:
@@ -914,7 +980,7 @@ class DeformationTransfer:
         and the constrained positions P (vertex-major, (c, 3T)), both needed by :meth:`_finish`."""
         a, b = span
         XE = self._stacked(X[a:b])
-        R = _rhs(XE, f.B, f.b0)
+        R = _rhs(XE, f.B, f.b0, f.native)
         if self._robust is not None:
             skip = None if self._rigid is None else self._rigid.in_part
             self.last_replaced[a:b] = _robust_correction(self._robust, XE, self.pairs, f.AtW, R, skip)
@@ -933,6 +999,10 @@ class DeformationTransfer:
         n_t, n_s = self.V_tgt.shape[0], self.V_src.shape[0]
         T = XE.shape[2]
         pl = self._placement
+        kern = _native.kernels() if f.native is not None else None
+        if kern is not None:
+            self._finish_native(kern, f, idx, out, span, XE, P, Y)
+            return
         if (
             _FUSED_FINISH
             and not idx.size
@@ -969,6 +1039,40 @@ class DeformationTransfer:
             )
         a, b = span
         if not kn.pose_major(Xt, out[a:b]):
+            raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
+
+    def _finish_native(self, kern, f, idx, out, span, XE, P, Y) -> None:
+        """:meth:`_finish` by the compiled kernel: the same values (the same operations in the same
+        order) written in one pass; the isolated vertices by numpy after it."""
+        n_t, n_s = self.V_tgt.shape[0], self.V_src.shape[0]
+        T = XE.shape[2]
+        pl = self._placement
+        Xsm = XE[:n_s].reshape(n_s, 3 * T)
+        d_src = pl.Msrc @ Xsm - np.repeat(pl.Msrc_rest, T, axis=1)
+        shift = d_src - (f.Mtgt_y @ Y - np.repeat(pl.Mtgt_rest, T, axis=1))
+        shift[f.constrained_comp] = 0.0
+        prow = np.full(n_t, -1, np.int64)
+        if idx.size:
+            prow[idx] = np.arange(idx.size)
+        else:
+            P = Y  # not read: no vertex has a constrained position
+        a, b = span
+        Y = np.ascontiguousarray(Y)  # the igl and cholespy backends may return another layout
+        ok = kern.finish(
+            Y,
+            f.native.vrow,
+            np.ascontiguousarray(P),
+            prow,
+            self._label,
+            np.ascontiguousarray(shift),
+            out[a:b],
+        )
+        iso = self._isolated
+        if ok and iso.size:
+            Xi = np.repeat(self.V_tgt[iso], T, axis=1) + pl.Mglob @ Xsm - np.repeat(pl.Mglob_rest, T, axis=1)
+            ok = bool(np.isfinite(Xi).all())
+            out[a:b, iso, :] = Xi.reshape(iso.size, 3, T).transpose(2, 0, 1)
+        if not ok:
             raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
 
     def _with_held(self, idx, pos, T):

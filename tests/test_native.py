@@ -1,0 +1,240 @@
+"""The compiled kernels (deftransfer._native) against the numpy and CHOLMOD paths they replace: stack,
+right-hand side and finish bit for bit, the back-substitution to round-off and independent of how the
+columns are blocked; the transfer with them against the transfer without them; the fallback when
+they cannot be built."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+import deftransfer._kernels as kn
+import deftransfer._native as nat
+import deftransfer.transfer as tr
+from _meshes import bend, icosphere
+from deftransfer import linalg
+from deftransfer.linalg import CholeskyFactor, available_backends
+from deftransfer.transfer import DeformationTransfer
+
+K = nat.kernels()
+needs_native = pytest.mark.skipif(K is None, reason=f"compiled kernels unavailable: {nat.load_error}")
+
+
+def _poses(rng, T=6, level=2):
+    V, F = icosphere(level)
+    X = np.stack([bend(V, a) for a in np.linspace(-0.6, 0.6, T)]) + rng.normal(scale=0.01, size=(T, 1, 3))
+    return X, F.astype(np.int64)
+
+
+def _stacked_numpy(X, F):
+    n, m, T = X.shape[1], F.shape[0], X.shape[0]
+    XE = np.empty((n + m, 3, T))
+    XE[:n] = X.transpose(1, 2, 0)
+    kn.fourth_vertex_offsets_cm(X, F, out=XE[n:])
+    return XE
+
+
+def _identity_pairs(F):
+    return np.stack([np.arange(F.shape[0]), np.arange(F.shape[0])], axis=1)
+
+
+@needs_native
+def test_stack_bit_identical_to_numpy(rng):
+    X, F = _poses(rng)
+    n, m, T = X.shape[1], F.shape[0], X.shape[0]
+    XE = np.full((n + m, 3, T), np.nan)
+    assert K.stack(X, F, XE, 0, n, 0, m) == 0
+    assert np.array_equal(XE, _stacked_numpy(X, F))
+    half = np.full_like(XE, np.nan)  # two ranges, as two threads would write them
+    K.stack(X, F, half, 0, n // 2, 0, m // 3)
+    K.stack(X, F, half, n // 2, n, m // 3, m)
+    assert np.array_equal(half, XE)
+
+
+@needs_native
+def test_stack_counts_what_needs_rescaling_and_the_transfer_redoes_it(rng):
+    """A collapsed face (c = 0) is 0 in both paths and is not counted; |c|² beyond 2^±900 (coordinates
+    scaled by 1e140 or 1e-100) and NaN are counted, and the transfer's stacking then equals numpy's."""
+    X, F = _poses(rng, T=2)
+    n, m = X.shape[1], F.shape[0]
+    Xc = X.copy()
+    Xc[1, F[5, 1]] = Xc[1, F[5, 0]]  # face 5 of pose 1 collapses exactly
+    Xc[1, F[5, 2]] = Xc[1, F[5, 0]] + 0.0
+    XE = np.empty((n + m, 3, 2))
+    assert K.stack(Xc, F, XE, 0, n, 0, m) == 0
+    assert np.array_equal(XE, _stacked_numpy(Xc, F)) and not XE[n + 5, :, 1].any()
+    V, _ = icosphere(2)
+    dt = DeformationTransfer(V, F, V, F, _identity_pairs(F), robust=False)
+    for s in (1e140, 1e-100):
+        assert K.stack(s * X, F, XE, 0, n, 0, m) > 0
+        assert np.array_equal(dt._stacked(s * X), _stacked_numpy(s * X, F))
+    Xn = X.copy()
+    Xn[0, 3, 1] = np.nan
+    assert K.stack(Xn, F, XE, 0, n, 0, m) > 0
+
+
+@needs_native
+def test_spmm_bit_identical_to_scipy(rng):
+    M = sp.random(300, 500, density=0.03, random_state=4, format="csr")
+    M.sort_indices()
+    T = 5
+    XE = rng.normal(size=(500, 3 * T))
+    b0 = np.where(rng.random((300, 3)) < 0.2, rng.normal(size=(300, 3)), 0.0)
+    R = np.full((300, 3 * T), np.nan)
+    Bp, Bi = M.indptr.astype(np.int64), M.indices.astype(np.int64)
+    K.spmm(Bp, Bi, M.data, XE, b0, R, 0, 300)
+    ref = M @ XE
+    nz = b0.any(axis=1)
+    ref[nz] += np.repeat(b0[nz], T, axis=1)
+    assert np.array_equal(R, ref)
+    assert np.array_equal(tr._rhs(XE.reshape(500, 3, T), M, b0, tr._native_arrays(M, b0, [], [], 0)), ref)
+
+
+@needs_native
+@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.parametrize("k", [1, 3, 24, 48, 101])
+def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monkeypatch):
+    """Relative 1e-12 against CHOLMOD's own solve of the same factor (round-off of another order of
+    operations), residual below 1e-10; each column's arithmetic does not depend on the others, so
+    solving the columns in one block, split over two threads, or one at a time gives the same bits."""
+    V, F = icosphere(3)
+    n = V.shape[0]
+    E = np.r_[F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]
+    A = sp.csr_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n))
+    A = ((A + A.T) > 0).astype(float)
+    Kt = (sp.diags(np.asarray(A.sum(axis=1)).ravel() + 0.1) - A).tocsc()  # a mesh Laplacian + 0.1 I
+    f = CholeskyFactor(Kt, "cholmod")
+    assert f._cholmod._simplicial is not None  # a mesh's sparse system: CHOLMOD's simplicial factor
+    B = rng.normal(size=(n, k))
+    monkeypatch.setattr(linalg, "_SPLIT_ENTRIES", 0)  # split from 8 columns on, whatever the size
+    assert len(f._cholmod.spans(k)) == (2 if k >= 8 else 1)
+    X = f.solve(B)
+    assert np.linalg.norm(Kt @ X - B) / np.linalg.norm(B) < 1e-10
+    X1 = f.solve(B, split=False)
+    cols = np.column_stack([f.solve(B[:, j : j + 1]) for j in range(k)])
+    assert np.array_equal(X, X1) and np.array_equal(X, cols)
+    monkeypatch.setattr(f._cholmod, "_simplicial", None)  # CHOLMOD's cholmod_solve2
+    ref = f.solve(B)
+    assert np.abs(X - ref).max() <= 1e-12 * np.abs(ref).max()
+
+
+def _two_components_and_an_isolated_vertex():
+    Vh, Fh = icosphere(2)
+    Ve, Fe = icosphere(1, (0.2, 0.2, 0.2))
+    Vt = np.r_[Vh, Ve + [0.0, 0.0, 1.5], [[3.0, 0.0, 0.0]]]  # the last vertex is on no face
+    Ft = np.r_[Fh, Fe + Vh.shape[0]]
+    return Vt, Ft
+
+
+@needs_native
+@pytest.mark.parametrize("case", ["one component", "components and isolated", "constraints"])
+def test_finish_bit_identical_to_numpy(case, rng, monkeypatch):
+    V, F = icosphere(2)
+    Vs, Fs = V, F
+    Vt, Ft = V.copy(), F
+    idx = np.zeros(0, np.int64)
+    if case == "components and isolated":
+        Vt, Ft = _two_components_and_an_isolated_vertex()
+        Vs, Fs = Vt, Ft
+    dt = DeformationTransfer(Vs, Fs, Vt, Ft, _identity_pairs(Ft))
+    X = np.stack([bend(Vs, a) for a in (0.3, -0.2, 0.5)])
+    pos = None
+    if case == "constraints":
+        idx = np.array([4, 17, 60])
+        pos = kn.vertex_major(Vt[idx] + rng.normal(scale=0.02, size=(3, 3, 3))).reshape(3, 9)
+    f = dt._factor_for(idx)
+    assert f.native is not None
+    XE = dt._stacked(X)
+    R = tr._rhs(XE, f.B, f.b0, f.native)
+    if idx.size:
+        R -= f.Kfc @ pos
+    Y = f.fac.solve(R)
+    a = np.full((3, Vt.shape[0], 3), np.nan)
+    dt._finish(f, idx, a, (0, 3), (XE, pos), Y)
+    monkeypatch.setattr(nat, "kernels", lambda: None)
+    b = np.full_like(a, np.nan)
+    dt._finish(f, idx, b, (0, 3), (XE, pos), Y)
+    assert np.isfinite(a).all() and np.array_equal(a, b)
+    if case == "components and isolated":
+        assert dt.report.n_components == 2 and dt.report.n_isolated_vertices == 1
+
+
+@needs_native
+def test_finish_refuses_non_finite(rng):
+    V, F = icosphere(1)
+    dt = DeformationTransfer(V, F, V, F, _identity_pairs(F))
+    f = dt._factor_for(dt._held)
+    XE = dt._stacked(V[None])
+    Y = f.fac.solve(tr._rhs(XE, f.B, f.b0, f.native))
+    Y[2, 1] = np.inf
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        dt._finish(f, np.zeros(0, np.int64), np.empty((1, V.shape[0], 3)), (0, 1), (XE, None), Y)
+
+
+@needs_native
+@pytest.mark.parametrize("formulation", ["gradient", "paper"])
+def test_transfer_with_and_without_the_kernels(formulation, rng, monkeypatch):
+    """The batch on threads (chunks of a few poses) against the numpy / CHOLMOD path: 1e-12 of the
+    bounding-box diagonal (the back-substitutions round differently); against itself with other
+    chunks: bit for bit; constraints and a single pose the same way."""
+    X, F = _poses(rng, T=11)
+    V = X.mean(axis=0)
+    Vt = V * [1.3, 0.8, 1.0]
+    P = _identity_pairs(F)
+    diag = np.linalg.norm(Vt.max(0) - Vt.min(0))
+    idx = np.array([2, 40])
+    pos = Vt[idx] + rng.normal(scale=0.01, size=(11, 2, 3))
+    dt = DeformationTransfer(V, F, Vt, F, P, formulation=formulation)
+    assert dt.report.kernels == "native"
+    got = [dt.transfer(X), dt.transfer(X, constraints=(idx, pos)), dt.transfer(X[4])]
+    monkeypatch.setattr(tr, "_JIT_POSES", 2)
+    assert np.array_equal(dt.transfer(X), got[0])
+    monkeypatch.setenv(nat.ENV, "0")
+    ref = DeformationTransfer(V, F, Vt, F, P, formulation=formulation)
+    assert ref.report.kernels == "numpy"
+    want = [ref.transfer(X), ref.transfer(X, constraints=(idx, pos)), ref.transfer(X[4])]
+    for g, w in zip(got, want):
+        assert np.abs(g - w).max() <= 1e-12 * diag
+
+
+@needs_native
+def test_kernels_check_their_arguments():
+    X = np.zeros((2, 4, 3))
+    F = np.array([[0, 1, 2]], np.int64)
+    with pytest.raises(TypeError, match="F should be C-contiguous int64"):
+        K.stack(X, F.astype(np.int32), np.empty((5, 3, 2)), 0, 4, 0, 1)
+    with pytest.raises(ValueError, match="shapes"):
+        K.stack(X, F, np.empty((4, 3, 2)), 0, 4, 0, 1)
+    with pytest.raises(ValueError, match="out of bounds"):
+        K.stack(X, F, np.empty((5, 3, 2)), 0, 5, 0, 1)
+    with pytest.raises(TypeError, match="Y should be C-contiguous"):
+        K.solve(np.arange(3, dtype=np.int32), np.arange(2, dtype=np.int32), np.ones(2), np.ones((3, 2)).T)
+
+
+def test_without_a_compiler_the_numpy_path_runs(tmp_path, monkeypatch, rng):
+    """A compiler that fails: no library, the reason kept, the transfer as without the kernels."""
+    monkeypatch.setenv(nat.CACHE_ENV, str(tmp_path / "cache"))
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
+    monkeypatch.setattr(nat, "_KERNELS", None)
+    monkeypatch.setattr(nat, "_FAILED", False)
+    monkeypatch.setattr(nat, "_compiler", lambda: ["false"])
+    monkeypatch.setattr(nat.tempfile, "tempdir", str(tmp_path / "tmp"))
+    assert nat.kernels() is None and "compiling _native.c failed" in nat.load_error
+    assert not list((tmp_path / "cache").glob("*.so"))
+    V, F = icosphere(1)
+    dt = DeformationTransfer(V, F, V, F, _identity_pairs(F))
+    assert dt.report.kernels == "numpy"
+    assert np.abs(dt.transfer(2.0 * V + 1.0) - (2.0 * V + 1.0)).max() < 1e-10
+
+
+def test_built_once_into_the_cache(tmp_path, monkeypatch):
+    """A fresh cache directory gets one library, named by the hash of source, flags and CPU; the next
+    load finds it and compiles nothing."""
+    if not nat.enabled():
+        pytest.skip("DEFTRANSFER_NATIVE=0")
+    monkeypatch.setenv(nat.CACHE_ENV, str(tmp_path))
+    lib = nat._library()
+    assert lib.parent == tmp_path and lib.is_file()
+    monkeypatch.setattr(nat, "_compile", lambda *a: pytest.fail("compiled again"))
+    assert nat._library() == lib and len(list(tmp_path.iterdir())) == 1
