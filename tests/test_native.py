@@ -238,3 +238,22 @@ def test_built_once_into_the_cache(tmp_path, monkeypatch):
     assert lib.parent == tmp_path and lib.is_file()
     monkeypatch.setattr(nat, "_compile", lambda *a: pytest.fail("compiled again"))
     assert nat._library() == lib and len(list(tmp_path.iterdir())) == 1
+
+
+@needs_native
+def test_area_ratio_of_the_stacking_is_the_robust_checks(rng):
+    """The ratio |e|² / da0 that the compiled stacking writes equals the robust check's own einsum bit
+    for bit, so the check flags the same faces with the same replacements (a pose with a spike)."""
+    V, F = icosphere(3)
+    dt = DeformationTransfer(V, F, V, F, _identity_pairs(F))
+    X = np.stack([bend(V, a) for a in (0.2, -0.4, 0.1)])
+    X[1, 7] *= 40.0  # a spike: its faces stretch far beyond their neighbours
+    XE, A = dt._stacked(X, ratio=True)
+    E = XE[V.shape[0] :]
+    assert A is not None and np.array_equal(A, np.einsum("fct,fct->tf", E, E) / dt._robust.da0)
+    f = dt._factor_for(dt._held)
+    R0 = tr._rhs(XE, f.B, f.b0, f.native)
+    R1 = R0.copy()
+    n0 = tr._robust_correction(dt._robust, XE, dt.pairs, f.AtW, R0)
+    n1 = tr._robust_correction(dt._robust, XE, dt.pairs, f.AtW, R1, ratio=A)
+    assert n0[1] > 0 and np.array_equal(n0, n1) and np.array_equal(R0, R1)

@@ -6,7 +6,8 @@
  * is C-ordered; the Python side checks shapes, types and contiguity before each call.
  *
  * Compiled with -ffp-contract=off: no fused multiply-adds, so that stack, spmm and finish give the
- * same bits as the numpy operations they replace (same operations, same order).
+ * same bits as the numpy operations they replace (same operations, same order); only the
+ * back-substitution, which replaces CHOLMOD's and agrees with it to round-off, fuses them.
  */
 #include <math.h>
 #include <stdint.h>
@@ -18,9 +19,10 @@
 /* XE[v, c, t] = X[t, v, c] for v in [v0, v1); for faces f in [f0, f1) the fourth-vertex offsets
  * XE[n + f, :, t] = c / sqrt(|c|), c = (x2 - x1) x (x3 - x1), 0 where |c| = 0. Returns how many
  * (face, pose) with c != 0 have |c|^2 outside [2^-900, 2^900] or not finite: the caller then redoes
- * the offsets on rescaled edges. */
-int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, double *XE,
-                 int64_t v0, int64_t v1, int64_t f0, int64_t f1)
+ * the offsets on rescaled edges. If ratio is not NULL, also ratio[t, f] = |e|^2 / da0[f] for the
+ * offsets e written (summed as numpy's einsum sums them: (e_x^2 + e_y^2) + e_z^2), (T, m). */
+int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, int64_t m, double *XE,
+                 int64_t v0, int64_t v1, int64_t f0, int64_t f1, const double *da0, double *ratio)
 {
     for (int64_t v = v0; v < v1; v++)
         for (int64_t c = 0; c < 3; c++) {
@@ -43,9 +45,11 @@ int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, double
             if (!(n2 >= TINY && n2 <= HUGE_N2) && !(cx == 0.0 && cy == 0.0 && cz == 0.0)) bad++;
             const double norm = sqrt(sqrt(n2));
             const double s = norm > 0 ? 1.0 / norm : 0.0;
-            e[t] = cx * s;
-            e[T + t] = cy * s;
-            e[2 * T + t] = cz * s;
+            const double ex = cx * s, ey = cy * s, ez = cz * s;
+            e[t] = ex;
+            e[T + t] = ey;
+            e[2 * T + t] = ez;
+            if (ratio) ratio[t * m + f] = (ex * ex + ey * ey + ez * ez) / da0[f];
         }
     }
     return bad;
@@ -78,6 +82,9 @@ void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, 
  * Lp[j] .. Lp[j + 1] - 1, its diagonal first): forward L y = b column by column (y_j = b_j / L_jj,
  * then b_i -= L_ij y_j below it), back L^T z = y row by row (z_j = (y_j - sum_i L_ij z_i) / L_jj),
  * each step on a whole row of k columns. Returns -1 if the work row cannot be allocated. */
+#if defined(__GNUC__) && !defined(__clang__)
+__attribute__((optimize("fp-contract=fast"))) /* fused multiply-adds here: round-off only */
+#endif
 int dt_solve(const int32_t *Lp, const int32_t *Li, const double *Lx, int64_t n, double *Y, int64_t k)
 {
     double *restrict tj = malloc((size_t)(k > 0 ? k : 1) * sizeof(double));

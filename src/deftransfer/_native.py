@@ -156,7 +156,7 @@ def _c(a: np.ndarray, dtype, name: str) -> int:
 def _wrap(lib):
     i64, vp, f8, i4 = ctypes.c_int64, ctypes.c_void_p, np.float64, np.int32
     lib.dt_stack.restype = i64
-    lib.dt_stack.argtypes = [vp, i64, i64, vp, vp, i64, i64, i64, i64]
+    lib.dt_stack.argtypes = [vp, i64, i64, vp, i64, vp, i64, i64, i64, i64, vp, vp]
     lib.dt_spmm.restype = None
     lib.dt_spmm.argtypes = [vp, vp, vp, vp, i64, vp, vp, i64, i64]
     lib.dt_solve.restype = ctypes.c_int
@@ -164,17 +164,27 @@ def _wrap(lib):
     lib.dt_finish.restype = ctypes.c_int
     lib.dt_finish.argtypes = [vp, vp, vp, vp, vp, vp, vp, i64, i64]
 
-    def stack(X, F, XE, v0, v1, f0, f1) -> int:
+    def stack(X, F, XE, v0, v1, f0, f1, da0=None, ratio=None) -> int:
         """For poses X (T, n, 3) and faces F (m, 3) int64: ``XE[v] = X[:, v, :]ᵀ`` for v in
         [v0, v1) and ``XE[n + f]`` the fourth-vertex offsets ``c / sqrt(|c|)`` of faces [f0, f1)
-        (:func:`_kernels.fourth_vertex_offsets_cm`, bit for bit) into XE (n + m, 3, T); returns
-        how many (face, pose) need their offsets redone on rescaled edges (|c|² out of range)."""
+        (:func:`_kernels.fourth_vertex_offsets_cm`, bit for bit) into XE (n + m, 3, T); with da0
+        (m,) and ratio (T, m), also ``ratio[t, f] = |e|² / da0[f]`` (the robust check's area ratio,
+        as ``_robust.robust_poses`` computes it). Returns how many (face, pose) need their offsets
+        redone on rescaled edges (|c|² out of range)."""
         T, n = X.shape[0], X.shape[1]
-        if X.shape[2] != 3 or XE.shape != (n + F.shape[0], 3, T) or F.shape[1:] != (3,):
+        m = F.shape[0]
+        if X.shape[2] != 3 or XE.shape != (n + m, 3, T) or F.shape[1:] != (3,):
             raise ValueError("stack: shapes do not agree")
-        if not (0 <= v0 <= v1 <= n and 0 <= f0 <= f1 <= F.shape[0]):
+        if not (0 <= v0 <= v1 <= n and 0 <= f0 <= f1 <= m):
             raise ValueError("stack: range out of bounds")
-        return lib.dt_stack(_c(X, f8, "X"), T, n, _c(F, np.int64, "F"), _c(XE, f8, "XE"), v0, v1, f0, f1)
+        pd = pr = None
+        if ratio is not None:
+            if ratio.shape != (T, m) or da0.shape != (m,):
+                raise ValueError("stack: ratio should be (T, m) and da0 (m,)")
+            pd, pr = _c(da0, f8, "da0"), _c(ratio, f8, "ratio")
+        return lib.dt_stack(
+            _c(X, f8, "X"), T, n, _c(F, np.int64, "F"), m, _c(XE, f8, "XE"), v0, v1, f0, f1, pd, pr
+        )
 
     def spmm(indptr, indices, data, XE, b0, R, r0, r1) -> None:
         """Rows [r0, r1) of ``R = M XE + b0 ⊗ 1ᵀ_T`` (M in CSR, int64 indices; XE (N, 3T), b0

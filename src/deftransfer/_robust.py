@@ -271,16 +271,18 @@ def replacements(G: _Grad, nb: np.ndarray, flagged: np.ndarray) -> np.ndarray:
 
 
 def robust_poses(
-    XE: np.ndarray, n_s: int, F: np.ndarray, Vinv: np.ndarray, da0: np.ndarray, nb, p, border=None
+    XE: np.ndarray, n_s: int, F: np.ndarray, Vinv: np.ndarray, da0: np.ndarray, nb, p, border=None, ratio=None
 ):
     """For stacked poses XE (n_s + m_s, 3, T): per pose, the flagged faces, their gradients and
     their replacements, as a list of ``(faces, S, R)`` (None where nothing is flagged).
 
     ``border``: ``(band, adj)`` of :func:`border_band` and the face adjacency, for the border-patch
-    rule; None (or an empty band) leaves it out."""
+    rule; None (or an empty band) leaves it out. ``ratio``: the area ratios ``|e|² / da0`` (T, m_s)
+    if the caller has them already (the compiled stacking computes them), else computed here."""
     T = XE.shape[2]
-    E = XE[n_s:]
-    ratio = np.einsum("fct,fct->tf", E, E) / da0  # (T, m_s): deformed over rest double area
+    if ratio is None:
+        E = XE[n_s:]
+        ratio = np.einsum("fct,fct->tf", E, E) / da0  # (T, m_s): deformed over rest double area
     # The pose's overall scale: the median area change over a fixed sample of the faces (a pose
     # scaled as a whole is as plausible as the rest pose).
     sample = ratio[:, :: max(1, ratio.shape[1] // _SCALE_SAMPLE)]

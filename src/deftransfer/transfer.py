@@ -75,9 +75,11 @@ _PIPELINE_MAX_UNKNOWNS = 50_000
 #: One pass for the scatter, placement shift and transposition of a batch where that applies.
 _FUSED_FINISH = True
 #: With the compiled kernels (:mod:`deftransfer._native`), on systems up to ``_PIPELINE_MAX_UNKNOWNS``
-#: unknowns, a batch is cut into chunks of this many poses and each chunk runs its whole pipeline
-#: (right-hand side, back-substitution, finish) on one of the threads of :func:`_kernels.span_pool`.
-_JIT_POSES = 8
+#: unknowns, a batch is cut into chunks of at most this many poses, as many chunks as a multiple of
+#: the threads of :func:`_kernels.span_pool`, and each chunk runs its whole pipeline (right-hand
+#: side, back-substitution, finish) on one of them (the solve's rate per column grows with the chunk:
+#: docs/performance.md).
+_JIT_POSES = 16
 
 
 @dataclass(frozen=True)
@@ -890,21 +892,25 @@ class DeformationTransfer:
         """The anchored system's solution for right-hand sides R (N_f, k) from :meth:`rhs`."""
         return self._factor_for(self._held).fac.solve(R)
 
-    def _stacked(self, X: np.ndarray) -> np.ndarray:
+    def _stacked(self, X: np.ndarray, ratio: bool = False):
         """``[X; E]`` for poses X (T, n_s, 3): the vertices and the fourth-vertex offsets of the
-        source triangles, vertex-major, in one (n_s + m_s, 3, T) array (columns c·T + t)."""
+        source triangles, vertex-major, in one (n_s + m_s, 3, T) array (columns c·T + t). With
+        ``ratio``, ``(XE, A)`` where A (T, m_s) is the robust check's area ratio ``|e|² / da0``
+        when the compiled kernel computed it on the way, else None."""
         n_s, m_s, T = X.shape[1], self.F_src.shape[0], X.shape[0]
         XE = np.empty((n_s + m_s, 3, T))
         kern = _native.kernels()
         if kern is not None:
-            # Compiled: bit-identical to the numpy path, which redoes the offsets if any (face,
-            # pose) needs edges rescaled (|c|² out of range, or not finite).
-            if not kern.stack(np.ascontiguousarray(X), self._F64, XE, 0, n_s, 0, m_s):
-                return XE
+            A = np.empty((T, m_s)) if ratio and self._robust is not None else None
+            da0 = None if A is None else self._robust.da0
+            # Bit-identical to the numpy path, which redoes the offsets if any (face, pose) needs
+            # edges rescaled (|c|² out of range, or not finite).
+            if not kern.stack(np.ascontiguousarray(X), self._F64, XE, 0, n_s, 0, m_s, da0, A):
+                return (XE, A) if ratio else XE
         else:
             XE[:n_s] = X.transpose(1, 2, 0)
         kn.fourth_vertex_offsets_cm(X, self.F_src, out=XE[n_s:])
-        return XE
+        return (XE, None) if ratio else XE
 
     def transfer(self, V_src_def, constraints=None) -> np.ndarray:
         """Transfer one source pose (n_s, 3) or a batch (T, n_s, 3) onto the target.
@@ -979,11 +985,11 @@ class DeformationTransfer:
         """The right-hand sides of the poses ``X[a:b]``: ``((XE, P), R)`` with the stacked source XE
         and the constrained positions P (vertex-major, (c, 3T)), both needed by :meth:`_finish`."""
         a, b = span
-        XE = self._stacked(X[a:b])
+        XE, A = self._stacked(X[a:b], ratio=True)
         R = _rhs(XE, f.B, f.b0, f.native)
         if self._robust is not None:
             skip = None if self._rigid is None else self._rigid.in_part
-            self.last_replaced[a:b] = _robust_correction(self._robust, XE, self.pairs, f.AtW, R, skip)
+            self.last_replaced[a:b] = _robust_correction(self._robust, XE, self.pairs, f.AtW, R, skip, A)
         if self._rigid is not None:
             _rigid_correction(self._rigid, XE, f.AtW(), R)
         P = None
@@ -1288,18 +1294,19 @@ def _robust_setup(V_src, F_src, deg_s, Vinv_src, params) -> _RobustSetup:
     return _RobustSetup(V_src.shape[0], F_src, Vinv_src, da0, nb, params, (band, adj))
 
 
-def _robust_correction(setup: _RobustSetup, XE, pairs, AtW, R, skip=None) -> np.ndarray:
+def _robust_correction(setup: _RobustSetup, XE, pairs, AtW, R, skip=None, ratio=None) -> np.ndarray:
     """Add to R (free rows, columns c·T + t) the change of the right-hand side when each pose's
     flagged source gradients S are replaced by R' (:func:`_robust.robust_poses`): ``AᵀW Δc`` with
     ``Δc`` the rows of the pairs of the flagged faces, their blocks ``(R' − S)ᵀ``; pairs marked in
-    ``skip`` (those of rigid parts, which get their own target) are left alone; ``AtW()`` returns
+    ``skip`` (those of rigid parts, which get their own target) are left alone; ``ratio``: the
+    area ratios of :meth:`DeformationTransfer._stacked`, if it has them; ``AtW()`` returns
     AᵀW on the free rows (CSC), called only for a pose with a flagged face. Returns the count per
     pose."""
     T = XE.shape[2]
     counts = np.zeros(T, np.int64)
     m_s = setup.F.shape[0]
     found = rb.robust_poses(
-        XE, setup.n_s, setup.F, setup.Vinv, setup.da0, setup.nb, setup.params, setup.border
+        XE, setup.n_s, setup.F, setup.Vinv, setup.da0, setup.nb, setup.params, setup.border, ratio
     )
     for t, hit in enumerate(found):
         if hit is None:
