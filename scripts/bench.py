@@ -17,7 +17,8 @@ Every measurement runs in a fresh process, so its peak resident memory is its ow
   on a set-up solver; the first batch of a fresh solver separately) split into right-hand side and
   back-substitution; peak memory; for every formulation and backend (cholespy, CHOLMOD through cvxopt,
   libigl's min_quad_with_fixed, scipy SuperLU) at the smaller sizes, the default (gradient,
-  cholespy) at the largest;
+  cholmod) at the largest, all with the compiled kernels (``deftransfer._native``), and at every
+  size the default once more without them (``DEFTRANSFER_NATIVE=0``): the same-run baseline;
 - a naive baseline at the paper's size: rebuild and refactor for every pose (scipy SuperLU);
 - the limit: nonzeros and bytes of the Cholesky factor (CHOLMOD through cvxopt reports it) and the
   time to stream that many bytes from memory once, next to the back-substitution per right-hand side;
@@ -187,6 +188,7 @@ def job_transfer(level: int, pairs_file: str, formulation: str, backend: str, re
         "faces_tgt": int(Ft.shape[0]),
         "formulation": formulation,
         "backend": dt.report.backend,
+        "kernels": dt.report.kernels,
         "n_unknowns": dt.report.n_unknowns,
         "nnz_K": int(K.nnz),
         **r,
@@ -280,9 +282,9 @@ def job_limit(level: int, pairs_file: str) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------------
-def _child(*args) -> dict:
+def _child(*args, env: dict | None = None) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--job", *map(str, args)]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, **(env or {})})
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -345,6 +347,7 @@ def main(argv=None) -> int:
         print(json.dumps(fn(*conv)))
         return 0
 
+    from deftransfer import _native
     from deftransfer.io import atomic_write
     from deftransfer.linalg import available_backends, default_backend
     from deftransfer.transfer import FORMULATIONS
@@ -363,12 +366,15 @@ def main(argv=None) -> int:
         res["correspond"].append(correspond_runs(L, pf, args.correspondence_runs))
         if args.correspondence_only:
             continue
-        configs = [("gradient", default_backend())]
+        configs = [("gradient", default_backend(), "native")]
         if not args.quick and L < 2:
-            configs = [(f, b) for f in FORMULATIONS for b in available_backends()]
-        for f, b in configs:
-            say(f"level {L}: transfer {f} / {b} ...")
-            res["transfer"].append(_child("transfer", L, pf, f, b, repeats))
+            configs = [(f, b, "native") for f in FORMULATIONS for b in available_backends()]
+        if _native.enabled():  # the same-run baseline: the default without the compiled kernels
+            configs.append(("gradient", default_backend(), "numpy"))
+        for f, b, k in configs:
+            say(f"level {L}: transfer {f} / {b} / {k} kernels ...")
+            env = {_native.ENV: "0"} if k == "numpy" else None
+            res["transfer"].append(_child("transfer", L, pf, f, b, repeats, env=env))
         say(f"level {L}: factor size ...")
         res["limit"].append(_child("limit", L, pf))
         if L == 0:
@@ -378,7 +384,12 @@ def main(argv=None) -> int:
             res["naive"].append(_child("naive", 0, pf, args.naive_poses))
 
     best = default_backend()
-    default = [r for r in res["transfer"] if r["formulation"] == "gradient" and r["backend"] == best]
+    kern = "native" if any(r["kernels"] == "native" for r in res["transfer"]) else "numpy"
+    default = [
+        r
+        for r in res["transfer"]
+        if r["formulation"] == "gradient" and r["backend"] == best and r["kernels"] == kern
+    ]
     faces = [r["faces_tgt"] for r in default]
     res["exponents"] = {
         "correspondence": _slope(
@@ -420,21 +431,21 @@ def main(argv=None) -> int:
         "",
         "## Transfer (48-frame gallop)",
         "",
-        "| target faces | formulation | backend | unknowns | setup | assembly | factorization | per pose | first batch, per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| target faces | formulation | backend | kernels | unknowns | setup | assembly | factorization | per pose | first batch, per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     naive = res["naive"][0]["per_pose_s"] if res["naive"] else None
     for r in res["transfer"]:
         ratio = f"{naive / r['per_pose_s']:.0f}×" if naive and r["level"] == 0 else "–"
         L.append(
-            f"| {r['faces_tgt']} | {r['formulation']} | {r['backend']} | {r['n_unknowns']} | {r['setup_s'] * 1000:.0f} ms | {r['assembly_s'] * 1000:.0f} ms | "
+            f"| {r['faces_tgt']} | {r['formulation']} | {r['backend']} | {r['kernels']} | {r['n_unknowns']} | {r['setup_s'] * 1000:.0f} ms | {r['assembly_s'] * 1000:.0f} ms | "
             f"{r['factor_s'] * 1000:.0f} ms | {r['per_pose_s'] * 1000:.2f} ms | {r['first_batch_per_pose_s'] * 1000:.2f} ms | "
             f"{r['rhs_per_pose_s'] * 1000:.2f} ms | "
             f"{r['solve_per_pose_s'] * 1000:.2f} ms | {r['peak_rss_mib']:.0f} MiB | {ratio} |"
         )
     if naive:
         L.append(
-            f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | – | – | – | – | {naive * 1000:.0f} ms | – | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |"
+            f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | numpy | – | – | – | – | {naive * 1000:.0f} ms | – | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |"
         )
     L += [
         "",
