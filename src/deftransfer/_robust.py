@@ -31,6 +31,7 @@ border 4.2 √A), so the rule never fires there.
 
 from __future__ import annotations
 
+import threading
 from typing import NamedTuple
 
 import numpy as np
@@ -101,6 +102,21 @@ def border_patches(S: np.ndarray, adj: np.ndarray, band: np.ndarray, p: RobustPa
 
 #: Faces sampled (at a fixed stride) for a pose's overall scale.
 _SCALE_SAMPLE = 512
+
+
+class LazyRings:
+    """:func:`ring_neighbours` of (F, n), computed on the first call and kept: only a pose with a
+    candidate face needs them, so a setup whose poses have none never builds them."""
+
+    def __init__(self, F: np.ndarray, n: int):
+        self._F, self._n, self._nb = F, n, None
+        self._lock = threading.Lock()
+
+    def __call__(self) -> np.ndarray:
+        with self._lock:
+            if self._nb is None:
+                self._nb = ring_neighbours(self._F, self._n)
+            return self._nb
 
 
 def ring_neighbours(F: np.ndarray, n: int) -> np.ndarray:
@@ -276,8 +292,10 @@ def robust_poses(
     """For stacked poses XE (n_s + m_s, 3, T): per pose, the flagged faces, their gradients and
     their replacements, as a list of ``(faces, S, R)`` (None where nothing is flagged).
 
-    ``border``: ``(band, adj)`` of :func:`border_band` and the face adjacency, for the border-patch
-    rule; None (or an empty band) leaves it out. ``ratio``: the area ratios ``|e|² / da0`` (T, m_s)
+    ``nb``: the table of :func:`ring_neighbours`, or a callable returning it (:class:`LazyRings`),
+    called only if a pose has a candidate face. ``border``: ``(band, adj)`` of :func:`border_band`
+    and the face adjacency, for the border-patch rule; None (or an empty band) leaves it out.
+    ``ratio``: the area ratios ``|e|² / da0`` (T, m_s)
     if the caller has them already (the compiled stacking computes them), else computed here."""
     T = XE.shape[2]
     if ratio is None:
@@ -296,6 +314,7 @@ def robust_poses(
     ff = some[k]
     todo = np.zeros(T, bool)
     if tt.size:
+        nb = nb() if callable(nb) else nb
         todo[tt[_suspects(XE, n_s, F, Vinv, nb, tt, ff, p, scale)]] = True
     with_border = border is not None and border[0].size > 0
     for t in np.flatnonzero(todo | with_border):

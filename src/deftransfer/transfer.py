@@ -1273,13 +1273,13 @@ def _check_indices(idx, n, name):
 
 class _RobustSetup(NamedTuple):
     """What the robust gradients need, set up once: source faces, rest frames and areas, the
-    neighbour table, the thresholds."""
+    neighbour table (built on first use), the thresholds."""
 
     n_s: int
     F: np.ndarray
     Vinv: np.ndarray
     da0: np.ndarray
-    nb: np.ndarray
+    nb: rb.LazyRings
     params: rb.RobustParams
     border: tuple  # (band faces, face adjacency) of the border-patch rule; the band may be empty
 
@@ -1287,7 +1287,7 @@ class _RobustSetup(NamedTuple):
 def _robust_setup(V_src, F_src, deg_s, Vinv_src, params) -> _RobustSetup:
     da0 = geo.double_areas(V_src, F_src)
     da0 = np.where(deg_s, np.nan, da0)  # a degenerate rest face is never a candidate (it is left out)
-    nb = rb.ring_neighbours(F_src, V_src.shape[0])
+    nb = rb.LazyRings(F_src, V_src.shape[0])  # built when a pose first has a candidate face
     params = params or rb.RobustParams()
     band = rb.border_band(V_src, F_src, params)
     adj = geo.face_adjacency(F_src, V_src.shape[0]) if band.size else np.zeros((0, 2), np.int64)
