@@ -10,7 +10,9 @@ Systems, assembled here through the public geometry functions:
   vertex), 25,274 unknowns (vertices and fourth vertices).
 
 For every available backend of :mod:`deftransfer.linalg`, and for cvxopt's own CHOLMOD interface as a
-reference (``cvxopt-api``: the same library, solved one column at a time by cvxopt): the first
+reference (``cvxopt-api``: the same library, solved one column at a time by cvxopt), and, where the
+compiled kernels are built, for the ``cholmod`` backend with CHOLMOD's own back-substitution
+(``cholmod-solve2``: the same factor, ``cholmod_solve2`` instead of the compiled solve): the first
 factorization, a refactorization with the same pattern, and the back-substitution per right-hand
 side for blocks of k columns (a fresh factor's first solve of k columns apart from the second), as medians over ``--repeats`` interleaved rounds, wall clock and CPU
 time (all threads), and GFlop/s counted as 4·nnz(L) per column with nnz(L) of CHOLMOD's analysis.
@@ -91,6 +93,25 @@ class _CvxoptApi:
         return np.array(X)
 
 
+class _CholmodSolve2:
+    """The ``cholmod`` backend with CHOLMOD's own back-substitution instead of the compiled one."""
+
+    backend = "cholmod-solve2"
+
+    def __init__(self, K):
+        from deftransfer.linalg import CholeskyFactor
+
+        self._f = CholeskyFactor(K, "cholmod")
+        self._f._cholmod._simplicial = None
+
+    def refactor(self, K):
+        self._f.refactor(K)
+        self._f._cholmod._simplicial = None
+
+    def solve(self, B):
+        return self._f.solve(B)
+
+
 def _timed(fn):
     w, c = time.perf_counter(), time.process_time()
     out = fn()
@@ -100,7 +121,8 @@ def _timed(fn):
 def _make(backend, K):
     from deftransfer.linalg import CholeskyFactor
 
-    return _CvxoptApi(K) if backend == "cvxopt-api" else CholeskyFactor(K, backend)
+    extra = {"cvxopt-api": _CvxoptApi, "cholmod-solve2": _CholmodSolve2}
+    return extra[backend](K) if backend in extra else CholeskyFactor(K, backend)
 
 
 def bench_system(K, backends, columns, repeats, rng) -> list[dict]:
@@ -196,7 +218,11 @@ def main(argv=None) -> int:
             f"error: --columns should be positive whole numbers and --repeats ≥ 1, got {a.columns!r}, {a.repeats}"
         )
         return 2
+    from deftransfer import _native
+
     backends = [b for b in available_backends() if b != "igl"] + ["cvxopt-api"]
+    if "cholmod" in backends and _native.kernels() is not None:
+        backends.append("cholmod-solve2")
     if "igl" in available_backends():
         backends.append("igl")
     build = {"camel": camel_system, "horse": horse_system}

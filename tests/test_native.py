@@ -97,7 +97,8 @@ def test_spmm_bit_identical_to_scipy(rng):
 def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monkeypatch):
     """Relative 1e-12 against CHOLMOD's own solve of the same factor (round-off of another order of
     operations), residual below 1e-10; each column's arithmetic does not depend on the others, so
-    solving the columns in one block, split over two threads, or one at a time gives the same bits."""
+    solving the columns in one block, split over two threads, or one at a time gives the same bits
+    (narrow blocks go to CHOLMOD unless the threshold is lowered)."""
     V, F = icosphere(3)
     n = V.shape[0]
     E = np.r_[F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]
@@ -109,14 +110,17 @@ def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monk
     B = rng.normal(size=(n, k))
     monkeypatch.setattr(linalg, "_SPLIT_ENTRIES", 0)  # split from 8 columns on, whatever the size
     assert len(f._cholmod.spans(k)) == (2 if k >= 8 else 1)
+    default = f.solve(B)
+    minimum = linalg._NATIVE_MIN_COLUMNS
+    monkeypatch.setattr(linalg, "_NATIVE_MIN_COLUMNS", 1)  # the compiled solve for any block
     X = f.solve(B)
     assert np.linalg.norm(Kt @ X - B) / np.linalg.norm(B) < 1e-10
-    X1 = f.solve(B, split=False)
     cols = np.column_stack([f.solve(B[:, j : j + 1]) for j in range(k)])
-    assert np.array_equal(X, X1) and np.array_equal(X, cols)
+    assert np.array_equal(f.solve(B, split=False), X) and np.array_equal(cols, X)
     monkeypatch.setattr(f._cholmod, "_simplicial", None)  # CHOLMOD's cholmod_solve2
     ref = f.solve(B)
     assert np.abs(X - ref).max() <= 1e-12 * np.abs(ref).max()
+    assert np.array_equal(default, X if k >= minimum else ref)  # narrow blocks: CHOLMOD's solve
 
 
 def _two_components_and_an_isolated_vertex():
@@ -185,6 +189,7 @@ def test_transfer_with_and_without_the_kernels(formulation, rng, monkeypatch):
     diag = np.linalg.norm(Vt.max(0) - Vt.min(0))
     idx = np.array([2, 40])
     pos = Vt[idx] + rng.normal(scale=0.01, size=(11, 2, 3))
+    monkeypatch.setattr(linalg, "_NATIVE_MIN_COLUMNS", 1)  # every chunk's solve compiled, however narrow
     dt = DeformationTransfer(V, F, Vt, F, P, formulation=formulation)
     assert dt.report.kernels == "native"
     got = [dt.transfer(X), dt.transfer(X, constraints=(idx, pos)), dt.transfer(X[4])]
