@@ -262,3 +262,19 @@ def test_area_ratio_of_the_stacking_is_the_robust_checks(rng):
     n0 = tr._robust_correction(dt._robust, XE, dt.pairs, f.AtW, R0)
     n1 = tr._robust_correction(dt._robust, XE, dt.pairs, f.AtW, R1, ratio=A)
     assert n0[1] > 0 and np.array_equal(n0, n1) and np.array_equal(R0, R1)
+
+
+def test_a_folder_others_can_write_is_not_used(tmp_path, monkeypatch):
+    """The library is only built into, and loaded from, a folder that is ours and not group- or
+    world-writable: otherwise the private folder in the temporary directory is used."""
+    if not nat.enabled():
+        pytest.skip("DEFTRANSFER_NATIVE=0")
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    monkeypatch.setenv(nat.CACHE_ENV, str(shared))
+    monkeypatch.setattr(nat.tempfile, "tempdir", str(tmp_path / "tmp"))
+    (tmp_path / "tmp").mkdir()
+    lib = nat._library()
+    assert lib.parent.parent == tmp_path / "tmp" and not list(shared.iterdir())
+    assert oct(lib.parent.stat().st_mode & 0o777) == "0o700"

@@ -13,7 +13,8 @@ save.
 The file is compiled once per machine (``cc -O3 -march=native``, the compiler that built Python)
 into a cache directory, ``$DEFTRANSFER_CACHE_DIR`` or ``$XDG_CACHE_HOME/deftransfer`` (default
 ``~/.cache/deftransfer``), under a name that hashes the source, the flags and the CPU, and loaded
-from there (about a millisecond) by every later process. Without a compiler, or with
+from there (about a millisecond) by every later process; a folder that someone else owns or can
+write to is not used (then a private folder in the temporary directory). Without a compiler, or with
 ``DEFTRANSFER_NATIVE=0``, :func:`kernels` returns None and the numpy and CHOLMOD paths run; why is
 in :data:`load_error`.
 """
@@ -91,12 +92,34 @@ def _cpu_tag() -> str:
     return tag + platform.processor()
 
 
-def _cache_dir() -> Path:
+def _cache_dirs() -> list[Path]:
+    """Where the library may be kept, in order: ``$DEFTRANSFER_CACHE_DIR``, else the user's cache
+    directory; then a private folder in the temporary directory."""
     base = os.environ.get(CACHE_ENV)
+    out = []
     if base:
-        return Path(base)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    return (Path(xdg) if xdg else Path.home() / ".cache") / "deftransfer"
+        out.append(Path(base))
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        try:
+            out.append((Path(xdg) if xdg else Path.home() / ".cache") / "deftransfer")
+        except RuntimeError:  # no home directory
+            pass
+    uid = os.getuid() if hasattr(os, "getuid") else 0
+    out.append(Path(tempfile.gettempdir()) / f"deftransfer-{uid}")
+    return out
+
+
+def _private(folder: Path) -> bool:
+    """True if ``folder`` is ours and nobody else can write to it (a library is only loaded from
+    such a folder)."""
+    try:
+        st = folder.stat()
+    except OSError:
+        return False
+    if not hasattr(os, "getuid"):  # pragma: no cover - not POSIX
+        return True
+    return st.st_uid == os.getuid() and not st.st_mode & 0o022
 
 
 def _compiler() -> list[str]:
@@ -111,18 +134,20 @@ def _library() -> Path:
     cc = _compiler()
     key = hashlib.sha256(b"\0".join([src, " ".join(cc + list(_FLAGS)).encode(), _cpu_tag().encode()]))
     name = f"native-{key.hexdigest()[:16]}.so"
-    for folder in (_cache_dir(), Path(tempfile.gettempdir()) / f"deftransfer-{os.getuid()}"):
+    for folder in _cache_dirs():
+        try:
+            folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        except OSError:
+            continue
+        if not _private(folder):
+            continue
         lib = folder / name
         if lib.is_file():
             return lib
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-        except OSError:
-            continue
         if os.access(folder, os.W_OK):
             _compile(cc, folder, lib)
             return lib
-    raise RuntimeError("no writable cache directory for the compiled kernels")
+    raise RuntimeError("no private, writable cache directory for the compiled kernels")
 
 
 def _compile(cc: list[str], folder: Path, lib: Path) -> None:
