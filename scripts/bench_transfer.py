@@ -16,8 +16,10 @@ two solvers built once and run in turn (on, off, on, ...), medians over ``--repe
 with the replacements counted; writes ``bench_robust.json`` and ``bench_robust.md``.
 
 With ``--kernels``: each kernel of ``deftransfer._kernels`` against the plain numpy computation it
-replaces, on the same gallop and camel, interleaved (plain, kernel, plain, ...), medians over
-``--repeats`` (at least 5); writes ``bench_kernels.json`` and ``bench_kernels.md``.
+replaces, and each compiled kernel of ``deftransfer._native`` (where it is built) against the numpy
+or CHOLMOD code it replaces, on a 12-pose chunk and on the whole batch, on the same gallop and
+camel, interleaved (plain, kernel, plain, ...), medians over ``--repeats`` (at least 5); writes
+``bench_kernels.json`` and ``bench_kernels.md``.
 
 Data: the bundled horse and camel of Sumner & Popović 2004 (research use; cite the paper).
 """
@@ -244,6 +246,7 @@ def kernels(pairs_file: str, repeats: int) -> list[dict]:
             lambda: kn.pipelined(spans, prep, dt.solve, fin),
         ),
     ]
+    cases += _native_cases(dt, X, P)
     res = []
     for name, pn, pf, kname, kf in cases:
         t = _interleaved({"plain": pf, "kernel": kf}, max(5, repeats))
@@ -260,6 +263,81 @@ def kernels(pairs_file: str, repeats: int) -> list[dict]:
             }
         )
     return res
+
+
+def _native_cases(dt, X, P) -> list:
+    """The compiled kernels (deftransfer._native) against the numpy / CHOLMOD code they replace, on
+    one chunk of 12 poses (what each of the two threads runs on the camel) and on the whole batch;
+    none where the kernels are not built."""
+    import deftransfer.transfer as tr
+    from deftransfer import _native
+    from deftransfer.transfer import DeformationTransfer
+
+    k = _native.kernels()
+    if k is None:
+        return []
+    h, c = _datasets()
+    f = dt._factor_for(dt._held)
+    Xc = X[:12]
+    XE = dt._stacked(Xc)
+    R = tr._rhs(XE, f.B, f.b0, f.native)
+    Y = f.fac.solve(R, split=False)
+    out = np.empty((12, c.V.shape[0], 3))
+    cf = f.fac._cholmod
+    simp = cf._simplicial
+    idx = np.zeros(0, np.int64)
+    Xs = XE.reshape(XE.shape[0], -1)
+
+    def numpy_stacked():
+        XE[: X.shape[1]] = Xc.transpose(1, 2, 0)
+        kn_cm(Xc, dt.F_src, XE[X.shape[1] :])
+
+    def solve2():
+        cf._simplicial = None
+        try:
+            f.fac.solve(R, split=False)
+        finally:
+            cf._simplicial = simp
+
+    def numpy_finish():
+        real = _native.kernels
+        _native.kernels = lambda: None
+        try:
+            dt._finish(f, idx, out, (0, 12), (XE, None), Y)
+        finally:
+            _native.kernels = real
+
+    def numpy_batch():
+        os.environ[_native.ENV] = "0"
+        try:
+            ref.transfer(X)
+        finally:
+            os.environ.pop(_native.ENV)
+
+    from deftransfer._kernels import fourth_vertex_offsets_cm as kn_cm
+
+    os.environ[_native.ENV] = "0"
+    ref = DeformationTransfer(h.V, h.F, c.V, c.F, P)
+    os.environ.pop(_native.ENV)
+    chunk = "a 12-pose chunk"
+    return [
+        (f"[X; E] of {chunk}", "numpy, coordinate-major blocks on threads", numpy_stacked,
+         "compiled, one thread", lambda: dt._stacked(Xc)),
+        (f"right-hand side B [X; E] of {chunk}", "scipy CSR product", lambda: f.B @ Xs,
+         "compiled, one thread", lambda: tr._rhs(XE, f.B, f.b0, f.native)),
+        (f"back-substitution of {chunk} (36 columns, one thread)", "CHOLMOD's cholmod_solve2", solve2,
+         "compiled row-block solve", lambda: f.fac.solve(R, split=False)),
+        (f"finish of {chunk}", "numpy, one pass", numpy_finish,
+         "compiled", lambda: dt._finish(f, idx, out, (0, 12), (XE, None), Y)),
+        ("the whole 48-pose batch", "numpy kernels, CHOLMOD's solve, chunks overlapped", numpy_batch,
+         "compiled kernels, 4 chunks on 2 threads", lambda: dt.transfer(X)),
+    ]  # fmt: skip
+
+
+def _datasets():
+    from deftransfer import datasets
+
+    return datasets.load_horse(), datasets.load_camel()
 
 
 def _run_child(args: list[str]) -> dict:
@@ -352,7 +430,7 @@ def _write_kernels(args, res: list[dict]) -> int:
         "# Kernels against their plain computations: 48-frame gallop → camel",
         "",
         f"Interleaved, medians of {max(5, args.repeats)} runs; times for the whole batch of "
-        f"{res[0]['n_poses']} poses ({res[0]['n_unknowns']} unknowns). "
+        f"{res[0]['n_poses']} poses ({res[0]['n_unknowns']} unknowns), or for the chunk the row names. "
         f"Machine: {platform.machine()}, {platform.python_version()}, {os.cpu_count()} cores.",
         "",
         "| step | plain | time | kernel | time | plain ÷ kernel |",
