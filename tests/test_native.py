@@ -193,7 +193,7 @@ def test_transfer_with_and_without_the_kernels(formulation, rng, monkeypatch):
     dt = DeformationTransfer(V, F, Vt, F, P, formulation=formulation)
     assert dt.report.kernels == "native"
     got = [dt.transfer(X), dt.transfer(X, constraints=(idx, pos)), dt.transfer(X[4])]
-    monkeypatch.setattr(tr, "_JIT_POSES", 2)
+    monkeypatch.setattr(tr, "_NATIVE_POSES", 2)
     assert np.array_equal(dt.transfer(X), got[0])
     monkeypatch.setenv(nat.ENV, "0")
     ref = DeformationTransfer(V, F, Vt, F, P, formulation=formulation)

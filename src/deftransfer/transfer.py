@@ -79,7 +79,7 @@ _FUSED_FINISH = True
 #: the threads of :func:`_kernels.span_pool`, and each chunk runs its whole pipeline (right-hand
 #: side, back-substitution, finish) on one of them (the solve's rate per column grows with the chunk:
 #: docs/performance.md).
-_JIT_POSES = 16
+_NATIVE_POSES = 16
 
 
 @dataclass(frozen=True)
@@ -963,7 +963,7 @@ class DeformationTransfer:
         small = self._system.n_unknowns <= _PIPELINE_MAX_UNKNOWNS
         if f.native is not None and T > 1 and small and workers > 1 and _native.kernels() is not None:
             # Each chunk's whole pipeline on one thread, as many chunks at once as there are threads.
-            n_spans = workers * -(-T // (workers * _JIT_POSES))
+            n_spans = workers * -(-T // (workers * _NATIVE_POSES))
             step = -(-T // n_spans)
             spans = [(s, min(s + step, T)) for s in range(0, T, step)]
 
