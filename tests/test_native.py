@@ -97,8 +97,8 @@ def test_spmm_bit_identical_to_scipy(rng):
 def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monkeypatch):
     """Relative 1e-12 against CHOLMOD's own solve of the same factor (round-off of another order of
     operations), residual below 1e-10; each column's arithmetic does not depend on the others, so
-    solving the columns in one block, split over two threads, or one at a time gives the same bits
-    (narrow blocks go to CHOLMOD unless the threshold is lowered)."""
+    solving the columns in one block, split over two threads, or one at a time (one to four columns
+    have loops of their own) gives the same bits."""
     V, F = icosphere(3)
     n = V.shape[0]
     E = np.r_[F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]
@@ -110,9 +110,6 @@ def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monk
     B = rng.normal(size=(n, k))
     monkeypatch.setattr(linalg, "_SPLIT_ENTRIES", 0)  # split from 8 columns on, whatever the size
     assert len(f._cholmod.spans(k)) == (2 if k >= 8 else 1)
-    default = f.solve(B)
-    minimum = linalg._NATIVE_MIN_COLUMNS
-    monkeypatch.setattr(linalg, "_NATIVE_MIN_COLUMNS", 1)  # the compiled solve for any block
     X = f.solve(B)
     assert np.linalg.norm(Kt @ X - B) / np.linalg.norm(B) < 1e-10
     cols = np.column_stack([f.solve(B[:, j : j + 1]) for j in range(k)])
@@ -120,7 +117,6 @@ def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monk
     monkeypatch.setattr(f._cholmod, "_simplicial", None)  # CHOLMOD's cholmod_solve2
     ref = f.solve(B)
     assert np.abs(X - ref).max() <= 1e-12 * np.abs(ref).max()
-    assert np.array_equal(default, X if k >= minimum else ref)  # narrow blocks: CHOLMOD's solve
 
 
 def _two_components_and_an_isolated_vertex():
@@ -189,7 +185,6 @@ def test_transfer_with_and_without_the_kernels(formulation, rng, monkeypatch):
     diag = np.linalg.norm(Vt.max(0) - Vt.min(0))
     idx = np.array([2, 40])
     pos = Vt[idx] + rng.normal(scale=0.01, size=(11, 2, 3))
-    monkeypatch.setattr(linalg, "_NATIVE_MIN_COLUMNS", 1)  # every chunk's solve compiled, however narrow
     dt = DeformationTransfer(V, F, Vt, F, P, formulation=formulation)
     assert dt.report.kernels == "native"
     got = [dt.transfer(X), dt.transfer(X, constraints=(idx, pos)), dt.transfer(X[4])]
@@ -278,3 +273,19 @@ def test_a_folder_others_can_write_is_not_used(tmp_path, monkeypatch):
     lib = nat._library()
     assert lib.parent.parent == tmp_path / "tmp" and not list(shared.iterdir())
     assert oct(lib.parent.stat().st_mode & 0o777) == "0o700"
+
+
+@needs_native
+def test_one_usable_cpu_runs_the_chunks_in_turn(rng, monkeypatch):
+    """A process allowed one CPU (a pinned batch worker) runs the chunks one after the other, with the
+    same results bit for bit as on threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    X, F = _poses(rng, T=9)
+    V = X.mean(axis=0)
+    dt = DeformationTransfer(V, F, V * 1.1, F, _identity_pairs(F))
+    threaded = dt.transfer(X)
+    one = ThreadPoolExecutor(max_workers=1)
+    monkeypatch.setattr(kn, "_SPAN_POOL", one)
+    monkeypatch.setattr(one, "map", lambda *a: pytest.fail("a one-thread pool is not used"))
+    assert np.array_equal(dt.transfer(X), threaded)

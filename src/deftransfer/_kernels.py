@@ -49,15 +49,24 @@ def pool():
     return _POOL
 
 
+def usable_cpus() -> int:
+    """CPUs this process may run on: its affinity mask where the platform has one (a batch worker
+    pinned to one CPU, ``taskset``), else the machine's count."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
 def span_pool():
-    """The threads that run whole chunks of a batch at once (created on first use, at most 8); apart
-    from :func:`pool`, so that a chunk's own kernels may still use that one."""
+    """The threads that run whole chunks of a batch at once (created on first use: one per usable
+    CPU, at most 8); apart from :func:`pool`, so that a chunk's own kernels may still use that one."""
     global _SPAN_POOL
     if _SPAN_POOL is None:
         from concurrent.futures import ThreadPoolExecutor
 
         _SPAN_POOL = ThreadPoolExecutor(
-            max_workers=max(1, min(8, os.cpu_count() or 1)), thread_name_prefix="deftransfer-chunk"
+            max_workers=max(1, min(8, usable_cpus())), thread_name_prefix="deftransfer-chunk"
         )
     return _SPAN_POOL
 

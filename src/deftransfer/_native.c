@@ -78,42 +78,56 @@ void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, 
     }
 }
 
+/* The two sweeps of dt_solve on k columns; KW is k itself (a constant, for the narrow blocks that
+ * get their own loops) or the variable k. Each column sees the same operations whatever k is. */
+#define SOLVE_SWEEPS(KW)                                                                          \
+    for (int64_t j = 0; j < n; j++) {                                                            \
+        double *restrict yj = Y + j * (KW);                                                      \
+        const double d = 1.0 / Lx[Lp[j]];                                                        \
+        for (int64_t c = 0; c < (KW); c++) {                                                     \
+            tj[c] = yj[c] * d;                                                                   \
+            yj[c] = tj[c];                                                                       \
+        }                                                                                        \
+        for (int32_t q = Lp[j] + 1; q < Lp[j + 1]; q++) {                                        \
+            double *restrict yi = Y + (int64_t)Li[q] * (KW);                                     \
+            const double l = Lx[q];                                                              \
+            for (int64_t c = 0; c < (KW); c++) yi[c] -= l * tj[c];                               \
+        }                                                                                        \
+    }                                                                                            \
+    for (int64_t j = n - 1; j >= 0; j--) {                                                       \
+        double *restrict yj = Y + j * (KW);                                                      \
+        for (int64_t c = 0; c < (KW); c++) tj[c] = yj[c];                                        \
+        for (int32_t q = Lp[j] + 1; q < Lp[j + 1]; q++) {                                        \
+            const double *restrict yi = Y + (int64_t)Li[q] * (KW);                               \
+            const double l = Lx[q];                                                              \
+            for (int64_t c = 0; c < (KW); c++) tj[c] -= l * yi[c];                               \
+        }                                                                                        \
+        const double d = 1.0 / Lx[Lp[j]];                                                        \
+        for (int64_t c = 0; c < (KW); c++) yj[c] = tj[c] * d;                                    \
+    }
+
 /* Y <- (L L^T)^-1 Y in place, Y (n, k), for a simplicial factor L in packed CSC (column j in
  * Lp[j] .. Lp[j + 1] - 1, its diagonal first): forward L y = b column by column (y_j = b_j / L_jj,
  * then b_i -= L_ij y_j below it), back L^T z = y row by row (z_j = (y_j - sum_i L_ij z_i) / L_jj),
- * each step on a whole row of k columns. Returns -1 if the work row cannot be allocated. */
+ * each step on a whole row of k columns; one to four columns have loops of their own width. Returns
+ * -1 if the work row cannot be allocated. */
 #if defined(__GNUC__) && !defined(__clang__)
 __attribute__((optimize("fp-contract=fast"))) /* fused multiply-adds here: round-off only */
 #endif
 int dt_solve(const int32_t *Lp, const int32_t *Li, const double *Lx, int64_t n, double *Y, int64_t k)
 {
-    double *restrict tj = malloc((size_t)(k > 0 ? k : 1) * sizeof(double));
+    double small[4];
+    double *restrict tj = k <= 4 ? small : malloc((size_t)k * sizeof(double));
     if (!tj) return -1;
-    for (int64_t j = 0; j < n; j++) {
-        double *restrict yj = Y + j * k;
-        const double d = 1.0 / Lx[Lp[j]];
-        for (int64_t c = 0; c < k; c++) {
-            tj[c] = yj[c] * d;
-            yj[c] = tj[c];
-        }
-        for (int32_t q = Lp[j] + 1; q < Lp[j + 1]; q++) {
-            double *restrict yi = Y + (int64_t)Li[q] * k;
-            const double l = Lx[q];
-            for (int64_t c = 0; c < k; c++) yi[c] -= l * tj[c];
-        }
+    switch (k) {
+    case 0: break;
+    case 1: { SOLVE_SWEEPS(1) } break;
+    case 2: { SOLVE_SWEEPS(2) } break;
+    case 3: { SOLVE_SWEEPS(3) } break;
+    case 4: { SOLVE_SWEEPS(4) } break;
+    default: { SOLVE_SWEEPS(k) } break;
     }
-    for (int64_t j = n - 1; j >= 0; j--) {
-        double *restrict yj = Y + j * k;
-        for (int64_t c = 0; c < k; c++) tj[c] = yj[c];
-        for (int32_t q = Lp[j] + 1; q < Lp[j + 1]; q++) {
-            const double *restrict yi = Y + (int64_t)Li[q] * k;
-            const double l = Lx[q];
-            for (int64_t c = 0; c < k; c++) tj[c] -= l * yi[c];
-        }
-        const double d = 1.0 / Lx[Lp[j]];
-        for (int64_t c = 0; c < k; c++) yj[c] = tj[c] * d;
-    }
-    free(tj);
+    if (k > 4) free(tj);
     return 0;
 }
 

@@ -75,9 +75,6 @@ _TRANSPOSE_ROWS = 512
 #: A solve is split in two halves, solved at once on two threads, from this many columns per half
 #: and this many entries (n·k) in all (docs/performance-solver.md has the measurements).
 _SPLIT_MIN_COLUMNS, _SPLIT_ENTRIES = 4, 100_000
-#: The compiled back-substitution solves blocks of at least this many columns; narrower ones go to
-#: CHOLMOD's own solve, whose loops for one to four columns are faster (docs/performance-solver.md).
-_NATIVE_MIN_COLUMNS = 8
 _POOL = None
 
 
@@ -370,12 +367,12 @@ class _CholmodFactor:
     def solve(self, B: np.ndarray, split: bool = True) -> np.ndarray:
         """X with K X = B, B (n, k) float64; the columns in one or two blocks (:meth:`spans`; one
         block if not ``split``). A simplicial factor is solved by the compiled kernel
-        (:func:`_native.kernels`, on B's rows as they are) when it is available and there are at
-        least ``_NATIVE_MIN_COLUMNS`` columns, else by CHOLMOD."""
+        (:func:`_native.kernels`, on B's rows as they are) when it is available, else by CHOLMOD;
+        either way a column's solution does not depend on the other columns of the block."""
         n, k = B.shape
         X = np.empty((n, k))
         spans = (self.spans(k) if split else [(0, k)]) if k else []
-        simp = self._simplicial if k >= _NATIVE_MIN_COLUMNS else None
+        simp = self._simplicial
         kern = _native.kernels() if simp is not None else None
         if kern is not None:
             Lp, Li, Lx, perm = simp

@@ -961,8 +961,10 @@ class DeformationTransfer:
         finish = partial(self._finish, f, idx, out)
         workers = kn.span_pool()._max_workers
         small = self._system.n_unknowns <= _PIPELINE_MAX_UNKNOWNS
-        if f.native is not None and T > 1 and small and workers > 1 and _native.kernels() is not None:
-            # Each chunk's whole pipeline on one thread, as many chunks at once as there are threads.
+        native = f.native is not None and _native.kernels() is not None
+        if native and T > 1 and small:
+            # Each chunk's whole pipeline on one thread, as many chunks at once as there are threads
+            # (one after the other where the process may use one CPU only).
             n_spans = workers * -(-T // (workers * _NATIVE_POSES))
             step = -(-T // n_spans)
             spans = [(s, min(s + step, T)) for s in range(0, T, step)]
@@ -971,7 +973,11 @@ class DeformationTransfer:
                 state, R = prepare(span)
                 finish(span, state, f.fac.solve(R, split=False))
 
-            list(kn.span_pool().map(run, spans))
+            if workers > 1:
+                list(kn.span_pool().map(run, spans))
+            else:
+                for span in spans:
+                    run(span)
         elif len(spans) > 1 and small:
             # Both cores are busy already (a chunk's solve beside the next one's right-hand side).
             kn.pipelined(spans, prepare, partial(f.fac.solve, split=False), finish)
