@@ -938,8 +938,12 @@ class DeformationTransfer:
         Per chunk of poses: the stacked source ``[X; E]``, one sparse product ``R = B [X; E] + b_0``
         (minus the constrained vertices' coupling ``K_fc P``), one back-substitution ``K_ff Y = R``,
         then the scatter to the target's vertices and the placement of each component. Chunks keep
-        the right-hand sides within ~64 MB; on small systems they hold at most 16 poses and one
-        chunk's back-substitution overlaps the next one's right-hand side (:func:`_kernels.pipelined`).
+        the right-hand sides within ~64 MB. On small systems, with the compiled kernels
+        (:mod:`deftransfer._native`), the batch is cut into chunks of at most 16 poses, as many as
+        a multiple of the usable CPUs, and each chunk's whole pipeline runs on one thread; without
+        them, chunks of 16 poses, one chunk's back-substitution beside the next one's right-hand side
+        (:func:`_kernels.pipelined`). With a simplicial factor a pose's result does not depend on its
+        chunk, bit for bit.
         """
         X, single = as_poses(V_src_def, self.V_src.shape[0], "V_src_def")
         check_coordinate_range(X, "V_src_def")
