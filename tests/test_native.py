@@ -88,7 +88,9 @@ def test_spmm_bit_identical_to_scipy(rng):
     nz = b0.any(axis=1)
     ref[nz] += np.repeat(b0[nz], T, axis=1)
     assert np.array_equal(R, ref)
-    assert np.array_equal(tr._rhs(XE.reshape(500, 3, T), M, b0, tr._native_arrays(M, b0, [], [], 0)), ref)
+    none = np.zeros(0, np.int64)
+    ja = tr._NativeArrays(Bp, Bi, M.data, b0, none, None, M, M, None)
+    assert np.array_equal(tr._rhs(XE.reshape(500, 3, T), M, b0, ja), ref)
 
 
 @needs_native
@@ -144,14 +146,19 @@ def test_finish_bit_identical_to_numpy(case, rng, monkeypatch):
         idx = np.array([4, 17, 60])
         pos = kn.vertex_major(Vt[idx] + rng.normal(scale=0.02, size=(3, 3, 3))).reshape(3, 9)
     f = dt._factor_for(idx)
-    assert f.native is not None
+    assert f.native is not None and f.native.perm is not None  # the solution on the factor's rows
     XE = dt._stacked(X)
-    R = tr._rhs(XE, f.B, f.b0, f.native)
+    Rn = tr._rhs(XE, f.B, f.b0, f.native)  # compiled, on the factor's rows
+    R = tr._rhs(XE, f.B, f.b0)  # scipy, on the free rows
     if idx.size:
+        Rn -= f.native.Kfc @ pos
         R -= f.Kfc @ pos
+    assert np.array_equal(Rn, R[f.native.perm])
+    Yn = f.fac.solve_ordered(Rn)
     Y = f.fac.solve(R)
+    assert np.array_equal(Yn, Y[f.native.perm])  # the same solve, without the two copies
     a = np.full((3, Vt.shape[0], 3), np.nan)
-    dt._finish(f, idx, a, (0, 3), (XE, pos), Y)
+    dt._finish(f, idx, a, (0, 3), (XE, pos), Yn)
     monkeypatch.setattr(nat, "kernels", lambda: None)
     b = np.full_like(a, np.nan)
     dt._finish(f, idx, b, (0, 3), (XE, pos), Y)
@@ -166,7 +173,7 @@ def test_finish_refuses_non_finite(rng):
     dt = DeformationTransfer(V, F, V, F, _identity_pairs(F))
     f = dt._factor_for(dt._held)
     XE = dt._stacked(V[None])
-    Y = f.fac.solve(tr._rhs(XE, f.B, f.b0, f.native))
+    Y = f.fac.solve_ordered(tr._rhs(XE, f.B, f.b0, f.native))
     Y[2, 1] = np.inf
     with pytest.raises(FloatingPointError, match="non-finite"):
         dt._finish(f, np.zeros(0, np.int64), np.empty((1, V.shape[0], 3)), (0, 1), (XE, None), Y)
@@ -254,8 +261,8 @@ def test_area_ratio_of_the_stacking_is_the_robust_checks(rng):
     f = dt._factor_for(dt._held)
     R0 = tr._rhs(XE, f.B, f.b0, f.native)
     R1 = R0.copy()
-    n0 = tr._robust_correction(dt._robust, XE, dt.pairs, f.AtW, R0)
-    n1 = tr._robust_correction(dt._robust, XE, dt.pairs, f.AtW, R1, ratio=A)
+    n0 = tr._robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R0)
+    n1 = tr._robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R1, ratio=A)
     assert n0[1] > 0 and np.array_equal(n0, n1) and np.array_equal(R0, R1)
 
 

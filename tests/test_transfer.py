@@ -335,18 +335,23 @@ def test_free_rows_of_atw_built_only_when_a_gradient_is_replaced(rng):
     spiky = clean.copy()
     spiky[1, 5] += 5.0  # one vertex far out: its faces are flagged and replaced
     lazy = DeformationTransfer(Vs, Fs, Vt, Ft, P)
-    holder = lazy._factor_for(lazy._held).AtW
+    f = lazy._factor_for(lazy._held)
+    # With the compiled kernels the right-hand sides are on the factor's rows, and so is AᵀW.
+    ordered = f.native is not None and f.native.perm is not None
+    holder = f.native.AtW if ordered else f.AtW
     lazy.transfer(clean)
     assert lazy.last_replaced.sum() == 0 and holder._csc is None
     out = lazy.transfer(spiky)
     assert lazy.last_replaced[1] > 0 and holder._csc is not None
-    want = lazy.system.AtW[lazy.system.free].tocsc()
+    rows = lazy.system.free[f.native.perm] if ordered else lazy.system.free
+    want = lazy.system.AtW[rows].tocsc()
     got = holder()
     assert got.shape == want.shape
     for name in ("indptr", "indices", "data"):
         assert np.array_equal(getattr(got, name), getattr(want, name))
     eager = DeformationTransfer(Vs, Fs, Vt, Ft, P)
-    eager._factor_for(eager._held).AtW()
+    ef = eager._factor_for(eager._held)
+    (ef.native.AtW if ordered else ef.AtW)()
     assert np.array_equal(eager.transfer(spiky), out)
 
 

@@ -509,6 +509,26 @@ class CholeskyFactor:
             raise ValueError(f"matrix should be {self.n}×{self.n}, got {K.shape}")
         self._factor(K)
 
+    def ordering(self) -> np.ndarray | None:
+        """The factor's row ordering P (``P K Pᵀ = L Lᵀ``, row j of P K Pᵀ is row ``P[j]`` of K) when
+        :meth:`solve_ordered` can solve on it (a simplicial ``"cholmod"`` factor and the compiled
+        kernels), else None."""
+        simp = self._cholmod._simplicial if self._cholmod is not None else None
+        if simp is None or _native.kernels() is None:
+            return None
+        return simp[3]
+
+    def solve_ordered(self, Y: np.ndarray) -> np.ndarray:
+        """Solve ``(P K Pᵀ) Z = Y`` in place and return Y, for Y (n, k) C-ordered float64 whose rows
+        are in the order of :meth:`ordering` (``Y = B[P]`` gives ``Z = X[P]``): the compiled
+        back-substitution without the two permutation copies of :meth:`solve`."""
+        simp = self._cholmod._simplicial if self._cholmod is not None else None
+        kern = _native.kernels() if simp is not None else None
+        if kern is None:
+            raise RuntimeError("solve_ordered needs a simplicial cholmod factor and the compiled kernels")
+        kern.solve(*simp[:3], Y)
+        return Y
+
     def solve(self, B: np.ndarray, split: bool = True) -> np.ndarray:
         """Solve ``K X = B``; ``B`` is (n,) or (n, k). Returns a new array of the same shape.
 

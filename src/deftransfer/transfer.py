@@ -212,25 +212,46 @@ class _Factor(NamedTuple):
 
 
 class _NativeArrays(NamedTuple):
-    """What the compiled kernels of :mod:`deftransfer._native` read, per factor: B as int64 CSR
-    arrays, b0 C-ordered, and per target vertex its row of the solution (-1: not solved)."""
+    """What the compiled kernels of :mod:`deftransfer._native` read, per factor, with the rows of
+    the right-hand side and the solution in the *solution order*: the factor's own ordering when the
+    compiled back-substitution solves it in place (``perm``: row j is free row ``perm[j]``), else the
+    free rows' order (``perm`` None). B as int64 CSR arrays and b0 on those rows; per target vertex
+    its row of the solution (-1: not solved); Kfc, the placement's Mtgt and AᵀW on the same rows."""
 
     Bp: np.ndarray
     Bi: np.ndarray
     Bx: np.ndarray
     b0: np.ndarray
     vrow: np.ndarray
+    perm: np.ndarray | None
+    Kfc: sp.csr_matrix
+    Mtgt_y: sp.csr_matrix
+    AtW: _FreeRows | None
 
 
-def _native_arrays(B: sp.csr_matrix, b0: np.ndarray, y_rows, y_verts, n_t: int) -> _NativeArrays:
+def _native_arrays(f: _Factor, system: TransferSystem, n_t: int, perm: np.ndarray | None) -> _NativeArrays:
+    """The :class:`_NativeArrays` of factor entry f, on the factor's ordering ``perm`` if given."""
     vrow = np.full(n_t, -1, np.int64)
-    vrow[y_verts] = y_rows
+    vrow[f.y_verts] = f.y_rows
+    B, b0, Kfc, Mtgt_y = f.B, f.b0, f.Kfc, f.Mtgt_y
+    AtW = f.AtW
+    if perm is not None:
+        where = np.empty(perm.size, np.int64)
+        where[perm] = np.arange(perm.size)
+        vrow[vrow >= 0] = where[vrow[vrow >= 0]]
+        B, b0, Kfc = B[perm], b0[perm], Kfc[perm]
+        Mtgt_y = Mtgt_y[:, perm].tocsr()
+        AtW = None if system.AtW is None else _FreeRows(system.AtW, f.free_rows[perm])
     return _NativeArrays(
         B.indptr.astype(np.int64),
         B.indices.astype(np.int64),
         np.ascontiguousarray(B.data, dtype=np.float64),
         np.ascontiguousarray(b0, dtype=np.float64),
         vrow,
+        perm,
+        Kfc.tocsr(),
+        Mtgt_y,
+        AtW,
     )
 
 
@@ -859,8 +880,8 @@ class DeformationTransfer:
         )
         entry = entry._replace(Mtgt_y=_on_rows(self._placement.Mtgt, entry.y_verts, entry.y_rows, entry.B))
         if _native.enabled():
-            n_t = self.V_tgt.shape[0]
-            entry = entry._replace(native=_native_arrays(entry.B, entry.b0, entry.y_rows, entry.y_verts, n_t))
+            perm = entry.fac.ordering()  # the compiled solve works in place on the factor's rows
+            entry = entry._replace(native=_native_arrays(entry, self._system, self.V_tgt.shape[0], perm))
         self._factors[key] = entry
         if len(self._factors) > _FACTOR_CACHE_SIZE:
             self._factors.popitem(last=False)
@@ -966,6 +987,10 @@ class DeformationTransfer:
         workers = kn.span_pool()._max_workers
         small = self._system.n_unknowns <= _PIPELINE_MAX_UNKNOWNS
         native = f.native is not None and _native.kernels() is not None
+        if native and f.native.perm is not None:
+            solve1 = solve = f.fac.solve_ordered  # the right-hand sides are on the factor's rows
+        else:
+            solve, solve1 = f.fac.solve, partial(f.fac.solve, split=False)
         if native and T > 1 and small:
             # Each chunk's whole pipeline on one thread, as many chunks at once as there are threads
             # (one after the other where the process may use one CPU only).
@@ -975,7 +1000,7 @@ class DeformationTransfer:
 
             def run(span):
                 state, R = prepare(span)
-                finish(span, state, f.fac.solve(R, split=False))
+                finish(span, state, solve1(R))
 
             if workers > 1:
                 list(kn.span_pool().map(run, spans))
@@ -984,11 +1009,11 @@ class DeformationTransfer:
                     run(span)
         elif len(spans) > 1 and small:
             # Both cores are busy already (a chunk's solve beside the next one's right-hand side).
-            kn.pipelined(spans, prepare, partial(f.fac.solve, split=False), finish)
+            kn.pipelined(spans, prepare, solve1, finish)
         else:
             for span in spans:
                 state, R = prepare(span)
-                finish(span, state, f.fac.solve(R))
+                finish(span, state, solve(R))
         return out[0] if single else out
 
     def _prepare(self, X, f, idx, pos, span):
@@ -996,16 +1021,18 @@ class DeformationTransfer:
         and the constrained positions P (vertex-major, (c, 3T)), both needed by :meth:`_finish`."""
         a, b = span
         XE, A = self._stacked(X[a:b], ratio=True)
-        R = _rhs(XE, f.B, f.b0, f.native)
+        nat = f.native if f.native is not None and _native.kernels() is not None else None
+        R = _rhs(XE, f.B, f.b0, nat)  # on the rows of the solution order (see _NativeArrays)
+        AtW, Kfc = (nat.AtW, nat.Kfc) if nat is not None else (f.AtW, f.Kfc)
         if self._robust is not None:
             skip = None if self._rigid is None else self._rigid.in_part
-            self.last_replaced[a:b] = _robust_correction(self._robust, XE, self.pairs, f.AtW, R, skip, A)
+            self.last_replaced[a:b] = _robust_correction(self._robust, XE, self.pairs, AtW, R, skip, A)
         if self._rigid is not None:
-            _rigid_correction(self._rigid, XE, f.AtW(), R)
+            _rigid_correction(self._rigid, XE, AtW(), R)
         P = None
         if idx.size:
             P = kn.vertex_major(pos[a:b]).reshape(idx.size, 3 * (b - a))
-            R -= f.Kfc @ P
+            R -= Kfc @ P
         return (XE, P), R
 
     def _finish(self, f, idx, out, span, state, Y) -> None:
@@ -1058,14 +1085,15 @@ class DeformationTransfer:
             raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
 
     def _finish_native(self, kern, f, idx, out, span, XE, P, Y) -> None:
-        """:meth:`_finish` by the compiled kernel: the same values (the same operations in the same
-        order) written in one pass; the isolated vertices by numpy after it."""
+        """:meth:`_finish` by the compiled kernel, Y on the rows of the solution order (see
+        :class:`_NativeArrays`): the same values (the same operations in the same order) written in
+        one pass; the isolated vertices by numpy after it."""
         n_t, n_s = self.V_tgt.shape[0], self.V_src.shape[0]
         T = XE.shape[2]
         pl = self._placement
         Xsm = XE[:n_s].reshape(n_s, 3 * T)
         d_src = pl.Msrc @ Xsm - np.repeat(pl.Msrc_rest, T, axis=1)
-        shift = d_src - (f.Mtgt_y @ Y - np.repeat(pl.Mtgt_rest, T, axis=1))
+        shift = d_src - (f.native.Mtgt_y @ Y - np.repeat(pl.Mtgt_rest, T, axis=1))
         shift[f.constrained_comp] = 0.0
         prow = np.full(n_t, -1, np.int64)
         if idx.size:
