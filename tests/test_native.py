@@ -296,3 +296,46 @@ def test_one_usable_cpu_runs_the_chunks_in_turn(rng, monkeypatch):
     monkeypatch.setattr(kn, "_SPAN_POOL", one)
     monkeypatch.setattr(one, "map", lambda *a: pytest.fail("a one-thread pool is not used"))
     assert np.array_equal(dt.transfer(X), threaded)
+
+
+@needs_native
+def test_public_rhs_and_solve_are_on_the_free_rows(rng, monkeypatch):
+    """``rhs`` and ``solve`` keep the free rows' order whatever the kernels do inside (the transfer
+    works on the factor's own ordering): the right-hand side bit for bit the one without the kernels,
+    the solution to round-off."""
+    V, F = icosphere(2)
+    X = np.stack([bend(V, a) for a in (0.3, -0.2)])
+    dt = DeformationTransfer(V, F, V * 1.2, F, _identity_pairs(F))
+    assert dt._factor_for(dt._held).native.perm is not None
+    R = dt.rhs(X)
+    Y = dt.solve(R)
+    monkeypatch.setenv(nat.ENV, "0")
+    ref = DeformationTransfer(V, F, V * 1.2, F, _identity_pairs(F))
+    R0 = ref.rhs(X)
+    assert np.array_equal(R, R0)  # the same sums, permuted back
+    Y0 = ref.solve(R0)
+    assert np.abs(Y - Y0).max() <= 1e-12 * np.abs(Y0).max()
+
+
+@needs_native
+def test_inverse_frames_agree_with_numpy(rng, monkeypatch):
+    """The compiled inverse rest frames against geometry's numpy adjugate: relative 1e-14 (the same
+    operations in the same order: bit for bit with the numpy this project is tested with), on the
+    bundled horse and camel, a mesh with degenerate faces (the identity's inverse there) and
+    coordinates beyond the squared-area range (handed to the numpy path)."""
+    from deftransfer import datasets
+    from deftransfer import geometry as geo
+
+    h, c = datasets.load_horse(), datasets.load_camel()
+    V, F = icosphere(2)
+    Vd = V.copy()
+    Vd[F[3, 1]] = Vd[F[3, 0]]  # face 3 and its neighbours at that vertex collapse
+    cases = [(h.V, h.F), (c.V, c.F), (Vd, F), (1e70 * V, F), (1e-100 * V, F)]
+    got = [geo.inverse_frames(Vc, Fc) for Vc, Fc in cases]
+    monkeypatch.setattr(nat, "kernels", lambda: None)
+    for (Vc, Fc), g in zip(cases, got):
+        want = geo.inverse_frames(Vc, Fc)
+        scale = np.abs(want).max(axis=(1, 2), keepdims=True)
+        assert np.all(np.abs(g - want) <= 1e-14 * scale)
+    deg = geo.degenerate_faces(Vd, F)
+    assert deg.any() and np.array_equal(got[2][deg], np.broadcast_to(np.eye(3), (int(deg.sum()), 3, 3)))

@@ -154,3 +154,49 @@ int dt_finish(const double *Y, const int64_t *vrow, const double *P, const int64
     }
     return ok;
 }
+
+/* Inverses of the rest frames [v2 - v1, v3 - v1, v4 - v1] (edge vectors as columns) of faces F (m, 3)
+ * of V (n, 3) into out (m, 3, 3), the identity's inverse where degenerate[f] != 0; the operations of
+ * geometry.inverse_frames in the same order: the fourth-vertex offset c / sqrt(sqrt(|c|^2)), then the
+ * adjugate, rows (c1 x c2, c2 x c0, c0 x c1) / det with det = c0 . (c1 x c2). Returns how many
+ * non-degenerate faces with c != 0 have |c|^2 outside [2^-900, 2^900] or not finite (the caller then
+ * redoes those with numpy). */
+int64_t dt_inverse_frames(const double *V, const int64_t *F, int64_t m, const uint8_t *degenerate,
+                          double *out)
+{
+    int64_t bad = 0;
+    for (int64_t f = 0; f < m; f++) {
+        double M[3][3]; /* M[row][column] */
+        if (degenerate[f]) {
+            for (int i = 0; i < 3; i++)
+                for (int j = 0; j < 3; j++) M[i][j] = i == j ? 1.0 : 0.0;
+        } else {
+            const double *a = V + 3 * F[3 * f], *b = V + 3 * F[3 * f + 1], *d = V + 3 * F[3 * f + 2];
+            const double x1 = b[0] - a[0], y1 = b[1] - a[1], z1 = b[2] - a[2];
+            const double x2 = d[0] - a[0], y2 = d[1] - a[1], z2 = d[2] - a[2];
+            const double cx = y1 * z2 - z1 * y2;
+            const double cy = z1 * x2 - x1 * z2;
+            const double cz = x1 * y2 - y1 * x2;
+            const double n2 = (cx * cx + cz * cz) + cy * cy; /* numpy's einsum order over 3 values */
+            if (!(n2 >= TINY && n2 <= HUGE_N2) && !(cx == 0.0 && cy == 0.0 && cz == 0.0)) bad++;
+            const double root = sqrt(n2);
+            const double s = root > 0 ? 1.0 / sqrt(root) : 0.0;
+            M[0][0] = x1; M[1][0] = y1; M[2][0] = z1;
+            M[0][1] = x2; M[1][1] = y2; M[2][1] = z2;
+            M[0][2] = cx * s; M[1][2] = cy * s; M[2][2] = cz * s;
+        }
+        const double c0[3] = {M[0][0], M[1][0], M[2][0]};
+        const double c1[3] = {M[0][1], M[1][1], M[2][1]};
+        const double c2[3] = {M[0][2], M[1][2], M[2][2]};
+        const double r[3][3] = {
+            {c1[1] * c2[2] - c1[2] * c2[1], c1[2] * c2[0] - c1[0] * c2[2], c1[0] * c2[1] - c1[1] * c2[0]},
+            {c2[1] * c0[2] - c2[2] * c0[1], c2[2] * c0[0] - c2[0] * c0[2], c2[0] * c0[1] - c2[1] * c0[0]},
+            {c0[1] * c1[2] - c0[2] * c1[1], c0[2] * c1[0] - c0[0] * c1[2], c0[0] * c1[1] - c0[1] * c1[0]},
+        };
+        const double det = c0[0] * r[0][0] + c0[1] * r[0][1] + c0[2] * r[0][2];
+        double *o = out + 9 * f;
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) o[3 * i + j] = r[i][j] / det;
+    }
+    return bad;
+}

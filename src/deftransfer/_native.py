@@ -1,10 +1,11 @@
 """Compiled kernels of the transfer's per-pose work (C, through ctypes), used where a C compiler is.
 
-``_native.c`` (beside this file) holds four loops: the stacked source poses with their
+``_native.c`` (beside this file) holds the loops: the stacked source poses with their
 fourth-vertex offsets (:meth:`DeformationTransfer._stacked`), the right-hand side's sparse product
 (:func:`transfer._rhs`), the back-substitution of a simplicial Cholesky factor on a C-ordered block
-(:meth:`linalg.CholeskyFactor.solve`) and the scatter, placement and transposition of the solution
-(:meth:`DeformationTransfer._finish`). Each computes what the numpy (or CHOLMOD) path computes —
+(:meth:`linalg.CholeskyFactor.solve`), the scatter, placement and transposition of the solution
+(:meth:`DeformationTransfer._finish`), and the inverse rest frames of the setup
+(:func:`geometry.inverse_frames`). Each computes what the numpy (or CHOLMOD) path computes —
 stack, spmm and finish bit for bit (the same operations in the same order, no fused multiply-adds),
 the solve to round-off — and releases the GIL, so that two threads can run two chunks of poses at
 once. tests/test_native.py checks each against its numpy path; docs/performance.md has what they
@@ -31,6 +32,7 @@ import sysconfig
 import tempfile
 import threading
 import types
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -123,8 +125,8 @@ def _private(folder: Path) -> bool:
 
 
 def _compiler() -> list[str]:
-    cc = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
-    return shlex.split(cc)[:1]  # the compiler itself, without the flags Python was built with
+    """The C compiler: ``$CC``, else the one Python was built with (``sysconfig``), else ``cc``."""
+    return shlex.split(os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc")
 
 
 def _library() -> Path:
@@ -169,6 +171,9 @@ def _compile(cc: list[str], folder: Path, lib: Path) -> None:
             os.unlink(tmp)
 
 
+_F8, _I4 = np.float64, np.int32
+
+
 def _c(a: np.ndarray, dtype, name: str) -> int:
     """The address of ``a``'s data, after checking that it is C-contiguous of ``dtype``."""
     if a.dtype != dtype or not a.flags.c_contiguous:
@@ -178,78 +183,107 @@ def _c(a: np.ndarray, dtype, name: str) -> int:
     return a.ctypes.data
 
 
+def _stack(lib, X, F, XE, v0, v1, f0, f1, da0=None, ratio=None) -> int:
+    """For poses X (T, n, 3) and faces F (m, 3) int64: ``XE[v] = X[:, v, :]ᵀ`` for v in
+    [v0, v1) and ``XE[n + f]`` the fourth-vertex offsets ``c / sqrt(|c|)`` of faces [f0, f1)
+    (:func:`_kernels.fourth_vertex_offsets_cm`, bit for bit) into XE (n + m, 3, T); with da0
+    (m,) and ratio (T, m), also ``ratio[t, f] = |e|² / da0[f]`` (the robust check's area ratio,
+    as ``_robust.robust_poses`` computes it). Returns how many (face, pose) need their offsets
+    redone on rescaled edges (|c|² out of range)."""
+    T, n = X.shape[0], X.shape[1]
+    m = F.shape[0]
+    if X.shape[2] != 3 or XE.shape != (n + m, 3, T) or F.shape[1:] != (3,):
+        raise ValueError("stack: shapes do not agree")
+    if not (0 <= v0 <= v1 <= n and 0 <= f0 <= f1 <= m):
+        raise ValueError("stack: range out of bounds")
+    pd = pr = None
+    if ratio is not None:
+        if ratio.shape != (T, m) or da0.shape != (m,):
+            raise ValueError("stack: ratio should be (T, m) and da0 (m,)")
+        pd, pr = _c(da0, _F8, "da0"), _c(ratio, _F8, "ratio")
+    return lib.dt_stack(
+        _c(X, _F8, "X"), T, n, _c(F, np.int64, "F"), m, _c(XE, _F8, "XE"), v0, v1, f0, f1, pd, pr
+    )
+
+
+def _spmm(lib, indptr, indices, data, XE, b0, R, r0, r1) -> None:
+    """Rows [r0, r1) of ``R = M XE + b0 ⊗ 1ᵀ_T`` (M in CSR, int64 indices; XE (N, 3T), b0
+    (rows, 3)), summed as scipy's CSR product sums them."""
+    k = XE.shape[1]
+    if R.shape[1] != k or k % 3 or b0.shape != (R.shape[0], 3) or indptr.size != R.shape[0] + 1:
+        raise ValueError("spmm: shapes do not agree")
+    if not 0 <= r0 <= r1 <= R.shape[0]:
+        raise ValueError("spmm: range out of bounds")
+    lib.dt_spmm(
+        _c(indptr, np.int64, "indptr"), _c(indices, np.int64, "indices"), _c(data, _F8, "data"),
+        _c(XE, _F8, "XE"), k, _c(b0, _F8, "b0"), _c(R, _F8, "R"), r0, r1,
+    )  # fmt: skip
+
+
+def _solve(lib, Lp, Li, Lx, Y) -> None:
+    """``Y ← (L Lᵀ)⁻¹ Y`` in place, Y (n, k), L simplicial in packed CSC (int32 Lp, Li; its
+    diagonal first in each column), on the factor's ordering."""
+    n, k = Y.shape
+    if Lp.size != n + 1 or Li.size < Lp[n] or Lx.size < Lp[n]:
+        raise ValueError("solve: the factor and the block do not agree")
+    if lib.dt_solve(_c(Lp, _I4, "Lp"), _c(Li, _I4, "Li"), _c(Lx, _F8, "Lx"), n, _c(Y, _F8, "Y"), k):
+        raise MemoryError("the back-substitution's work row could not be allocated")
+
+
+def _finish(lib, Y, vrow, P, prow, comp, shift, out) -> bool:
+    """``out[t, v, c] = y + shift[comp[v], c·T + t]`` for out (T, n, 3) and the vertices with
+    ``comp[v] ≥ 0``, y the solution row ``vrow[v]`` of Y, else the constrained row ``prow[v]``
+    of P, else 0; False if an entry written is not finite."""
+    T, n = out.shape[0], out.shape[1]
+    k = 3 * T
+    if out.shape[2] != 3 or Y.shape[1] != k or P.shape[1] != k or shift.shape[1] != k:
+        raise ValueError("finish: shapes do not agree")
+    if vrow.size != n or prow.size != n or comp.size != n:
+        raise ValueError("finish: per-vertex maps do not agree with out")
+    if n and (vrow.max() >= Y.shape[0] or prow.max() >= P.shape[0] or comp.max() >= shift.shape[0]):
+        raise ValueError("finish: a row index is out of range")
+    return bool(
+        lib.dt_finish(
+            _c(Y, _F8, "Y"), _c(vrow, np.int64, "vrow"), _c(P, _F8, "P"), _c(prow, np.int64, "prow"),
+            _c(comp, np.int64, "comp"), _c(shift, _F8, "shift"), _c(out, _F8, "out"), T, n,
+        )
+    )  # fmt: skip
+
+
+def _inverse_frames(lib, V, F, degenerate, out) -> int:
+    """Inverses of the rest frames of faces F (m, 3) int64 of V (n, 3) into out (m, 3, 3), the
+    identity where ``degenerate`` (m,) bool: :func:`geometry.inverse_frames`, bit for bit;
+    returns how many faces need the numpy path (|c|² out of range)."""
+    m = F.shape[0]
+    if V.ndim != 2 or V.shape[1] != 3 or F.shape[1:] != (3,) or out.shape != (m, 3, 3):
+        raise ValueError("inverse_frames: shapes do not agree")
+    if degenerate.shape != (m,) or degenerate.dtype != np.bool_ or not degenerate.flags.c_contiguous:
+        raise TypeError("inverse_frames: degenerate should be a C-contiguous (m,) bool array")
+    if m and (F.min() < 0 or F.max() >= V.shape[0]):
+        raise ValueError("inverse_frames: a face index is out of range")
+    return lib.dt_inverse_frames(
+        _c(V, _F8, "V"), _c(F, np.int64, "F"), m, degenerate.ctypes.data, _c(out, _F8, "out")
+    )
+
+
 def _wrap(lib):
-    i64, vp, f8, i4 = ctypes.c_int64, ctypes.c_void_p, np.float64, np.int32
+    """The kernels of the loaded library ``lib``, each checking its arguments (a namespace)."""
+    i64, vp = ctypes.c_int64, ctypes.c_void_p
     lib.dt_stack.restype = i64
     lib.dt_stack.argtypes = [vp, i64, i64, vp, i64, vp, i64, i64, i64, i64, vp, vp]
     lib.dt_spmm.restype = None
     lib.dt_spmm.argtypes = [vp, vp, vp, vp, i64, vp, vp, i64, i64]
     lib.dt_solve.restype = ctypes.c_int
     lib.dt_solve.argtypes = [vp, vp, vp, i64, vp, i64]
+    lib.dt_inverse_frames.restype = i64
+    lib.dt_inverse_frames.argtypes = [vp, vp, i64, vp, vp]
     lib.dt_finish.restype = ctypes.c_int
     lib.dt_finish.argtypes = [vp, vp, vp, vp, vp, vp, vp, i64, i64]
 
-    def stack(X, F, XE, v0, v1, f0, f1, da0=None, ratio=None) -> int:
-        """For poses X (T, n, 3) and faces F (m, 3) int64: ``XE[v] = X[:, v, :]ᵀ`` for v in
-        [v0, v1) and ``XE[n + f]`` the fourth-vertex offsets ``c / sqrt(|c|)`` of faces [f0, f1)
-        (:func:`_kernels.fourth_vertex_offsets_cm`, bit for bit) into XE (n + m, 3, T); with da0
-        (m,) and ratio (T, m), also ``ratio[t, f] = |e|² / da0[f]`` (the robust check's area ratio,
-        as ``_robust.robust_poses`` computes it). Returns how many (face, pose) need their offsets
-        redone on rescaled edges (|c|² out of range)."""
-        T, n = X.shape[0], X.shape[1]
-        m = F.shape[0]
-        if X.shape[2] != 3 or XE.shape != (n + m, 3, T) or F.shape[1:] != (3,):
-            raise ValueError("stack: shapes do not agree")
-        if not (0 <= v0 <= v1 <= n and 0 <= f0 <= f1 <= m):
-            raise ValueError("stack: range out of bounds")
-        pd = pr = None
-        if ratio is not None:
-            if ratio.shape != (T, m) or da0.shape != (m,):
-                raise ValueError("stack: ratio should be (T, m) and da0 (m,)")
-            pd, pr = _c(da0, f8, "da0"), _c(ratio, f8, "ratio")
-        return lib.dt_stack(
-            _c(X, f8, "X"), T, n, _c(F, np.int64, "F"), m, _c(XE, f8, "XE"), v0, v1, f0, f1, pd, pr
-        )
-
-    def spmm(indptr, indices, data, XE, b0, R, r0, r1) -> None:
-        """Rows [r0, r1) of ``R = M XE + b0 ⊗ 1ᵀ_T`` (M in CSR, int64 indices; XE (N, 3T), b0
-        (rows, 3)), summed as scipy's CSR product sums them."""
-        k = XE.shape[1]
-        if R.shape[1] != k or k % 3 or b0.shape != (R.shape[0], 3) or indptr.size != R.shape[0] + 1:
-            raise ValueError("spmm: shapes do not agree")
-        if not 0 <= r0 <= r1 <= R.shape[0]:
-            raise ValueError("spmm: range out of bounds")
-        lib.dt_spmm(
-            _c(indptr, np.int64, "indptr"), _c(indices, np.int64, "indices"), _c(data, f8, "data"),
-            _c(XE, f8, "XE"), k, _c(b0, f8, "b0"), _c(R, f8, "R"), r0, r1,
-        )  # fmt: skip
-
-    def solve(Lp, Li, Lx, Y) -> None:
-        """``Y ← (L Lᵀ)⁻¹ Y`` in place, Y (n, k), L simplicial in packed CSC (int32 Lp, Li; its
-        diagonal first in each column), on the factor's ordering."""
-        n, k = Y.shape
-        if Lp.size != n + 1 or Li.size < Lp[n] or Lx.size < Lp[n]:
-            raise ValueError("solve: the factor and the block do not agree")
-        if lib.dt_solve(_c(Lp, i4, "Lp"), _c(Li, i4, "Li"), _c(Lx, f8, "Lx"), n, _c(Y, f8, "Y"), k):
-            raise MemoryError("the back-substitution's work row could not be allocated")
-
-    def finish(Y, vrow, P, prow, comp, shift, out) -> bool:
-        """``out[t, v, c] = y + shift[comp[v], c·T + t]`` for out (T, n, 3) and the vertices with
-        ``comp[v] ≥ 0``, y the solution row ``vrow[v]`` of Y, else the constrained row ``prow[v]``
-        of P, else 0; False if an entry written is not finite."""
-        T, n = out.shape[0], out.shape[1]
-        k = 3 * T
-        if out.shape[2] != 3 or Y.shape[1] != k or P.shape[1] != k or shift.shape[1] != k:
-            raise ValueError("finish: shapes do not agree")
-        if vrow.size != n or prow.size != n or comp.size != n:
-            raise ValueError("finish: per-vertex maps do not agree with out")
-        if n and (vrow.max() >= Y.shape[0] or prow.max() >= P.shape[0] or comp.max() >= shift.shape[0]):
-            raise ValueError("finish: a row index is out of range")
-        return bool(
-            lib.dt_finish(
-                _c(Y, f8, "Y"), _c(vrow, np.int64, "vrow"), _c(P, f8, "P"), _c(prow, np.int64, "prow"),
-                _c(comp, np.int64, "comp"), _c(shift, f8, "shift"), _c(out, f8, "out"), T, n,
-            )
-        )  # fmt: skip
-
-    return types.SimpleNamespace(stack=stack, spmm=spmm, solve=solve, finish=finish)
+    return types.SimpleNamespace(
+        stack=partial(_stack, lib),
+        spmm=partial(_spmm, lib),
+        solve=partial(_solve, lib),
+        finish=partial(_finish, lib),
+        inverse_frames=partial(_inverse_frames, lib),
+    )

@@ -19,6 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from . import _native
 from ._checks import as_index_pairs, as_mesh, as_vertices
 from .errors import InputError
 
@@ -243,8 +244,15 @@ def inverse_frames(V: np.ndarray, F: np.ndarray, degenerate: np.ndarray | None =
     identity there keeps every later product finite. ``degenerate`` is that mask, if the caller has
     it already.
     """
-    Fr = frames(V, F)
     bad = degenerate_faces(V, F) if degenerate is None else degenerate
+    kern = _native.kernels() if V.ndim == 2 else None
+    if kern is not None:  # the same operations, compiled (bit for bit); numpy where edges need rescaling
+        out = np.empty((F.shape[0], 3, 3))
+        V64 = np.ascontiguousarray(V, dtype=np.float64)
+        F64 = np.ascontiguousarray(F, dtype=np.int64)
+        if not kern.inverse_frames(V64, F64, np.ascontiguousarray(bad, dtype=bool), out):
+            return out
+    Fr = frames(V, F)
     Fr[bad] = np.eye(3)
     return _inv3(Fr)
 

@@ -905,6 +905,8 @@ class DeformationTransfer:
         X, _ = as_poses(X, self.V_src.shape[0], "X")
         f = self._factor_for(self._held)
         R = _rhs(self._stacked(X), f.B, f.b0, f.native)
+        if f.native is not None and f.native.perm is not None and _native.kernels() is not None:
+            R[f.native.perm] = R.copy()  # computed on the factor's rows: back to the free rows' order
         if self._held.size:  # held vertices are known: their coupling moves to the right-hand side
             R -= f.Kfc @ np.tile(self.V_tgt[self._held], (1, X.shape[0]))
         return R
