@@ -339,3 +339,25 @@ def test_inverse_frames_agree_with_numpy(rng, monkeypatch):
         assert np.all(np.abs(g - want) <= 1e-14 * scale)
     deg = geo.degenerate_faces(Vd, F)
     assert deg.any() and np.array_equal(got[2][deg], np.broadcast_to(np.eye(3), (int(deg.sum()), 3, 3)))
+
+
+@needs_native
+def test_degenerate_faces_agree_with_numpy(monkeypatch):
+    """The compiled mask of degenerate faces equals geometry's numpy one: the bundled meshes (none),
+    collapsed faces, a sliver near the tolerance's side and a face with a NaN vertex."""
+    from deftransfer import datasets
+    from deftransfer import geometry as geo
+
+    h, c = datasets.load_horse(), datasets.load_camel()
+    V, F = icosphere(3)
+    Vn = V.copy()
+    Vn[F[5, 1]] = Vn[F[5, 0]]
+    Vn[F[9, 2]] = np.nan
+    Vs = V.copy()
+    Vs[F[20, 2]] = Vs[F[20, 0]] + 1e-9 * (Vs[F[20, 1]] - Vs[F[20, 0]])
+    cases = [(h.V, h.F), (c.V, c.F), (Vn, F), (Vs, F)]
+    got = [geo.degenerate_faces(Vc, Fc) for Vc, Fc in cases]
+    monkeypatch.setattr(nat, "kernels", lambda: None)
+    for (Vc, Fc), g in zip(cases, got):
+        assert np.array_equal(g, geo.degenerate_faces(Vc, Fc))
+    assert not got[0].any() and got[2][5] and got[2][9] and got[3][20]

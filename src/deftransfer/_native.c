@@ -200,3 +200,28 @@ int64_t dt_inverse_frames(const double *V, const int64_t *F, int64_t m, const ui
     }
     return bad;
 }
+
+/* degenerate[f] = !(|e1 x e2| > tol * max(|e1|^2, |e2|^2, |e3|^2)) for faces F (m, 3) of V (n, 3),
+ * e3 = e2 - e1: geometry.degenerate_faces in the same operations (its einsum sums three squares as
+ * (x^2 + z^2) + y^2, its norm as (x^2 + y^2) + z^2). */
+void dt_degenerate_faces(const double *V, const int64_t *F, int64_t m, double tol, uint8_t *degenerate)
+{
+    for (int64_t f = 0; f < m; f++) {
+        const double *a = V + 3 * F[3 * f], *b = V + 3 * F[3 * f + 1], *d = V + 3 * F[3 * f + 2];
+        const double x1 = b[0] - a[0], y1 = b[1] - a[1], z1 = b[2] - a[2];
+        const double x2 = d[0] - a[0], y2 = d[1] - a[1], z2 = d[2] - a[2];
+        const double x3 = x2 - x1, y3 = y2 - y1, z3 = z2 - z1;
+        const double l1 = (x1 * x1 + z1 * z1) + y1 * y1;
+        const double l2 = (x2 * x2 + z2 * z2) + y2 * y2;
+        const double l3 = (x3 * x3 + z3 * z3) + y3 * y3;
+        double longest = l1;
+        if (l2 > longest || l2 != l2) longest = l2;
+        if (l3 > longest || l3 != l3) longest = l3;
+        if (l1 != l1) longest = l1;
+        const double cx = y1 * z2 - z1 * y2;
+        const double cy = z1 * x2 - x1 * z2;
+        const double cz = x1 * y2 - y1 * x2;
+        const double da = sqrt((cx * cx + cy * cy) + cz * cz);
+        degenerate[f] = !(da > tol * longest);
+    }
+}

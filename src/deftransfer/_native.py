@@ -266,6 +266,19 @@ def _inverse_frames(lib, V, F, degenerate, out) -> int:
     )
 
 
+def _degenerate_faces(lib, V, F, tol: float) -> np.ndarray:
+    """:func:`geometry.degenerate_faces` of faces F (m, 3) int64 of V (n, 3), bit for bit: the (m,)
+    bool mask of ``|e1 × e2| <= tol · max_edge²`` (NaN counts as degenerate)."""
+    m = F.shape[0]
+    if V.ndim != 2 or V.shape[1] != 3 or F.shape[1:] != (3,):
+        raise ValueError("degenerate_faces: shapes do not agree")
+    if m and (F.min() < 0 or F.max() >= V.shape[0]):
+        raise ValueError("degenerate_faces: a face index is out of range")
+    out = np.empty(m, np.bool_)
+    lib.dt_degenerate_faces(_c(V, _F8, "V"), _c(F, np.int64, "F"), m, float(tol), out.ctypes.data)
+    return out
+
+
 def _wrap(lib):
     """The kernels of the loaded library ``lib``, each checking its arguments (a namespace)."""
     i64, vp = ctypes.c_int64, ctypes.c_void_p
@@ -277,6 +290,8 @@ def _wrap(lib):
     lib.dt_solve.argtypes = [vp, vp, vp, i64, vp, i64]
     lib.dt_inverse_frames.restype = i64
     lib.dt_inverse_frames.argtypes = [vp, vp, i64, vp, vp]
+    lib.dt_degenerate_faces.restype = None
+    lib.dt_degenerate_faces.argtypes = [vp, vp, i64, ctypes.c_double, vp]
     lib.dt_finish.restype = ctypes.c_int
     lib.dt_finish.argtypes = [vp, vp, vp, vp, vp, vp, vp, i64, i64]
 
@@ -286,4 +301,5 @@ def _wrap(lib):
         solve=partial(_solve, lib),
         finish=partial(_finish, lib),
         inverse_frames=partial(_inverse_frames, lib),
+        degenerate_faces=partial(_degenerate_faces, lib),
     )

@@ -230,6 +230,11 @@ def degenerate_faces(V: np.ndarray, F: np.ndarray, tol: float = DEGENERATE_TOL) 
     vertices. Such a face has no well-defined deformation gradient; the solvers leave it out of the
     energy and report how many there were.
     """
+    kern = _native.kernels() if V.ndim == 2 else None
+    if kern is not None:  # the same operations, compiled (bit for bit)
+        return kern.degenerate_faces(
+            np.ascontiguousarray(V, dtype=np.float64), np.ascontiguousarray(F, dtype=np.int64), tol
+        )
     e1, e2 = _edges(V, F)
     e3 = e2 - e1
     longest = np.max(np.stack([np.einsum("ij,ij->i", e, e) for e in (e1, e2, e3)]), axis=0)
