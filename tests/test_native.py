@@ -18,7 +18,9 @@ from deftransfer.linalg import CholeskyFactor, available_backends
 from deftransfer.transfer import DeformationTransfer
 
 K = nat.kernels()
-needs_native = pytest.mark.skipif(K is None, reason=f"compiled kernels unavailable: {nat.load_error}")
+needs_native = pytest.mark.skipif(
+    K is None, reason=f"compiled kernels unavailable: {nat.load_error or nat.ENV + '=0'}"
+)
 
 
 def _poses(rng, T=6, level=2):
@@ -221,6 +223,7 @@ def test_kernels_check_their_arguments():
 
 def test_without_a_compiler_the_numpy_path_runs(tmp_path, monkeypatch, rng):
     """A compiler that fails: no library, the reason kept, the transfer as without the kernels."""
+    monkeypatch.setenv(nat.ENV, "1")
     monkeypatch.setenv(nat.CACHE_ENV, str(tmp_path / "cache"))
     monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
     monkeypatch.setattr(nat, "_KERNELS", None)
@@ -235,11 +238,10 @@ def test_without_a_compiler_the_numpy_path_runs(tmp_path, monkeypatch, rng):
     assert np.abs(dt.transfer(2.0 * V + 1.0) - (2.0 * V + 1.0)).max() < 1e-10
 
 
+@needs_native
 def test_built_once_into_the_cache(tmp_path, monkeypatch):
     """A fresh cache directory gets one library, named by the hash of source, flags and CPU; the next
     load finds it and compiles nothing."""
-    if not nat.enabled():
-        pytest.skip("DEFTRANSFER_NATIVE=0")
     monkeypatch.setenv(nat.CACHE_ENV, str(tmp_path))
     lib = nat._library()
     assert lib.parent == tmp_path and lib.is_file()
@@ -266,11 +268,10 @@ def test_area_ratio_of_the_stacking_is_the_robust_checks(rng):
     assert n0[1] > 0 and np.array_equal(n0, n1) and np.array_equal(R0, R1)
 
 
+@needs_native
 def test_a_folder_others_can_write_is_not_used(tmp_path, monkeypatch):
     """The library is only built into, and loaded from, a folder that is ours and not group- or
     world-writable: otherwise the private folder in the temporary directory is used."""
-    if not nat.enabled():
-        pytest.skip("DEFTRANSFER_NATIVE=0")
     shared = tmp_path / "shared"
     shared.mkdir()
     shared.chmod(0o777)
