@@ -46,12 +46,8 @@ def test_stack_bit_identical_to_numpy(rng):
     X, F = _poses(rng)
     n, m, T = X.shape[1], F.shape[0], X.shape[0]
     XE = np.full((n + m, 3, T), np.nan)
-    assert K.stack(X, F, XE, 0, n, 0, m) == 0
+    assert K.stack(X, F, XE) == 0
     assert np.array_equal(XE, _stacked_numpy(X, F))
-    half = np.full_like(XE, np.nan)  # two ranges, as two threads would write them
-    K.stack(X, F, half, 0, n // 2, 0, m // 3)
-    K.stack(X, F, half, n // 2, n, m // 3, m)
-    assert np.array_equal(half, XE)
 
 
 @needs_native
@@ -64,16 +60,16 @@ def test_stack_counts_what_needs_rescaling_and_the_transfer_redoes_it(rng):
     Xc[1, F[5, 1]] = Xc[1, F[5, 0]]  # face 5 of pose 1 collapses exactly
     Xc[1, F[5, 2]] = Xc[1, F[5, 0]] + 0.0
     XE = np.empty((n + m, 3, 2))
-    assert K.stack(Xc, F, XE, 0, n, 0, m) == 0
+    assert K.stack(Xc, F, XE) == 0
     assert np.array_equal(XE, _stacked_numpy(Xc, F)) and not XE[n + 5, :, 1].any()
     V, _ = icosphere(2)
     dt = DeformationTransfer(V, F, V, F, _identity_pairs(F), robust=False)
     for s in (1e140, 1e-100):
-        assert K.stack(s * X, F, XE, 0, n, 0, m) > 0
+        assert K.stack(s * X, F, XE) > 0
         assert np.array_equal(dt._stacked(s * X), _stacked_numpy(s * X, F))
     Xn = X.copy()
     Xn[0, 3, 1] = np.nan
-    assert K.stack(Xn, F, XE, 0, n, 0, m) > 0
+    assert K.stack(Xn, F, XE) > 0
 
 
 @needs_native
@@ -85,7 +81,7 @@ def test_spmm_bit_identical_to_scipy(rng):
     b0 = np.where(rng.random((300, 3)) < 0.2, rng.normal(size=(300, 3)), 0.0)
     R = np.full((300, 3 * T), np.nan)
     Bp, Bi = M.indptr.astype(np.int64), M.indices.astype(np.int64)
-    K.spmm(Bp, Bi, M.data, XE, b0, R, 0, 300)
+    K.spmm(Bp, Bi, M.data, XE, b0, R)
     ref = M @ XE
     nz = b0.any(axis=1)
     ref[nz] += np.repeat(b0[nz], T, axis=1)
@@ -212,11 +208,11 @@ def test_kernels_check_their_arguments():
     X = np.zeros((2, 4, 3))
     F = np.array([[0, 1, 2]], np.int64)
     with pytest.raises(TypeError, match="F should be C-contiguous int64"):
-        K.stack(X, F.astype(np.int32), np.empty((5, 3, 2)), 0, 4, 0, 1)
+        K.stack(X, F.astype(np.int32), np.empty((5, 3, 2)))
     with pytest.raises(ValueError, match="shapes"):
-        K.stack(X, F, np.empty((4, 3, 2)), 0, 4, 0, 1)
-    with pytest.raises(ValueError, match="out of bounds"):
-        K.stack(X, F, np.empty((5, 3, 2)), 0, 5, 0, 1)
+        K.stack(X, F, np.empty((4, 3, 2)))
+    with pytest.raises(ValueError, match="face index is out of range"):
+        K.degenerate_faces(X[0], F + 2, 1e-8)
     with pytest.raises(TypeError, match="Y should be C-contiguous"):
         K.solve(np.arange(3, dtype=np.int32), np.arange(2, dtype=np.int32), np.ones(2), np.ones((3, 2)).T)
 

@@ -16,21 +16,21 @@
 #define TINY 0x1p-900
 #define HUGE_N2 0x1p900
 
-/* XE[v, c, t] = X[t, v, c] for v in [v0, v1); for faces f in [f0, f1) the fourth-vertex offsets
+/* XE[v, c, t] = X[t, v, c] for the n vertices; for the m faces the fourth-vertex offsets
  * XE[n + f, :, t] = c / sqrt(|c|), c = (x2 - x1) x (x3 - x1), 0 where |c| = 0. Returns how many
  * (face, pose) with c != 0 have |c|^2 outside [2^-900, 2^900] or not finite: the caller then redoes
  * the offsets on rescaled edges. If ratio is not NULL, also ratio[t, f] = |e|^2 / da0[f] for the
  * offsets e written (summed as numpy's einsum sums them: (e_x^2 + e_y^2) + e_z^2), (T, m). */
 int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, int64_t m, double *XE,
-                 int64_t v0, int64_t v1, int64_t f0, int64_t f1, const double *da0, double *ratio)
+                 const double *da0, double *ratio)
 {
-    for (int64_t v = v0; v < v1; v++)
+    for (int64_t v = 0; v < n; v++)
         for (int64_t c = 0; c < 3; c++) {
             double *dst = XE + (v * 3 + c) * T;
             for (int64_t t = 0; t < T; t++) dst[t] = X[(t * n + v) * 3 + c];
         }
     int64_t bad = 0;
-    for (int64_t f = f0; f < f1; f++) {
+    for (int64_t f = 0; f < m; f++) {
         const int64_t a = F[3 * f], b = F[3 * f + 1], d = F[3 * f + 2];
         double *e = XE + (n + f) * 3 * T;
         for (int64_t t = 0; t < T; t++) {
@@ -55,14 +55,14 @@ int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, int64_
     return bad;
 }
 
-/* Rows [r0, r1) of R = M XE + b0 (x) 1_T: R[r, c*T + t] = sum_q M[r, q] XE[q, c*T + t] (in the
+/* R = M XE + b0 (x) 1_T for M (rows, N): R[r, c*T + t] = sum_q M[r, q] XE[q, c*T + t] (in the
  * order of the row's entries, as scipy's CSR product sums them), then + b0[r, c] where b0[r, c] != 0.
  * M in CSR (indptr, indices, data); XE (N, k), R (rows, k), k = 3T, b0 (rows, 3). */
 void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, const double *XE,
-             int64_t k, const double *b0, double *R, int64_t r0, int64_t r1)
+             int64_t k, const double *b0, double *R, int64_t rows)
 {
     const int64_t T = k / 3;
-    for (int64_t r = r0; r < r1; r++) {
+    for (int64_t r = 0; r < rows; r++) {
         double *restrict out = R + r * k;
         for (int64_t c = 0; c < k; c++) out[c] = 0.0;
         for (int64_t q = indptr[r]; q < indptr[r + 1]; q++) {

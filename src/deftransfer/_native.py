@@ -4,9 +4,9 @@
 fourth-vertex offsets (:meth:`DeformationTransfer._stacked`), the right-hand side's sparse product
 (:func:`transfer._rhs`), the back-substitution of a simplicial Cholesky factor on a C-ordered block
 (:meth:`linalg.CholeskyFactor.solve`), the scatter, placement and transposition of the solution
-(:meth:`DeformationTransfer._finish`), and the inverse rest frames of the setup
-(:func:`geometry.inverse_frames`). Each computes what the numpy (or CHOLMOD) path computes —
-stack, spmm and finish bit for bit (the same operations in the same order, no fused multiply-adds),
+(:meth:`DeformationTransfer._finish`), and for the setup the inverse rest frames and the mask of
+degenerate faces (:func:`geometry.inverse_frames`, :func:`geometry.degenerate_faces`). Each
+computes what the numpy (or CHOLMOD) path computes — all but the solve bit for bit (the same operations in the same order, no fused multiply-adds),
 the solve to round-off — and releases the GIL, so that two threads can run two chunks of poses at
 once. tests/test_native.py checks each against its numpy path; docs/performance.md has what they
 save.
@@ -60,7 +60,8 @@ def enabled() -> bool:
 
 
 def kernels():
-    """The kernels (a namespace of the four functions below), built or loaded on first call; None
+    """The kernels (a namespace: stack, spmm, solve, finish, inverse_frames, degenerate_faces),
+    built or loaded on first call; None
     when :func:`enabled` is False or they cannot be built (the numpy paths run then)."""
     global _KERNELS, _FAILED, load_error
     if not enabled():
@@ -156,16 +157,16 @@ def _compile(cc: list[str], folder: Path, lib: Path) -> None:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
     os.close(fd)
     try:
-        err = ""
         for arch in (_ARCH, ()):
             cmd = [*cc, *_FLAGS, *arch, str(_SOURCE), "-o", tmp, "-lm"]
             run = subprocess.run(cmd, capture_output=True, text=True, timeout=_BUILD_TIMEOUT_S)
             if run.returncode == 0:
                 os.replace(tmp, lib)
                 return
-            err = (run.stderr or run.stdout).strip().splitlines()[-1:] or [f"exit {run.returncode}"]
-            err = err[0]
-        raise RuntimeError(f"compiling {_SOURCE.name} failed: {err}")
+        last = (run.stderr or run.stdout).strip().splitlines()
+        raise RuntimeError(
+            f"compiling {_SOURCE.name} failed: {last[-1] if last else f'exit {run.returncode}'}"
+        )
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -183,9 +184,9 @@ def _c(a: np.ndarray, dtype, name: str) -> int:
     return a.ctypes.data
 
 
-def _stack(lib, X, F, XE, v0, v1, f0, f1, da0=None, ratio=None) -> int:
-    """For poses X (T, n, 3) and faces F (m, 3) int64: ``XE[v] = X[:, v, :]ᵀ`` for v in
-    [v0, v1) and ``XE[n + f]`` the fourth-vertex offsets ``c / sqrt(|c|)`` of faces [f0, f1)
+def _stack(lib, X, F, XE, da0=None, ratio=None) -> int:
+    """For poses X (T, n, 3) and faces F (m, 3) int64: ``XE[v] = X[:, v, :]ᵀ`` for every vertex
+    and ``XE[n + f]`` the fourth-vertex offsets ``c / sqrt(|c|)`` of every face
     (:func:`_kernels.fourth_vertex_offsets_cm`, bit for bit) into XE (n + m, 3, T); with da0
     (m,) and ratio (T, m), also ``ratio[t, f] = |e|² / da0[f]`` (the robust check's area ratio,
     as ``_robust.robust_poses`` computes it). Returns how many (face, pose) need their offsets
@@ -194,29 +195,23 @@ def _stack(lib, X, F, XE, v0, v1, f0, f1, da0=None, ratio=None) -> int:
     m = F.shape[0]
     if X.shape[2] != 3 or XE.shape != (n + m, 3, T) or F.shape[1:] != (3,):
         raise ValueError("stack: shapes do not agree")
-    if not (0 <= v0 <= v1 <= n and 0 <= f0 <= f1 <= m):
-        raise ValueError("stack: range out of bounds")
     pd = pr = None
     if ratio is not None:
         if ratio.shape != (T, m) or da0.shape != (m,):
             raise ValueError("stack: ratio should be (T, m) and da0 (m,)")
         pd, pr = _c(da0, _F8, "da0"), _c(ratio, _F8, "ratio")
-    return lib.dt_stack(
-        _c(X, _F8, "X"), T, n, _c(F, np.int64, "F"), m, _c(XE, _F8, "XE"), v0, v1, f0, f1, pd, pr
-    )
+    return lib.dt_stack(_c(X, _F8, "X"), T, n, _c(F, np.int64, "F"), m, _c(XE, _F8, "XE"), pd, pr)
 
 
-def _spmm(lib, indptr, indices, data, XE, b0, R, r0, r1) -> None:
-    """Rows [r0, r1) of ``R = M XE + b0 ⊗ 1ᵀ_T`` (M in CSR, int64 indices; XE (N, 3T), b0
+def _spmm(lib, indptr, indices, data, XE, b0, R) -> None:
+    """``R = M XE + b0 ⊗ 1ᵀ_T`` (M in CSR, int64 indices; XE (N, 3T), b0
     (rows, 3)), summed as scipy's CSR product sums them."""
     k = XE.shape[1]
     if R.shape[1] != k or k % 3 or b0.shape != (R.shape[0], 3) or indptr.size != R.shape[0] + 1:
         raise ValueError("spmm: shapes do not agree")
-    if not 0 <= r0 <= r1 <= R.shape[0]:
-        raise ValueError("spmm: range out of bounds")
     lib.dt_spmm(
         _c(indptr, np.int64, "indptr"), _c(indices, np.int64, "indices"), _c(data, _F8, "data"),
-        _c(XE, _F8, "XE"), k, _c(b0, _F8, "b0"), _c(R, _F8, "R"), r0, r1,
+        _c(XE, _F8, "XE"), k, _c(b0, _F8, "b0"), _c(R, _F8, "R"), R.shape[0],
     )  # fmt: skip
 
 
@@ -250,32 +245,35 @@ def _finish(lib, Y, vrow, P, prow, comp, shift, out) -> bool:
     )  # fmt: skip
 
 
+def _mesh(V, F, name: str) -> tuple[int, int, int]:
+    """The addresses of V (n, 3) float64 and F (m, 3) int64 and m, after checking their shapes and
+    that every face index is a vertex of V."""
+    m = F.shape[0]
+    if V.ndim != 2 or V.shape[1] != 3 or F.shape[1:] != (3,):
+        raise ValueError(f"{name}: shapes do not agree")
+    if m and (F.min() < 0 or F.max() >= V.shape[0]):
+        raise ValueError(f"{name}: a face index is out of range")
+    return _c(V, _F8, "V"), _c(F, np.int64, "F"), m
+
+
 def _inverse_frames(lib, V, F, degenerate, out) -> int:
     """Inverses of the rest frames of faces F (m, 3) int64 of V (n, 3) into out (m, 3, 3), the
     identity where ``degenerate`` (m,) bool: :func:`geometry.inverse_frames`, bit for bit;
     returns how many faces need the numpy path (|c|² out of range)."""
-    m = F.shape[0]
-    if V.ndim != 2 or V.shape[1] != 3 or F.shape[1:] != (3,) or out.shape != (m, 3, 3):
+    pv, pf, m = _mesh(V, F, "inverse_frames")
+    if out.shape != (m, 3, 3):
         raise ValueError("inverse_frames: shapes do not agree")
     if degenerate.shape != (m,) or degenerate.dtype != np.bool_ or not degenerate.flags.c_contiguous:
         raise TypeError("inverse_frames: degenerate should be a C-contiguous (m,) bool array")
-    if m and (F.min() < 0 or F.max() >= V.shape[0]):
-        raise ValueError("inverse_frames: a face index is out of range")
-    return lib.dt_inverse_frames(
-        _c(V, _F8, "V"), _c(F, np.int64, "F"), m, degenerate.ctypes.data, _c(out, _F8, "out")
-    )
+    return lib.dt_inverse_frames(pv, pf, m, degenerate.ctypes.data, _c(out, _F8, "out"))
 
 
 def _degenerate_faces(lib, V, F, tol: float) -> np.ndarray:
     """:func:`geometry.degenerate_faces` of faces F (m, 3) int64 of V (n, 3), bit for bit: the (m,)
     bool mask of ``|e1 × e2| <= tol · max_edge²`` (NaN counts as degenerate)."""
-    m = F.shape[0]
-    if V.ndim != 2 or V.shape[1] != 3 or F.shape[1:] != (3,):
-        raise ValueError("degenerate_faces: shapes do not agree")
-    if m and (F.min() < 0 or F.max() >= V.shape[0]):
-        raise ValueError("degenerate_faces: a face index is out of range")
+    pv, pf, m = _mesh(V, F, "degenerate_faces")
     out = np.empty(m, np.bool_)
-    lib.dt_degenerate_faces(_c(V, _F8, "V"), _c(F, np.int64, "F"), m, float(tol), out.ctypes.data)
+    lib.dt_degenerate_faces(pv, pf, m, float(tol), out.ctypes.data)
     return out
 
 
@@ -283,9 +281,9 @@ def _wrap(lib):
     """The kernels of the loaded library ``lib``, each checking its arguments (a namespace)."""
     i64, vp = ctypes.c_int64, ctypes.c_void_p
     lib.dt_stack.restype = i64
-    lib.dt_stack.argtypes = [vp, i64, i64, vp, i64, vp, i64, i64, i64, i64, vp, vp]
+    lib.dt_stack.argtypes = [vp, i64, i64, vp, i64, vp, vp, vp]
     lib.dt_spmm.restype = None
-    lib.dt_spmm.argtypes = [vp, vp, vp, vp, i64, vp, vp, i64, i64]
+    lib.dt_spmm.argtypes = [vp, vp, vp, vp, i64, vp, vp, i64]
     lib.dt_solve.restype = ctypes.c_int
     lib.dt_solve.argtypes = [vp, vp, vp, i64, vp, i64]
     lib.dt_inverse_frames.restype = i64

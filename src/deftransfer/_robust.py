@@ -295,8 +295,8 @@ def robust_poses(
     ``nb``: the table of :func:`ring_neighbours`, or a callable returning it (:class:`LazyRings`),
     called only if a pose has a candidate face. ``border``: ``(band, adj)`` of :func:`border_band`
     and the face adjacency, for the border-patch rule; None (or an empty band) leaves it out.
-    ``ratio``: the area ratios ``|e|² / da0`` (T, m_s)
-    if the caller has them already (the compiled stacking computes them), else computed here."""
+    ``ratio``: the area ratios ``|e|² / da0`` (T, m_s) if the caller has them already (the compiled
+    stacking computes them), else computed here."""
     T = XE.shape[2]
     if ratio is None:
         E = XE[n_s:]

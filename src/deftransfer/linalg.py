@@ -377,28 +377,24 @@ class _CholmodFactor:
         if kern is not None:
             Lp, Li, Lx, perm = simp
 
-            def block(a, b):  # the permutation as two numpy copies, the solve in place between them
+            def block(i, a, b):  # the permutation as two numpy copies, the solve in place between them
                 Y = B[perm, a:b]
                 kern.solve(Lp, Li, Lx, Y)
                 X[perm, a:b] = Y
 
-            if len(spans) == 2:
-                fut = _solve_pool().submit(block, *spans[1])
-                try:
-                    block(*spans[0])
-                finally:
-                    fut.result()
-            elif spans:
-                block(0, k)
-            return X
+        else:
+
+            def block(i, a, b):  # CHOLMOD's solve with the i-th workspace
+                self._solve_block(self._slots[i], B, X, a, b)
+
         if len(spans) == 2:
-            fut = _solve_pool().submit(self._solve_block, self._slots[1], B, X, *spans[1])
+            fut = _solve_pool().submit(block, 1, *spans[1])
             try:
-                self._solve_block(self._slots[0], B, X, *spans[0])
+                block(0, *spans[0])
             finally:
                 fut.result()
         elif spans:
-            self._solve_block(self._slots[0], B, X, 0, k)
+            block(0, 0, k)
         return X
 
     def _solve_block(self, slot: dict, B: np.ndarray, X: np.ndarray, a: int, b: int) -> None:

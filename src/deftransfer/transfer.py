@@ -238,7 +238,7 @@ def _native_arrays(f: _Factor, system: TransferSystem, n_t: int, perm: np.ndarra
     if perm is not None:
         where = np.empty(perm.size, np.int64)
         where[perm] = np.arange(perm.size)
-        vrow[vrow >= 0] = where[vrow[vrow >= 0]]
+        vrow[f.y_verts] = where[f.y_rows]
         B, b0, Kfc = B[perm], b0[perm], Kfc[perm]
         Mtgt_y = Mtgt_y[:, perm].tocsr()
         AtW = None if system.AtW is None else _FreeRows(system.AtW, f.free_rows[perm])
@@ -253,6 +253,12 @@ def _native_arrays(f: _Factor, system: TransferSystem, n_t: int, perm: np.ndarra
         Mtgt_y,
         AtW,
     )
+
+
+def _live_native(f: _Factor) -> _NativeArrays | None:
+    """The arrays of factor entry f for the compiled kernels when they are loaded, else None (then
+    the numpy path runs: every step of a batch asks this, so all of them take the same path)."""
+    return f.native if f.native is not None and _native.kernels() is not None else None
 
 
 class _FreeRows:
@@ -577,6 +583,19 @@ def _placement(V_src, F_src, V_tgt, F_tgt, P, label, n_comp) -> _Placement:
     return _Placement(Ms, Mt, Mg, Ms @ V_src, Mt @ V_tgt, Mg @ V_src)
 
 
+def _refuse_non_finite():
+    raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
+
+
+def _placement_shift(pl: _Placement, Xsm: np.ndarray, Mtgt: sp.csr_matrix, Z: np.ndarray) -> np.ndarray:
+    """Per component, the translation that places it (C, 3T): the mean displacement of its source
+    centroids (poses Xsm (n_s, 3T)) minus that of its target centroids in the solution Z, with
+    ``Mtgt`` the placement's target operator on Z's rows."""
+    T = Xsm.shape[1] // 3
+    d_src = pl.Msrc @ Xsm - np.repeat(pl.Msrc_rest, T, axis=1)
+    return d_src - (Mtgt @ Z - np.repeat(pl.Mtgt_rest, T, axis=1))
+
+
 def _anchors(label, unknowns):
     """The lowest-index vertex of each component (components are numbered in that order)."""
     verts = unknowns[unknowns < label.size]
@@ -644,7 +663,7 @@ def _rhs(XE: np.ndarray, B: sp.csr_matrix, b0: np.ndarray, ja: _NativeArrays | N
     kern = _native.kernels() if ja is not None else None
     if kern is not None:
         R = np.empty((B.shape[0], 3 * T))
-        kern.spmm(ja.Bp, ja.Bi, ja.Bx, XE.reshape(XE.shape[0], 3 * T), ja.b0, R, 0, B.shape[0])
+        kern.spmm(ja.Bp, ja.Bi, ja.Bx, XE.reshape(XE.shape[0], 3 * T), ja.b0, R)
         return R
     R = B @ XE.reshape(XE.shape[0], 3 * T)
     if b0.any():
@@ -904,9 +923,10 @@ class DeformationTransfer:
         """
         X, _ = as_poses(X, self.V_src.shape[0], "X")
         f = self._factor_for(self._held)
-        R = _rhs(self._stacked(X), f.B, f.b0, f.native)
-        if f.native is not None and f.native.perm is not None and _native.kernels() is not None:
-            R[f.native.perm] = R.copy()  # computed on the factor's rows: back to the free rows' order
+        nat = _live_native(f)
+        R = _rhs(self._stacked(X), f.B, f.b0, nat)
+        if nat is not None and nat.perm is not None:
+            R[nat.perm] = R.copy()  # computed on the factor's rows: back to the free rows' order
         if self._held.size:  # held vertices are known: their coupling moves to the right-hand side
             R -= f.Kfc @ np.tile(self.V_tgt[self._held], (1, X.shape[0]))
         return R
@@ -928,7 +948,7 @@ class DeformationTransfer:
             da0 = None if A is None else self._robust.da0
             # Bit-identical to the numpy path, which redoes the offsets if any (face, pose) needs
             # edges rescaled (|c|² out of range, or not finite).
-            if not kern.stack(np.ascontiguousarray(X), self._F64, XE, 0, n_s, 0, m_s, da0, A):
+            if not kern.stack(np.ascontiguousarray(X), self._F64, XE, da0, A):
                 return (XE, A) if ratio else XE
         else:
             XE[:n_s] = X.transpose(1, 2, 0)
@@ -988,12 +1008,12 @@ class DeformationTransfer:
         finish = partial(self._finish, f, idx, out)
         workers = kn.span_pool()._max_workers
         small = self._system.n_unknowns <= _PIPELINE_MAX_UNKNOWNS
-        native = f.native is not None and _native.kernels() is not None
-        if native and f.native.perm is not None:
+        nat = _live_native(f)
+        if nat is not None and nat.perm is not None:
             solve1 = solve = f.fac.solve_ordered  # the right-hand sides are on the factor's rows
         else:
             solve, solve1 = f.fac.solve, partial(f.fac.solve, split=False)
-        if native and T > 1 and small:
+        if nat is not None and T > 1 and small:
             # Each chunk's whole pipeline on one thread, as many chunks at once as there are threads
             # (one after the other where the process may use one CPU only).
             n_spans = workers * -(-T // (workers * _NATIVE_POSES))
@@ -1023,7 +1043,7 @@ class DeformationTransfer:
         and the constrained positions P (vertex-major, (c, 3T)), both needed by :meth:`_finish`."""
         a, b = span
         XE, A = self._stacked(X[a:b], ratio=True)
-        nat = f.native if f.native is not None and _native.kernels() is not None else None
+        nat = _live_native(f)
         R = _rhs(XE, f.B, f.b0, nat)  # on the rows of the solution order (see _NativeArrays)
         AtW, Kfc = (nat.AtW, nat.Kfc) if nat is not None else (f.AtW, f.Kfc)
         if self._robust is not None:
@@ -1044,9 +1064,8 @@ class DeformationTransfer:
         n_t, n_s = self.V_tgt.shape[0], self.V_src.shape[0]
         T = XE.shape[2]
         pl = self._placement
-        kern = _native.kernels() if f.native is not None else None
-        if kern is not None:
-            self._finish_native(kern, f, idx, out, span, XE, P, Y)
+        if _live_native(f) is not None:
+            self._finish_native(f, idx, out, span, XE, P, Y)
             return
         if (
             _FUSED_FINISH
@@ -1057,21 +1076,17 @@ class DeformationTransfer:
         ):
             # One component, every vertex solved or an anchor: scatter, shift and transposition in one pass.
             Xsm = XE[:n_s].reshape(n_s, 3 * T)
-            d_src = pl.Msrc @ Xsm - np.repeat(pl.Msrc_rest, T, axis=1)
-            shift = d_src - (f.Mtgt_y @ Y - np.repeat(pl.Mtgt_rest, T, axis=1))
+            shift = _placement_shift(pl, Xsm, f.Mtgt_y, Y)
             a, b = span
             if not kn.pose_major_runs(Y, f.runs, shift[0], out[a:b]):
-                raise FloatingPointError(
-                    "the transfer produced non-finite coordinates; refusing to return them"
-                )
+                _refuse_non_finite()
             return
         Xt = np.zeros((n_t, 3 * T))  # anchors stay at 0 until placed
         kn.scatter_rows(Xt, f.y_verts, Y, f.y_rows, f.runs)
         if idx.size:
             Xt[idx] = P
         Xsm = XE[:n_s].reshape(n_s, 3 * T)
-        d_src = pl.Msrc @ Xsm - np.repeat(pl.Msrc_rest, T, axis=1)
-        shift = d_src - (pl.Mtgt @ Xt - np.repeat(pl.Mtgt_rest, T, axis=1))
+        shift = _placement_shift(pl, Xsm, pl.Mtgt, Xt)
         shift[f.constrained_comp] = 0.0
         if self._n_comp == 1 and self._verts.size == n_t:
             Xt += shift[0]
@@ -1079,14 +1094,12 @@ class DeformationTransfer:
             Xt[self._verts] += shift[self._label[self._verts]]
         iso = self._isolated
         if iso.size:
-            Xt[iso] = (
-                np.repeat(self.V_tgt[iso], T, axis=1) + pl.Mglob @ Xsm - np.repeat(pl.Mglob_rest, T, axis=1)
-            )
+            Xt[iso] = self._isolated_positions(Xsm)
         a, b = span
         if not kn.pose_major(Xt, out[a:b]):
-            raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
+            _refuse_non_finite()
 
-    def _finish_native(self, kern, f, idx, out, span, XE, P, Y) -> None:
+    def _finish_native(self, f, idx, out, span, XE, P, Y) -> None:
         """:meth:`_finish` by the compiled kernel, Y on the rows of the solution order (see
         :class:`_NativeArrays`): the same values (the same operations in the same order) written in
         one pass; the isolated vertices by numpy after it."""
@@ -1094,8 +1107,7 @@ class DeformationTransfer:
         T = XE.shape[2]
         pl = self._placement
         Xsm = XE[:n_s].reshape(n_s, 3 * T)
-        d_src = pl.Msrc @ Xsm - np.repeat(pl.Msrc_rest, T, axis=1)
-        shift = d_src - (f.native.Mtgt_y @ Y - np.repeat(pl.Mtgt_rest, T, axis=1))
+        shift = _placement_shift(pl, Xsm, f.native.Mtgt_y, Y)
         shift[f.constrained_comp] = 0.0
         prow = np.full(n_t, -1, np.int64)
         if idx.size:
@@ -1104,7 +1116,7 @@ class DeformationTransfer:
             P = Y  # not read: no vertex has a constrained position
         a, b = span
         Y = np.ascontiguousarray(Y)  # the igl and cholespy backends may return another layout
-        ok = kern.finish(
+        ok = _native.kernels().finish(
             Y,
             f.native.vrow,
             np.ascontiguousarray(P),
@@ -1115,11 +1127,21 @@ class DeformationTransfer:
         )
         iso = self._isolated
         if ok and iso.size:
-            Xi = np.repeat(self.V_tgt[iso], T, axis=1) + pl.Mglob @ Xsm - np.repeat(pl.Mglob_rest, T, axis=1)
+            Xi = self._isolated_positions(Xsm)
             ok = bool(np.isfinite(Xi).all())
             out[a:b, iso, :] = Xi.reshape(iso.size, 3, T).transpose(2, 0, 1)
         if not ok:
-            raise FloatingPointError("the transfer produced non-finite coordinates; refusing to return them")
+            _refuse_non_finite()
+
+    def _isolated_positions(self, Xsm: np.ndarray) -> np.ndarray:
+        """The isolated target vertices (on no usable triangle), moved by the mean displacement of
+        all real pairs' source centroids: (iso, 3T) for poses Xsm (n_s, 3T)."""
+        T, pl = Xsm.shape[1] // 3, self._placement
+        return (
+            np.repeat(self.V_tgt[self._isolated], T, axis=1)
+            + pl.Mglob @ Xsm
+            - np.repeat(pl.Mglob_rest, T, axis=1)
+        )
 
     def _with_held(self, idx, pos, T):
         """The constraints with the held vertices (at rest) added where not constrained already."""
