@@ -7,7 +7,8 @@
  *
  * Compiled with -ffp-contract=off: no fused multiply-adds, so that stack, spmm and finish give the
  * same bits as the numpy operations they replace (same operations, same order); only the
- * back-substitution, which replaces CHOLMOD's and agrees with it to round-off, fuses them.
+ * back-substitution, which replaces CHOLMOD's and agrees with it to round-off, fuses them, written
+ * out as fma() (MSUB) so that every loop of it rounds alike however the compiler vectorises it.
  */
 #include <math.h>
 #include <stdint.h>
@@ -78,6 +79,14 @@ void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, 
     }
 }
 
+/* a - l * x: one fused multiply-add where the target has them (one rounding), else a product and a
+ * difference; written out, so that every loop of dt_solve, scalar or vectorised, does the same. */
+#ifdef __FMA__
+#define MSUB(a, l, x) fma(-(l), (x), (a))
+#else
+#define MSUB(a, l, x) ((a) - (l) * (x))
+#endif
+
 /* The two sweeps of dt_solve on k columns; KW is k itself (a constant, for the narrow blocks that
  * get their own loops) or the variable k. Each column sees the same operations whatever k is. */
 #define SOLVE_SWEEPS(KW)                                                                          \
@@ -91,7 +100,7 @@ void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, 
         for (int32_t q = Lp[j] + 1; q < Lp[j + 1]; q++) {                                        \
             double *restrict yi = Y + (int64_t)Li[q] * (KW);                                     \
             const double l = Lx[q];                                                              \
-            for (int64_t c = 0; c < (KW); c++) yi[c] -= l * tj[c];                               \
+            for (int64_t c = 0; c < (KW); c++) yi[c] = MSUB(yi[c], l, tj[c]);                     \
         }                                                                                        \
     }                                                                                            \
     for (int64_t j = n - 1; j >= 0; j--) {                                                       \
@@ -100,7 +109,7 @@ void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, 
         for (int32_t q = Lp[j] + 1; q < Lp[j + 1]; q++) {                                        \
             const double *restrict yi = Y + (int64_t)Li[q] * (KW);                               \
             const double l = Lx[q];                                                              \
-            for (int64_t c = 0; c < (KW); c++) tj[c] -= l * yi[c];                               \
+            for (int64_t c = 0; c < (KW); c++) tj[c] = MSUB(tj[c], l, yi[c]);                     \
         }                                                                                        \
         const double d = 1.0 / Lx[Lp[j]];                                                        \
         for (int64_t c = 0; c < (KW); c++) yj[c] = tj[c] * d;                                    \
@@ -111,9 +120,6 @@ void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, 
  * then b_i -= L_ij y_j below it), back L^T z = y row by row (z_j = (y_j - sum_i L_ij z_i) / L_jj),
  * each step on a whole row of k columns; one to four columns have loops of their own width. Returns
  * -1 if the work row cannot be allocated. */
-#if defined(__GNUC__) && !defined(__clang__)
-__attribute__((optimize("fp-contract=fast"))) /* fused multiply-adds here: round-off only */
-#endif
 int dt_solve(const int32_t *Lp, const int32_t *Li, const double *Lx, int64_t n, double *Y, int64_t k)
 {
     double small[4];
