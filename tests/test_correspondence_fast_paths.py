@@ -271,17 +271,28 @@ def test_morton_keys_interleave_the_bits_of_each_point(rng):
     assert np.array_equal(corr._morton_order(P, bits), np.argsort(keys, kind="stable"))
 
 
-def test_target_tree_sorted_or_not_gives_the_same_correspondence(rng, monkeypatch):
+def test_target_tree_sorted_plain_or_hinted_gives_the_same_correspondence(rng, monkeypatch):
+    from deftransfer import _native
+
     V, F = icosphere(3)
     V = V + 1e-3 * rng.normal(size=V.shape)
     Vt = bend(V, 0.3)
     M = np.c_[(idx := rng.choice(V.shape[0], 12, replace=False)), idx]
-    plain = CorrespondenceSolver(V, F, Vt, F, M, FAST)
-    assert isinstance(plain._tree, igl.AABB)
-    monkeypatch.setattr(corr, "_SORTED_AABB_MIN_FACES", 0)
-    sorted_ = CorrespondenceSolver(V, F, Vt, F, M, FAST)
-    assert isinstance(sorted_._tree, corr._SortedAABB)
-    xa, _ = plain.solve()
-    xb, _ = sorted_.solve()
-    # The same closest faces up to which of two faces sharing a closest edge is reported: round-off.
-    assert np.max(np.abs(xa - xb)) <= 1e-9
+    trees = {}
+    with monkeypatch.context() as mp:
+        mp.setenv(_native.ENV, "0")
+        plain = CorrespondenceSolver(V, F, Vt, F, M, FAST)
+        assert isinstance(plain._tree, igl.AABB)
+        trees["plain"] = plain.solve()[0]
+        mp.setattr(corr, "_SORTED_AABB_MIN_FACES", 0)
+        sorted_ = CorrespondenceSolver(V, F, Vt, F, M, FAST)
+        assert isinstance(sorted_._tree, corr._SortedAABB)
+        trees["sorted"] = sorted_.solve()[0]
+    if _native.load():
+        hinted = CorrespondenceSolver(V, F, Vt, F, M, FAST)
+        assert isinstance(hinted._tree, corr._HintedTree)
+        trees["hinted"] = hinted.solve()[0]
+    # The same closest faces up to which of two faces sharing a closest edge is reported, and the
+    # closest points to round-off.
+    for name, x in trees.items():
+        assert np.max(np.abs(x - trees["plain"])) <= 1e-9, name

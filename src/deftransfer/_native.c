@@ -231,3 +231,458 @@ void dt_degenerate_faces(const double *V, const int64_t *F, int64_t m, double to
         degenerate[f] = !(da > tol * longest);
     }
 }
+
+/* ---- Closest points on a triangle mesh: a bounding-volume hierarchy (median splits) queried with a
+ * starting face per point. ---------------------------------------------------------------------- */
+
+/* Closest point out of p on the segment [a, b]; returns its squared distance. The segment is taken
+ * from its lexicographically smaller end, so that the two faces sharing an edge give the same bits
+ * for it (an exact tie, which the search then breaks the same way whatever the round-off of p). */
+static double closest_on_segment(const double *p, const double *a, const double *b, double *out)
+{
+    if (b[0] < a[0] || (b[0] == a[0] && (b[1] < a[1] || (b[1] == a[1] && b[2] < a[2])))) {
+        const double *t = a;
+        a = b;
+        b = t;
+    }
+    const double e[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
+    const double ee = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+    double t = ee > 0 ? ((p[0] - a[0]) * e[0] + (p[1] - a[1]) * e[1] + (p[2] - a[2]) * e[2]) / ee : 0.0;
+    t = t < 0 ? 0 : (t > 1 ? 1 : t);
+    double d2 = 0;
+    for (int i = 0; i < 3; i++) {
+        out[i] = a[i] + t * e[i];
+        d2 += (p[i] - out[i]) * (p[i] - out[i]);
+    }
+    return d2;
+}
+
+/* Closest point out of p on the triangle (a, b, c) by Voronoi regions (Ericson, Real-Time Collision
+ * Detection, 5.1.5), a point on an edge by closest_on_segment (the same bits from either face of the
+ * edge); returns its squared distance. A triangle without area (no interior region applies) takes
+ * the closest of its three edges. */
+static double closest_on_triangle(const double *p, const double *a, const double *b, const double *c,
+                                  double *out)
+{
+    double ab[3], ac[3], ap[3], bp[3], cp[3];
+    for (int i = 0; i < 3; i++) {
+        ab[i] = b[i] - a[i];
+        ac[i] = c[i] - a[i];
+        ap[i] = p[i] - a[i];
+        bp[i] = p[i] - b[i];
+        cp[i] = p[i] - c[i];
+    }
+    const double d1 = ab[0] * ap[0] + ab[1] * ap[1] + ab[2] * ap[2];
+    const double d2 = ac[0] * ap[0] + ac[1] * ap[1] + ac[2] * ap[2];
+    const double d3 = ab[0] * bp[0] + ab[1] * bp[1] + ab[2] * bp[2];
+    const double d4 = ac[0] * bp[0] + ac[1] * bp[1] + ac[2] * bp[2];
+    const double d5 = ab[0] * cp[0] + ab[1] * cp[1] + ab[2] * cp[2];
+    const double d6 = ac[0] * cp[0] + ac[1] * cp[1] + ac[2] * cp[2];
+    const double va = d3 * d6 - d5 * d4, vb = d5 * d2 - d1 * d6, vc = d1 * d4 - d3 * d2;
+    const double *q = 0; /* a vertex, or null */
+    double s = 0, t = 0; /* otherwise out = a + s ab + t ac */
+    if (d1 <= 0 && d2 <= 0) q = a;
+    else if (d3 >= 0 && d4 <= d3) q = b;
+    else if (d6 >= 0 && d5 <= d6) q = c;
+    else if (vc <= 0 && d1 >= 0 && d3 <= 0 && d1 - d3 > 0) return closest_on_segment(p, a, b, out);
+    else if (vb <= 0 && d2 >= 0 && d6 <= 0 && d2 - d6 > 0) return closest_on_segment(p, a, c, out);
+    else if (va <= 0 && d4 - d3 >= 0 && d5 - d6 >= 0 && (d4 - d3) + (d5 - d6) > 0)
+        return closest_on_segment(p, b, c, out);
+    else if (va + vb + vc > 0) {
+        s = vb / (va + vb + vc);
+        t = vc / (va + vb + vc);
+    } else { /* no area: the closest of the edges */
+        double o1[3], o2[3];
+        double best = closest_on_segment(p, a, b, out);
+        double e = closest_on_segment(p, b, c, o1);
+        if (e < best) { best = e; out[0] = o1[0]; out[1] = o1[1]; out[2] = o1[2]; }
+        e = closest_on_segment(p, c, a, o2);
+        if (e < best) { best = e; out[0] = o2[0]; out[1] = o2[1]; out[2] = o2[2]; }
+        return best;
+    }
+    double d = 0;
+    for (int i = 0; i < 3; i++) {
+        out[i] = q ? q[i] : a[i] + s * ab[i] + t * ac[i];
+        d += (p[i] - out[i]) * (p[i] - out[i]);
+    }
+    return d;
+}
+
+/* Reorders idx[s..e) so that idx[mid] has the mid-th smallest key[idx[.] * 3] (the others on their
+ * sides), by quickselect with the median of three as pivot. */
+static void select_by_key(int64_t *idx, int64_t s, int64_t e, int64_t mid, const double *key)
+{
+    int64_t lo = s, hi = e - 1;
+    while (hi > lo) {
+        const int64_t m = lo + (hi - lo) / 2;
+        double x = key[3 * idx[lo]], y = key[3 * idx[m]], z = key[3 * idx[hi]];
+        const double pivot = x < y ? (y < z ? y : (x < z ? z : x)) : (x < z ? x : (y < z ? z : y));
+        int64_t i = lo, j = hi;
+        while (i <= j) {
+            while (key[3 * idx[i]] < pivot) i++;
+            while (key[3 * idx[j]] > pivot) j--;
+            if (i <= j) {
+                const int64_t tmp = idx[i];
+                idx[i] = idx[j];
+                idx[j] = tmp;
+                i++;
+                j--;
+            }
+        }
+        if (mid <= j) hi = j;
+        else if (mid >= i) lo = i;
+        else return;
+    }
+}
+
+/* One inner node of the hierarchy in a cache line: its two children's boxes (single precision,
+ * rounded outwards, so that the distance to a box never exceeds the distance to what it holds), and
+ * for each child either its node (cnt 0) or the leaf faces [-1 - kid, -1 - kid + cnt) of the
+ * leaf-ordered corner array (cnt >= 1; cnt 0 with kid -1 for the empty child of a one-leaf tree). */
+typedef struct {
+    float lo[2][3], hi[2][3];
+    int32_t kid[2], cnt[2];
+} bvh_node_t;
+
+typedef struct {
+    const double *V;
+    const int64_t *F;
+    const double *cen; /* (m, 3) face centroids */
+    int64_t *idx;      /* faces in leaf order */
+    bvh_node_t *node;
+    int64_t nodes, leaf;
+} bvh_build_t;
+
+static float float_down(double x)
+{
+    float f = (float)x;
+    return (double)f > x ? nextafterf(f, -INFINITY) : f;
+}
+
+static float float_up(double x)
+{
+    float f = (float)x;
+    return (double)f < x ? nextafterf(f, INFINITY) : f;
+}
+
+/* The box lo, hi of the corners of the faces idx[s..e). */
+static void faces_box(const bvh_build_t *b, int64_t s, int64_t e, double *lo, double *hi)
+{
+    for (int i = 0; i < 3; i++) {
+        lo[i] = INFINITY;
+        hi[i] = -INFINITY;
+    }
+    for (int64_t q = s; q < e; q++)
+        for (int c = 0; c < 3; c++) {
+            const double *v = b->V + 3 * b->F[3 * b->idx[q] + c];
+            for (int i = 0; i < 3; i++) {
+                if (v[i] < lo[i]) lo[i] = v[i];
+                if (v[i] > hi[i]) hi[i] = v[i];
+            }
+        }
+}
+
+/* Splits idx[s..e) (more than one face) at the median centroid along the centroids' longest extent;
+ * returns the split. */
+static int64_t split(bvh_build_t *b, int64_t s, int64_t e)
+{
+    double clo[3] = {INFINITY, INFINITY, INFINITY}, chi[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (int64_t q = s; q < e; q++)
+        for (int i = 0; i < 3; i++) {
+            const double x = b->cen[3 * b->idx[q] + i];
+            if (x < clo[i]) clo[i] = x;
+            if (x > chi[i]) chi[i] = x;
+        }
+    int axis = 0;
+    for (int i = 1; i < 3; i++)
+        if (chi[i] - clo[i] > chi[axis] - clo[axis]) axis = i;
+    const int64_t mid = s + (e - s) / 2;
+    select_by_key(b->idx, s, e, mid, b->cen + axis);
+    return mid;
+}
+
+/* Writes the inner node of the faces idx[s..e) (more than `leaf` of them) and its subtree; returns
+ * its number and the box of its faces in lo, hi. */
+static int32_t build_node(bvh_build_t *b, int64_t s, int64_t e, double *lo, double *hi)
+{
+    const int32_t n = (int32_t)b->nodes++;
+    const int64_t mid = split(b, s, e);
+    const int64_t r[3] = {s, mid, e};
+    for (int c = 0; c < 2; c++) {
+        double clo[3], chi[3];
+        if (r[c + 1] - r[c] <= b->leaf) {
+            faces_box(b, r[c], r[c + 1], clo, chi);
+            b->node[n].kid[c] = (int32_t)(-1 - r[c]);
+            b->node[n].cnt[c] = (int32_t)(r[c + 1] - r[c]);
+        } else {
+            const int32_t k = build_node(b, r[c], r[c + 1], clo, chi);
+            b->node[n].kid[c] = k;
+            b->node[n].cnt[c] = 0;
+        }
+        for (int i = 0; i < 3; i++) {
+            b->node[n].lo[c][i] = float_down(clo[i]);
+            b->node[n].hi[c][i] = float_up(chi[i]);
+            if (c == 0 || clo[i] < lo[i]) lo[i] = clo[i];
+            if (c == 0 || chi[i] > hi[i]) hi[i] = chi[i];
+        }
+    }
+    return n;
+}
+
+/* Builds the hierarchy of the faces F (m, 3) of V (n, 3), 1 <= m < 2^31: inner nodes (at most m) into
+ * node, 64 bytes each, node 0 the root; splits at the median centroid along the centroids' longest
+ * extent down to at most `leaf` faces; idx (m,) receives the faces in leaf order, tri (m, 9) their
+ * corners and lcen (m, 3) their centroids ((v1 + v2 + v3) / 3). Returns the number of inner nodes, or -1 if the work array cannot be allocated. */
+int64_t dt_bvh_build(const double *V, const int64_t *F, int64_t m, int64_t leaf, int64_t *idx, void *node,
+                     double *tri, double *lcen)
+{
+    double *cen = malloc((size_t)(3 * m) * sizeof(double));
+    if (!cen) return -1;
+    for (int64_t f = 0; f < m; f++) {
+        idx[f] = f;
+        for (int i = 0; i < 3; i++)
+            cen[3 * f + i] = (V[3 * F[3 * f] + i] + V[3 * F[3 * f + 1] + i] + V[3 * F[3 * f + 2] + i]) / 3.0;
+    }
+    bvh_build_t b = {V, F, cen, idx, (bvh_node_t *)node, 0, leaf < 1 ? 1 : leaf};
+    double lo[3], hi[3];
+    if (m <= b.leaf) { /* one leaf: the root's first child, the second empty */
+        bvh_node_t *r = b.node;
+        faces_box(&b, 0, m, lo, hi);
+        for (int i = 0; i < 3; i++) {
+            r->lo[0][i] = float_down(lo[i]), r->hi[0][i] = float_up(hi[i]);
+            r->lo[1][i] = INFINITY, r->hi[1][i] = -INFINITY;
+        }
+        r->kid[0] = -1, r->cnt[0] = (int32_t)m, r->kid[1] = -1, r->cnt[1] = 0;
+        b.nodes = 1;
+    } else {
+        build_node(&b, 0, m, lo, hi);
+    }
+    for (int64_t q = 0; q < m; q++) {
+        for (int c = 0; c < 3; c++)
+            for (int i = 0; i < 3; i++) tri[9 * q + 3 * c + i] = V[3 * F[3 * idx[q] + c] + i];
+        for (int i = 0; i < 3; i++) lcen[3 * q + i] = cen[3 * idx[q] + i];
+    }
+    free(cen);
+    return b.nodes;
+}
+
+/* Squared distance from p to child c's box of node n (0 inside; +inf for an empty box). */
+static inline double box_distance2(const bvh_node_t *n, int c, const double *p)
+{
+    double d = 0;
+    for (int i = 0; i < 3; i++) {
+        const double g = fmax(fmax((double)n->lo[c][i] - p[i], p[i] - (double)n->hi[c][i]), 0.0);
+        d += g * g;
+    }
+    return d;
+}
+
+typedef struct {
+    int32_t kid, cnt;
+    double d2;
+} bvh_entry_t;
+
+/* The closest point c on the hierarchy's mesh to p (finite), its face (returned) and squared
+ * distance *d2; the search starts from face h of (V, F) if h >= 0. A face at the same distance as
+ * the one found is not looked at. */
+static int64_t closest_one(const bvh_node_t *nodes, const int64_t *idx, const double *tri, const double *V,
+                           const int64_t *F, const double *p, int64_t h, double *d2, double *bc)
+{
+    bvh_entry_t stack[256]; /* a balanced tree: depth below 64, at most depth + 1 entries */
+    double best = INFINITY, c[3];
+    int64_t bf = -1;
+    bc[0] = bc[1] = bc[2] = NAN;
+    if (h >= 0) {
+        const int64_t *t = F + 3 * h;
+        best = closest_on_triangle(p, V + 3 * t[0], V + 3 * t[1], V + 3 * t[2], bc);
+        bf = h;
+    }
+    int top = 0;
+    stack[top++] = (bvh_entry_t){0, 0, 0.0};
+    while (top) {
+        const bvh_entry_t e = stack[--top];
+        if (e.d2 >= best) continue;
+        if (e.cnt) {
+            for (int64_t q = -1 - (int64_t)e.kid, end = q + e.cnt; q < end; q++) {
+                const double *t = tri + 9 * q;
+                const double d = closest_on_triangle(p, t, t + 3, t + 6, c);
+                if (d < best) {
+                    best = d;
+                    bf = idx[q];
+                    bc[0] = c[0], bc[1] = c[1], bc[2] = c[2];
+                }
+            }
+            continue;
+        }
+        const bvh_node_t *n = nodes + e.kid;
+        const double d0 = box_distance2(n, 0, p), d1 = box_distance2(n, 1, p);
+        const int near = d1 < d0; /* the nearer child is searched first (pushed last) */
+        const double dn = near ? d1 : d0, df = near ? d0 : d1;
+        if (df < best) stack[top++] = (bvh_entry_t){n->kid[!near], n->cnt[!near], df};
+        if (dn < best) stack[top++] = (bvh_entry_t){n->kid[near], n->cnt[near], dn};
+    }
+    *d2 = best;
+    return bf;
+}
+
+static inline int finite3(const double *p) { return isfinite(p[0]) && isfinite(p[1]) && isfinite(p[2]); }
+
+/* For the points P of the blocks first, first + step, ... (each `block` rows of P's k): the squared
+ * distance d2, the face and the closest point C on the mesh of the hierarchy (node, idx, tri of
+ * dt_bvh_build). The search starts from the distance to face hint[i] of (V, F) when hint is given
+ * and hint[i] >= 0 (any face gives the same answer; a near one prunes most of the tree). A point
+ * with a coordinate that is not finite gets d2 = NaN, face -1 and C = NaN. */
+void dt_bvh_closest(const void *node, const int64_t *idx, const double *tri, const double *V,
+                    const int64_t *F, const int64_t *hint, const double *P, int64_t k, int64_t first,
+                    int64_t step, int64_t block, double *d2, int64_t *face, double *C)
+{
+    for (int64_t b0 = first * block; b0 < k; b0 += step * block) {
+        const int64_t b1 = b0 + block < k ? b0 + block : k;
+        for (int64_t i = b0; i < b1; i++) {
+            if (!finite3(P + 3 * i)) {
+                d2[i] = NAN;
+                face[i] = -1;
+                C[3 * i] = C[3 * i + 1] = C[3 * i + 2] = NAN;
+                continue;
+            }
+            face[i] = closest_one((const bvh_node_t *)node, idx, tri, V, F, P + 3 * i, hint ? hint[i] : -1,
+                                  d2 + i, C + 3 * i);
+        }
+    }
+}
+
+/* The k faces with the nearest centroids to p (cen: centroids in leaf order) by the hierarchy (a
+ * face's box holds its centroid, so a box's distance bounds its centroids'), nearest first, ties in
+ * the order found, into kf (face numbers) with their squared distances kd; returns how many (k, or
+ * fewer on a smaller mesh). */
+static int64_t nearest_centroids(const bvh_node_t *nodes, const int64_t *idx, const double *cen,
+                                 const double *p, int64_t k, double *kd, int64_t *kf)
+{
+    bvh_entry_t stack[256];
+    int64_t cnt = 0;
+    int top = 0;
+    stack[top++] = (bvh_entry_t){0, 0, 0.0};
+    while (top) {
+        const bvh_entry_t e = stack[--top];
+        if (cnt == k && e.d2 >= kd[k - 1]) continue;
+        if (e.cnt) {
+            for (int64_t q = -1 - (int64_t)e.kid, end = q + e.cnt; q < end; q++) {
+                const double *c = cen + 3 * q;
+                const double d = (c[0] - p[0]) * (c[0] - p[0]) + (c[1] - p[1]) * (c[1] - p[1]) +
+                                 (c[2] - p[2]) * (c[2] - p[2]);
+                if (cnt == k && !(d < kd[k - 1])) continue;
+                int64_t j = cnt < k ? cnt++ : k - 1;
+                while (j > 0 && d < kd[j - 1]) {
+                    kd[j] = kd[j - 1];
+                    kf[j] = kf[j - 1];
+                    j--;
+                }
+                kd[j] = d;
+                kf[j] = idx[q];
+            }
+            continue;
+        }
+        const bvh_node_t *n = nodes + e.kid;
+        const double d0 = box_distance2(n, 0, p), d1 = box_distance2(n, 1, p);
+        const int near = d1 < d0;
+        const double dn = near ? d1 : d0, df = near ? d0 : d1;
+        const double bound = cnt == k ? kd[k - 1] : INFINITY;
+        if (df < bound) stack[top++] = (bvh_entry_t){n->kid[!near], n->cnt[!near], df};
+        if (dn < bound) stack[top++] = (bvh_entry_t){n->kid[near], n->cnt[near], dn};
+    }
+    return cnt;
+}
+
+/* The closest point on the faces cand[0..nc) whose normal fn passes n . fn > 0, scanned in order (a
+ * later face replaces the one found only if strictly nearer); returns the face or -1, its point in c. */
+static int64_t closest_valid_among(const double *p, const double *n, const double *V, const int64_t *F,
+                                   const double *fn, const int64_t *cand, int64_t nc, double *c)
+{
+    double best = INFINITY, o[3];
+    int64_t bf = -1;
+    for (int64_t j = 0; j < nc; j++) {
+        const int64_t f = cand[j];
+        const double *u = fn + 3 * f;
+        if (!(u[0] * n[0] + u[1] * n[1] + u[2] * n[2] > 0)) continue;
+        const int64_t *t = F + 3 * f;
+        const double d = closest_on_triangle(p, V + 3 * t[0], V + 3 * t[1], V + 3 * t[2], o);
+        if (d < best) {
+            best = d;
+            bf = f;
+            c[0] = o[0], c[1] = o[1], c[2] = o[2];
+        }
+    }
+    return bf;
+}
+
+/* Closest valid points (correspondence.closest_valid_points): for the points P (k, 3) with unit
+ * normals N of the blocks first, first + step, ... (`block` rows each), the closest point of the
+ * mesh (V, F) of the hierarchy (started from face hint[i] when hint is given and hint[i] >= 0) into
+ * I (its face) and C; it is valid when the face's unit normal fn (m, 3) has fn . n > 0. Otherwise the
+ * closest point on a face that passes is looked for among the faces around the closest one's corners
+ * (inc_ptr, inc_idx: the vertex-face incidence in CSR, at most `cap` faces per corner, padded with
+ * the face itself) followed by the `k0` faces with the nearest centroids, then among the `k1`
+ * nearest (k1 > k0; none if k1 <= 0). face[i] is the valid face or -1, valid[i] 1 or 0; C holds the
+ * valid point, else the closest one. cen: the centroids in the tree's leaf order. Returns -1 if the
+ * candidate buffers cannot be allocated, else 0. */
+int dt_closest_valid(const void *node, const int64_t *idx, const double *tri, const double *cen,
+                     const double *V, const int64_t *F, const double *fn, const int64_t *inc_ptr,
+                     const int64_t *inc_idx, const int64_t *hint, const double *P, const double *N,
+                     int64_t k, int64_t k0, int64_t k1, int64_t cap, int64_t first, int64_t step,
+                     int64_t block, int64_t *I, double *C, int64_t *face, uint8_t *valid)
+{
+    const bvh_node_t *nodes = (const bvh_node_t *)node;
+    const int64_t kmax = (k1 > k0 ? k1 : k0) + 3 * cap;
+    int64_t *cand = malloc((size_t)(kmax > 0 ? kmax : 1) * sizeof(int64_t));
+    double *kd = malloc((size_t)(kmax > 0 ? kmax : 1) * sizeof(double));
+    if (!cand || !kd) {
+        free(cand);
+        free(kd);
+        return -1;
+    }
+    for (int64_t b0 = first * block; b0 < k; b0 += step * block) {
+        const int64_t b1 = b0 + block < k ? b0 + block : k;
+        for (int64_t i = b0; i < b1; i++) {
+            const double *p = P + 3 * i, *n = N + 3 * i;
+            double *c = C + 3 * i, d2;
+            face[i] = -1;
+            valid[i] = 0;
+            if (!finite3(p)) {
+                I[i] = -1;
+                c[0] = c[1] = c[2] = NAN;
+                continue;
+            }
+            const int64_t f = closest_one(nodes, idx, tri, V, F, p, hint ? hint[i] : -1, &d2, c);
+            I[i] = f;
+            const double *u = fn + 3 * f;
+            if (u[0] * n[0] + u[1] * n[1] + u[2] * n[2] > 0) {
+                face[i] = f;
+                valid[i] = 1;
+                continue;
+            }
+            /* the faces around the closest one's corners, then the k0 nearest by centroid */
+            int64_t nc = 0;
+            for (int j = 0; j < 3; j++) {
+                const int64_t v = F[3 * f + j], s0 = inc_ptr[v], cnt = inc_ptr[v + 1] - s0;
+                for (int64_t q = 0; q < cap; q++) cand[nc++] = q < cnt ? inc_idx[s0 + q] : f;
+            }
+            for (int stage = 0; stage < 2; stage++) {
+                const int64_t kk = stage ? k1 : k0;
+                if (kk <= 0 || (stage && k1 <= k0)) break;
+                nc = (stage ? 0 : nc);
+                nc += nearest_centroids(nodes, idx, cen, p, kk, kd, cand + nc);
+                double o[3] = {0, 0, 0};
+                const int64_t g = closest_valid_among(p, n, V, F, fn, cand, nc, o);
+                if (g >= 0) {
+                    face[i] = g;
+                    valid[i] = 1;
+                    c[0] = o[0], c[1] = o[1], c[2] = o[2];
+                    break;
+                }
+            }
+        }
+    }
+    free(cand);
+    free(kd);
+    return 0;
+}

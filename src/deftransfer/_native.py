@@ -5,9 +5,12 @@ fourth-vertex offsets (:meth:`DeformationTransfer._stacked`), the right-hand sid
 (:func:`transfer._rhs`), the back-substitution of a simplicial Cholesky factor on a C-ordered block
 (:meth:`linalg.CholeskyFactor.solve`), the scatter, placement and transposition of the solution
 (:meth:`DeformationTransfer._finish`), and for the setup the inverse rest frames and the mask of
-degenerate faces (:func:`geometry.inverse_frames`, :func:`geometry.degenerate_faces`). Each
-computes what the numpy (or CHOLMOD) path computes — all but the solve bit for bit (the same operations in the same order, no fused multiply-adds),
-the solve to round-off — and releases the GIL, so that two threads can run two chunks of poses at
+degenerate faces (:func:`geometry.inverse_frames`, :func:`geometry.degenerate_faces`); for the
+correspondence, a closest-point hierarchy whose queries start from a face given per point
+(:class:`correspondence.CorrespondenceSolver`'s re-solves, where each vertex's closest face of the
+last solve is a near one). Each computes what the numpy, CHOLMOD or libigl path computes — the
+transfer's kernels but the solve bit for bit (the same operations in the same order, no fused
+multiply-adds), the solve and the closest points to round-off — and releases the GIL, so that two threads can run two chunks of poses at
 once. tests/test_native.py checks each against its numpy path; docs/performance.md has what they
 save.
 
@@ -60,8 +63,8 @@ def enabled() -> bool:
 
 
 def kernels():
-    """The kernels (a namespace: stack, spmm, solve, finish, inverse_frames, degenerate_faces),
-    built or loaded on first call; None
+    """The kernels (a namespace: stack, spmm, solve, finish, inverse_frames, degenerate_faces,
+    bvh_build, bvh_closest, closest_valid), built or loaded on first call; None
     when :func:`enabled` is False or they cannot be built (the numpy paths run then)."""
     global _KERNELS, _FAILED, load_error
     if not enabled():
@@ -277,6 +280,98 @@ def _degenerate_faces(lib, V, F, tol: float) -> np.ndarray:
     return out
 
 
+class ClosestPointTree:
+    """The closest-point hierarchy of a triangle mesh (``dt_bvh_build``): inner nodes of 64 bytes
+    holding their children's boxes, median splits down to ``leaf`` faces, the leaves' corners
+    contiguous. Built by :func:`_bvh_build`; queried by :func:`_bvh_closest`."""
+
+    __slots__ = ("V", "F", "node", "idx", "tri", "cen", "nodes", "_buf")
+
+    def __init__(self, V, F, buf, node, idx, tri, cen, nodes):
+        self.V, self.F, self._buf, self.node, self.nodes = V, F, buf, node, nodes
+        self.idx, self.tri, self.cen = idx, tri, cen
+
+
+def _bvh_build(lib, V, F, leaf: int = 4) -> ClosestPointTree:
+    """The hierarchy of faces F (m, 3) int64 of V (n, 3) float64, 1 ≤ m < 2³¹ (V and F are kept,
+    not copied: they must not change while the tree is used)."""
+    pv, pf, m = _mesh(V, F, "bvh_build")
+    if not 1 <= m < 2**31:
+        raise ValueError(f"bvh_build: needs 1 to 2^31 - 1 faces, got {m}")
+    buf = np.empty(64 * (m + 2), np.uint8)  # m inner nodes at most, aligned to a cache line
+    off = -buf.ctypes.data % 64
+    node = buf[off : off + 64 * (m + 1)]
+    idx, tri, cen = np.empty(m, np.int64), np.empty((m, 9)), np.empty((m, 3))
+    nodes = lib.dt_bvh_build(
+        pv, pf, m, int(leaf), idx.ctypes.data, node.ctypes.data, tri.ctypes.data, cen.ctypes.data
+    )
+    if nodes < 0:
+        raise MemoryError("the closest-point hierarchy's work array could not be allocated")
+    return ClosestPointTree(V, F, buf, node, idx, tri, cen, nodes)
+
+
+def _bvh_closest(lib, tree: ClosestPointTree, P, hint, d2, face, C, first=0, step=1, block=256) -> None:
+    """For the points P (k, 3) of the blocks ``first, first + step, …`` (``block`` rows each): the
+    squared distance d2 (k,), the face (k,) int64 and the closest point C (k, 3) on the tree's
+    mesh, the search started from the faces ``hint`` (k,) int64 (−1: none) if given. Points with a
+    coordinate that is not finite get NaN, −1, NaN."""
+    k = P.shape[0]
+    if P.shape != (k, 3) or d2.shape != (k,) or face.shape != (k,) or C.shape != (k, 3):
+        raise ValueError("bvh_closest: shapes do not agree")
+    ph = None
+    if hint is not None:
+        if hint.shape != (k,):
+            raise ValueError("bvh_closest: hint should be (k,)")
+        if k and (hint.max() >= tree.F.shape[0] or hint.min() < -1):
+            raise ValueError("bvh_closest: a hint is not a face")
+        ph = _c(hint, np.int64, "hint")
+    if first < 0 or step < 1 or block < 1:
+        raise ValueError("bvh_closest: first ≥ 0, step ≥ 1 and block ≥ 1")
+    lib.dt_bvh_closest(
+        tree.node.ctypes.data, tree.idx.ctypes.data, tree.tri.ctypes.data, tree.V.ctypes.data,
+        tree.F.ctypes.data, ph, _c(P, _F8, "P"), k, first, step, block, _c(d2, _F8, "d2"),
+        _c(face, np.int64, "face"), _c(C, _F8, "C"),
+    )  # fmt: skip
+
+
+def _closest_valid(
+    lib, tree: ClosestPointTree, fn, inc_ptr, inc_idx, hint, P, N, k0, k1, cap, I, C, face, valid,
+    first=0, step=1, block=256,
+) -> None:  # fmt: skip
+    """:func:`correspondence.closest_valid_points` for the points P (k, 3) with unit normals N of the
+    blocks ``first, first + step, …``: the closest face I and point C of the tree's mesh (the search
+    started from ``hint`` (k,) int64 if given, −1: none); where the face's unit normal ``fn`` (m, 3)
+    fails ``fn · n > 0``, the closest passing face among the ``cap`` faces around each corner of the
+    closest one (the vertex-face incidence ``inc_ptr``, ``inc_idx``, int64 CSR) and the ``k0``
+    nearest by centroid, then among the ``k1`` nearest (none if ``k1 ≤ k0``). face (k,) int64: the
+    valid face or −1; valid (k,) bool; C the valid point where there is one."""
+    k, m = P.shape[0], tree.F.shape[0]
+    if P.shape != (k, 3) or N.shape != (k, 3) or C.shape != (k, 3):
+        raise ValueError("closest_valid: shapes do not agree")
+    if I.shape != (k,) or face.shape != (k,) or valid.shape != (k,) or valid.dtype != np.bool_:
+        raise ValueError("closest_valid: I, face and valid should be (k,), valid bool")
+    if fn.shape != (m, 3) or inc_ptr.size != tree.V.shape[0] + 1 or inc_idx.size < inc_ptr[-1]:
+        raise ValueError("closest_valid: the normals or the incidence do not fit the mesh")
+    if not valid.flags.c_contiguous:
+        raise TypeError("closest_valid: valid should be C-contiguous")
+    ph = None
+    if hint is not None:
+        if hint.shape != (k,) or (k and (hint.max() >= m or hint.min() < -1)):
+            raise ValueError("closest_valid: a hint is not a face")
+        ph = _c(hint, np.int64, "hint")
+    if first < 0 or step < 1 or block < 1 or k0 < 0 or cap < 0:
+        raise ValueError("closest_valid: first, k0, cap ≥ 0 and step, block ≥ 1")
+    err = lib.dt_closest_valid(
+        tree.node.ctypes.data, tree.idx.ctypes.data, tree.tri.ctypes.data, tree.cen.ctypes.data,
+        tree.V.ctypes.data, tree.F.ctypes.data, _c(fn, _F8, "fn"), _c(inc_ptr, np.int64, "inc_ptr"),
+        _c(inc_idx, np.int64, "inc_idx"), ph, _c(P, _F8, "P"), _c(N, _F8, "N"), k, int(min(k0, m)),
+        int(min(k1, m)), int(cap), first, step, block, _c(I, np.int64, "I"), _c(C, _F8, "C"),
+        _c(face, np.int64, "face"), valid.ctypes.data,
+    )  # fmt: skip
+    if err:
+        raise MemoryError("the closest-valid-point query's buffers could not be allocated")
+
+
 def _wrap(lib):
     """The kernels of the loaded library ``lib``, each checking its arguments (a namespace)."""
     i64, vp = ctypes.c_int64, ctypes.c_void_p
@@ -292,6 +387,12 @@ def _wrap(lib):
     lib.dt_degenerate_faces.argtypes = [vp, vp, i64, ctypes.c_double, vp]
     lib.dt_finish.restype = ctypes.c_int
     lib.dt_finish.argtypes = [vp, vp, vp, vp, vp, vp, vp, i64, i64]
+    lib.dt_bvh_build.restype = i64
+    lib.dt_bvh_build.argtypes = [vp, vp, i64, i64, vp, vp, vp, vp]
+    lib.dt_closest_valid.restype = ctypes.c_int
+    lib.dt_closest_valid.argtypes = [vp] * 12 + [i64] * 7 + [vp] * 4
+    lib.dt_bvh_closest.restype = None
+    lib.dt_bvh_closest.argtypes = [vp, vp, vp, vp, vp, vp, vp, i64, i64, i64, i64, vp, vp, vp]
 
     return types.SimpleNamespace(
         stack=partial(_stack, lib),
@@ -300,4 +401,7 @@ def _wrap(lib):
         finish=partial(_finish, lib),
         inverse_frames=partial(_inverse_frames, lib),
         degenerate_faces=partial(_degenerate_faces, lib),
+        bvh_build=partial(_bvh_build, lib),
+        bvh_closest=partial(_bvh_closest, lib),
+        closest_valid=partial(_closest_valid, lib),
     )

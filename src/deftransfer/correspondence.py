@@ -34,6 +34,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
+from . import _kernels, _native
 from . import geometry as geo
 from ._checks import InputError, as_mesh, check_coordinate_range
 from .geometry import nearest_compatible_faces as _nearest_compatible
@@ -424,9 +425,80 @@ class _SortedAABB:
 _SORTED_AABB_MIN_FACES = 100_000
 
 
+#: Rows of a query batch dealt to one thread at a time by :class:`_HintedTree` (the threads take
+#: the blocks in turn, so that a part of the mesh further from the target is shared out).
+_HINTED_BLOCK = 256
+
+#: Fewest queries per thread for :class:`_HintedTree` to use more than one.
+_HINTED_MIN_PER_THREAD = 512
+
+
+class _HintedTree:
+    """The compiled closest-point hierarchy of a mesh (:class:`_native.ClosestPointTree`), with the
+    signature of ``igl.AABB.squared_distance`` and a starting face per query.
+
+    The answer is the closest point of the whole mesh whatever the starting face; a near one (the
+    vertex's closest face of the last solve) bounds the search from the start, and most of the tree
+    is never visited (docs/performance.md). The distances are libigl's to round-off (the same
+    Voronoi-region construction); where two faces are equally near, either may be reported.
+    """
+
+    def __init__(self, kernels, V: np.ndarray, F: np.ndarray):
+        self._k = kernels
+        self._tree = kernels.bvh_build(V, F)
+
+    def squared_distance(self, V, F, P, hint=None):
+        """Squared distances (k,), closest faces (k,) int64 and closest points (k, 3) of points P;
+        ``hint`` (k,) int64, optional: a face per query to start from (−1: none). V and F must be
+        the tree's mesh (they are not read)."""
+        P = np.ascontiguousarray(P, dtype=np.float64)
+        k = P.shape[0]
+        d2, I, C = np.empty(k), np.empty(k, np.int64), np.empty((k, 3))
+        if hint is not None:
+            hint = np.ascontiguousarray(hint, dtype=np.int64)
+        threads = max(1, min(_kernels.usable_cpus(), k // _HINTED_MIN_PER_THREAD))
+        if threads == 1:
+            self._k.bvh_closest(self._tree, P, hint, d2, I, C)
+        else:
+            run = lambda t: self._k.bvh_closest(self._tree, P, hint, d2, I, C, t, threads, _HINTED_BLOCK)  # noqa: E731
+            list(_kernels.pool().map(run, range(threads)))
+        return d2, I, C
+
+    def closest_valid(self, P, N, face_normals, incidence, candidates=16, hint=None):
+        """:func:`closest_valid_points` in one compiled pass (the same candidates in the same order;
+        the nearest centroids found by this tree): (C, face, valid) and the closest faces I (k,)."""
+        P = np.ascontiguousarray(P, dtype=np.float64)
+        N = np.ascontiguousarray(N, dtype=np.float64)
+        k = P.shape[0]
+        I, C, face, valid = np.empty(k, np.int64), np.empty((k, 3)), np.empty(k, np.int64), np.empty(k, bool)
+        if hint is not None:
+            hint = np.ascontiguousarray(hint, dtype=np.int64)
+        fn = np.ascontiguousarray(face_normals, dtype=np.float64)
+        ptr = np.asarray(incidence.indptr, dtype=np.int64)
+        ind = np.asarray(incidence.indices, dtype=np.int64)
+        c = int(candidates)
+        k0, k1 = min(8, c), (c if c > 8 else 0)
+        threads = max(1, min(_kernels.usable_cpus(), k // _HINTED_MIN_PER_THREAD))
+
+        def run(t):
+            self._k.closest_valid(
+                self._tree, fn, ptr, ind, hint, P, N, k0, k1, _RING_CAP, I, C, face, valid, t, threads, _HINTED_BLOCK
+            )
+
+        if threads == 1:
+            run(0)
+        else:
+            list(_kernels.pool().map(run, range(threads)))
+        return C, face, valid, I
+
+
 def _target_aabb(V: np.ndarray, F: np.ndarray):
-    """The target's closest-point tree: :class:`_SortedAABB` from ``_SORTED_AABB_MIN_FACES`` faces,
-    else libigl's AABB on (V, F) itself (both answer ``squared_distance(V, F, P)`` in F's numbers)."""
+    """The target's closest-point tree: :class:`_HintedTree` where the compiled kernels are
+    (:mod:`deftransfer._native`), else :class:`_SortedAABB` from ``_SORTED_AABB_MIN_FACES`` faces,
+    else libigl's AABB on (V, F) itself (all answer ``squared_distance(V, F, P)`` in F's numbers)."""
+    lib = _native.kernels() if F.shape[0] else None
+    if lib is not None:
+        return _HintedTree(lib, np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64))
     if F.shape[0] >= _SORTED_AABB_MIN_FACES:
         return _SortedAABB(V, F)
     tree = igl.AABB()
@@ -463,6 +535,8 @@ def _aabb_query(tree, V, F, P):
     between the cores, which is faster than the serial query (docs/performance.md). The answers are
     those of the plain query, in the order of P.
     """
+    if isinstance(tree, _HintedTree):  # shares its queries out itself
+        return tree.squared_distance(V, F, P)
     k, threads = P.shape[0], _aabb_threads()
     if k == 0:
         return tree.squared_distance(V, F, np.zeros((0, 3)))
@@ -478,7 +552,12 @@ def _aabb_query(tree, V, F, P):
     return out
 
 
-def _face_rings(incidence: sp.csr_matrix, F: np.ndarray, faces: np.ndarray, cap: int = 12) -> np.ndarray:
+#: At most this many faces around each corner of a closest face are examined when it is not valid
+#: (:func:`closest_valid_points`).
+_RING_CAP = 12
+
+
+def _face_rings(incidence: sp.csr_matrix, F: np.ndarray, faces: np.ndarray, cap: int = _RING_CAP) -> np.ndarray:
     """For each of ``faces``, the faces sharing a vertex with it, (k, 3·cap) int64, padded with the
     face itself (at most ``cap`` faces per corner: a vertex of higher valence is truncated).
 
@@ -519,7 +598,9 @@ def _closest_valid_among(P, N, V, F, face_normals, cand):
     return C, cand[np.arange(b), j], found
 
 
-def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidates=16, incidence=None):
+def closest_valid_points(
+    P, N, V, F, tree, face_normals, centroid_tree, candidates=16, incidence=None, hint=None
+):
     """Closest point on the surface (V, F) whose face normal is within 90° of the normal at P.
 
     Parameters
@@ -541,6 +622,9 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
     incidence : (n, m) scipy.sparse.csr_matrix, optional
         Vertex-face incidence of (V, F) (:func:`_incidence`): with it, the faces around the closest
         one are examined first.
+    hint : (k,) int64, optional
+        A face per query near its answer (−1: none), for a tree that starts its search from one
+        (:class:`_HintedTree`); the answer does not depend on it.
 
     Returns
     -------
@@ -560,6 +644,8 @@ def closest_valid_points(P, N, V, F, tree, face_normals, centroid_tree, candidat
     edge or a vertex shared with a valid face: which of the faces there the AABB reports depends on
     round-off, and the answer must not.
     """
+    if isinstance(tree, _HintedTree) and incidence is not None:
+        return tree.closest_valid(P, N, face_normals, incidence, candidates, hint)[:3]
     _, I, C = _aabb_query(tree, V, F, P)
     valid = np.einsum("ij,ij->i", np.take(face_normals, I, axis=0), N) > 0
     face = np.where(valid, I, -1)
@@ -690,6 +776,7 @@ class CorrespondenceSolver:
             # Last: libigl holds the GIL while it builds the tree, and the other thread needs it to
             # prepare the factorization (its factorization proper does not).
             self._tree = _target_aabb(V_tgt, F_tgt)
+            self._hint = None  # the faces the next closest-point query starts from (_closest)
             self._first = first.result() if overlap else _factor_and_solve(self._K0, self._b0, backend)
         self.backend = self._first[0].backend
         self.setup_s = time.perf_counter() - t0
@@ -753,20 +840,20 @@ class CorrespondenceSolver:
 
         The vertices are queried in the Morton order of the source's rest pose (``_order``): each
         answer is the same in any order, and nearby queries in a row walk the same part of the
-        target's trees (docs/performance.md).
+        target's trees (docs/performance.md). Each query starts from the vertex's closest valid
+        face of the last call (:class:`_HintedTree`; the first call has none).
         """
         o = self._order
-        Co, _, valid_o = closest_valid_points(
-            np.take(V, o, axis=0),
-            np.take(_vertex_normals(V, self.F_src, self._incid), o, axis=0),
-            self.V_tgt,
-            self.F_tgt,
-            self._tree,
-            self._tn,
-            self.centroid_tree,
-            self.params.candidates,
-            self._tgt_incid,
-        )
+        P, N = np.take(V, o, axis=0), np.take(_vertex_normals(V, self.F_src, self._incid), o, axis=0)
+        if isinstance(self._tree, _HintedTree):
+            Co, _, valid_o, self._hint = self._tree.closest_valid(
+                P, N, self._tn, self._tgt_incid, self.params.candidates, self._hint
+            )  # the closest faces are where the next query starts (in the same order)
+        else:
+            Co, _, valid_o = closest_valid_points(
+                P, N, self.V_tgt, self.F_tgt, self._tree, self._tn, self.centroid_tree,
+                self.params.candidates, self._tgt_incid,
+            )  # fmt: skip
         C, valid = np.empty_like(Co), np.empty_like(valid_o)
         C[o], valid[o] = Co, valid_o
         return C, valid
