@@ -199,3 +199,19 @@ def test_a_shared_edge_gives_the_same_point_from_either_face(rng):
     assert np.allclose(answers[0][1][:, 1:], 0) and np.allclose(answers[0][1][:, 0], t)
     for d2, C in answers[1:]:
         assert np.array_equal(d2, answers[0][0]) and np.array_equal(C, answers[0][1])
+
+
+def test_of_equally_near_faces_the_lowest_numbered(rng):
+    """Points whose closest point is a corner shared by several faces (above the apex of a cone):
+    the lowest-numbered face around it, whatever face the search starts from."""
+    n = 9
+    ring = np.c_[np.cos(2 * np.pi * np.arange(n) / n), np.sin(2 * np.pi * np.arange(n) / n), np.zeros(n)]
+    V = np.r_[[[0.0, 0.0, 1.0]], ring]
+    F = np.array([[0, 1 + i, 1 + (i + 1) % n] for i in range(n)], np.int64)
+    perm = rng.permutation(n)
+    F = np.ascontiguousarray(F[perm])
+    P = np.c_[0.01 * rng.normal(size=(200, 2)), rng.uniform(1.5, 3.0, 200)]  # the apex is nearest
+    tree = K.bvh_build(V, F, 1)
+    for hint in (None, rng.integers(0, n, 200).astype(np.int64)):
+        d2, I, C = _query(tree, P, hint)
+        assert np.array_equal(C, np.tile(V[0], (200, 1))) and np.all(I == 0)

@@ -483,8 +483,8 @@ typedef struct {
 } bvh_entry_t;
 
 /* The closest point c on the hierarchy's mesh to p (finite), its face (returned) and squared
- * distance *d2; the search starts from face h of (V, F) if h >= 0. A face at the same distance as
- * the one found is not looked at. */
+ * distance *d2; of equally near faces (an edge or a corner they share) the lowest-numbered. The
+ * search starts from face h of (V, F) if h >= 0; the answer does not depend on it. */
 static int64_t closest_one(const bvh_node_t *nodes, const int64_t *idx, const double *tri, const double *V,
                            const int64_t *F, const double *p, int64_t h, double *d2, double *bc)
 {
@@ -501,12 +501,12 @@ static int64_t closest_one(const bvh_node_t *nodes, const int64_t *idx, const do
     stack[top++] = (bvh_entry_t){0, 0, 0.0};
     while (top) {
         const bvh_entry_t e = stack[--top];
-        if (e.d2 >= best) continue;
+        if (e.d2 > best) continue; /* a box at the same distance may hold a tie with a lower number */
         if (e.cnt) {
             for (int64_t q = -1 - (int64_t)e.kid, end = q + e.cnt; q < end; q++) {
                 const double *t = tri + 9 * q;
                 const double d = closest_on_triangle(p, t, t + 3, t + 6, c);
-                if (d < best) {
+                if (d < best || (d == best && idx[q] < bf)) {
                     best = d;
                     bf = idx[q];
                     bc[0] = c[0], bc[1] = c[1], bc[2] = c[2];
@@ -518,8 +518,8 @@ static int64_t closest_one(const bvh_node_t *nodes, const int64_t *idx, const do
         const double d0 = box_distance2(n, 0, p), d1 = box_distance2(n, 1, p);
         const int near = d1 < d0; /* the nearer child is searched first (pushed last) */
         const double dn = near ? d1 : d0, df = near ? d0 : d1;
-        if (df < best) stack[top++] = (bvh_entry_t){n->kid[!near], n->cnt[!near], df};
-        if (dn < best) stack[top++] = (bvh_entry_t){n->kid[near], n->cnt[near], dn};
+        if (df <= best && df < INFINITY) stack[top++] = (bvh_entry_t){n->kid[!near], n->cnt[!near], df};
+        if (dn <= best && dn < INFINITY) stack[top++] = (bvh_entry_t){n->kid[near], n->cnt[near], dn};
     }
     *d2 = best;
     return bf;
@@ -528,10 +528,11 @@ static int64_t closest_one(const bvh_node_t *nodes, const int64_t *idx, const do
 static inline int finite3(const double *p) { return isfinite(p[0]) && isfinite(p[1]) && isfinite(p[2]); }
 
 /* For the points P of the blocks first, first + step, ... (each `block` rows of P's k): the squared
- * distance d2, the face and the closest point C on the mesh of the hierarchy (node, idx, tri of
- * dt_bvh_build). The search starts from the distance to face hint[i] of (V, F) when hint is given
- * and hint[i] >= 0 (any face gives the same answer; a near one prunes most of the tree). A point
- * with a coordinate that is not finite gets d2 = NaN, face -1 and C = NaN. */
+ * distance d2, the face (the lowest-numbered of equally near ones) and the closest point C on the
+ * mesh of the hierarchy (node, idx, tri of dt_bvh_build). The search starts from the distance to
+ * face hint[i] of (V, F) when hint is given and hint[i] >= 0 (any face gives the same answer; a near
+ * one prunes most of the tree). A point with a coordinate that is not finite gets d2 = NaN, face -1
+ * and C = NaN. */
 void dt_bvh_closest(const void *node, const int64_t *idx, const double *tri, const double *V,
                     const int64_t *F, const int64_t *hint, const double *P, int64_t k, int64_t first,
                     int64_t step, int64_t block, double *d2, int64_t *face, double *C)

@@ -439,8 +439,10 @@ class _HintedTree:
 
     The answer is the closest point of the whole mesh whatever the starting face; a near one (the
     vertex's closest face of the last solve) bounds the search from the start, and most of the tree
-    is never visited (docs/performance.md). The distances are libigl's to round-off (the same
-    Voronoi-region construction); where two faces are equally near, either may be reported.
+    is never visited (docs/performance-solver.md). The distances are libigl's to round-off (the same
+    Voronoi-region construction); of equally near faces (a closest point on an edge or a corner they
+    share, computed to the same bits from either) the lowest-numbered is reported, where libigl
+    reports one or the other.
     """
 
     def __init__(self, kernels, V: np.ndarray, F: np.ndarray):
