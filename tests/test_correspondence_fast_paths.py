@@ -251,8 +251,9 @@ def test_first_factorization_on_a_second_thread_gives_the_same_result(rng, monke
     V, F = icosphere(3, (1.0, 0.7, 0.5))
     Vt = bend(V, 0.3)
     M = np.c_[(idx := rng.choice(V.shape[0], 12, replace=False)), idx]
+    monkeypatch.setattr(corr, "_overlaps", lambda unknowns: False)
     inline = CorrespondenceSolver(V, F, Vt, F, M, FAST)
-    monkeypatch.setattr(corr, "_OVERLAP_MIN_UNKNOWNS", 0)
+    monkeypatch.setattr(corr, "_overlaps", lambda unknowns: True)
     threaded = CorrespondenceSolver(V, F, Vt, F, M, FAST)
     assert np.array_equal(inline._first[1], threaded._first[1])
     xa, _ = inline.solve()

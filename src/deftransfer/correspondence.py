@@ -494,13 +494,18 @@ class _HintedTree:
         return C, face, valid, I
 
 
+def _float_int(V: np.ndarray, F: np.ndarray):
+    """V as C-contiguous float64 and F as C-contiguous int64 (copies only where needed)."""
+    return np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64)
+
+
 def _target_aabb(V: np.ndarray, F: np.ndarray):
     """The target's closest-point tree: :class:`_HintedTree` where the compiled kernels are
     (:mod:`deftransfer._native`), else :class:`_SortedAABB` from ``_SORTED_AABB_MIN_FACES`` faces,
     else libigl's AABB on (V, F) itself (all answer ``squared_distance(V, F, P)`` in F's numbers)."""
     lib = _native.kernels() if F.shape[0] else None
     if lib is not None:
-        return _HintedTree(lib, np.ascontiguousarray(V, np.float64), np.ascontiguousarray(F, np.int64))
+        return _HintedTree(lib, *_float_int(V, F))
     if F.shape[0] >= _SORTED_AABB_MIN_FACES:
         return _SortedAABB(V, F)
     tree = igl.AABB()
@@ -508,8 +513,17 @@ def _target_aabb(V: np.ndarray, F: np.ndarray):
     return tree
 
 
-#: Unknowns from which the setup factors on a second thread (:class:`CorrespondenceSolver`).
+#: Unknowns from which the setup factors on a second thread (:class:`CorrespondenceSolver`) when the
+#: target's tree is libigl's (which holds the GIL while it is built).
 _OVERLAP_MIN_UNKNOWNS = 100_000
+
+
+def _overlaps(unknowns: int) -> bool:
+    """Whether the setup runs the first factorization on a second thread: always where the compiled
+    tree is built (it releases the GIL; 0.31 against 0.36 s of setup on horse → camel), else from
+    ``_OVERLAP_MIN_UNKNOWNS`` (docs/performance.md)."""
+    return unknowns >= _OVERLAP_MIN_UNKNOWNS or _native.kernels() is not None
+
 
 #: Consecutive queries dealt to one thread slice together (:func:`_dealt_order`).
 _AABB_BLOCK = 4096
@@ -756,11 +770,11 @@ class CorrespondenceSolver:
             self._b0 = b0[self._free] - self._Kfc @ self._marker_pos
             self._K0 = K0[self._free][:, self._free].tocsc()
         self._K0.sort_indices()
-        # On a large system the first factorization and solve (w_C = 0) run on a second thread while
-        # this one builds the target's query structures: CHOLMOD, called through ctypes, does not hold
-        # the GIL. On a small one the overlap gains nothing (docs/performance.md).
+        # The first factorization and solve (w_C = 0) run on a second thread while this one builds
+        # the target's query structures (CHOLMOD, called through ctypes, does not hold the GIL):
+        # where the compiled tree is built, or on a large system (_overlaps).
         backend = default_backend(_FACTOR_PREFERENCE)
-        overlap = self._K0.shape[0] >= _OVERLAP_MIN_UNKNOWNS
+        overlap = _overlaps(self._K0.shape[0])
         with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(1) as ex:
             first = ex.submit(_factor_and_solve, self._K0, self._b0, backend) if overlap else None
             self._diag_pos = _diagonal_positions(self._K0)
