@@ -106,7 +106,13 @@ def _searches(batches: list, solver, repeats: int) -> dict:
     inc = solver._tgt_incid
     fn = solver._tn
     cand = solver.params.candidates
-    names = ["libigl AABB", "compiled, no start", "compiled, started", "valid: numpy + AABB", "valid: compiled"]
+    names = [
+        "libigl AABB",
+        "compiled, no start",
+        "compiled, started",
+        "valid: numpy + AABB",
+        "valid: compiled",
+    ]
     runs = {n: [] for n in names}
     for _ in range(repeats):
         t = dict.fromkeys(names, 0.0)
@@ -142,7 +148,9 @@ def main(argv=None) -> int:
     from deftransfer.io import atomic_write
 
     if not _native.load():
-        print(f"bench_closest: the compiled kernels are not available ({_native.load_error})", file=sys.stderr)
+        print(
+            f"bench_closest: the compiled kernels are not available ({_native.load_error})", file=sys.stderr
+        )
         return 2
     rounds = max(3, args.rounds)
     corr, (batches, solver) = _correspondences(rounds)

@@ -484,8 +484,9 @@ class _HintedTree:
 
         def run(t):
             self._k.closest_valid(
-                self._tree, fn, ptr, ind, hint, P, N, k0, k1, _RING_CAP, I, C, face, valid, t, threads, _HINTED_BLOCK
-            )
+                self._tree, fn, ptr, ind, hint, P, N, k0, k1, _RING_CAP, I, C, face, valid, t, threads,
+                _HINTED_BLOCK,
+            )  # fmt: skip
 
         if threads == 1:
             run(0)
@@ -573,7 +574,9 @@ def _aabb_query(tree, V, F, P):
 _RING_CAP = 12
 
 
-def _face_rings(incidence: sp.csr_matrix, F: np.ndarray, faces: np.ndarray, cap: int = _RING_CAP) -> np.ndarray:
+def _face_rings(
+    incidence: sp.csr_matrix, F: np.ndarray, faces: np.ndarray, cap: int = _RING_CAP
+) -> np.ndarray:
     """For each of ``faces``, the faces sharing a vertex with it, (k, 3·cap) int64, padded with the
     face itself (at most ``cap`` faces per corner: a vertex of higher valence is truncated).
 
