@@ -125,6 +125,14 @@ def test_argument_checks(rng):
         K.bvh_closest(tree, P[:, :2], None, *out)
     with pytest.raises(TypeError, match="C-contiguous"):
         K.bvh_closest(tree, np.asfortranarray(P), None, *out)
+    inc = corr._incidence(F, V.shape[0])
+    ptr, ind = inc.indptr.astype(np.int64), inc.indices.astype(np.int64)
+    fn = corr.geo.face_normals(V, F)
+    valid_out = (np.empty(5, np.int64), np.empty((5, 3)), np.empty(5, np.int64), np.empty(5, bool))
+    with pytest.raises(ValueError, match="incidence does not fit"):
+        K.closest_valid(tree, fn, ptr, ind + F.shape[0], None, P, P, 8, 16, 12, *valid_out)
+    with pytest.raises(ValueError, match="a hint is not a face"):
+        K.closest_valid(tree, fn, ptr, ind, np.full(5, -2, np.int64), P, P, 8, 16, 12, *valid_out)
 
 
 def _numpy_closest_valid(V, F, P, N, candidates):

@@ -310,6 +310,17 @@ def _bvh_build(lib, V, F, leaf: int = 4) -> ClosestPointTree:
     return ClosestPointTree(V, F, buf, node, idx, tri, cen, nodes)
 
 
+def _query_args(tree: ClosestPointTree, hint, k: int, first: int, step: int, block: int, name: str):
+    """Check a query's starting faces (k,) int64 or None and its blocks; the address of hint or None."""
+    if first < 0 or step < 1 or block < 1:
+        raise ValueError(f"{name}: first ≥ 0, step ≥ 1 and block ≥ 1")
+    if hint is None:
+        return None
+    if hint.shape != (k,) or (k and (hint.max() >= tree.F.shape[0] or hint.min() < -1)):
+        raise ValueError(f"{name}: a hint is not a face")
+    return _c(hint, np.int64, "hint")
+
+
 def _bvh_closest(lib, tree: ClosestPointTree, P, hint, d2, face, C, first=0, step=1, block=256) -> None:
     """For the points P (k, 3) of the blocks ``first, first + step, …`` (``block`` rows each): the
     squared distance d2 (k,), the face (k,) int64 and the closest point C (k, 3) on the tree's
@@ -318,15 +329,7 @@ def _bvh_closest(lib, tree: ClosestPointTree, P, hint, d2, face, C, first=0, ste
     k = P.shape[0]
     if P.shape != (k, 3) or d2.shape != (k,) or face.shape != (k,) or C.shape != (k, 3):
         raise ValueError("bvh_closest: shapes do not agree")
-    ph = None
-    if hint is not None:
-        if hint.shape != (k,):
-            raise ValueError("bvh_closest: hint should be (k,)")
-        if k and (hint.max() >= tree.F.shape[0] or hint.min() < -1):
-            raise ValueError("bvh_closest: a hint is not a face")
-        ph = _c(hint, np.int64, "hint")
-    if first < 0 or step < 1 or block < 1:
-        raise ValueError("bvh_closest: first ≥ 0, step ≥ 1 and block ≥ 1")
+    ph = _query_args(tree, hint, k, first, step, block, "bvh_closest")
     lib.dt_bvh_closest(
         tree.node.ctypes.data, tree.idx.ctypes.data, tree.tri.ctypes.data, tree.V.ctypes.data,
         tree.F.ctypes.data, ph, _c(P, _F8, "P"), k, first, step, block, _c(d2, _F8, "d2"),
@@ -354,13 +357,11 @@ def _closest_valid(
         raise ValueError("closest_valid: the normals or the incidence do not fit the mesh")
     if not valid.flags.c_contiguous:
         raise TypeError("closest_valid: valid should be C-contiguous")
-    ph = None
-    if hint is not None:
-        if hint.shape != (k,) or (k and (hint.max() >= m or hint.min() < -1)):
-            raise ValueError("closest_valid: a hint is not a face")
-        ph = _c(hint, np.int64, "hint")
-    if first < 0 or step < 1 or block < 1 or k0 < 0 or cap < 0:
-        raise ValueError("closest_valid: first, k0, cap ≥ 0 and step, block ≥ 1")
+    if np.any(np.diff(inc_ptr) < 0) or (inc_idx.size and (inc_idx.min() < 0 or inc_idx.max() >= m)):
+        raise ValueError("closest_valid: the incidence does not fit the mesh")
+    if k0 < 0 or cap < 0:
+        raise ValueError("closest_valid: k0 and cap ≥ 0")
+    ph = _query_args(tree, hint, k, first, step, block, "closest_valid")
     err = lib.dt_closest_valid(
         tree.node.ctypes.data, tree.idx.ctypes.data, tree.tri.ctypes.data, tree.cen.ctypes.data,
         tree.V.ctypes.data, tree.F.ctypes.data, _c(fn, _F8, "fn"), _c(inc_ptr, np.int64, "inc_ptr"),

@@ -449,6 +449,16 @@ class _HintedTree:
         self._k = kernels
         self._tree = kernels.bvh_build(V, F)
 
+    @staticmethod
+    def _shared(k: int, call) -> None:
+        """``call(first, step, block)`` for the k queries: on the usable CPUs, which take blocks of
+        ``_HINTED_BLOCK`` rows in turn, or on this thread for a small batch."""
+        threads = max(1, min(_kernels.usable_cpus(), k // _HINTED_MIN_PER_THREAD))
+        if threads == 1:
+            call(0, 1, _HINTED_BLOCK)
+        else:
+            list(_kernels.pool().map(lambda t: call(t, threads, _HINTED_BLOCK), range(threads)))
+
     def squared_distance(self, V, F, P, hint=None):
         """Squared distances (k,), closest faces (k,) int64 and closest points (k, 3) of points P;
         ``hint`` (k,) int64, optional: a face per query to start from (−1: none). V and F must be
@@ -456,14 +466,8 @@ class _HintedTree:
         P = np.ascontiguousarray(P, dtype=np.float64)
         k = P.shape[0]
         d2, I, C = np.empty(k), np.empty(k, np.int64), np.empty((k, 3))
-        if hint is not None:
-            hint = np.ascontiguousarray(hint, dtype=np.int64)
-        threads = max(1, min(_kernels.usable_cpus(), k // _HINTED_MIN_PER_THREAD))
-        if threads == 1:
-            self._k.bvh_closest(self._tree, P, hint, d2, I, C)
-        else:
-            run = lambda t: self._k.bvh_closest(self._tree, P, hint, d2, I, C, t, threads, _HINTED_BLOCK)  # noqa: E731
-            list(_kernels.pool().map(run, range(threads)))
+        hint = None if hint is None else np.ascontiguousarray(hint, dtype=np.int64)
+        self._shared(k, lambda *blocks: self._k.bvh_closest(self._tree, P, hint, d2, I, C, *blocks))
         return d2, I, C
 
     def closest_valid(self, P, N, face_normals, incidence, candidates=16, hint=None):
@@ -473,25 +477,18 @@ class _HintedTree:
         N = np.ascontiguousarray(N, dtype=np.float64)
         k = P.shape[0]
         I, C, face, valid = np.empty(k, np.int64), np.empty((k, 3)), np.empty(k, np.int64), np.empty(k, bool)
-        if hint is not None:
-            hint = np.ascontiguousarray(hint, dtype=np.int64)
+        hint = None if hint is None else np.ascontiguousarray(hint, dtype=np.int64)
         fn = np.ascontiguousarray(face_normals, dtype=np.float64)
         ptr = np.asarray(incidence.indptr, dtype=np.int64)
         ind = np.asarray(incidence.indices, dtype=np.int64)
         c = int(candidates)
-        k0, k1 = min(8, c), (c if c > 8 else 0)
-        threads = max(1, min(_kernels.usable_cpus(), k // _HINTED_MIN_PER_THREAD))
-
-        def run(t):
-            self._k.closest_valid(
-                self._tree, fn, ptr, ind, hint, P, N, k0, k1, _RING_CAP, I, C, face, valid, t, threads,
-                _HINTED_BLOCK,
-            )  # fmt: skip
-
-        if threads == 1:
-            run(0)
-        else:
-            list(_kernels.pool().map(run, range(threads)))
+        k0, k1 = min(8, c), (c if c > 8 else 0)  # the stages of closest_valid_points
+        self._shared(
+            k,
+            lambda *blocks: self._k.closest_valid(
+                self._tree, fn, ptr, ind, hint, P, N, k0, k1, _RING_CAP, I, C, face, valid, *blocks
+            ),
+        )
         return C, face, valid, I
 
 
