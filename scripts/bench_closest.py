@@ -7,8 +7,9 @@ In one process, on the bundled horse and camel with the 107 bundled markers (the
 them (``DEFTRANSFER_NATIVE=0``: libigl's AABB, scipy's k-d tree of the centroids and the numpy
 candidate search), ``--rounds`` of each (at least 3), medians of the total and of the closest-point
 queries' part (``IterationStats.closest_s``), and their ratios. Then, on the 28 query batches of one
-run (the deformed source's vertices, as the solver asks them), the searches alone, interleaved, one
-batch after the other: libigl's AABB as the solver lays it out, the compiled hierarchy without a
+more run, not timed (the deformed source's vertices, as the solver asks them), the searches alone,
+interleaved, one batch after the other: libigl's AABB as the solver lays it out, the compiled
+hierarchy without a
 starting face and started from each vertex's closest face of the batch before, and the whole
 closest-valid search both ways. Writes ``bench_closest.json`` and ``bench_closest.md``.
 
@@ -39,23 +40,22 @@ def _inputs():
     return np.array(h.V), np.array(h.F), np.array(c.V), np.array(c.F), M
 
 
-def _correspondences(rounds: int) -> tuple[dict, list]:
-    """Whole correspondences, compiled and not in turn; and the query batches of the last compiled
-    run (positions and normals in the solver's order, with the solver itself)."""
+def _correspondences(rounds: int) -> tuple[dict, list, object]:
+    """Whole correspondences, compiled and not in turn; then one more compiled run, not timed, that
+    records its query batches (positions and normals in the solver's order) and its solver."""
     from deftransfer import _native
     from deftransfer import correspondence as co
 
     args = _inputs()
     batches: list = []
-    solver_seen: list = []
+    seen: dict = {}
     plain_closest = co.CorrespondenceSolver._closest
 
     def recording(self, V):
         o = self._order
         N = np.take(co._vertex_normals(V, self.F_src, self._incid), o, axis=0)
         batches.append((np.take(V, o, axis=0), N))
-        if not solver_seen or solver_seen[-1] is not self:
-            solver_seen.append(self)
+        seen["solver"] = self
         return plain_closest(self, V)
 
     out: dict = {"native": [], "libigl": []}
@@ -64,14 +64,9 @@ def _correspondences(rounds: int) -> tuple[dict, list]:
         for r in range(rounds):
             for name in ("native", "libigl") if r % 2 == 0 else ("libigl", "native"):
                 os.environ[_native.ENV] = "1" if name == "native" else "0"
-                last = name == "native" and r >= rounds - 2
-                if last:
-                    batches.clear()
-                    co.CorrespondenceSolver._closest = recording
                 t0 = time.perf_counter()
                 res = co.compute_correspondence(*args)
                 total = time.perf_counter() - t0
-                co.CorrespondenceSolver._closest = plain_closest
                 out[name].append(
                     {
                         "total_s": total,
@@ -81,13 +76,16 @@ def _correspondences(rounds: int) -> tuple[dict, list]:
                 )
                 print(f"round {r + 1} {name}: total {total:.3f} s, closest points "
                       f"{out[name][-1]['closest_s']:.3f} s", file=sys.stderr)  # fmt: skip
+        os.environ[_native.ENV] = "1"
+        co.CorrespondenceSolver._closest = recording
+        co.compute_correspondence(*args)
     finally:
         co.CorrespondenceSolver._closest = plain_closest
         if saved is None:
             os.environ.pop(_native.ENV, None)
         else:
             os.environ[_native.ENV] = saved
-    return out, [batches, solver_seen[-1]]
+    return out, batches, seen["solver"]
 
 
 def _searches(batches: list, solver, repeats: int) -> dict:
@@ -153,7 +151,7 @@ def main(argv=None) -> int:
         )
         return 2
     rounds = max(3, args.rounds)
-    corr, (batches, solver) = _correspondences(rounds)
+    corr, batches, solver = _correspondences(rounds)
     med = {
         k: {m: float(np.median([r[m] for r in v])) for m in ("total_s", "closest_s")} for k, v in corr.items()
     }

@@ -401,6 +401,18 @@ static int64_t split(bvh_build_t *b, int64_t s, int64_t e)
     return mid;
 }
 
+/* Child c of node n: its subtree's node kid (cnt 0) or the leaf faces from -1 - kid (cnt of them),
+ * its box lo, hi rounded outwards to single precision. */
+static void set_child(bvh_node_t *n, int c, int32_t kid, int32_t cnt, const double *lo, const double *hi)
+{
+    n->kid[c] = kid;
+    n->cnt[c] = cnt;
+    for (int i = 0; i < 3; i++) {
+        n->lo[c][i] = float_down(lo[i]);
+        n->hi[c][i] = float_up(hi[i]);
+    }
+}
+
 /* Writes the inner node of the faces idx[s..e) (more than `leaf` of them) and its subtree; returns
  * its number and the box of its faces in lo, hi. */
 static int32_t build_node(bvh_build_t *b, int64_t s, int64_t e, double *lo, double *hi)
@@ -412,16 +424,11 @@ static int32_t build_node(bvh_build_t *b, int64_t s, int64_t e, double *lo, doub
         double clo[3], chi[3];
         if (r[c + 1] - r[c] <= b->leaf) {
             faces_box(b, r[c], r[c + 1], clo, chi);
-            b->node[n].kid[c] = (int32_t)(-1 - r[c]);
-            b->node[n].cnt[c] = (int32_t)(r[c + 1] - r[c]);
+            set_child(&b->node[n], c, (int32_t)(-1 - r[c]), (int32_t)(r[c + 1] - r[c]), clo, chi);
         } else {
-            const int32_t k = build_node(b, r[c], r[c + 1], clo, chi);
-            b->node[n].kid[c] = k;
-            b->node[n].cnt[c] = 0;
+            set_child(&b->node[n], c, build_node(b, r[c], r[c + 1], clo, chi), 0, clo, chi);
         }
         for (int i = 0; i < 3; i++) {
-            b->node[n].lo[c][i] = float_down(clo[i]);
-            b->node[n].hi[c][i] = float_up(chi[i]);
             if (c == 0 || clo[i] < lo[i]) lo[i] = clo[i];
             if (c == 0 || chi[i] > hi[i]) hi[i] = chi[i];
         }
@@ -432,7 +439,8 @@ static int32_t build_node(bvh_build_t *b, int64_t s, int64_t e, double *lo, doub
 /* Builds the hierarchy of the faces F (m, 3) of V (n, 3), 1 <= m < 2^31: inner nodes (at most m) into
  * node, 64 bytes each, node 0 the root; splits at the median centroid along the centroids' longest
  * extent down to at most `leaf` faces; idx (m,) receives the faces in leaf order, tri (m, 9) their
- * corners and lcen (m, 3) their centroids ((v1 + v2 + v3) / 3). Returns the number of inner nodes, or -1 if the work array cannot be allocated. */
+ * corners and lcen (m, 3) their centroids ((v1 + v2 + v3) / 3). Returns the number of inner nodes,
+ * or -1 if the work array cannot be allocated. */
 int64_t dt_bvh_build(const double *V, const int64_t *F, int64_t m, int64_t leaf, int64_t *idx, void *node,
                      double *tri, double *lcen)
 {
@@ -446,13 +454,11 @@ int64_t dt_bvh_build(const double *V, const int64_t *F, int64_t m, int64_t leaf,
     bvh_build_t b = {V, F, cen, idx, (bvh_node_t *)node, 0, leaf < 1 ? 1 : leaf};
     double lo[3], hi[3];
     if (m <= b.leaf) { /* one leaf: the root's first child, the second empty */
-        bvh_node_t *r = b.node;
+        const double empty_lo[3] = {INFINITY, INFINITY, INFINITY};
+        const double empty_hi[3] = {-INFINITY, -INFINITY, -INFINITY};
         faces_box(&b, 0, m, lo, hi);
-        for (int i = 0; i < 3; i++) {
-            r->lo[0][i] = float_down(lo[i]), r->hi[0][i] = float_up(hi[i]);
-            r->lo[1][i] = INFINITY, r->hi[1][i] = -INFINITY;
-        }
-        r->kid[0] = -1, r->cnt[0] = (int32_t)m, r->kid[1] = -1, r->cnt[1] = 0;
+        set_child(b.node, 0, -1, (int32_t)m, lo, hi);
+        set_child(b.node, 1, -1, 0, empty_lo, empty_hi);
         b.nodes = 1;
     } else {
         build_node(&b, 0, m, lo, hi);
@@ -670,7 +676,7 @@ int dt_closest_valid(const void *node, const int64_t *idx, const double *tri, co
             for (int stage = 0; stage < 2; stage++) {
                 const int64_t kk = stage ? k1 : k0;
                 if (kk <= 0 || (stage && k1 <= k0)) break;
-                nc = (stage ? 0 : nc);
+                if (stage) nc = 0; /* the k1 nearest alone */
                 nc += nearest_centroids(nodes, idx, cen, p, kk, kd, cand + nc);
                 double o[3] = {0, 0, 0};
                 const int64_t g = closest_valid_among(p, n, V, F, fn, cand, nc, o);

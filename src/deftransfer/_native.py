@@ -353,11 +353,16 @@ def _closest_valid(
         raise ValueError("closest_valid: shapes do not agree")
     if I.shape != (k,) or face.shape != (k,) or valid.shape != (k,) or valid.dtype != np.bool_:
         raise ValueError("closest_valid: I, face and valid should be (k,), valid bool")
-    if fn.shape != (m, 3) or inc_ptr.size != tree.V.shape[0] + 1 or inc_idx.size < inc_ptr[-1]:
-        raise ValueError("closest_valid: the normals or the incidence do not fit the mesh")
+    if fn.shape != (m, 3):
+        raise ValueError("closest_valid: the normals do not fit the mesh")
     if not valid.flags.c_contiguous:
         raise TypeError("closest_valid: valid should be C-contiguous")
-    if np.any(np.diff(inc_ptr) < 0) or (inc_idx.size and (inc_idx.min() < 0 or inc_idx.max() >= m)):
+    if (
+        inc_ptr.size != tree.V.shape[0] + 1
+        or inc_idx.size < inc_ptr[-1]
+        or np.any(np.diff(inc_ptr) < 0)
+        or (inc_idx.size and (inc_idx.min() < 0 or inc_idx.max() >= m))
+    ):
         raise ValueError("closest_valid: the incidence does not fit the mesh")
     if k0 < 0 or cap < 0:
         raise ValueError("closest_valid: k0 and cap ≥ 0")

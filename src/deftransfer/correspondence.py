@@ -856,8 +856,8 @@ class CorrespondenceSolver:
 
         The vertices are queried in the Morton order of the source's rest pose (``_order``): each
         answer is the same in any order, and nearby queries in a row walk the same part of the
-        target's trees (docs/performance.md). Each query starts from the vertex's closest valid
-        face of the last call (:class:`_HintedTree`; the first call has none).
+        target's trees (docs/performance.md). Each query starts from the vertex's closest face of
+        the last call (:class:`_HintedTree`; the first call has none).
         """
         o = self._order
         P, N = np.take(V, o, axis=0), np.take(_vertex_normals(V, self.F_src, self._incid), o, axis=0)
