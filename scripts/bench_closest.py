@@ -9,9 +9,8 @@ candidate search), ``--rounds`` of each (at least 3), medians of the total and o
 queries' part (``IterationStats.closest_s``), and their ratios. Then, on the 28 query batches of one
 more run, not timed (the deformed source's vertices, as the solver asks them), the searches alone,
 interleaved, one batch after the other: libigl's AABB as the solver lays it out, the compiled
-hierarchy without a
-starting face and started from each vertex's closest face of the batch before, and the whole
-closest-valid search both ways. Writes ``bench_closest.json`` and ``bench_closest.md``.
+hierarchy without a starting face and started from each vertex's closest face of the batch before,
+and the whole closest-valid search both ways. Writes ``bench_closest.json`` and ``bench_closest.md``.
 
 Interleaving in one process is what makes the ratios trustworthy on a shared machine whose speed
 drifts between runs. Data: the bundled horse and camel of Sumner & Popović 2004 (research use; cite
