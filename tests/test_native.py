@@ -119,6 +119,91 @@ def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monk
     assert np.abs(X - ref).max() <= 1e-12 * np.abs(ref).max()
 
 
+def _grid_laplacian(m: int) -> sp.csc_matrix:
+    """The 7-point Laplacian of an m³ grid + 0.01 I: CHOLMOD factors it supernodally, with a tree
+    of supernodes that splits into subtrees."""
+    one, D = sp.identity(m), sp.diags([-np.ones(m - 1), 2 * np.ones(m), -np.ones(m - 1)], [-1, 0, 1])
+    L = sp.kron(sp.kron(D, one), one) + sp.kron(sp.kron(one, D), one) + sp.kron(sp.kron(one, one), D)
+    return (L + 0.01 * sp.identity(m**3)).tocsc()
+
+
+@needs_native
+@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.parametrize("k", [1, 3, 5, 48])
+def test_compiled_supernodal_solve_agrees_with_cholmod_and_with_itself(k, rng, monkeypatch):
+    """On a supernodal factor: relative 1e-12 against CHOLMOD's own supernodal solve, residual below
+    1e-10; the same bits with the two groups of subtrees on two threads or one after the other, and
+    for the columns solved one at a time (each column's operations do not depend on the block)."""
+    Kt = _grid_laplacian(12)
+    f = CholeskyFactor(Kt, "cholmod")
+    views = f._cholmod._supernodal
+    assert views is not None and f._cholmod._simplicial is None
+    T, G0, G1 = views[6][:3]
+    assert T.size and G0.size and G1.size  # the parallel path has both groups to run
+    B = rng.normal(size=(Kt.shape[0], k))
+    X = f.solve(B)
+    assert np.linalg.norm(Kt @ X - B) / np.linalg.norm(B) < 1e-10
+    assert np.array_equal(f.solve(B, split=False), X)
+    monkeypatch.setattr(linalg._kernels, "usable_cpus", lambda: 1)
+    assert np.array_equal(f.solve(B), X)
+    cols = np.column_stack([f.solve(B[:, j : j + 1]) for j in range(k)])
+    assert np.array_equal(cols, X)
+    monkeypatch.setattr(f._cholmod, "_supernodal", None)  # CHOLMOD's cholmod_solve2
+    ref = f.solve(B)
+    assert np.abs(X - ref).max() <= 1e-12 * np.abs(ref).max()
+
+
+@needs_native
+@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+def test_supernodal_solve_follows_a_refactor(rng):
+    """The compiled solve reads the factor's current values: after a refactor of 2K with the same
+    pattern the solution halves (to round-off), and after a refactor with a new pattern it solves
+    the new system."""
+    Kt = _grid_laplacian(8)
+    f = CholeskyFactor(Kt, "cholmod")
+    B = rng.normal(size=(Kt.shape[0], 3))
+    X = f.solve(B)
+    f.refactor(2.0 * Kt)
+    assert np.abs(2.0 * f.solve(B) - X).max() <= 1e-12 * np.abs(X).max()
+    K2 = (Kt @ Kt).tocsc()  # a denser pattern: a new analysis
+    f.refactor(K2)
+    assert f._cholmod._supernodal is not None
+    X2 = f.solve(B)
+    assert np.linalg.norm(K2 @ X2 - B) / np.linalg.norm(B) < 1e-10
+
+
+@needs_native
+@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.parametrize("m", [8, 12])
+def test_sweep_plan_splits_the_tree_of_supernodes(m):
+    """The plan of the two-thread solve: every supernode in exactly one of T, G0, G1; T holds the
+    parent of each of its supernodes (its rows are ancestors' only); a group's supernodes have their
+    rows below the diagonal block in their own group or in T, and those in T, only those, are moved
+    to the group's own rows beyond the factor."""
+    f = CholeskyFactor(_grid_laplacian(m), "cholmod")
+    sup, pi, _, rows, _, _, (T, G0, G1, trows, fwd) = f._cholmod._supernodal
+    ns, n = sup.size - 1, int(sup[-1])
+    where = np.full(ns, -1)
+    for g, part in enumerate((T, G0, G1)):
+        assert np.all(where[part] == -1)
+        where[part] = g
+    assert np.all(where >= 0)
+    col_sn = np.repeat(np.arange(ns), np.diff(sup))
+    assert np.array_equal(np.sort(trows), np.flatnonzero(where[col_sn] == 0))
+    slot = {int(r): i for i, r in enumerate(trows)}
+    for s_ in range(ns):
+        nc = sup[s_ + 1] - sup[s_]
+        below = rows[pi[s_] + nc : pi[s_ + 1]]
+        owners = where[col_sn[below]]
+        if where[s_] == 0:
+            assert np.all(owners == 0) and np.array_equal(fwd[pi[s_] : pi[s_ + 1]], rows[pi[s_] : pi[s_ + 1]])
+            continue
+        g = where[s_] - 1
+        assert np.all((owners == 0) | (owners == where[s_]))
+        want = [n + g * trows.size + slot[int(r)] if owners[i] == 0 else r for i, r in enumerate(below)]
+        assert np.array_equal(fwd[pi[s_] + nc : pi[s_ + 1]], want)
+
+
 def _two_components_and_an_isolated_vertex():
     Vh, Fh = icosphere(2)
     Ve, Fe = icosphere(1, (0.2, 0.2, 0.2))
@@ -215,6 +300,9 @@ def test_kernels_check_their_arguments():
         K.degenerate_faces(X[0], F + 2, 1e-8)
     with pytest.raises(TypeError, match="Y should be C-contiguous"):
         K.solve(np.arange(3, dtype=np.int32), np.arange(2, dtype=np.int32), np.ones(2), np.ones((3, 2)).T)
+    one = np.array([0, 2], np.int32)  # one supernode of two columns
+    with pytest.raises(ValueError, match="supernode is out of range"):
+        K.super_sweep(one, one, np.array([0, 4], np.int32), one, np.ones(4), np.array([1], np.int32), np.ones((2, 1)), False)
 
 
 def test_without_a_compiler_the_numpy_path_runs(tmp_path, monkeypatch, rng):

@@ -7,8 +7,9 @@
  *
  * Compiled with -ffp-contract=off: no fused multiply-adds, so that stack, spmm and finish give the
  * same bits as the numpy operations they replace (same operations, same order); only the
- * back-substitution, which replaces CHOLMOD's and agrees with it to round-off, fuses them, written
- * out as fma() (MSUB) so that every loop of it rounds alike however the compiler vectorises it.
+ * back-substitutions (simplicial and supernodal), which replace CHOLMOD's and agree with it to
+ * round-off, fuse them, written out as fma() (MSUB) so that every loop of them rounds alike however
+ * the compiler vectorises it.
  */
 #include <math.h>
 #include <stdint.h>
@@ -135,6 +136,135 @@ int dt_solve(const int32_t *Lp, const int32_t *Li, const double *Lx, int64_t n, 
     }
     if (k > 4) free(tj);
     return 0;
+}
+
+/* One supernode s of dt_super_sweep on the W columns of Y at c0 (W a constant; ld = k, Y's row
+ * stride), over CHOLMOD's supernodal layout: s holds the columns super[s] .. super[s + 1] - 1 of L
+ * (nc of them) and the rows sidx[pi[s]] .. (nr of them, its own columns first), a dense nr x nc
+ * column-major block at Lx + px[s].
+ * Forward (L y = b): the diagonal triangle column by column (y_j = b_j / L_jj, then b_i -= L_ij y_j
+ * for the rows i > j of the block), then the rows below it, four columns at a time (b_r -= L_rj y_j
+ * for j in column order). Back (L^T z = y): each column's products with the rows below the block,
+ * four columns at a time (t_j -= L_rj z_r in row order), then the diagonal triangle from its last
+ * column (z_j = (t_j - sum_{i>j} L_ij z_i) / L_jj). The grouping depends on the supernode only, so
+ * each column of Y sees the same operations whatever k is and however it is cut into widths. */
+#define SUPER_NODE(W)                                                                             \
+    do {                                                                                         \
+        double *restrict Yk = Y + k1 * ld + c0;                                                  \
+        if (!back) {                                                                             \
+            for (int64_t j = 0; j < nc; j++) {                                                   \
+                const double *restrict col = Ls + j * nr;                                        \
+                double *restrict yj = Yk + j * ld;                                               \
+                const double d = 1.0 / col[j];                                                   \
+                for (int64_t c = 0; c < (W); c++) yj[c] *= d;                                    \
+                for (int64_t i = j + 1; i < nc; i++) {                                           \
+                    double *restrict yi = Yk + i * ld;                                           \
+                    const double l = col[i];                                                     \
+                    for (int64_t c = 0; c < (W); c++) yi[c] = MSUB(yi[c], l, yj[c]);              \
+                }                                                                                \
+            }                                                                                    \
+            int64_t j = 0;                                                                       \
+            for (; j + 4 <= nc; j += 4) {                                                        \
+                const double *restrict l0 = Ls + j * nr, *restrict l1 = l0 + nr;                 \
+                const double *restrict l2 = l1 + nr, *restrict l3 = l2 + nr;                     \
+                const double *restrict y0 = Yk + j * ld, *restrict y1 = y0 + ld;                 \
+                const double *restrict y2 = y1 + ld, *restrict y3 = y2 + ld;                     \
+                for (int64_t i = nc; i < nr; i++) {                                              \
+                    double *restrict yi = Y + (int64_t)rows[i] * ld + c0;                        \
+                    for (int64_t c = 0; c < (W); c++) {                                          \
+                        double v = MSUB(yi[c], l0[i], y0[c]);                                    \
+                        v = MSUB(v, l1[i], y1[c]);                                               \
+                        v = MSUB(v, l2[i], y2[c]);                                               \
+                        yi[c] = MSUB(v, l3[i], y3[c]);                                           \
+                    }                                                                            \
+                }                                                                                \
+            }                                                                                    \
+            for (; j < nc; j++) {                                                                \
+                const double *restrict l0 = Ls + j * nr, *restrict y0 = Yk + j * ld;             \
+                for (int64_t i = nc; i < nr; i++) {                                              \
+                    double *restrict yi = Y + (int64_t)rows[i] * ld + c0;                        \
+                    for (int64_t c = 0; c < (W); c++) yi[c] = MSUB(yi[c], l0[i], y0[c]);          \
+                }                                                                                \
+            }                                                                                    \
+            break;                                                                               \
+        }                                                                                        \
+        double acc[4 * (W)];                                                                     \
+        int64_t j = 0;                                                                           \
+        for (; j + 4 <= nc; j += 4) {                                                            \
+            const double *restrict l0 = Ls + j * nr, *restrict l1 = l0 + nr;                     \
+            const double *restrict l2 = l1 + nr, *restrict l3 = l2 + nr;                         \
+            for (int64_t u = 0; u < 4; u++)                                                      \
+                for (int64_t c = 0; c < (W); c++) acc[u * (W) + c] = Yk[(j + u) * ld + c];       \
+            for (int64_t i = nc; i < nr; i++) {                                                  \
+                const double *restrict yi = Y + (int64_t)rows[i] * ld + c0;                      \
+                for (int64_t c = 0; c < (W); c++) {                                              \
+                    acc[c] = MSUB(acc[c], l0[i], yi[c]);                                         \
+                    acc[(W) + c] = MSUB(acc[(W) + c], l1[i], yi[c]);                             \
+                    acc[2 * (W) + c] = MSUB(acc[2 * (W) + c], l2[i], yi[c]);                     \
+                    acc[3 * (W) + c] = MSUB(acc[3 * (W) + c], l3[i], yi[c]);                     \
+                }                                                                                \
+            }                                                                                    \
+            for (int64_t u = 0; u < 4; u++)                                                      \
+                for (int64_t c = 0; c < (W); c++) Yk[(j + u) * ld + c] = acc[u * (W) + c];       \
+        }                                                                                        \
+        for (; j < nc; j++) {                                                                    \
+            const double *restrict l0 = Ls + j * nr;                                             \
+            double *restrict y0 = Yk + j * ld;                                                   \
+            for (int64_t c = 0; c < (W); c++) acc[c] = y0[c];                                    \
+            for (int64_t i = nc; i < nr; i++) {                                                  \
+                const double *restrict yi = Y + (int64_t)rows[i] * ld + c0;                      \
+                for (int64_t c = 0; c < (W); c++) acc[c] = MSUB(acc[c], l0[i], yi[c]);            \
+            }                                                                                    \
+            for (int64_t c = 0; c < (W); c++) y0[c] = acc[c];                                    \
+        }                                                                                        \
+        for (int64_t j = nc - 1; j >= 0; j--) {                                                  \
+            const double *restrict col = Ls + j * nr;                                            \
+            double *restrict yj = Yk + j * ld;                                                   \
+            for (int64_t c = 0; c < (W); c++) acc[c] = yj[c];                                    \
+            for (int64_t i = j + 1; i < nc; i++) {                                               \
+                const double *restrict yi = Yk + i * ld;                                         \
+                const double l = col[i];                                                         \
+                for (int64_t c = 0; c < (W); c++) acc[c] = MSUB(acc[c], l, yi[c]);                \
+            }                                                                                    \
+            const double d = 1.0 / col[j];                                                       \
+            for (int64_t c = 0; c < (W); c++) yj[c] = acc[c] * d;                                \
+        }                                                                                        \
+    } while (0)
+
+#define WIDE 256
+
+/* The forward (back = 0: L y = b) or back (back = 1: L^T z = y) sweep, in place on Y (k columns; its
+ * rows those of L and any rows sidx names beyond them), over the supernodes list[0 .. nl) of a
+ * supernodal factor in CHOLMOD's layout (super, pi, px, the row indices sidx and the values Lx; see
+ * SUPER_NODE): forward in the list's order, back from its last. Each supernode is applied, while its
+ * block is in cache, to eight columns at a time, then four, then the one to three left; to up to
+ * WIDE columns at a time where k > 12. */
+void dt_super_sweep(const int32_t *super, const int32_t *pi, const int32_t *px, const int32_t *sidx,
+                    const double *Lx, const int32_t *list, int64_t nl, double *Y, int64_t k, int back)
+{
+    const int64_t ld = k;
+    for (int64_t q = 0; q < nl; q++) {
+        const int64_t s = list[back ? nl - 1 - q : q];
+        const int64_t k1 = super[s], nc = super[s + 1] - k1, nr = pi[s + 1] - pi[s];
+        const int32_t *restrict rows = sidx + pi[s];
+        const double *restrict Ls = Lx + px[s];
+        int64_t c0 = 0;
+        if (k > 12) { /* wide blocks: the inner loops over up to WIDE columns at once */
+            for (; c0 < k; c0 += WIDE) {
+                const int64_t w = k - c0 < WIDE ? k - c0 : WIDE;
+                SUPER_NODE(w);
+            }
+            continue;
+        }
+        for (; c0 + 8 <= k; c0 += 8) SUPER_NODE(8);
+        for (; c0 + 4 <= k; c0 += 4) SUPER_NODE(4);
+        switch (k - c0) {
+        case 1: SUPER_NODE(1); break;
+        case 2: SUPER_NODE(2); break;
+        case 3: SUPER_NODE(3); break;
+        default: break;
+        }
+    }
 }
 
 /* out[t, v, c] = y + shift[comp[v], c*T + t] for out (T, n, 3) and vertices with comp[v] >= 0 (the

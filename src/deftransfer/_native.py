@@ -3,7 +3,7 @@
 ``_native.c`` (beside this file) holds the loops: the stacked source poses with their
 fourth-vertex offsets (:meth:`DeformationTransfer._stacked`), the right-hand side's sparse product
 (:func:`transfer._rhs`), the back-substitution of a simplicial Cholesky factor on a C-ordered block
-(:meth:`linalg.CholeskyFactor.solve`), the scatter, placement and transposition of the solution
+and the sweeps of a supernodal one over a list of its supernodes (:meth:`linalg.CholeskyFactor.solve`), the scatter, placement and transposition of the solution
 (:meth:`DeformationTransfer._finish`), and for the setup the inverse rest frames and the mask of
 degenerate faces (:func:`geometry.inverse_frames`, :func:`geometry.degenerate_faces`); for the
 correspondence, a closest-point hierarchy whose queries start from a face given per point
@@ -64,7 +64,7 @@ def enabled() -> bool:
 
 def kernels():
     """The kernels (a namespace: stack, spmm, solve, finish, inverse_frames, degenerate_faces,
-    bvh_build, bvh_closest, closest_valid), built or loaded on first call; None
+    super_sweep, bvh_build, bvh_closest, closest_valid), built or loaded on first call; None
     when :func:`enabled` is False or they cannot be built (the numpy paths run then)."""
     global _KERNELS, _FAILED, load_error
     if not enabled():
@@ -228,6 +228,24 @@ def _solve(lib, Lp, Li, Lx, Y) -> None:
         raise MemoryError("the back-substitution's work row could not be allocated")
 
 
+def _super_sweep(lib, sup, pi, px, sidx, Lx, order, Y, back: bool) -> None:
+    """One sweep in place on Y (r, k), r ≥ n, over the supernodes ``order`` (int32) of L, supernodal
+    in CHOLMOD's layout (int32 ``super``, ``pi``, ``px`` of nsuper + 1 entries, row indices
+    ``sidx``, values ``Lx``): forward ``L y = b`` in that order, or back ``Lᵀ z = y`` from its
+    last; rows on the factor's ordering (and any rows beyond n that ``sidx`` names)."""
+    n, ns = Y.shape[0], sup.size - 1
+    if ns < 0 or pi.size != ns + 1 or px.size != ns + 1 or (ns and sup[ns] > n):
+        raise ValueError("super_sweep: the factor and the block do not agree")
+    if ns and (sidx.size < pi[ns] or Lx.size < px[ns]):
+        raise ValueError("super_sweep: the factor's arrays are too short")
+    if order.size and (order.min() < 0 or order.max() >= ns):
+        raise ValueError("super_sweep: a supernode is out of range")
+    lib.dt_super_sweep(
+        _c(sup, _I4, "super"), _c(pi, _I4, "pi"), _c(px, _I4, "px"), _c(sidx, _I4, "sidx"),
+        _c(Lx, _F8, "Lx"), _c(order, _I4, "order"), order.size, _c(Y, _F8, "Y"), Y.shape[1], int(back),
+    )  # fmt: skip
+
+
 def _finish(lib, Y, vrow, P, prow, comp, shift, out) -> bool:
     """``out[t, v, c] = y + shift[comp[v], c·T + t]`` for out (T, n, 3) and the vertices with
     ``comp[v] ≥ 0``, y the solution row ``vrow[v]`` of Y, else the constrained row ``prow[v]``
@@ -387,6 +405,8 @@ def _wrap(lib):
     lib.dt_spmm.argtypes = [vp, vp, vp, vp, i64, vp, vp, i64]
     lib.dt_solve.restype = ctypes.c_int
     lib.dt_solve.argtypes = [vp, vp, vp, i64, vp, i64]
+    lib.dt_super_sweep.restype = None
+    lib.dt_super_sweep.argtypes = [vp] * 6 + [i64, vp, i64, ctypes.c_int]
     lib.dt_inverse_frames.restype = i64
     lib.dt_inverse_frames.argtypes = [vp, vp, i64, vp, vp]
     lib.dt_degenerate_faces.restype = None
@@ -404,6 +424,7 @@ def _wrap(lib):
         stack=partial(_stack, lib),
         spmm=partial(_spmm, lib),
         solve=partial(_solve, lib),
+        super_sweep=partial(_super_sweep, lib),
         finish=partial(_finish, lib),
         inverse_frames=partial(_inverse_frames, lib),
         degenerate_faces=partial(_degenerate_faces, lib),

@@ -8,10 +8,11 @@ Backends, each optional but scipy:
   systems, supernodal for the correspondence's denser one). Its symbolic analysis is kept, so that
   :meth:`CholeskyFactor.refactor` with the same pattern redoes only the numeric factorization; all
   right-hand sides go to one solve, through blocked transpositions into and out of CHOLMOD's
-  column-major layout. A simplicial factor is solved instead by the compiled kernel of
-  :mod:`deftransfer._native` where it builds: the same factor, copied once after each
-  factorization, each step of the two sweeps on a whole row of the C-ordered block (about twice
-  CHOLMOD's own rate on the camel). The fastest factorization and back-substitution measured here.
+  column-major layout. Where the compiled kernels of :mod:`deftransfer._native` build, they solve
+  instead, each step of the two sweeps on a whole row of the C-ordered block: a simplicial factor
+  copied once after each factorization (about twice CHOLMOD's own rate on the camel), a supernodal
+  one on CHOLMOD's own arrays, its tree of supernodes shared between two threads
+  (:func:`_super_solve`). The fastest factorization and back-substitution measured here.
 * ``"cholespy"``: CHOLMOD through cholespy (simplicial, from scratch on every factorization); the
   default when cvxopt's CHOLMOD is missing.
 * ``"igl"``: libigl's ``min_quad_with_fixed`` (Eigen's simplicial Cholesky), precomputed once and
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import heapq
 import os
 import threading
 import weakref
@@ -36,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from . import _native
+from . import _kernels, _native
 from .errors import InputError, NotPositiveDefiniteError
 
 __all__ = [
@@ -69,6 +71,7 @@ _OFF_MINOR = 8  # size_t L->minor (= n unless the factorization stopped at a non
 _OFF_COLCOUNT, _OFF_NSUPER, _OFF_XSIZE = 24, 104, 120  # int *L->ColCount, size_t L->nsuper, L->xsize
 _OFF_NZMAX, _OFF_IS_SUPER = 40, 184  # size_t L->nzmax (simplicial entries), int L->is_super
 _OFF_PERM, _OFF_P, _OFF_I, _OFF_X, _OFF_NZ, _OFF_IS_LL = 16, 48, 56, 64, 80, 180  # simplicial arrays, is_ll
+_OFF_SUPER, _OFF_PI, _OFF_PX, _OFF_S = 144, 152, 160, 168  # int *L->super, *L->pi, *L->px, *L->s
 _CHOLMOD_AUTO, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 1, 0, 1, 0, 0
 #: Rows per block of the transpositions into and out of CHOLMOD's column-major layout.
 _TRANSPOSE_ROWS = 512
@@ -211,6 +214,106 @@ def _transposed(A: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
+def _sweep_plan(sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float = 0.5) -> tuple:
+    """How :func:`_super_solve` shares the supernodes of a factor between two threads.
+
+    The supernodes (CHOLMOD's postorder: a child before its parent, the parent of s the supernode
+    of s's first row below its diagonal block) form a tree; a sweep of one subtree touches only its
+    own rows and its ancestors'. The heaviest subtree (by entries of L) is split, its root put in
+    the top set T, until none weighs more than ``top`` of the whole; the subtrees left are dealt
+    to two groups, heaviest first to the lighter group. Returns ``(T, G0, G1, trows, fwd_rows)``:
+    the supernodes of each set in the order of the factor (int32), the rows of T's columns, and the
+    row indices with those of a group's supernodes that fall in T moved to the rows
+    ``n + g·|trows| + slot`` beyond the factor's (so that a group's forward sweep gathers its
+    updates of T apart from the other group's).
+    """
+    ns, n = sup.size - 1, int(sup[-1])
+    nc, nr = np.diff(sup).astype(np.int64), np.diff(pi).astype(np.int64)
+    col_sn = np.repeat(np.arange(ns), nc)
+    below = nr > nc
+    parent = np.full(ns, -1, np.int64)
+    parent[below] = col_sn[rows[pi[:-1][below].astype(np.int64) + nc[below]]]
+    weight = (nc * nr - nc * (nc - 1) // 2).tolist()
+    sub, first, par = list(weight), list(range(ns)), parent.tolist()
+    children: list = [[] for _ in range(ns)]
+    postorder = True
+    for s_ in range(ns):  # postorder: every child is summed before its parent is read
+        p = par[s_]
+        if p >= 0:
+            postorder &= p > s_
+            sub[p] += sub[s_]
+            first[p] = min(first[p], first[s_])
+            children[p].append(s_)
+    total = float(sum(weight)) or 1.0
+    T, frontier = [], [(-sub[s_], s_) for s_ in range(ns) if par[s_] < 0]
+    if not postorder:  # pragma: no cover - CHOLMOD postorders its supernodes; then all in T
+        T, frontier = list(range(ns)), []
+    heapq.heapify(frontier)
+    while frontier and -frontier[0][0] > top * total:
+        _, s_ = heapq.heappop(frontier)
+        T.append(s_)
+        for c in children[s_]:
+            heapq.heappush(frontier, (-sub[c], c))
+    group = np.full(ns, -1, np.int64)
+    load = [0, 0]
+    for w, s_ in sorted(frontier):  # heaviest first
+        g = int(load[1] < load[0])
+        load[g] -= w
+        group[first[s_] : s_ + 1] = g
+    T = np.sort(np.asarray(T, np.int64))
+    trows = np.concatenate([np.arange(sup[t], sup[t + 1]) for t in T]) if T.size else np.zeros(0, np.int64)
+    slot = np.full(n, -1, np.int64)
+    slot[trows] = np.arange(trows.size)
+    g_entry = np.repeat(group, nr)
+    fwd = rows.astype(np.int64)
+    moved = (g_entry >= 0) & (slot[fwd] >= 0)
+    fwd[moved] = n + g_entry[moved] * trows.size + slot[fwd[moved]]
+    i32 = np.int32
+    return (
+        T.astype(i32), np.flatnonzero(group == 0).astype(i32), np.flatnonzero(group == 1).astype(i32),
+        trows, fwd.astype(i32),
+    )  # fmt: skip
+
+
+def _super_solve(kern, views: tuple, Y: np.ndarray, both: bool) -> np.ndarray:
+    """``(L Lᵀ)⁻¹ Y`` for Y (n, k) on the factor's ordering, L supernodal (``views`` of
+    :meth:`_CholmodFactor._supernodal_views`); returns an (n + 2·|trows|, k) block whose first n rows
+    are the solution.
+
+    Forward: each group's subtrees (:func:`_sweep_plan`), their updates of the top rows gathered
+    apart, ``Y_T ← (Y_T + E_0) + E_1``; the top supernodes; back: the top, then each group. The
+    groups run at once on two threads when ``both``, else one after the other: the same operations
+    either way, so the same bits, and each column's whatever the block's width.
+    """
+    sup, pi, px, rows, x, _, plan = views
+    n, k = Y.shape
+    T, G0, G1, trows, fwd = plan
+    t = trows.size
+    W = np.zeros((n + 2 * t, k))
+    W[:n] = Y
+
+    def sweep(order, idx, back):
+        kern.super_sweep(sup, pi, px, idx, x, order, W, back)
+
+    for idx, back in ((fwd, False), (rows, True)):
+        if back:
+            sweep(T, rows, True)
+        if both and G0.size and G1.size:
+            fut = _kernels.pool().submit(sweep, G1, idx, back)
+            try:
+                sweep(G0, idx, back)
+            finally:
+                fut.result()
+        else:
+            sweep(G0, idx, back)
+            sweep(G1, idx, back)
+        if not back:
+            W[trows] += W[n : n + t]
+            W[trows] += W[n + t :]
+            sweep(T, rows, False)
+    return W
+
+
 def _solve_pool():
     """The thread that solves the second half of the columns of a split solve (started on first use)."""
     global _POOL
@@ -249,9 +352,10 @@ class _CholmodFactor:
 
     CHOLMOD's symbolic analysis picks the kind (``Common->supernodal = CHOLMOD_AUTO``: supernodal
     when the flops per nonzero of L reach ``supernodal_switch``, 40), and it is redone only when
-    the pattern of K changes. :meth:`solve` hands the right-hand sides to ``cholmod_solve2`` (a
-    supernodal factor: one pass over each supernode with dense kernels on the whole block of
-    columns; a simplicial one: four columns at a time). A large block is split into two halves
+    the pattern of K changes. :meth:`solve` hands the right-hand sides to the compiled kernels
+    where they are, else to ``cholmod_solve2`` (a supernodal factor: one pass over each supernode
+    with dense kernels on the whole block of columns; a simplicial one: four columns at a time).
+    A large block is split into two halves
     solved at once, one on the calling thread and one on the module's solve thread, each with its
     own ``cholmod_common`` and workspace (the factor is only read); each workspace is reused from
     one call to the next.
@@ -264,6 +368,8 @@ class _CholmodFactor:
         self._finalizer = weakref.finalize(self, _free_cholmod, self._L, self._slots)
         self._pattern = None
         self._simplicial = None
+        self._supernodal = None
+        self._plan = None
         if len(self._slots) > 1:
             _solve_pool().submit(int)  # the solve thread starts now, not in the first solve
 
@@ -286,6 +392,7 @@ class _CholmodFactor:
             self._x[:] = K.data[self._low]
         else:
             self._pattern = (K.indptr.copy(), K.indices.copy())
+            self._plan = None
             self._low = low
             self._p = np.r_[0, np.cumsum(np.bincount(cols[low], minlength=n))].astype(np.int32)
             self._i = np.ascontiguousarray(K.indices[low], dtype=np.int32)
@@ -300,6 +407,7 @@ class _CholmodFactor:
                 self._pattern = None
                 raise MemoryError("CHOLMOD's symbolic analysis failed (out of memory)")
         self.n = n
+        self._simplicial = self._supernodal = None
         ok = _CHOLMOD.cholmod_factorize(ctypes.byref(self._A), self._L, self._common)
         minor = ctypes.c_size_t.from_address(self._L.value + _OFF_MINOR).value
         if minor < n:
@@ -307,6 +415,7 @@ class _CholmodFactor:
         if not ok:
             raise MemoryError("CHOLMOD's numeric factorization failed (out of memory)")
         self._simplicial = self._simplicial_copy()
+        self._supernodal = self._supernodal_views()
 
     def _simplicial_copy(self):
         """``(Lp, Li, Lx, perm)`` of a simplicial LLᵀ factor for the compiled solve: L packed as CSC
@@ -334,6 +443,28 @@ class _CholmodFactor:
             take = np.repeat(p[:n].astype(np.int64) - Lp[:n], nz) + np.arange(Lp[n])
             Li, Lx = Li[take], Lx[take]
         return Lp, Li, Lx, arr(_OFF_PERM, i32, n, np.int32).copy()
+
+    def _supernodal_views(self):
+        """``(super, pi, px, s, x, perm, plan)`` of a supernodal factor for the compiled solve:
+        CHOLMOD's own arrays (int32, x float64), not copied, so read only while a workspace's lock
+        is held (a refactor waits for those), and the :func:`_sweep_plan` of its supernodes (kept
+        until the pattern changes); None for a simplicial factor or without the compiled
+        kernels."""
+        L = self._L.value
+        if not ctypes.c_int.from_address(L + _OFF_IS_SUPER).value or not _native.enabled():
+            return None
+        ns = ctypes.c_size_t.from_address(L + _OFF_NSUPER).value
+
+        def arr(off, ctype, count, dtype):
+            addr = ctypes.c_void_p.from_address(L + off).value
+            return np.frombuffer((ctype * count).from_address(addr), dtype)
+
+        i32 = ctypes.c_int
+        sup, pi, px = (arr(off, i32, ns + 1, np.int32) for off in (_OFF_SUPER, _OFF_PI, _OFF_PX))
+        rows, x = arr(_OFF_S, i32, int(pi[ns]), np.int32), arr(_OFF_X, ctypes.c_double, int(px[ns]), np.float64)
+        if self._plan is None:
+            self._plan = _sweep_plan(sup, pi, rows)
+        return sup, pi, px, rows, x, arr(_OFF_PERM, i32, self.n, np.int32), self._plan
 
     def structure(self) -> dict:
         """``nnz_L`` (entries of L: the column counts of the analysis), ``supernodal`` (the kind of
@@ -366,21 +497,30 @@ class _CholmodFactor:
 
     def solve(self, B: np.ndarray, split: bool = True) -> np.ndarray:
         """X with K X = B, B (n, k) float64; the columns in one or two blocks (:meth:`spans`; one
-        block if not ``split``). A simplicial factor is solved by the compiled kernel
-        (:func:`_native.kernels`, on B's rows as they are) when it is available, else by CHOLMOD;
-        either way a column's solution does not depend on the other columns of the block."""
+        block if not ``split``). The compiled kernels (:func:`_native.kernels`) solve the factor
+        where they are available, on B's rows as they are (a simplicial factor: ``solve``, a
+        supernodal one: ``super_solve``), else CHOLMOD does; a column's solution does not depend on
+        the other columns of the block but with CHOLMOD's supernodal solve (its dense kernels block
+        the columns)."""
         n, k = B.shape
         X = np.empty((n, k))
         spans = (self.spans(k) if split else [(0, k)]) if k else []
-        simp = self._simplicial
-        kern = _native.kernels() if simp is not None else None
-        if kern is not None:
+        simp, sup = self._simplicial, self._supernodal
+        kern = _native.kernels() if simp is not None or sup is not None else None
+        if kern is not None and simp is not None:
             Lp, Li, Lx, perm = simp
 
             def block(i, a, b):  # the permutation as two numpy copies, the solve in place between them
                 Y = B[perm, a:b]
                 kern.solve(Lp, Li, Lx, Y)
                 X[perm, a:b] = Y
+
+        elif kern is not None:
+            both = split and _kernels.usable_cpus() > 1
+
+            def block(i, a, b):  # the same on CHOLMOD's supernodes, read under the i-th lock
+                with self._slots[i]["lock"]:
+                    X[sup[5], a:b] = _super_solve(kern, sup, B[sup[5], a:b], both)[:n]
 
         else:
 
