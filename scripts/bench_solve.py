@@ -12,7 +12,8 @@ Systems, assembled here through the public geometry functions:
 For every available backend of :mod:`deftransfer.linalg`, and for cvxopt's own CHOLMOD interface as a
 reference (``cvxopt-api``: the same library, solved one column at a time by cvxopt), and, where the
 compiled kernels are built, for the ``cholmod`` backend with CHOLMOD's own back-substitution
-(``cholmod-solve2``: the same factor, ``cholmod_solve2`` instead of the compiled solve): the first
+(``cholmod-solve2``: the same factor, ``cholmod_solve2`` instead of the compiled solve, simplicial
+or supernodal): the first
 factorization, a refactorization with the same pattern, and the back-substitution per right-hand
 side for blocks of k columns (a fresh factor's first solve of k columns apart from the second), as medians over ``--repeats`` interleaved rounds, wall clock and CPU
 time (all threads), and GFlop/s counted as 4·nnz(L) per column with nnz(L) of CHOLMOD's analysis.
@@ -102,11 +103,11 @@ class _CholmodSolve2:
         from deftransfer.linalg import CholeskyFactor
 
         self._f = CholeskyFactor(K, "cholmod")
-        self._f._cholmod._simplicial = None
+        self._f._cholmod._simplicial = self._f._cholmod._supernodal = None
 
     def refactor(self, K):
         self._f.refactor(K)
-        self._f._cholmod._simplicial = None
+        self._f._cholmod._simplicial = self._f._cholmod._supernodal = None
 
     def solve(self, B):
         return self._f.solve(B)

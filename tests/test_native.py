@@ -136,6 +136,12 @@ def test_compiled_supernodal_solve_agrees_with_cholmod_and_with_itself(k, rng, m
     for the columns solved one at a time (each column's operations do not depend on the block)."""
     Kt = _grid_laplacian(12)
     f = CholeskyFactor(Kt, "cholmod")
+    B3 = rng.normal(size=(Kt.shape[0], 3))
+    X3 = f.solve(B3)  # below _SUPER_MIN_COLUMNS: CHOLMOD's solve
+    monkeypatch.setattr(f._cholmod, "_supernodal", None)
+    assert np.array_equal(f.solve(B3), X3)
+    monkeypatch.undo()
+    monkeypatch.setattr(linalg, "_SUPER_MIN_COLUMNS", 1)  # the kernel at every width
     views = f._cholmod._supernodal
     assert views is not None and f._cholmod._simplicial is None
     T, G0, G1 = views[6][:3]
@@ -161,7 +167,7 @@ def test_supernodal_solve_follows_a_refactor(rng):
     the new system."""
     Kt = _grid_laplacian(8)
     f = CholeskyFactor(Kt, "cholmod")
-    B = rng.normal(size=(Kt.shape[0], 3))
+    B = rng.normal(size=(Kt.shape[0], linalg._SUPER_MIN_COLUMNS))
     X = f.solve(B)
     f.refactor(2.0 * Kt)
     assert np.abs(2.0 * f.solve(B) - X).max() <= 1e-12 * np.abs(X).max()

@@ -11,7 +11,7 @@ Backends, each optional but scipy:
   column-major layout. Where the compiled kernels of :mod:`deftransfer._native` build, they solve
   instead, each step of the two sweeps on a whole row of the C-ordered block: a simplicial factor
   copied once after each factorization (about twice CHOLMOD's own rate on the camel), a supernodal
-  one on CHOLMOD's own arrays, its tree of supernodes shared between two threads
+  one from 24 columns on CHOLMOD's own arrays, its tree of supernodes shared between two threads
   (:func:`_super_solve`). The fastest factorization and back-substitution measured here.
 * ``"cholespy"``: CHOLMOD through cholespy (simplicial, from scratch on every factorization); the
   default when cvxopt's CHOLMOD is missing.
@@ -79,6 +79,11 @@ _TRANSPOSE_ROWS = 512
 #: and this many entries (n·k) in all (docs/performance-solver.md has the measurements).
 _SPLIT_MIN_COLUMNS, _SPLIT_ENTRIES = 4, 100_000
 _POOL = None
+#: A supernodal factor is solved by the compiled kernel from this many columns, by
+#: ``cholmod_solve2`` below: on three columns (the correspondence) the kernel is as fast as
+#: CHOLMOD's on a quiet machine and up to 1.4× slower on a loaded one; from 48 it is 1.2–2.2× faster
+#: (docs/performance-solver.md).
+_SUPER_MIN_COLUMNS = 24
 
 
 class _Sparse(ctypes.Structure):
@@ -498,14 +503,15 @@ class _CholmodFactor:
     def solve(self, B: np.ndarray, split: bool = True) -> np.ndarray:
         """X with K X = B, B (n, k) float64; the columns in one or two blocks (:meth:`spans`; one
         block if not ``split``). The compiled kernels (:func:`_native.kernels`) solve the factor
-        where they are available, on B's rows as they are (a simplicial factor: ``solve``, a
-        supernodal one: ``super_solve``), else CHOLMOD does; a column's solution does not depend on
-        the other columns of the block but with CHOLMOD's supernodal solve (its dense kernels block
-        the columns)."""
+        where they are available, on B's rows as they are (a simplicial factor: ``solve``; a
+        supernodal one: ``super_sweep``, from ``_SUPER_MIN_COLUMNS`` columns), else CHOLMOD does; a
+        column's solution does not depend on the other columns of the block but with CHOLMOD's
+        supernodal solve (its dense kernels block the columns)."""
         n, k = B.shape
         X = np.empty((n, k))
         spans = (self.spans(k) if split else [(0, k)]) if k else []
-        simp, sup = self._simplicial, self._supernodal
+        simp = self._simplicial
+        sup = self._supernodal if k >= _SUPER_MIN_COLUMNS else None
         kern = _native.kernels() if simp is not None or sup is not None else None
         if kern is not None and simp is not None:
             Lp, Li, Lx, perm = simp
