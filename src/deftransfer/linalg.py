@@ -11,7 +11,7 @@ Backends, each optional but scipy:
   column-major layout. Where the compiled kernels of :mod:`deftransfer._native` build, they solve
   instead, each step of the two sweeps on a whole row of the C-ordered block: a simplicial factor
   copied once after each factorization (about twice CHOLMOD's own rate on the camel), a supernodal
-  one from 24 columns on CHOLMOD's own arrays, its tree of supernodes shared between two threads
+  one from 18 columns on CHOLMOD's own arrays, its tree of supernodes shared between two threads
   (:func:`_super_solve`). The fastest factorization and back-substitution measured here.
 * ``"cholespy"``: CHOLMOD through cholespy (simplicial, from scratch on every factorization); the
   default when cvxopt's CHOLMOD is missing.
@@ -81,9 +81,10 @@ _SPLIT_MIN_COLUMNS, _SPLIT_ENTRIES = 4, 100_000
 _POOL = None
 #: A supernodal factor is solved by the compiled kernel from this many columns, by
 #: ``cholmod_solve2`` below: on three columns (the correspondence) the kernel is as fast as
-#: CHOLMOD's on a quiet machine and up to 1.4× slower on a loaded one; from 48 it is 1.2–2.2× faster
-#: (docs/performance-solver.md).
-_SUPER_MIN_COLUMNS = 24
+#: CHOLMOD's on a quiet machine and up to 1.4× slower on a loaded one; from 24 it is as fast on a
+#: loaded machine and faster on a quiet one, from 48 1.2–2.2× faster; the 701k-face transfer's
+#: chunks are 7 poses, 21 columns (docs/performance-solver.md).
+_SUPER_MIN_COLUMNS = 18
 
 
 class _Sparse(ctypes.Structure):
