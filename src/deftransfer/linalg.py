@@ -281,22 +281,23 @@ def _sweep_plan(sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float = 
     )  # fmt: skip
 
 
-def _super_solve(kern, views: tuple, Y: np.ndarray, both: bool) -> np.ndarray:
-    """``(L Lᵀ)⁻¹ Y`` for Y (n, k) on the factor's ordering, L supernodal (``views`` of
-    :meth:`_CholmodFactor._supernodal_views`); returns an (n + 2·|trows|, k) block whose first n rows
-    are the solution.
+def _super_solve(kern, views: tuple, B: np.ndarray, both: bool) -> np.ndarray:
+    """``P (L Lᵀ)⁻¹ Pᵀ``-solve of B (n, k): the rows of ``B[perm]`` solved on the factor's ordering,
+    L supernodal (``views`` of :meth:`_CholmodFactor._supernodal_views`); returns an
+    (n + 2·|trows|, k) block whose first n rows are the solution in that ordering.
 
     Forward: each group's subtrees (:func:`_sweep_plan`), their updates of the top rows gathered
     apart, ``Y_T ← (Y_T + E_0) + E_1``; the top supernodes; back: the top, then each group. The
     groups run at once on two threads when ``both``, else one after the other: the same operations
     either way, so the same bits, and each column's whatever the block's width.
     """
-    sup, pi, px, rows, x, _, plan = views
-    n, k = Y.shape
+    sup, pi, px, rows, x, perm, plan = views
+    n, k = B.shape
     T, G0, G1, trows, fwd = plan
     t = trows.size
-    W = np.zeros((n + 2 * t, k))
-    W[:n] = Y
+    W = np.empty((n + 2 * t, k))
+    np.take(B, perm, axis=0, out=W[:n])
+    W[n:] = 0.0
 
     def sweep(order, idx, back):
         kern.super_sweep(sup, pi, px, idx, x, order, W, back)
@@ -527,7 +528,7 @@ class _CholmodFactor:
 
             def block(i, a, b):  # the same on CHOLMOD's supernodes, read under the i-th lock
                 with self._slots[i]["lock"]:
-                    X[sup[5], a:b] = _super_solve(kern, sup, B[sup[5], a:b], both)[:n]
+                    X[sup[5], a:b] = _super_solve(kern, sup, B[:, a:b], both)[:n]
 
         else:
 
