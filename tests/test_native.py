@@ -144,7 +144,7 @@ def test_compiled_supernodal_solve_agrees_with_cholmod_and_with_itself(k, rng, m
     monkeypatch.setattr(linalg, "_SUPER_MIN_COLUMNS", 1)  # the kernel at every width
     views = f._cholmod._supernodal
     assert views is not None and f._cholmod._simplicial is None
-    T, G0, G1 = views[6][:3]
+    T, G0, G1 = f._cholmod._sweep_plan()[:3]
     assert T.size and G0.size and G1.size  # the parallel path has both groups to run
     B = rng.normal(size=(Kt.shape[0], k))
     X = f.solve(B)
@@ -187,7 +187,8 @@ def test_sweep_plan_splits_the_tree_of_supernodes(m):
     rows below the diagonal block in their own group or in T, and those in T, only those, are moved
     to the group's own rows beyond the factor."""
     f = CholeskyFactor(_grid_laplacian(m), "cholmod")
-    sup, pi, _, rows, _, _, (T, G0, G1, trows, fwd) = f._cholmod._supernodal
+    sup, pi, _, rows, _, _ = f._cholmod._supernodal
+    T, G0, G1, trows, fwd = f._cholmod._sweep_plan()
     ns, n = sup.size - 1, int(sup[-1])
     where = np.full(ns, -1)
     for g, part in enumerate((T, G0, G1)):

@@ -281,17 +281,18 @@ def _sweep_plan(sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float = 
     )  # fmt: skip
 
 
-def _super_solve(kern, views: tuple, B: np.ndarray, both: bool) -> np.ndarray:
-    """``P (L Lᵀ)⁻¹ Pᵀ``-solve of B (n, k): the rows of ``B[perm]`` solved on the factor's ordering,
-    L supernodal (``views`` of :meth:`_CholmodFactor._supernodal_views`); returns an
-    (n + 2·|trows|, k) block whose first n rows are the solution in that ordering.
+def _super_solve(kern, views: tuple, plan: tuple, B: np.ndarray, both: bool) -> np.ndarray:
+    """The solution of ``K X = B``, B (n, k), for ``P K Pᵀ = L Lᵀ`` with L supernodal (``views`` of
+    :meth:`_CholmodFactor._supernodal_views`, ``plan`` its :func:`_sweep_plan`): an
+    (n + 2·|trows|, k) block whose first n rows are ``X[perm]``, the solution on the factor's
+    ordering (``B[perm]`` solved in place).
 
     Forward: each group's subtrees (:func:`_sweep_plan`), their updates of the top rows gathered
     apart, ``Y_T ← (Y_T + E_0) + E_1``; the top supernodes; back: the top, then each group. The
     groups run at once on two threads when ``both``, else one after the other: the same operations
     either way, so the same bits, and each column's whatever the block's width.
     """
-    sup, pi, px, rows, x, perm, plan = views
+    sup, pi, px, rows, x, perm = views
     n, k = B.shape
     T, G0, G1, trows, fwd = plan
     t = trows.size
@@ -361,11 +362,10 @@ class _CholmodFactor:
     when the flops per nonzero of L reach ``supernodal_switch``, 40), and it is redone only when
     the pattern of K changes. :meth:`solve` hands the right-hand sides to the compiled kernels
     where they are, else to ``cholmod_solve2`` (a supernodal factor: one pass over each supernode
-    with dense kernels on the whole block of columns; a simplicial one: four columns at a time).
-    A large block is split into two halves
-    solved at once, one on the calling thread and one on the module's solve thread, each with its
-    own ``cholmod_common`` and workspace (the factor is only read); each workspace is reused from
-    one call to the next.
+    with dense kernels on the whole block of columns; a simplicial one: four columns at a time). A
+    large block is split into two halves solved at once, one on the calling thread and one on the
+    module's solve thread, each with its own ``cholmod_common`` and workspace (the factor is only
+    read); each workspace is reused from one call to the next.
     """
 
     def __init__(self):
@@ -452,11 +452,9 @@ class _CholmodFactor:
         return Lp, Li, Lx, arr(_OFF_PERM, i32, n, np.int32).copy()
 
     def _supernodal_views(self):
-        """``(super, pi, px, s, x, perm, plan)`` of a supernodal factor for the compiled solve:
-        CHOLMOD's own arrays (int32, x float64), not copied, so read only while a workspace's lock
-        is held (a refactor waits for those), and the :func:`_sweep_plan` of its supernodes (kept
-        until the pattern changes); None for a simplicial factor or without the compiled
-        kernels."""
+        """``(super, pi, px, s, x, perm)`` of a supernodal factor for the compiled solve: CHOLMOD's
+        own arrays (int32, x float64), not copied, so read only while a workspace's lock is held (a
+        refactor waits for those); None for a simplicial factor or without the compiled kernels."""
         L = self._L.value
         if not ctypes.c_int.from_address(L + _OFF_IS_SUPER).value or not _native.enabled():
             return None
@@ -469,9 +467,15 @@ class _CholmodFactor:
         i32 = ctypes.c_int
         sup, pi, px = (arr(off, i32, ns + 1, np.int32) for off in (_OFF_SUPER, _OFF_PI, _OFF_PX))
         rows, x = arr(_OFF_S, i32, int(pi[ns]), np.int32), arr(_OFF_X, ctypes.c_double, int(px[ns]), np.float64)
+        return sup, pi, px, rows, x, arr(_OFF_PERM, i32, self.n, np.int32)
+
+    def _sweep_plan(self):
+        """The :func:`_sweep_plan` of the supernodal factor, made on first use and kept until the
+        pattern changes (called with a workspace's lock held)."""
         if self._plan is None:
+            sup, pi, _, rows = self._supernodal[:4]
             self._plan = _sweep_plan(sup, pi, rows)
-        return sup, pi, px, rows, x, arr(_OFF_PERM, i32, self.n, np.int32), self._plan
+        return self._plan
 
     def structure(self) -> dict:
         """``nnz_L`` (entries of L: the column counts of the analysis), ``supernodal`` (the kind of
@@ -528,7 +532,11 @@ class _CholmodFactor:
 
             def block(i, a, b):  # the same on CHOLMOD's supernodes, read under the i-th lock
                 with self._slots[i]["lock"]:
-                    X[sup[5], a:b] = _super_solve(kern, sup, B[:, a:b], both)[:n]
+                    views = self._supernodal  # the current factor's (a refactor may have run)
+                    if views is not None:
+                        X[views[5], a:b] = _super_solve(kern, views, self._sweep_plan(), B[:, a:b], both)[:n]
+                        return
+                self._solve_block(self._slots[i], B, X, a, b)
 
         else:
 
