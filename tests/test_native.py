@@ -131,9 +131,11 @@ def _grid_laplacian(m: int) -> sp.csc_matrix:
 @pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
 @pytest.mark.parametrize("k", [1, 3, 5, 48])
 def test_compiled_supernodal_solve_agrees_with_cholmod_and_with_itself(k, rng, monkeypatch):
-    """On a supernodal factor: relative 1e-12 against CHOLMOD's own supernodal solve, residual below
-    1e-10; the same bits with the two groups of subtrees on two threads or one after the other, and
-    for the columns solved one at a time (each column's operations do not depend on the block)."""
+    """On a supernodal factor: three columns on a factor this small go to CHOLMOD's solve, and to
+    the kernel once the factor counts as large; the kernel against CHOLMOD's own supernodal solve to
+    1e-12 relative, residual below 1e-10; the same bits with the two groups of subtrees on two
+    threads or one after the other, and for the columns solved one at a time (each column's
+    operations do not depend on the block)."""
     Kt = _grid_laplacian(12)
     f = CholeskyFactor(Kt, "cholmod")
     B3 = rng.normal(size=(Kt.shape[0], 3))
@@ -141,7 +143,12 @@ def test_compiled_supernodal_solve_agrees_with_cholmod_and_with_itself(k, rng, m
     monkeypatch.setattr(f._cholmod, "_supernodal", None)
     assert np.array_equal(f.solve(B3), X3)
     monkeypatch.undo()
-    monkeypatch.setattr(linalg, "_SUPER_MIN_COLUMNS", 1)  # the kernel at every width
+    calls, real = [], linalg._super_solve
+    monkeypatch.setattr(linalg, "_super_solve", lambda *a: calls.append(1) or real(*a))
+    f.solve(B3)
+    assert not calls
+    monkeypatch.setattr(linalg, "_SUPER_MIN_STORED", 1)  # a "large" factor: the kernel at every width
+    assert np.abs(f.solve(B3) - X3).max() <= 1e-12 * np.abs(X3).max() and len(calls) == 1
     views = f._cholmod._supernodal
     assert views is not None and f._cholmod._simplicial is None
     T, G0, G1 = f._cholmod._sweep_plan()[:3]

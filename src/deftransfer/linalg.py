@@ -11,8 +11,9 @@ Backends, each optional but scipy:
   column-major layout. Where the compiled kernels of :mod:`deftransfer._native` build, they solve
   instead, each step of the two sweeps on a whole row of the C-ordered block: a simplicial factor
   copied once after each factorization (about twice CHOLMOD's own rate on the camel), a supernodal
-  one from 18 columns on CHOLMOD's own arrays, its tree of supernodes shared between two threads
-  (:func:`_super_solve`). The fastest factorization and back-substitution measured here.
+  one from 18 columns (or 4 M stored entries) on CHOLMOD's own arrays, its tree of supernodes
+  shared between two threads (:func:`_super_solve`). The fastest factorization and
+  back-substitution measured here.
 * ``"cholespy"``: CHOLMOD through cholespy (simplicial, from scratch on every factorization); the
   default when cvxopt's CHOLMOD is missing.
 * ``"igl"``: libigl's ``min_quad_with_fixed`` (Eigen's simplicial Cholesky), precomputed once and
@@ -79,12 +80,13 @@ _TRANSPOSE_ROWS = 512
 #: and this many entries (n·k) in all (docs/performance-solver.md has the measurements).
 _SPLIT_MIN_COLUMNS, _SPLIT_ENTRIES = 4, 100_000
 _POOL = None
-#: A supernodal factor is solved by the compiled kernel from this many columns, by
-#: ``cholmod_solve2`` below: on three columns (the correspondence) the kernel is as fast as
-#: CHOLMOD's on a quiet machine and up to 1.4× slower on a loaded one; from 24 it is as fast on a
-#: loaded machine and faster on a quiet one, from 48 1.2–2.2× faster; the 701k-face transfer's
-#: chunks are 7 poses, 21 columns (docs/performance-solver.md).
-_SUPER_MIN_COLUMNS = 18
+#: A supernodal factor is solved by the compiled kernel from this many columns or from this many
+#: stored entries of L (32 MB, more than a last-level cache), by ``cholmod_solve2`` otherwise: on
+#: three columns and the horse's factor (1.9 M entries) the kernel is as fast as CHOLMOD's on a quiet
+#: machine and up to 1.4× slower on a loaded one, on the 701k-face correspondence's (54 M) 0.73–0.85×;
+#: from 24 columns it is as fast on a loaded machine and faster on a quiet one, from 48 1.2–2.2×
+#: faster; the 701k-face transfer's chunks are 7 poses, 21 columns (docs/performance-solver.md).
+_SUPER_MIN_COLUMNS, _SUPER_MIN_STORED = 18, 4_000_000
 
 
 class _Sparse(ctypes.Structure):
@@ -510,14 +512,16 @@ class _CholmodFactor:
         """X with K X = B, B (n, k) float64; the columns in one or two blocks (:meth:`spans`; one
         block if not ``split``). The compiled kernels (:func:`_native.kernels`) solve the factor
         where they are available, on B's rows as they are (a simplicial factor: ``solve``; a
-        supernodal one: ``super_sweep``, from ``_SUPER_MIN_COLUMNS`` columns), else CHOLMOD does; a
-        column's solution does not depend on the other columns of the block but with CHOLMOD's
-        supernodal solve (its dense kernels block the columns)."""
+        supernodal one: ``super_sweep``, from ``_SUPER_MIN_COLUMNS`` columns or
+        ``_SUPER_MIN_STORED`` stored entries), else CHOLMOD does; a column's solution does not
+        depend on the other columns of the block but with CHOLMOD's supernodal solve (its dense
+        kernels block the columns)."""
         n, k = B.shape
         X = np.empty((n, k))
         spans = (self.spans(k) if split else [(0, k)]) if k else []
-        simp = self._simplicial
-        sup = self._supernodal if k >= _SUPER_MIN_COLUMNS else None
+        simp, sup = self._simplicial, self._supernodal
+        if sup is not None and k < _SUPER_MIN_COLUMNS and sup[2][-1] < _SUPER_MIN_STORED:
+            sup = None  # a narrow block on a factor that stays in cache: CHOLMOD's solve
         kern = _native.kernels() if simp is not None or sup is not None else None
         if kern is not None and simp is not None:
             Lp, Li, Lx, perm = simp
