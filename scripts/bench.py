@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _report import write_report
+
 
 # ---------------------------------------------------------------------------------------------------
 def subdivide(V: np.ndarray, F: np.ndarray, levels: int, poses: np.ndarray | None = None):
@@ -348,7 +350,6 @@ def main(argv=None) -> int:
         return 0
 
     from deftransfer import _native
-    from deftransfer.io import atomic_write
     from deftransfer.linalg import available_backends, default_backend
     from deftransfer.transfer import FORMULATIONS
 
@@ -466,10 +467,7 @@ def main(argv=None) -> int:
     L += [f"| {k} | {v:.2f} |" for k, v in ex.items()]
     text = "\n".join(L) + "\n"
     print(text)
-    with atomic_write(args.out / "bench.md") as fh:
-        fh.write(text)
-    with atomic_write(args.out / "bench.json") as fh:
-        json.dump(res, fh, indent=2)
+    write_report(args.out, "bench", text, res)
     return 0
 
 

@@ -20,7 +20,6 @@ the paper).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -28,6 +27,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from _report import write_report
 
 
 def _inputs():
@@ -142,7 +143,6 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=5, help="correspondences of each kind (at least 3)")
     args = ap.parse_args(argv)
     from deftransfer import _native
-    from deftransfer.io import atomic_write
 
     if not _native.load():
         print(
@@ -177,15 +177,11 @@ def main(argv=None) -> int:
     lines += [f"| {n} | {v:.3f} s | {v / base:.2f} |" for n, v in search.items()]
     text = "\n".join(lines) + "\n"
     print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    with atomic_write(args.out / "bench_closest.md") as fh:
-        fh.write(text)
-    with atomic_write(args.out / "bench_closest.json") as fh:
-        json.dump(
-            {"rounds": corr, "medians": med, "searches_s": search, "machine": platform.platform(),
-             "cpus": os.cpu_count()},
-            fh, indent=2,
-        )  # fmt: skip
+    write_report(
+        args.out, "bench_closest", text,
+        {"rounds": corr, "medians": med, "searches_s": search, "machine": platform.platform(),
+         "cpus": os.cpu_count()},
+    )  # fmt: skip
     return 0
 
 

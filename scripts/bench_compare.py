@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+from _report import write_report
+
 METRICS = ("correspondence_s", "setup_s", "first_batch_ms", "per_pose_ms", "per_pose_cpu_ms")
 
 
@@ -131,13 +133,9 @@ def main(argv=None) -> int:
     ref = names[1] if len(names) > 1 else None
     table = _table(names, med, ref)
     print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    from deftransfer.io import write_json
-    from deftransfer.io._atomic import atomic_write
-
-    write_json(args.out / "bench_compare.json", {"rounds": args.rounds, "runs": runs, "median": med})
-    with atomic_write(args.out / "bench_compare.md", "w") as f:
-        f.write(table + "\n")
+    write_report(
+        args.out, "bench_compare", table + "\n", {"rounds": args.rounds, "runs": runs, "median": med}
+    )
     return 0
 
 

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from _report import write_report
+
 CASES = {
     "OBJ in -> OBJ out": ("obj", "objs"),
     "npz in -> USD out": ("npz", "camel.usdc"),
@@ -186,12 +188,7 @@ def main(argv=None) -> int:
     }
     md = table(results, imports, meta)
     print(md)
-    from deftransfer.io import atomic_write
-
-    with atomic_write(args.out / "bench_formats.json") as fh:
-        json.dump({"meta": meta, "runs": results, "imports": imports}, fh, indent=2)
-    with atomic_write(args.out / "bench_formats.md") as fh:
-        fh.write(md)
+    write_report(args.out, "bench_formats", md, {"meta": meta, "runs": results, "imports": imports})
     shutil.rmtree(work / "objs", ignore_errors=True)
     return 0
 

@@ -16,16 +16,15 @@ Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 20
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from _report import write_report
 from deftransfer import datasets
 from deftransfer import geometry as geo
 from deftransfer.correspondence import compute_correspondence
-from deftransfer.io import atomic_write
 from deftransfer.markers import read_markers
 from deftransfer.pipeline import correspond_resampled
 from deftransfer.transfer import DeformationTransfer
@@ -129,11 +128,7 @@ def main(argv=None) -> int:
     for data in dict.fromkeys(r["data"] for r in rows):
         lines += ["", f"## {data}", "", *head, *(_fmt(r) for r in rows if r["data"] == data)]
     text = "\n".join(lines) + "\n"
-    args.out.mkdir(parents=True, exist_ok=True)
-    with atomic_write(args.out / "bench_remesh.md") as f:
-        f.write(text)
-    with atomic_write(args.out / "bench_remesh.json") as f:
-        json.dump(rows, f, indent=2)
+    write_report(args.out, "bench_remesh", text, rows)
     print(f"wrote {args.out / 'bench_remesh.md'} and bench_remesh.json")
     return 0
 

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from _report import write_report
 from bench import _rss_mib, time_naive, time_transfer
 
 
@@ -127,7 +128,6 @@ def robust_cost(pairs_file: str, repeats: int) -> dict:
 
 
 def _write_robust(args, r: dict) -> int:
-    from deftransfer.io import atomic_write
 
     text = "\n".join(
         [
@@ -143,10 +143,7 @@ def _write_robust(args, r: dict) -> int:
         ]
     )
     print(text)
-    with atomic_write(args.out / "bench_robust.md") as fh:
-        fh.write(text + "\n")
-    with atomic_write(args.out / "bench_robust.json") as fh:
-        json.dump({"pairs": args.pairs, **r}, fh, indent=2)
+    write_report(args.out, "bench_robust", text + "\n", {"pairs": args.pairs, **r})
     return 0
 
 
@@ -414,17 +411,16 @@ def main(argv=None) -> int:
     )
     text = "\n".join(lines) + "\n"
     print(text)
-    with atomic_write(args.out / "bench_transfer.md") as fh:
-        fh.write(text)
-    with atomic_write(args.out / "bench_transfer.json") as fh:
-        json.dump(
-            {"pairs": args.pairs, "n_pairs": int(P.shape[0]), "rows": rows, "naive": base}, fh, indent=2
-        )
+    write_report(
+        args.out,
+        "bench_transfer",
+        text,
+        {"pairs": args.pairs, "n_pairs": int(P.shape[0]), "rows": rows, "naive": base},
+    )
     return 0
 
 
 def _write_kernels(args, res: list[dict]) -> int:
-    from deftransfer.io import atomic_write
 
     lines = [
         "# Kernels against their plain computations: 48-frame gallop → camel",
@@ -443,10 +439,9 @@ def _write_kernels(args, res: list[dict]) -> int:
         )
     text = "\n".join(lines) + "\n"
     print(text)
-    with atomic_write(args.out / "bench_kernels.md") as fh:
-        fh.write(text)
-    with atomic_write(args.out / "bench_kernels.json") as fh:
-        json.dump({"pairs": args.pairs, "repeats": max(5, args.repeats), "rows": res}, fh, indent=2)
+    write_report(
+        args.out, "bench_kernels", text, {"pairs": args.pairs, "repeats": max(5, args.repeats), "rows": res}
+    )
     return 0
 
 

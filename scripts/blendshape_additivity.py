@@ -21,11 +21,12 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from _report import write_report
 
 EXPRESSIONS = ["face-01-anger", "face-03-fury", "face-04-grin", "face-05-laugh"]
 
@@ -129,12 +130,7 @@ def main(argv=None) -> int:
     r = measure(args.data, args.out / "work")
     md = table(r)
     print(md)
-    from deftransfer.io import atomic_write
-
-    with atomic_write(args.out / "additivity.json") as fh:
-        json.dump(r, fh, indent=2)
-    with atomic_write(args.out / "additivity.md") as fh:
-        fh.write(md)
+    write_report(args.out, "additivity", md, r)
     return 0
 
 

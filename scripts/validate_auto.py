@@ -24,7 +24,6 @@ Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 20
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -32,10 +31,11 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import spearmanr
 
+from _report import write_report
 from deftransfer import geometry as geo
 from deftransfer._checks import DeftransferError
 from deftransfer.correspondence import compute_correspondence, fit_similarity
-from deftransfer.io import atomic_write, read_mesh, read_poses
+from deftransfer.io import read_mesh, read_poses
 from deftransfer.landmarks import correspond_auto, propose_markers
 from deftransfer.markers import read_markers
 from deftransfer.transfer import DeformationTransfer
@@ -226,11 +226,7 @@ def main(argv=None) -> int:
         return 2
     text = _report(hc, fh, variants)
     print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    with atomic_write(args.out / "validate_auto.md") as f:
-        f.write(text)
-    with atomic_write(args.out / "validate_auto.json") as f:
-        json.dump({"horse_camel": hc, "face_head": fh, "variants": variants}, f, indent=2)
+    write_report(args.out, "validate_auto", text, {"horse_camel": hc, "face_head": fh, "variants": variants})
     return 0
 
 

@@ -19,17 +19,17 @@ Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 20
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from _report import write_report
 from deftransfer import geometry as geo
 from deftransfer._checks import DeftransferError
 from deftransfer.correspondence import compute_correspondence
-from deftransfer.io import atomic_write, read_mesh, read_poses
+from deftransfer.io import read_mesh, read_poses
 from deftransfer.markers import read_markers
 from deftransfer.transfer import UNMATCHED, DeformationTransfer
 
@@ -124,26 +124,24 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.save_poses:
         np.save(args.out / "validate_faces_heads.npy", Y)
-    with atomic_write(args.out / "validate_faces.md") as f:
-        f.write(text)
     names = ("rms", "max", "moving")
-    with atomic_write(args.out / "validate_faces.json") as f:
-        json.dump(
-            {
-                "label": label,
-                "expressions": list(EXPRESSIONS),
-                **{k: r.tolist() for k, r in zip(names, res)},
-                **{f"mean_{k}": float(np.mean(r)) for k, r in zip(names, res)},
-                **{f"baseline_{k}": r.tolist() for k, r in zip(names, base)},
-                "replaced": dt.last_replaced.tolist(),
-                "report": {k: v for k, v in vars(dt.report).items()},
-                "n_pairs": int(res_c.pairs.shape[0]),
-                "correspondence_s": res_c.time_s,
-                "transfer_s": transfer_s,
-            },
-            f,
-            indent=2,
-        )
+    write_report(
+        args.out,
+        "validate_faces",
+        text,
+        {
+            "label": label,
+            "expressions": list(EXPRESSIONS),
+            **{k: r.tolist() for k, r in zip(names, res)},
+            **{f"mean_{k}": float(np.mean(r)) for k, r in zip(names, res)},
+            **{f"baseline_{k}": r.tolist() for k, r in zip(names, base)},
+            "replaced": dt.last_replaced.tolist(),
+            "report": {k: v for k, v in vars(dt.report).items()},
+            "n_pairs": int(res_c.pairs.shape[0]),
+            "correspondence_s": res_c.time_s,
+            "transfer_s": transfer_s,
+        },
+    )
     return 0
 
 

@@ -16,7 +16,6 @@ Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 20
 from __future__ import annotations
 
 import argparse
-import json
 import resource
 import sys
 import time
@@ -24,10 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
+from _report import write_report
 from deftransfer import geometry as geo
 from deftransfer._checks import DeftransferError
 from deftransfer.correspondence import CorrespondenceParams, compute_correspondence
-from deftransfer.io import atomic_write, read_mesh, read_poses, read_triangle_pairs
+from deftransfer.io import read_mesh, read_poses, read_triangle_pairs
 from deftransfer.markers import read_markers
 from deftransfer.transfer import DeformationTransfer
 
@@ -148,29 +148,26 @@ def main(argv=None) -> int:
         )
     text = "\n".join(lines) + "\n"
     print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    with atomic_write(args.out / "validate_paper.md") as f:
-        f.write(text)
-    with atomic_write(args.out / "validate_paper.json") as f:
-        json.dump(
-            {
-                "label": label,
-                "frames": names,
-                "rms": rms.tolist(),
-                "max": mx.tolist(),
-                "mean_rms": float(rms.mean()),
-                "mean_max": float(mx.mean()),
-                "baseline_rms": rms0.tolist(),
-                "baseline_max": mx0.tolist(),
-                "correspondence_s": corr_s,
-                "peak_rss_mib": peak,
-                "n_pairs": int(pairs.shape[0]),
-                "transfer_s": transfer_s,
-                "correspondence": corr,
-            },
-            f,
-            indent=2,
-        )
+    write_report(
+        args.out,
+        "validate_paper",
+        text,
+        {
+            "label": label,
+            "frames": names,
+            "rms": rms.tolist(),
+            "max": mx.tolist(),
+            "mean_rms": float(rms.mean()),
+            "mean_max": float(mx.mean()),
+            "baseline_rms": rms0.tolist(),
+            "baseline_max": mx0.tolist(),
+            "correspondence_s": corr_s,
+            "peak_rss_mib": peak,
+            "n_pairs": int(pairs.shape[0]),
+            "transfer_s": transfer_s,
+            "correspondence": corr,
+        },
+    )
     return 0
 
 
