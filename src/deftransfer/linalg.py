@@ -222,6 +222,14 @@ def _transposed(A: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
+def _factor_array(L: int, off: int, count: int, dtype) -> np.ndarray:
+    """The ``count`` entries (int32 or float64) of the array that the pointer at ``L + off`` of a
+    ``cholmod_factor`` points to, as a numpy view of CHOLMOD's memory (valid while the factor is)."""
+    ctype = ctypes.c_int if np.dtype(dtype) == np.int32 else ctypes.c_double
+    addr = ctypes.c_void_p.from_address(L + off).value
+    return np.frombuffer((ctype * count).from_address(addr), dtype)
+
+
 def _sweep_plan(sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float = 0.5) -> tuple:
     """How :func:`_super_solve` shares the supernodes of a factor between two threads.
 
@@ -305,9 +313,7 @@ def _super_solve(kern, views: tuple, plan: tuple, B: np.ndarray, both: bool) -> 
     def sweep(order, idx, back):
         kern.super_sweep(sup, pi, px, idx, x, order, W, back)
 
-    for idx, back in ((fwd, False), (rows, True)):
-        if back:
-            sweep(T, rows, True)
+    def groups(idx, back):
         if both and G0.size and G1.size:
             fut = _kernels.pool().submit(sweep, G1, idx, back)
             try:
@@ -317,10 +323,13 @@ def _super_solve(kern, views: tuple, plan: tuple, B: np.ndarray, both: bool) -> 
         else:
             sweep(G0, idx, back)
             sweep(G1, idx, back)
-        if not back:
-            W[trows] += W[n : n + t]
-            W[trows] += W[n + t :]
-            sweep(T, rows, False)
+
+    groups(fwd, False)
+    W[trows] += W[n : n + t]
+    W[trows] += W[n + t :]
+    sweep(T, rows, False)
+    sweep(T, rows, True)
+    groups(rows, True)
     return W
 
 
@@ -436,14 +445,8 @@ class _CholmodFactor:
         if not ctypes.c_int.from_address(L + _OFF_IS_LL).value:  # pragma: no cover - final_ll is set
             return None
         n, nzmax = self.n, ctypes.c_size_t.from_address(L + _OFF_NZMAX).value
-
-        def arr(off, ctype, count, dtype):
-            addr = ctypes.c_void_p.from_address(L + off).value
-            return np.frombuffer((ctype * count).from_address(addr), dtype)
-
-        i32 = ctypes.c_int
-        p, nz = arr(_OFF_P, i32, n + 1, np.int32), arr(_OFF_NZ, i32, n, np.int32)
-        Li, Lx = arr(_OFF_I, i32, nzmax, np.int32), arr(_OFF_X, ctypes.c_double, nzmax, np.float64)
+        p, nz = _factor_array(L, _OFF_P, n + 1, np.int32), _factor_array(L, _OFF_NZ, n, np.int32)
+        Li, Lx = _factor_array(L, _OFF_I, nzmax, np.int32), _factor_array(L, _OFF_X, nzmax, np.float64)
         Lp = np.zeros(n + 1, np.int32)
         np.cumsum(nz, out=Lp[1:])
         if np.array_equal(p[:n], Lp[:n]):  # packed already (columns in order, no gaps)
@@ -451,7 +454,7 @@ class _CholmodFactor:
         else:
             take = np.repeat(p[:n].astype(np.int64) - Lp[:n], nz) + np.arange(Lp[n])
             Li, Lx = Li[take], Lx[take]
-        return Lp, Li, Lx, arr(_OFF_PERM, i32, n, np.int32).copy()
+        return Lp, Li, Lx, _factor_array(L, _OFF_PERM, n, np.int32).copy()
 
     def _supernodal_views(self):
         """``(super, pi, px, s, x, perm)`` of a supernodal factor for the compiled solve: CHOLMOD's
@@ -461,15 +464,12 @@ class _CholmodFactor:
         if not ctypes.c_int.from_address(L + _OFF_IS_SUPER).value or not _native.enabled():
             return None
         ns = ctypes.c_size_t.from_address(L + _OFF_NSUPER).value
-
-        def arr(off, ctype, count, dtype):
-            addr = ctypes.c_void_p.from_address(L + off).value
-            return np.frombuffer((ctype * count).from_address(addr), dtype)
-
-        i32 = ctypes.c_int
-        sup, pi, px = (arr(off, i32, ns + 1, np.int32) for off in (_OFF_SUPER, _OFF_PI, _OFF_PX))
-        rows, x = arr(_OFF_S, i32, int(pi[ns]), np.int32), arr(_OFF_X, ctypes.c_double, int(px[ns]), np.float64)
-        return sup, pi, px, rows, x, arr(_OFF_PERM, i32, self.n, np.int32)
+        sup, pi, px = (_factor_array(L, off, ns + 1, np.int32) for off in (_OFF_SUPER, _OFF_PI, _OFF_PX))
+        rows, x = (
+            _factor_array(L, _OFF_S, int(pi[ns]), np.int32),
+            _factor_array(L, _OFF_X, int(px[ns]), np.float64),
+        )
+        return sup, pi, px, rows, x, _factor_array(L, _OFF_PERM, self.n, np.int32)
 
     def _sweep_plan(self):
         """The :func:`_sweep_plan` of the supernodal factor, made on first use and kept until the
@@ -484,9 +484,7 @@ class _CholmodFactor:
         factor), ``n_supernodes`` (0 for a simplicial factor) and ``stored`` (entries held: the
         supernodes' dense blocks with their explicit zeros, or the simplicial columns)."""
         L = self._L.value
-        counts = np.ctypeslib.as_array(
-            (ctypes.c_int * self.n).from_address(ctypes.c_void_p.from_address(L + _OFF_COLCOUNT).value)
-        )
+        counts = _factor_array(L, _OFF_COLCOUNT, self.n, np.int32)
         supernodal = bool(ctypes.c_int.from_address(L + _OFF_IS_SUPER).value)
         n_super = ctypes.c_size_t.from_address(L + _OFF_NSUPER).value if supernodal else 0
         stored = ctypes.c_size_t.from_address(L + (_OFF_XSIZE if supernodal else _OFF_NZMAX)).value
