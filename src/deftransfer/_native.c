@@ -267,6 +267,256 @@ void dt_super_sweep(const int32_t *super, const int32_t *pi, const int32_t *px, 
     }
 }
 
+/* The numeric supernodal Cholesky factorization P K P^T = L L^T on CHOLMOD's symbolic analysis (the
+ * layout of dt_super_sweep), for linalg._super_factor: the supernodes in a list (one subtree group,
+ * or the top set), each assembled from K, its block factored, and its update L2 L2^T (L2: its rows
+ * below the diagonal block) subtracted from the supernodes of its rows ("right-looking"). The dense
+ * steps of blocks of at least SF_BLAS_MIN multiply-adds call the BLAS and LAPACK routines whose
+ * addresses blas[] holds (dgemm, dsyrk, dtrsm, dpotrf: Fortran calling convention, the hidden
+ * lengths of the character arguments passed); smaller ones, or all when blas is NULL, are the loops
+ * below. Which is used depends on the block's shape only, so the factor's bits depend on the
+ * structure, not on how many threads run the groups. */
+#define SF_BLAS_MIN 16384
+
+typedef void (*dgemm_f)(const char *, const char *, const int *, const int *, const int *, const double *,
+                        const double *, const int *, const double *, const int *, const double *, double *,
+                        const int *, size_t, size_t);
+typedef void (*dsyrk_f)(const char *, const char *, const int *, const int *, const double *, const double *,
+                        const int *, const double *, double *, const int *, size_t, size_t);
+typedef void (*dtrsm_f)(const char *, const char *, const char *, const char *, const int *, const int *,
+                        const double *, const double *, const int *, double *, const int *, size_t, size_t,
+                        size_t, size_t);
+typedef void (*dpotrf_f)(const char *, const int *, double *, const int *, int *, size_t);
+
+/* a + l * x, fused where the target has fma (as MSUB). */
+#ifdef __FMA__
+#define MADD(a, l, x) fma((l), (x), (a))
+#else
+#define MADD(a, l, x) ((a) + (l) * (x))
+#endif
+
+/* Where each entry of K's lower triangle (CSC Ap, Ai, n columns, int32; rows >= column) goes in Lx:
+ * entry (i, j) is entry (r, c) = (max, min)(iperm[i], iperm[j]) of P K P^T, in the column c - super[s]
+ * of the supernode s holding column c, at the place of row r among its rows. The entries come out
+ * bucketed by supernode: those of s are src[aptr[s]] .. src[aptr[s + 1] - 1] (indices into K's lower
+ * arrays) with dest[] their indices in Lx. Returns 0, -1 if a row is not among its supernode's rows
+ * (not the structure of an analysis of this K), -2 if the work arrays cannot be allocated. */
+int64_t dt_super_dest(int64_t n, int64_t ns, const int32_t *super, const int32_t *pi, const int32_t *px,
+                      const int32_t *sidx, const int32_t *iperm, const int32_t *Ap, const int32_t *Ai,
+                      int64_t *aptr, int64_t *src, int64_t *dest)
+{
+    int32_t *colsn = malloc((size_t)(n > 0 ? n : 1) * sizeof(int32_t));
+    int32_t *map = malloc((size_t)(n > 0 ? n : 1) * sizeof(int32_t));
+    int64_t *next = malloc((size_t)(ns + 1) * sizeof(int64_t));
+    int64_t err = 0;
+    if (!colsn || !map || !next) { err = -2; goto done; }
+    for (int64_t i = 0; i < n; i++) map[i] = -1;
+    for (int64_t s = 0; s < ns; s++)
+        for (int64_t j = super[s]; j < super[s + 1]; j++) colsn[j] = (int32_t)s;
+    for (int64_t s = 0; s <= ns; s++) aptr[s] = 0;
+    for (int64_t j = 0; j < n; j++)
+        for (int64_t q = Ap[j]; q < Ap[j + 1]; q++) {
+            const int32_t a = iperm[Ai[q]], b = iperm[j];
+            aptr[colsn[a < b ? a : b] + 1]++;
+        }
+    for (int64_t s = 0; s < ns; s++) aptr[s + 1] += aptr[s];
+    for (int64_t s = 0; s < ns; s++) next[s] = aptr[s];
+    for (int64_t j = 0; j < n; j++)
+        for (int64_t q = Ap[j]; q < Ap[j + 1]; q++) {
+            const int32_t a = iperm[Ai[q]], b = iperm[j];
+            const int32_t r = a > b ? a : b, c = a < b ? a : b;
+            const int64_t e = next[colsn[c]]++;
+            src[e] = q;
+            dest[e] = ((int64_t)r << 32) | (int64_t)(uint32_t)c; /* (r, c) until the last pass */
+        }
+    for (int64_t s = 0; s < ns; s++) {
+        const int64_t nr = pi[s + 1] - pi[s];
+        const int32_t *rows = sidx + pi[s];
+        for (int64_t p = 0; p < nr; p++) map[rows[p]] = (int32_t)p;
+        for (int64_t e = aptr[s]; e < aptr[s + 1]; e++) {
+            const int32_t r = (int32_t)(dest[e] >> 32), c = (int32_t)(dest[e] & 0xffffffff);
+            const int32_t p = map[r];
+            if (p < 0 || p >= nr || rows[p] != r) { err = -1; goto done; }
+            dest[e] = (int64_t)px[s] + (int64_t)(c - super[s]) * nr + p;
+        }
+    }
+done:
+    free(colsn);
+    free(map);
+    free(next);
+    return err;
+}
+
+/* The blocks of the supernodes in list zeroed and K's values put in (Lx[dest[e]] = ax[src[e]], the
+ * buckets of dt_super_dest); where U0 is given, the supernodes with tslot[s] >= 0 then receive the two
+ * groups' updates gathered apart, (K + U0) + U1 entry by entry (U0 + tslot[s]: a block of s's shape). */
+void dt_super_assemble(const int32_t *super, const int32_t *pi, const int32_t *px, double *Lx,
+                       const int32_t *list, int64_t nl, const int64_t *aptr, const int64_t *src,
+                       const int64_t *dest, const double *ax, const int64_t *tslot, const double *U0,
+                       const double *U1)
+{
+    for (int64_t q = 0; q < nl; q++) {
+        const int64_t s = list[q];
+        const int64_t size = (int64_t)(super[s + 1] - super[s]) * (pi[s + 1] - pi[s]);
+        double *restrict B = Lx + px[s];
+        for (int64_t i = 0; i < size; i++) B[i] = 0.0;
+        for (int64_t e = aptr[s]; e < aptr[s + 1]; e++) Lx[dest[e]] = ax[src[e]];
+        if (U0 && tslot[s] >= 0) {
+            const double *restrict u0 = U0 + tslot[s], *restrict u1 = U1 + tslot[s];
+            for (int64_t i = 0; i < size; i++) B[i] += u0[i];
+            for (int64_t i = 0; i < size; i++) B[i] += u1[i];
+        }
+    }
+}
+
+/* Supernode s's block (nr x nc, column-major, its updates received): the diagonal block's Cholesky
+ * factor L11 (lower) and the rows below it L2 <- L2 L11^-T. The loops: column by column, left-looking
+ * (column j minus L_jk times column k for k < j, over all nr rows; then the pivot's square root and
+ * the rows below divided by it). Returns 0, or 1 + the column of L whose pivot is not positive (or not
+ * a number). */
+int64_t dt_super_panel(const int32_t *super, const int32_t *pi, const int32_t *px, double *Lx, int64_t s,
+                       const void *const *blas)
+{
+    const int64_t k1 = super[s], nc = super[s + 1] - k1, nr = pi[s + 1] - pi[s], m = nr - nc;
+    double *restrict L = Lx + px[s];
+    if (blas && nc * nc * nr >= SF_BLAS_MIN) {
+        int n_ = (int)nc, ld = (int)nr, m_ = (int)m, info = 0;
+        const double one = 1.0;
+        ((dpotrf_f)blas[3])("L", &n_, L, &ld, &info, 1);
+        if (info != 0) return k1 + (info > 0 ? info : 1);
+        if (m > 0) ((dtrsm_f)blas[2])("R", "L", "T", "N", &m_, &n_, &one, L, &ld, L + nc, &ld, 1, 1, 1, 1);
+        return 0;
+    }
+    for (int64_t j = 0; j < nc; j++) {
+        double *restrict col = L + j * nr;
+        int64_t k = 0;
+        for (; k + 4 <= j; k += 4) { /* four columns per pass over column j, in their order */
+            const double *restrict c0 = L + k * nr, *restrict c1 = c0 + nr;
+            const double *restrict c2 = c1 + nr, *restrict c3 = c2 + nr;
+            const double l0 = c0[j], l1 = c1[j], l2 = c2[j], l3 = c3[j];
+            for (int64_t i = j; i < nr; i++)
+                col[i] = MSUB(MSUB(MSUB(MSUB(col[i], l0, c0[i]), l1, c1[i]), l2, c2[i]), l3, c3[i]);
+        }
+        for (; k < j; k++) {
+            const double *restrict ck = L + k * nr;
+            const double l = ck[j];
+            for (int64_t i = j; i < nr; i++) col[i] = MSUB(col[i], l, ck[i]);
+        }
+        const double d = col[j];
+        if (!(d > 0.0)) return k1 + j + 1;
+        const double r = sqrt(d);
+        col[j] = r;
+        for (int64_t i = j + 1; i < nr; i++) col[i] /= r;
+    }
+    return 0;
+}
+
+/* Columns ca .. cb - 1 of supernode s's update C = L2 L2^T (m x m, m its rows below the diagonal
+ * block; the lower triangle, column c from row c), subtracted from the supernodes that hold those
+ * columns, each entry at its row's place among the target's rows (found by walking both sorted row
+ * lists); into U + tslot[t] instead of the factor for a target t with tslot[t] >= 0 when U is given.
+ * C's columns are computed first into W ((m - ca) x (cb - ca) doubles; the loops: each column a sum
+ * over L2's columns in order); rel: m ints. Two calls on disjoint column ranges write disjoint
+ * entries. Returns 0, or -1 if a row of s is not among its target's rows. */
+int64_t dt_super_update(const int32_t *super, const int32_t *pi, const int32_t *px, const int32_t *sidx,
+                        double *Lx, int64_t ns, int64_t s, int64_t ca, int64_t cb, const int64_t *tslot,
+                        double *U, double *W, int32_t *rel, const void *const *blas)
+{
+    const int64_t k1 = super[s], nc = super[s + 1] - k1, nr = pi[s + 1] - pi[s], m = nr - nc;
+    if (cb > m) cb = m;
+    if (ca >= cb) return 0;
+    const int32_t *restrict R = sidx + pi[s] + nc;
+    const double *restrict X = Lx + px[s] + nc; /* L2, leading dimension nr */
+    const int64_t mw = m - ca, q = cb - ca;
+    if (blas && q * mw * nc >= SF_BLAS_MIN) {
+        int q_ = (int)q, k_ = (int)nc, ld = (int)nr, lw = (int)mw, rest = (int)(m - cb);
+        const double one = 1.0, zero = 0.0;
+        ((dsyrk_f)blas[1])("L", "N", &q_, &k_, &one, X + ca, &ld, &zero, W, &lw, 1, 1);
+        if (rest > 0)
+            ((dgemm_f)blas[0])("N", "T", &rest, &q_, &k_, &one, X + cb, &ld, X + ca, &ld, &zero, W + q, &lw,
+                               1, 1);
+    } else {
+        /* C_rc = sum_k X_rk X_ck in the order of k from 0, fused: 4 x 4 entries at a time where
+         * rows and columns come in fours, one at a time at the edges (the same operations). */
+        int64_t c = ca;
+        for (; c + 4 <= cb; c += 4) {
+            double *restrict w = W + (c - ca) * mw - ca;
+            int64_t r = c;
+            for (; r + 4 <= m; r += 4) {
+                double acc[16] = {0.0};
+                for (int64_t k = 0; k < nc; k++) {
+                    const double *restrict xk = X + k * nr;
+                    for (int64_t u = 0; u < 4; u++)
+                        for (int64_t v = 0; v < 4; v++) acc[u * 4 + v] = MADD(acc[u * 4 + v], xk[c + u], xk[r + v]);
+                }
+                for (int64_t u = 0; u < 4; u++)
+                    for (int64_t v = 0; v < 4; v++) w[u * mw + r + v] = acc[u * 4 + v];
+            }
+            for (; r < m; r++)
+                for (int64_t u = 0; u < 4; u++) {
+                    double a = 0.0;
+                    for (int64_t k = 0; k < nc; k++) a = MADD(a, X[k * nr + c + u], X[k * nr + r]);
+                    w[u * mw + r] = a;
+                }
+        }
+        for (; c < cb; c++) {
+            double *restrict w = W + (c - ca) * mw - ca;
+            for (int64_t r = c; r < m; r++) w[r] = 0.0;
+            for (int64_t k = 0; k < nc; k++) {
+                const double *restrict xk = X + k * nr;
+                const double a = xk[c];
+                for (int64_t r = c; r < m; r++) w[r] = MADD(w[r], a, xk[r]);
+            }
+        }
+    }
+    for (int64_t c = ca; c < cb;) {
+        const int64_t row = R[c];
+        int64_t lo = 0, hi = ns; /* the target t: super[t] <= row < super[t + 1] */
+        while (hi - lo > 1) {
+            const int64_t mid = (lo + hi) / 2;
+            if (super[mid] <= row) lo = mid; else hi = mid;
+        }
+        const int64_t t = lo, ntr = pi[t + 1] - pi[t];
+        const int32_t *restrict tr = sidx + pi[t];
+        int64_t ce = c;
+        while (ce < cb && R[ce] < super[t + 1]) ce++;
+        for (int64_t r = c, p = 0; r < m; r++) {
+            while (p < ntr && tr[p] < R[r]) p++;
+            if (p == ntr || tr[p] != R[r]) return -1;
+            rel[r] = (int32_t)p;
+        }
+        double *restrict D = (U && tslot[t] >= 0) ? U + tslot[t] : Lx + px[t];
+        for (int64_t cc = c; cc < ce; cc++) {
+            double *restrict dc = D + (int64_t)(R[cc] - super[t]) * ntr;
+            const double *restrict w = W + (cc - ca) * mw - ca;
+            for (int64_t r = cc; r < m; r++) dc[rel[r]] -= w[r];
+        }
+        c = ce;
+    }
+    return 0;
+}
+
+/* One group of supernodes (list, in the factor's order; closed under descendants): assembled
+ * (dt_super_assemble), then each factored (dt_super_panel) and its whole update subtracted
+ * (dt_super_update; the top set's blocks, tslot >= 0, receive theirs in U). Returns 0, 1 + the
+ * column of a pivot that is not positive, or -1 (a row not found). */
+int64_t dt_super_factor(const int32_t *super, const int32_t *pi, const int32_t *px, const int32_t *sidx,
+                        double *Lx, int64_t ns, const int32_t *list, int64_t nl, const int64_t *aptr,
+                        const int64_t *src, const int64_t *dest, const double *ax, const int64_t *tslot,
+                        double *U, double *W, int32_t *rel, const void *const *blas)
+{
+    dt_super_assemble(super, pi, px, Lx, list, nl, aptr, src, dest, ax, tslot, 0, 0);
+    for (int64_t q = 0; q < nl; q++) {
+        const int64_t s = list[q];
+        int64_t r = dt_super_panel(super, pi, px, Lx, s, blas);
+        if (r) return r;
+        const int64_t m = (pi[s + 1] - pi[s]) - (super[s + 1] - super[s]);
+        r = dt_super_update(super, pi, px, sidx, Lx, ns, s, 0, m, tslot, U, W, rel, blas);
+        if (r) return r;
+    }
+    return 0;
+}
+
 /* out[t, v, c] = y + shift[comp[v], c*T + t] for out (T, n, 3) and vertices with comp[v] >= 0 (the
  * others are left as they are), y the solution Y[vrow[v], c*T + t] where vrow[v] >= 0, else the
  * constrained position P[prow[v], c*T + t] where prow[v] >= 0, else 0. Returns 0 if an entry written

@@ -3,14 +3,16 @@
 ``_native.c`` (beside this file) holds the loops: the stacked source poses with their
 fourth-vertex offsets (:meth:`DeformationTransfer._stacked`), the right-hand side's sparse product
 (:func:`transfer._rhs`), the back-substitution of a simplicial Cholesky factor on a C-ordered block
-and the sweeps of a supernodal one over a list of its supernodes (:meth:`linalg.CholeskyFactor.solve`), the scatter, placement and transposition of the solution
+and the sweeps of a supernodal one over a list of its supernodes (:meth:`linalg.CholeskyFactor.solve`),
+the numeric factorization of a supernodal factor on CHOLMOD's analysis, a group of supernodes at a
+time (:func:`linalg._super_factor`), the scatter, placement and transposition of the solution
 (:meth:`DeformationTransfer._finish`), and for the setup the inverse rest frames and the mask of
 degenerate faces (:func:`geometry.inverse_frames`, :func:`geometry.degenerate_faces`); for the
 correspondence, a closest-point hierarchy whose queries start from a face given per point
 (:class:`correspondence.CorrespondenceSolver`'s re-solves, where each vertex's closest face of the
 last solve is a near one). Each computes what the numpy, CHOLMOD or libigl path computes — the
 transfer's kernels but the solve bit for bit (the same operations in the same order, no fused
-multiply-adds), the solve and the closest points to round-off — and releases the GIL, so that two threads can run two chunks of poses at
+multiply-adds), the solves, the factorization and the closest points to round-off — and releases the GIL, so that two threads can run two chunks of poses at
 once. tests/test_native.py checks each against its numpy path; docs/performance.md has what they
 save.
 
@@ -64,7 +66,8 @@ def enabled() -> bool:
 
 def kernels():
     """The kernels (a namespace: stack, spmm, solve, finish, inverse_frames, degenerate_faces,
-    super_sweep, bvh_build, bvh_closest, closest_valid), built or loaded on first call; None
+    super_sweep, super_dest, super_factor, super_assemble, super_panel, super_update, bvh_build,
+    bvh_closest, closest_valid), built or loaded on first call; None
     when :func:`enabled` is False or they cannot be built (the numpy paths run then)."""
     global _KERNELS, _FAILED, load_error
     if not enabled():
@@ -246,6 +249,100 @@ def _super_sweep(lib, sup, pi, px, sidx, Lx, order, Y, back: bool) -> None:
     )  # fmt: skip
 
 
+def _factor_args(sup, pi, px, sidx, Lx, name: str) -> list:
+    """The addresses of a supernodal factor's index arrays (CHOLMOD's layout, as for super_sweep),
+    checked against each other and against the values Lx (unless None)."""
+    ns = sup.size - 1
+    if ns < 0 or pi.size != ns + 1 or px.size != ns + 1:
+        raise ValueError(f"{name}: the factor's arrays do not agree")
+    if ns and (sidx.size < pi[ns] or (Lx is not None and Lx.size < px[ns])):
+        raise ValueError(f"{name}: the factor's arrays are too short")
+    return [_c(sup, _I4, "super"), _c(pi, _I4, "pi"), _c(px, _I4, "px"), _c(sidx, _I4, "sidx")]
+
+
+def _super_dest(lib, sup, pi, px, sidx, iperm, Ap, Ai) -> tuple:
+    """Where K's lower triangle (CSC ``Ap``, ``Ai`` int32, rows ≥ column) goes in a supernodal L of
+    ``P K Pᵀ`` (``iperm``: the inverse of its ordering): ``(aptr, src, dest)``, the entries bucketed
+    by supernode (those of s: ``src[aptr[s]:aptr[s + 1]]``, indices into K's lower arrays, going to
+    ``Lx[dest[...]]``). Raises ValueError if an entry has no place among its supernode's rows."""
+    n, ns = iperm.size, sup.size - 1
+    if Ap.size != n + 1 or Ai.size < Ap[n] or (ns >= 0 and sup[-1] != n):
+        raise ValueError("super_dest: the matrix and the factor do not agree")
+    args = _factor_args(sup, pi, px, sidx, None, "super_dest")
+    nnz = int(Ap[n])
+    aptr, src, dest = np.empty(ns + 1, np.int64), np.empty(nnz, np.int64), np.empty(nnz, np.int64)
+    err = lib.dt_super_dest(
+        n, ns, *args, _c(iperm, _I4, "iperm"), _c(Ap, _I4, "Ap"), _c(Ai, _I4, "Ai"),
+        aptr.ctypes.data, src.ctypes.data, dest.ctypes.data,
+    )  # fmt: skip
+    if err == -2:
+        raise MemoryError("super_dest: the work arrays could not be allocated")
+    if err:
+        raise ValueError("super_dest: an entry of the matrix has no place in the factor's structure")
+    return aptr, src, dest
+
+
+def _super_factor(lib, fac, order, aptr, src, dest, ax, tslot, U, W, rel, blas) -> int:
+    """:func:`dt_super_factor` on the supernodes ``order`` (int32) of ``fac = (super, pi, px, sidx,
+    Lx)``: assembled from K's lower values ``ax`` (the buckets of :func:`_super_dest`), factored, their
+    updates subtracted (of the supernodes with ``tslot ≥ 0``, into ``U``); W and rel the work arrays
+    (at least the largest m² doubles and m ints, m a supernode's rows below its block). Returns 0,
+    1 + the column of a pivot that is not positive, or -1 (the structure is not this K's)."""
+    sup = fac[0]
+    args = _factor_args(*fac, "super_factor")
+    ns = sup.size - 1
+    if order.size and (order.min() < 0 or order.max() >= ns) or aptr.size != ns + 1 or tslot.size != ns:
+        raise ValueError("super_factor: a supernode is out of range")
+    if src.size != dest.size or (src.size and src.max() >= ax.size):
+        raise ValueError("super_factor: the assembly's arrays do not agree")
+    return lib.dt_super_factor(
+        *args, _c(fac[4], _F8, "Lx"), ns, _c(order, _I4, "order"), order.size, _c(aptr, np.int64, "aptr"),
+        _c(src, np.int64, "src"), _c(dest, np.int64, "dest"), _c(ax, _F8, "ax"),
+        _c(tslot, np.int64, "tslot"), _c(U, _F8, "U"), _c(W, _F8, "W"), _c(rel, _I4, "rel"), blas,
+    )  # fmt: skip
+
+
+def _super_assemble(lib, fac, order, aptr, src, dest, ax, tslot, U0, U1) -> None:
+    """:func:`dt_super_assemble`: the blocks of the supernodes ``order`` zeroed, K's values put in, and
+    for those with ``tslot ≥ 0`` the groups' updates added, ``(K + U0) + U1`` (unless U0 is None)."""
+    sup = fac[0]
+    if (U0 is None) != (U1 is None):
+        raise ValueError("super_assemble: give both update buffers or neither")
+    args = _factor_args(*fac, "super_assemble")
+    if order.size and (order.min() < 0 or order.max() >= sup.size - 1) or tslot.size != sup.size - 1:
+        raise ValueError("super_assemble: a supernode is out of range")
+    lib.dt_super_assemble(
+        *args[:3], _c(fac[4], _F8, "Lx"), _c(order, _I4, "order"), order.size, _c(aptr, np.int64, "aptr"),
+        _c(src, np.int64, "src"), _c(dest, np.int64, "dest"), _c(ax, _F8, "ax"),
+        _c(tslot, np.int64, "tslot"), None if U0 is None else _c(U0, _F8, "U0"),
+        None if U1 is None else _c(U1, _F8, "U1"),
+    )  # fmt: skip
+
+
+def _super_panel(lib, fac, s: int, blas) -> int:
+    """:func:`dt_super_panel`: supernode s's diagonal block factored and the rows below it solved.
+    Returns 0, or 1 + the column of a pivot that is not positive."""
+    args = _factor_args(*fac, "super_panel")
+    if not 0 <= s < fac[0].size - 1:
+        raise ValueError("super_panel: a supernode is out of range")
+    return lib.dt_super_panel(*args[:3], _c(fac[4], _F8, "Lx"), s, blas)
+
+
+def _super_update(lib, fac, s: int, ca: int, cb: int, W, rel, blas) -> int:
+    """:func:`dt_super_update`: columns ca..cb - 1 of supernode s's update subtracted from the
+    factor (work arrays W, rel as for :func:`_super_factor`). Returns 0, or -1 (a row not found)."""
+    args = _factor_args(*fac, "super_update")
+    ns = fac[0].size - 1
+    if not 0 <= s < ns:
+        raise ValueError("super_update: a supernode is out of range")
+    m = int(fac[1][s + 1] - fac[1][s]) - int(fac[0][s + 1] - fac[0][s])
+    if W.size < m * m or rel.size < m:
+        raise ValueError("super_update: the work arrays are too small")
+    return lib.dt_super_update(
+        *args, _c(fac[4], _F8, "Lx"), ns, s, ca, cb, None, None, _c(W, _F8, "W"), _c(rel, _I4, "rel"), blas
+    )
+
+
 def _finish(lib, Y, vrow, P, prow, comp, shift, out) -> bool:
     """``out[t, v, c] = y + shift[comp[v], c·T + t]`` for out (T, n, 3) and the vertices with
     ``comp[v] ≥ 0``, y the solution row ``vrow[v]`` of Y, else the constrained row ``prow[v]``
@@ -407,6 +504,16 @@ def _wrap(lib):
     lib.dt_solve.argtypes = [vp, vp, vp, i64, vp, i64]
     lib.dt_super_sweep.restype = None
     lib.dt_super_sweep.argtypes = [vp] * 6 + [i64, vp, i64, ctypes.c_int]
+    lib.dt_super_dest.restype = i64
+    lib.dt_super_dest.argtypes = [i64, i64] + [vp] * 10
+    lib.dt_super_factor.restype = i64
+    lib.dt_super_factor.argtypes = [vp] * 5 + [i64, vp, i64] + [vp] * 9
+    lib.dt_super_assemble.restype = None
+    lib.dt_super_assemble.argtypes = [vp] * 5 + [i64] + [vp] * 7
+    lib.dt_super_panel.restype = i64
+    lib.dt_super_panel.argtypes = [vp] * 4 + [i64, vp]
+    lib.dt_super_update.restype = i64
+    lib.dt_super_update.argtypes = [vp] * 5 + [i64] * 4 + [vp] * 5
     lib.dt_inverse_frames.restype = i64
     lib.dt_inverse_frames.argtypes = [vp, vp, i64, vp, vp]
     lib.dt_degenerate_faces.restype = None
@@ -425,6 +532,11 @@ def _wrap(lib):
         spmm=partial(_spmm, lib),
         solve=partial(_solve, lib),
         super_sweep=partial(_super_sweep, lib),
+        super_dest=partial(_super_dest, lib),
+        super_factor=partial(_super_factor, lib),
+        super_assemble=partial(_super_assemble, lib),
+        super_panel=partial(_super_panel, lib),
+        super_update=partial(_super_update, lib),
         finish=partial(_finish, lib),
         inverse_frames=partial(_inverse_frames, lib),
         degenerate_faces=partial(_degenerate_faces, lib),
