@@ -218,6 +218,114 @@ def test_sweep_plan_splits_the_tree_of_supernodes(m):
         assert np.array_equal(fwd[pi[s_] + nc : pi[s_ + 1]], want)
 
 
+def _lower_entries(views):
+    """A supernodal factor's values below and on the diagonal (the upper part of each diagonal block
+    is storage only), with the (row, column) of each on the factor's ordering."""
+    sup, pi, px, rows, x, _ = views
+    r, c, v = [], [], []
+    for s_ in range(sup.size - 1):
+        nc, nr = sup[s_ + 1] - sup[s_], pi[s_ + 1] - pi[s_]
+        B = x[px[s_] : px[s_ + 1]].reshape(nc, nr)  # column-major block: B[j, i] = L[rows[i], sup + j]
+        j, i = np.nonzero(np.arange(nr)[None, :] >= np.arange(nc)[:, None])
+        r.append(rows[pi[s_] + i])
+        c.append(sup[s_] + j)
+        v.append(B[j, i])
+    return np.concatenate(r), np.concatenate(c), np.concatenate(v)
+
+
+def _cholmod_factorize(f):
+    """CHOLMOD's own numeric factorization into f's factor (its analysis kept); L->minor."""
+    import ctypes
+
+    c = f._cholmod
+    linalg._CHOLMOD.cholmod_factorize(ctypes.byref(c._A), c._L, c._common)
+    return ctypes.c_size_t.from_address(c._L.value + linalg._OFF_MINOR).value
+
+
+@needs_native
+@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.parametrize("m", [12, 16])
+def test_compiled_supernodal_factor_agrees_with_cholmod(m, rng, monkeypatch):
+    """The compiled factorization (the default on a supernodal analysis) against CHOLMOD's
+    ``cholmod_factorize`` into the same structure: every entry of L to 1e-12 of the largest, and
+    ``L Lᵀ = P K Pᵀ`` to 1e-12; the same bits with the groups and the split updates on two threads
+    or one after the other; the kernel's own loops for every dense step (no BLAS) agree to 1e-12
+    too. The grids give both groups, a top set with a split update, and blocks on both sides of the
+    BLAS threshold."""
+    Kt = _grid_laplacian(m)
+    calls, real = [], linalg._super_factor
+    monkeypatch.setattr(linalg, "_super_factor", lambda *a: calls.append(a[-1]) or real(*a))
+    f = CholeskyFactor(Kt, "cholmod")
+    plan = f._cholmod._fplan
+    assert calls == [True] and plan["G0"].size and plan["G1"].size and plan["cut"]
+    r, c, ours = _lower_entries(f._cholmod._supernodal)
+    n = Kt.shape[0]
+    L = sp.csc_matrix((ours, (r, c)), shape=(n, n))
+    perm = f._cholmod._supernodal[5]
+    PKP = Kt[perm][:, perm]
+    assert abs(L @ L.T - PKP).max() <= 1e-12 * abs(PKP).max()
+    monkeypatch.setattr(linalg._kernels, "usable_cpus", lambda: 1)
+    f.refactor(Kt)
+    assert calls[-1] is False and np.array_equal(_lower_entries(f._cholmod._supernodal)[2], ours)
+    monkeypatch.setattr(linalg, "_blas_table", lambda: None)
+    f.refactor(Kt)
+    own = _lower_entries(f._cholmod._supernodal)[2]
+    assert not np.array_equal(own, ours) and np.abs(own - ours).max() <= 1e-12 * np.abs(ours).max()
+    assert _cholmod_factorize(f) == n
+    ref = _lower_entries(f._cholmod._supernodal)[2]
+    assert np.abs(ours - ref).max() <= 1e-12 * np.abs(ref).max()
+    B = rng.normal(size=(n, 3))
+    f.refactor(Kt)
+    assert np.linalg.norm(Kt @ f.solve(B) - B) / np.linalg.norm(B) < 1e-10
+
+
+@needs_native
+@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+def test_factor_assembly_places_every_entry_of_the_matrix():
+    """The assembly's map (``super_dest``) on its own: the blocks assembled from K and nothing
+    factored hold exactly the lower triangle of P K Pᵀ (read back through the structure), and a
+    matrix with an entry the structure has no place for is refused."""
+    Kt = _grid_laplacian(8)
+    f = CholeskyFactor(Kt, "cholmod")
+    views, plan = f._cholmod._supernodal, f._cholmod._fplan
+    every = np.arange(views[0].size - 1, dtype=np.int32)
+    K.super_assemble(
+        views[:5], every, plan["aptr"], plan["src"], plan["dest"], f._cholmod._x, plan["tslot"], None, None
+    )
+    r, c, v = _lower_entries(views)
+    n, perm = Kt.shape[0], views[5]
+    A = sp.csc_matrix((v, (r, c)), shape=(n, n))
+    assert abs(A - sp.tril(Kt[perm][:, perm])).max() == 0.0
+    iperm = np.empty(n, np.int32)
+    iperm[perm] = np.arange(n, dtype=np.int32)
+    far = sp.tril(Kt + sp.csc_matrix(([1.0], ([n - 1], [0])), shape=(n, n))).tocsc()  # a new entry
+    sup, pi, px, rows = views[:4]
+    with pytest.raises(ValueError, match="no place"):
+        K.super_dest(sup, pi, px, rows, iperm, far.indptr.astype(np.int32), far.indices.astype(np.int32))
+
+
+@needs_native
+@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.parametrize("where", [0, "last"])
+def test_compiled_factor_stops_at_the_pivot_cholmod_stops_at(where):
+    """A matrix made indefinite at one diagonal entry (of a leaf's column, or of the root's): the
+    compiled factorization raises NotPositiveDefiniteError at the column where ``cholmod_factorize``
+    stops (``L->minor``), and the factor works again after a refactor with the SPD matrix."""
+    Kt = _grid_laplacian(8)
+    f = CholeskyFactor(Kt, "cholmod")
+    perm = f._cholmod._supernodal[5]
+    n = Kt.shape[0]
+    i = int(perm[0 if where == 0 else n - 1])
+    bad = (Kt - sp.csc_matrix(([50.0], ([i], [i])), shape=(n, n))).tocsc()
+    with pytest.raises(linalg.NotPositiveDefiniteError, match=r"column (\d+)") as err:
+        f.refactor(bad)
+    col = int(err.value.args[0].split("column ")[1].rstrip(")"))
+    assert col == _cholmod_factorize(f) < n
+    f.refactor(Kt)
+    B = np.ones((n, 1))
+    assert np.linalg.norm(Kt @ f.solve(B) - B) < 1e-10 * np.linalg.norm(B)
+
+
 def _two_components_and_an_isolated_vertex():
     Vh, Fh = icosphere(2)
     Ve, Fe = icosphere(1, (0.2, 0.2, 0.2))
@@ -316,7 +424,21 @@ def test_kernels_check_their_arguments():
         K.solve(np.arange(3, dtype=np.int32), np.arange(2, dtype=np.int32), np.ones(2), np.ones((3, 2)).T)
     one = np.array([0, 2], np.int32)  # one supernode of two columns
     with pytest.raises(ValueError, match="supernode is out of range"):
-        K.super_sweep(one, one, np.array([0, 4], np.int32), one, np.ones(4), np.array([1], np.int32), np.ones((2, 1)), False)
+        K.super_sweep(
+            one,
+            one,
+            np.array([0, 4], np.int32),
+            one,
+            np.ones(4),
+            np.array([1], np.int32),
+            np.ones((2, 1)),
+            False,
+        )
+    fac = (one, one, np.array([0, 4], np.int32), one, np.ones(4))
+    with pytest.raises(ValueError, match="supernode is out of range"):
+        K.super_panel(fac, 1, None)
+    with pytest.raises(ValueError, match="too short"):
+        K.super_panel((one, one, np.array([0, 4], np.int32), one, np.ones(3)), 0, None)
 
 
 def test_without_a_compiler_the_numpy_path_runs(tmp_path, monkeypatch, rng):

@@ -87,6 +87,9 @@ _POOL = None
 #: from 24 columns it is as fast on a loaded machine and faster on a quiet one, from 48 1.2–2.2×
 #: faster; the 701k-face transfer's chunks are 7 poses, 21 columns (docs/performance-solver.md).
 _SUPER_MIN_COLUMNS, _SUPER_MIN_STORED = 18, 4_000_000
+#: The compiled factorization (:func:`_super_factor`) splits the update of a top supernode with more
+#: rows than this below its diagonal block into two column ranges, computed at once on two threads.
+_FACTOR_SPLIT_ROWS = 64
 
 
 class _Sparse(ctypes.Structure):
@@ -163,6 +166,7 @@ def _load_cholmod():
     lib.cholmod_factorize.argtypes = [vp, vp, vp]
     lib.cholmod_solve2.argtypes = [ctypes.c_int, vp, vp, vp, dp, vp, dp, dp, vp]
     lib.cholmod_free_factor.argtypes = [dp, vp]
+    lib.cholmod_change_factor.argtypes = [ctypes.c_int] * 5 + [vp, vp]
     lib.cholmod_free_dense.argtypes = [dp, vp]
     lib.cholmod_start.argtypes = lib.cholmod_finish.argtypes = [vp]
     return lib
@@ -172,6 +176,37 @@ try:  # pragma: no cover - which branch runs depends on the machine
     _CHOLMOD = _load_cholmod()
 except ImportError:  # pragma: no cover
     _CHOLMOD = None
+
+_BLAS = None
+
+
+def _blas_table():
+    """The addresses of ``dgemm``, ``dsyrk``, ``dtrsm`` and ``dpotrf`` (Fortran) for the compiled
+    factorization's large dense steps: those of the OpenBLAS in cvxopt's wheel, built single-threaded
+    (so that each of :func:`_super_factor`'s two threads has a core) with its work buffers handed out
+    under a mutex (two threads may call it at once); None if it does not load (the kernel's own loops
+    then run every step; cvxopt's ATLAS ran these steps slower than those, docs/performance-solver.md)."""
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = False
+        try:
+            import cvxopt
+
+            libdir = Path(cvxopt.__file__).resolve().parent.parent / "cvxopt.libs"
+            for path in sorted(libdir.glob("libopenblas*.so*")):
+                try:
+                    lib = ctypes.CDLL(str(path))
+                    names = ("dgemm_", "dsyrk_", "dtrsm_", "dpotrf_")
+                    _BLAS = (ctypes.c_void_p * 4)(
+                        *[ctypes.cast(getattr(lib, f), ctypes.c_void_p).value for f in names]
+                    )
+                    break
+                except (OSError, AttributeError):  # pragma: no cover - the wheel ships it
+                    continue
+        except ImportError:  # pragma: no cover - the cholmod backend needs cvxopt anyway
+            pass
+    return _BLAS or None
+
 
 #: Backends this module knows.
 BACKENDS = ("cholespy", "cholmod", "igl", "scipy")
@@ -230,12 +265,15 @@ def _factor_array(L: int, off: int, count: int, dtype) -> np.ndarray:
     return np.frombuffer((ctype * count).from_address(addr), dtype)
 
 
-def _sweep_plan(sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float = 0.5) -> tuple:
+def _sweep_plan(
+    sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float = 0.5, weight: np.ndarray | None = None
+) -> tuple:
     """How :func:`_super_solve` shares the supernodes of a factor between two threads.
 
     The supernodes (CHOLMOD's postorder: a child before its parent, the parent of s the supernode
     of s's first row below its diagonal block) form a tree; a sweep of one subtree touches only its
-    own rows and its ancestors'. The heaviest subtree (by entries of L) is split, its root put in
+    own rows and its ancestors'. The heaviest subtree (by entries of L, or by ``weight`` per
+    supernode) is split, its root put in
     the top set T, until none weighs more than ``top`` of the whole; the subtrees left are dealt
     to two groups, heaviest first to the lighter group. Returns ``(T, G0, G1, trows, fwd_rows)``:
     the supernodes of each set in the order of the factor (int32), the rows of T's columns, and the
@@ -249,7 +287,7 @@ def _sweep_plan(sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float = 
     below = nr > nc
     parent = np.full(ns, -1, np.int64)
     parent[below] = col_sn[rows[pi[:-1][below].astype(np.int64) + nc[below]]]
-    weight = (nc * nr - nc * (nc - 1) // 2).tolist()
+    weight = (nc * nr - nc * (nc - 1) // 2 if weight is None else np.asarray(weight)).tolist()
     sub, first, par = list(weight), list(range(ns)), parent.tolist()
     children: list = [[] for _ in range(ns)]
     postorder = True
@@ -333,6 +371,90 @@ def _super_solve(kern, views: tuple, plan: tuple, B: np.ndarray, both: bool) -> 
     return W
 
 
+def _factor_plan(kern, views: tuple, Ap: np.ndarray, Ai: np.ndarray) -> dict:
+    """What :func:`_super_factor` needs for a supernodal factor (``views`` of
+    :meth:`_CholmodFactor._supernodal_views`) of K (lower triangle ``Ap``, ``Ai``), made once per
+    analysis: where K's entries go (:func:`_native._super_dest`), the supernodes shared between two
+    groups of subtrees and a top set as for the solve (:func:`_sweep_plan`, weighed by the
+    factorization's multiply-adds, ``nc²(nr − nc) + nc³/3 + nc(nr − nc)²`` per supernode, a top set
+    up to 0.3 of them), the top blocks' places in the groups' update buffers, the split point of
+    each top update (the column that halves its lower triangle), and the work arrays of two threads.
+    Raises ValueError if K's entries do not fit the structure."""
+    sup, pi, px, rows, _, perm = views
+    n = sup[-1]
+    iperm = np.empty(n, np.int32)
+    iperm[perm] = np.arange(n, dtype=np.int32)
+    aptr, src, dest = kern.super_dest(sup, pi, px, rows, iperm, Ap, Ai)
+    nc, nr = np.diff(sup).astype(np.float64), np.diff(pi).astype(np.float64)
+    m = nr - nc
+    T, G0, G1 = _sweep_plan(sup, pi, rows, 0.3, nc * nc * m + nc**3 / 3 + nc * m * m)[:3]
+    tslot = np.full(sup.size - 1, -1, np.int64)
+    sizes = (nc[T] * nr[T]).astype(np.int64)
+    tslot[T] = np.cumsum(sizes) - sizes
+    mmax = int(m.max()) if m.size else 0
+    return {
+        "aptr": aptr, "src": src, "dest": dest, "T": T, "G0": G0, "G1": G1, "tslot": tslot, "m_max": mmax,
+        "cut": {int(t): int(m[t] * (1 - 0.5**0.5)) for t in T if m[t] > _FACTOR_SPLIT_ROWS},
+        # the work arrays of the two threads, kept (faulted in once): update buffers, W, rel
+        "U": [np.zeros(int(sizes.sum())) for _ in range(2)],
+        "W": [np.empty(max(1, mmax * mmax)) for _ in range(2)],
+        "rel": [np.empty(max(1, mmax), np.int32) for _ in range(2)],
+    }  # fmt: skip
+
+
+def _super_factor(kern, views: tuple, plan: dict, ax: np.ndarray, both: bool) -> int:
+    """The numeric factorization ``P K Pᵀ = L Lᵀ`` into CHOLMOD's supernodal L (``views``; its
+    symbolic analysis), K's lower values ``ax``, by the compiled kernels on a :func:`_factor_plan`.
+
+    Each supernode's block is assembled from K, minus the updates ``L2 L2ᵀ`` of its descendants
+    (right-looking), then factored: ``L11 L11ᵀ = A11``, ``L2 = A21 L11⁻ᵀ``. The two groups of
+    subtrees each update their own blocks and gather their updates of the top set apart (``U_0``,
+    ``U_1``); the top blocks are then ``(K + U_0) + U_1``, factored in order, the update of each
+    large one in two column ranges. With ``both`` the groups, and the two ranges, run at once on two
+    threads, else one after the other: the same operations either way, so the same bits. Returns 0,
+    1 + the column of a pivot that is not positive, or −1 (the structure is not this K's).
+    """
+    fac = views[:5]
+    blas = _blas_table()
+    m, tslot, T, U, W, rel = (plan[key] for key in ("m_max", "tslot", "T", "U", "W", "rel"))
+    for u in U:
+        u.fill(0.0)
+    assembly = (plan["aptr"], plan["src"], plan["dest"], ax, tslot)
+
+    def group(g):
+        order = plan["G0" if g == 0 else "G1"]
+        return kern.super_factor(fac, order, *assembly, U[g], W[g], rel[g], blas)
+
+    def at_once(f, a, b):
+        if not both:
+            return f(*a), f(*b)
+        fut = _kernels.pool().submit(f, *b)
+        try:
+            first = f(*a)
+        finally:
+            second = fut.result()
+        return first, second
+
+    for err in at_once(group, (0,), (1,)):
+        if err:
+            return err
+    kern.super_assemble(fac, T, *assembly, U[0], U[1])
+    for t in T.tolist():
+        err = kern.super_panel(fac, t, blas)
+        if err:
+            return err
+        c = plan["cut"].get(t)
+        if c is None:
+            errs = (kern.super_update(fac, t, 0, m, W[0], rel[0], blas),)
+        else:
+            errs = at_once(
+                kern.super_update, (fac, t, 0, c, W[0], rel[0], blas), (fac, t, c, m, W[1], rel[1], blas)
+            )
+        if any(errs):
+            return -1
+    return 0
+
+
 def _solve_pool():
     """The thread that solves the second half of the columns of a split solve (started on first use)."""
     global _POOL
@@ -371,7 +493,8 @@ class _CholmodFactor:
 
     CHOLMOD's symbolic analysis picks the kind (``Common->supernodal = CHOLMOD_AUTO``: supernodal
     when the flops per nonzero of L reach ``supernodal_switch``, 40), and it is redone only when
-    the pattern of K changes. :meth:`solve` hands the right-hand sides to the compiled kernels
+    the pattern of K changes. A supernodal factor's numeric factorization is the compiled kernels'
+    (:func:`_super_factor`, on two threads) where they are, else ``cholmod_factorize``'s. :meth:`solve` hands the right-hand sides to the compiled kernels
     where they are, else to ``cholmod_solve2`` (a supernodal factor: one pass over each supernode
     with dense kernels on the whole block of columns; a simplicial one: four columns at a time). A
     large block is split into two halves solved at once, one on the calling thread and one on the
@@ -388,6 +511,7 @@ class _CholmodFactor:
         self._simplicial = None
         self._supernodal = None
         self._plan = None
+        self._fplan = None
         if len(self._slots) > 1:
             _solve_pool().submit(int)  # the solve thread starts now, not in the first solve
 
@@ -410,7 +534,7 @@ class _CholmodFactor:
             self._x[:] = K.data[self._low]
         else:
             self._pattern = (K.indptr.copy(), K.indices.copy())
-            self._plan = None
+            self._plan = self._fplan = None
             self._low = low
             self._p = np.r_[0, np.cumsum(np.bincount(cols[low], minlength=n))].astype(np.int32)
             self._i = np.ascontiguousarray(K.indices[low], dtype=np.int32)
@@ -426,14 +550,45 @@ class _CholmodFactor:
                 raise MemoryError("CHOLMOD's symbolic analysis failed (out of memory)")
         self.n = n
         self._simplicial = self._supernodal = None
-        ok = _CHOLMOD.cholmod_factorize(ctypes.byref(self._A), self._L, self._common)
-        minor = ctypes.c_size_t.from_address(self._L.value + _OFF_MINOR).value
+        if self._compiled_factor():
+            ok, minor = True, ctypes.c_size_t.from_address(self._L.value + _OFF_MINOR).value
+        else:
+            ok = _CHOLMOD.cholmod_factorize(ctypes.byref(self._A), self._L, self._common)
+            minor = ctypes.c_size_t.from_address(self._L.value + _OFF_MINOR).value
         if minor < n:
             raise NotPositiveDefiniteError(f"system matrix is not positive definite (column {minor})")
         if not ok:
             raise MemoryError("CHOLMOD's numeric factorization failed (out of memory)")
         self._simplicial = self._simplicial_copy()
         self._supernodal = self._supernodal_views()
+
+    def _compiled_factor(self) -> bool:
+        """Factor a supernodal analysis by the compiled kernels (:func:`_super_factor`) where they
+        are; False where ``cholmod_factorize`` is to factor instead (a simplicial analysis, no
+        kernels, or a structure the kernels do not fit: it then overwrites whatever was written).
+        L's values are allocated by ``cholmod_change_factor`` on the first factorization of an
+        analysis; a pivot that is not positive is left in ``L->minor`` as ``cholmod_factorize``
+        leaves it."""
+        L = self._L.value
+        kern = _native.kernels() if self._fplan is not False else None
+        if kern is None or not ctypes.c_int.from_address(L + _OFF_IS_SUPER).value:
+            return False
+        if not ctypes.c_void_p.from_address(L + _OFF_X).value:
+            if not _CHOLMOD.cholmod_change_factor(_CHOLMOD_REAL, 1, 1, 1, 1, self._L, self._common):
+                raise MemoryError("CHOLMOD could not allocate the factor (out of memory)")
+        views = self._supernodal_views()
+        if self._fplan is None:
+            try:
+                self._fplan = _factor_plan(kern, views, self._p, self._i)
+            except ValueError:  # pragma: no cover - CHOLMOD's structures always fit
+                self._fplan = False
+                return False
+        err = _super_factor(kern, views, self._fplan, self._x, _kernels.usable_cpus() > 1)
+        if err < 0:  # pragma: no cover - as above
+            self._fplan = False
+            return False
+        ctypes.c_size_t.from_address(L + _OFF_MINOR).value = err - 1 if err else self.n
+        return True
 
     def _simplicial_copy(self):
         """``(Lp, Li, Lx, perm)`` of a simplicial LLᵀ factor for the compiled solve: L packed as CSC
