@@ -6,15 +6,21 @@ Each run is a fresh process that sets up the horse→camel transfer (bundled dat
 then transfers the 48-frame gallop three times in a row (``DeformationTransfer.transfer``). The parts
 of a transfer are timed by wrapping them: the stacking of the source poses (``_stacked``: the
 vertices and fourth-vertex offsets), the whole right-hand side (``_prepare``: the stacking, the sparse
-product and the robust check), the back-substitution (the factor's ``solve``) and the scatter,
-placement and output (``_finish``), each as wall clock and as CPU time of the calling thread. Variants,
-each in its own processes:
+product and the robust check), the back-substitution (the factor's ``solve`` or ``solve_ordered``)
+and the scatter, placement and output (``_finish``), each as wall clock and as CPU time of the calling
+thread (summed over the chunks, which run on two threads), and the process's minor page faults per
+batch (first touch of fresh memory). Variants, each in its own processes:
 
 * ``cold``: the set-up's warm-up (:func:`deftransfer._kernels.warm_up`: the allocator's mmap
   threshold raised, the thread pool started) switched off;
 * ``plain``: the library as it is, nothing else before the first batch;
 * ``warm-solve``: as ``plain``, and one solve of zeros with a chunk's number of columns first (the
-  back-substitution's workspace allocated and faulted in).
+  back-substitution's workspace allocated and faulted in);
+* ``tables``: as ``plain``, and the two tables that a batch builds on first use built first (the
+  robust check's ring of neighbour faces, ``AᵀW`` on the free rows: the gallop has poses with
+  faces the robust check flags);
+* ``touched``: as ``tables``, and 24 MiB allocated, written and freed on each thread of the
+  transfer's chunks (their allocator arenas grown and faulted in).
 
 Writes ``first_batch.json`` and ``first_batch.md`` (medians over ``--runs`` processes).
 """
@@ -24,23 +30,29 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from _report import write_report
+
 PARTS = ("_stacked", "_prepare", "solve", "_finish")
+_LOG_LOCK = threading.Lock()
 
 
-def _wrap(obj, name, log):
+def _wrap(obj, name, log, key=None):
     fn = getattr(obj, name)
 
     def timed(*a, **k):
         w, c = time.perf_counter(), time.thread_time()
         out = fn(*a, **k)
-        log.setdefault(name, []).append((time.perf_counter() - w, time.thread_time() - c))
+        with _LOG_LOCK:  # the chunks run on two threads
+            log.setdefault(key or name, []).append((time.perf_counter() - w, time.thread_time() - c))
         return out
 
     setattr(obj, name, timed)
@@ -61,19 +73,38 @@ def worker(backend: str, variant: str) -> dict:
     fac = dt._factor_for(np.zeros(0, np.int64)).fac
     if variant == "warm-solve":
         fac.solve(np.zeros((fac.n, 3 * transfer._PIPELINE_POSES)))
+    if variant in ("tables", "touched"):
+        f = dt._factor_for(np.zeros(0, np.int64))
+        dt._robust.nb()
+        (f.native.AtW if f.native is not None else f.AtW)()
+    if variant == "touched":
+        pool = _kernels.span_pool()
+        meet = threading.Barrier(pool._max_workers)  # one task per thread
+
+        def touch(_):
+            meet.wait()
+            np.ones(3 << 20)  # 24 MiB written and freed: this thread's arena grows, faulted in
+
+        list(pool.map(touch, range(pool._max_workers)))
     log: dict = {}
     for name in ("_stacked", "_prepare", "_finish"):
         _wrap(dt, name, log)
-    _wrap(fac, "solve", log)
+    for name in ("solve", "solve_ordered"):
+        _wrap(fac, name, log, "solve")
     batches = []
     for _ in range(3):
         n_before = {k: len(v) for k, v in log.items()}
         w, cpu = time.perf_counter(), time.process_time()
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         dt.transfer(X)
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
         parts = {k: np.sum(v[n_before.get(k, 0) :], axis=0).tolist() for k, v in log.items()}
         batches.append(
-            {"wall_s": time.perf_counter() - w, "cpu_s": time.process_time() - cpu, "parts": parts}
-        )
+            {
+                "wall_s": time.perf_counter() - w, "cpu_s": time.process_time() - cpu, "faults": faults,
+                "parts": parts,
+            }
+        )  # fmt: skip
     return {"backend": backend, "variant": variant, "import_s": t_import, "batches": batches}
 
 
@@ -86,14 +117,17 @@ def _run(backend, variant) -> dict:
 
 
 def _markdown(rows, n_poses=48) -> str:
-    out = ["| backend | variant | batch | per pose ms | CPU per pose ms | " + " | ".join(PARTS) + " |"]
-    out.append("|" + "---|" * (5 + len(PARTS)))
+    head = "| backend | variant | batch | per pose ms | CPU per pose ms | page faults | "
+    out = [head + " | ".join(PARTS) + " |", "|" + "---|" * (6 + len(PARTS))]
     for r in rows:
         for i, b in enumerate(r["batches"]):
-            parts = " | ".join(f"{1e3 * b['parts'][p][0]:.1f} ({1e3 * b['parts'][p][1]:.1f})" for p in PARTS)
+            parts = " | ".join(
+                f"{1e3 * b['parts'][p][0]:.1f} ({1e3 * b['parts'][p][1]:.1f})" if p in b["parts"] else "–"
+                for p in PARTS
+            )
             out.append(
                 f"| {r['backend']} | {r['variant']} | {i + 1} | {1e3 * b['wall_s'] / n_poses:.3f} | "
-                f"{1e3 * b['cpu_s'] / n_poses:.3f} | {parts} |"
+                f"{1e3 * b['cpu_s'] / n_poses:.3f} | {b['faults']:.0f} | {parts} |"
             )
     out.append("")
     out.append("Parts: whole batch, ms wall (CPU of the calling thread); medians over the runs.")
@@ -111,6 +145,7 @@ def _median_rows(runs: list[dict]) -> dict:
             {
                 "wall_s": float(np.median([b["wall_s"] for b in bs])),
                 "cpu_s": float(np.median([b["cpu_s"] for b in bs])),
+                "faults": float(np.median([b["faults"] for b in bs])),
                 "parts": parts,
             }
         )
@@ -130,17 +165,15 @@ def main(argv=None) -> int:
     if a.runs < 1:
         print(f"error: --runs should be at least 1, got {a.runs}")
         return 2
-    variants = ("cold", "plain", "warm-solve")
+    variants = ("cold", "plain", "warm-solve", "tables", "touched")
     configs = [(b, v) for b in a.backends.split(",") for v in variants]
     raw: dict = {}
     for _ in range(a.runs):  # interleaved: every configuration once per round
         for cfg in configs:
             raw.setdefault(cfg, []).append(_run(*cfg))
     rows = [_median_rows(raw[cfg]) for cfg in configs]
-    a.out.mkdir(parents=True, exist_ok=True)
     doc = {"loadavg_at_start": os.getloadavg(), "runs": a.runs, "rows": rows}
-    (a.out / "first_batch.json").write_text(json.dumps(doc, indent=1))
-    (a.out / "first_batch.md").write_text(_markdown(rows))
+    write_report(a.out, "first_batch", _markdown(rows), doc)
     print(_markdown(rows))
     return 0
 
