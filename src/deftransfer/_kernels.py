@@ -13,6 +13,7 @@ matrix the sparse products and the back-substitution work on is a free reshape, 
 from __future__ import annotations
 
 import os
+import threading
 
 import numpy as np
 
@@ -37,6 +38,8 @@ _MMAP_MAX = 32 * 2**20 - 2**16
 _POOL = None
 _SPAN_POOL = None
 _WARMED = False
+_CHUNKS_WARMED = 0  # bytes each chunk thread has written and freed so far
+_OUTPUT_WARMED = 0  # bytes of the calling thread's arena faulted in so far
 
 
 def pool():
@@ -88,6 +91,50 @@ def warm_up() -> None:
     _WARMED = True
     np.empty(_MMAP_MAX // 8)  # mmapped, never touched, freed at once: the threshold rises
     list(pool().map(int, range(pool()._max_workers)))
+
+
+def warm_chunk_threads(nbytes: int) -> None:
+    """In the background, each thread of :func:`span_pool` writes and frees a block of ``nbytes``
+    (at most just under the mmap threshold that :func:`warm_up` raises, which must have run): the
+    allocator arena of that thread grows and its pages are faulted in, so that the work arrays of
+    the first batch's chunks there reuse them, as those of later batches do. Returns at once (a
+    set-up goes on meanwhile on the calling thread); done again only for a larger block."""
+    global _CHUNKS_WARMED
+    nbytes = min(int(nbytes), _MMAP_MAX - 2**20)
+    if nbytes <= _CHUNKS_WARMED:
+        return
+    _CHUNKS_WARMED = nbytes
+    threads = span_pool()._max_workers
+    meet = threading.Barrier(threads, timeout=5.0)  # one block per thread, not two on one
+
+    def touch():
+        try:
+            meet.wait()
+        except threading.BrokenBarrierError:  # pragma: no cover - a thread of the pool is busy
+            pass
+        np.ones(nbytes // 8)
+
+    for _ in range(threads):
+        span_pool().submit(touch)
+
+
+def warm_output(nbytes: int) -> None:
+    """A block of ``nbytes`` (capped as in :func:`warm_chunk_threads`) allocated from the calling
+    thread's arena, where a batch's output array comes from, and written and freed on a thread of
+    :func:`span_pool` in the background (after the blocks of :func:`warm_chunk_threads`): its pages
+    are faulted in for the first batch's output. Returns at once; done again only for a larger
+    block."""
+    global _OUTPUT_WARMED
+    nbytes = min(int(nbytes), _MMAP_MAX - 2**20)
+    if nbytes <= _OUTPUT_WARMED:
+        return
+    _OUTPUT_WARMED = nbytes
+    block = [np.empty(nbytes // 8)]  # not touched here
+
+    def touch():
+        block.pop().fill(1.0)  # the last reference: freed there, back to this thread's arena
+
+    span_pool().submit(touch)
 
 
 def vertex_major(X: np.ndarray) -> np.ndarray:

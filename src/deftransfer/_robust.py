@@ -105,8 +105,9 @@ _SCALE_SAMPLE = 512
 
 
 class LazyRings:
-    """:func:`ring_neighbours` of (F, n), computed on the first call and kept: only a pose with a
-    candidate face needs them, so a setup whose poses have none never builds them."""
+    """:func:`ring_neighbours` of (F, n), computed on the first call and kept (under a lock: the
+    transfer's set-up asks for it on a background thread, and the first pose with a candidate face
+    waits for it if it is not done)."""
 
     def __init__(self, F: np.ndarray, n: int):
         self._F, self._n, self._nb = F, n, None

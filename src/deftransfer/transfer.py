@@ -80,6 +80,8 @@ _FUSED_FINISH = True
 #: side, back-substitution, finish) on one of them (the solve's rate per column grows with the chunk:
 #: docs/performance.md).
 _NATIVE_POSES = 16
+#: The set-up faults in the pages of an output array of this many poses (the CLI's batch).
+_WARM_OUTPUT_POSES = 64
 
 
 @dataclass(frozen=True)
@@ -277,6 +279,21 @@ class _FreeRows:
 
 
 # -- setup, step by step ---------------------------------------------------------------------------
+def _warm_first_batch(V_src, F_src, V_tgt, F_tgt, formulation: str) -> None:
+    """Let the first batch of the process cost what later ones do (docs/performance-solver.md,
+    "What the first batch pays for"): the allocator's mmap threshold raised and the thread pool
+    started (:func:`_kernels.warm_up`), and, where the compiled kernels run whole chunks on threads,
+    each chunk thread's arena grown by about a chunk's work arrays (16 poses of the stacked source
+    and of the right-hand side, a quarter more for the rest) and the pages of an output array of
+    :data:`_WARM_OUTPUT_POSES` poses faulted in, in the background while the set-up goes on."""
+    kn.warm_up()
+    n = V_tgt.shape[0] + (F_tgt.shape[0] if formulation == "paper" else 0)  # about the unknowns
+    if n <= _PIPELINE_MAX_UNKNOWNS and _native.enabled():
+        rows = V_src.shape[0] + F_src.shape[0] + n
+        kn.warm_chunk_threads(10 * 3 * _NATIVE_POSES * rows)  # 8 bytes a double, a quarter more
+        kn.warm_output(8 * 3 * _WARM_OUTPUT_POSES * V_tgt.shape[0])
+
+
 def _usable_pairs(V_src, F_src, V_tgt, F_tgt, pairs):
     """The unique pairs whose triangles are both non-degenerate, sorted: ``(P, deg_s, deg_t,
     n_dropped)`` with the degenerate-face masks of both meshes."""
@@ -824,6 +841,7 @@ class DeformationTransfer:
         given = as_index_pairs(pairs, F_src.shape[0], F_tgt.shape[0], "pairs", ("source face", "target face"))
         self.V_src, self.F_src, self.V_tgt, self.F_tgt = V_src, F_src, V_tgt, F_tgt
         self._F64 = np.array(F_src, dtype=np.int64)  # writable: the compiled kernels' one type
+        _warm_first_batch(V_src, F_src, V_tgt, F_tgt, formulation)
         self.formulation, self.weighting = formulation, weighting
         n_t = V_tgt.shape[0]
         P, deg_s, deg_t, n_dropped = _usable_pairs(V_src, F_src, V_tgt, F_tgt, given)
@@ -845,13 +863,14 @@ class DeformationTransfer:
         self._anchors = _anchors(self._label, system.unknowns)
         self._backend_request, self._factors, self._system = backend, OrderedDict(), system
         self._robust = _robust_setup(V_src, F_src, deg_s, Vinv_src, robust_params) if robust else None
+        if self._robust is not None:
+            kn.pool().submit(self._robust.nb)  # the ring table, built beside the rest of the set-up
         self._stabilize = _check_stabilize(stabilize, V_src.shape[0])
         self._rigid = _rigid_setup(V_src, F_src, Vinv_src, self.pairs, rigid_faces)
         #: Per pose of the last :meth:`transfer` call: source gradients replaced as implausible.
         self.last_replaced = np.zeros(0, np.int64)
         t1 = time.perf_counter()
         base = self._factor_for(self._held)  # the factor of a plain transfer, now
-        kn.warm_up()  # the first batch of the process costs what later ones do (docs/performance.md)
         _native.load()  # built once per machine, then loaded from the cache (docs/performance.md)
         self._system = replace(system, free=base.free_rows)
         self.report = self._make_report(given, extra, deg_s, deg_t, n_dropped, base, t0, t1)
