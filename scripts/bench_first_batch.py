@@ -11,16 +11,15 @@ and the scatter, placement and output (``_finish``), each as wall clock and as C
 thread (summed over the chunks, which run on two threads), and the process's minor page faults per
 batch (first touch of fresh memory). Variants, each in its own processes:
 
-* ``cold``: the set-up's warm-up (:func:`deftransfer._kernels.warm_up`: the allocator's mmap
-  threshold raised, the thread pool started) switched off;
+* ``cold``: the set-up's warm-up switched off (:func:`deftransfer._kernels.warm_up`: the allocator's
+  mmap threshold raised, the thread pool started; :func:`deftransfer._kernels.warm_chunk_threads`:
+  the chunk threads' arenas grown and faulted in; the ring table is still built beside the set-up);
 * ``plain``: the library as it is, nothing else before the first batch;
 * ``warm-solve``: as ``plain``, and one solve of zeros with a chunk's number of columns first (the
   back-substitution's workspace allocated and faulted in);
-* ``tables``: as ``plain``, and the two tables that a batch builds on first use built first (the
-  robust check's ring of neighbour faces, ``AᵀW`` on the free rows: the gallop has poses with
-  faces the robust check flags);
-* ``touched``: as ``tables``, and 24 MiB allocated, written and freed on each thread of the
-  transfer's chunks (their allocator arenas grown and faulted in).
+* ``tables``: as ``plain``, and the tables that a batch builds on first use built first, on the
+  calling thread (the robust check's ring of neighbour faces, which the set-up has started in the
+  background, and ``AᵀW`` on the free rows: the gallop has poses with faces the check flags).
 
 Writes ``first_batch.json`` and ``first_batch.md`` (medians over ``--runs`` processes).
 """
@@ -69,23 +68,15 @@ def worker(backend: str, variant: str) -> dict:
     t_import = time.perf_counter() - t0
     if variant == "cold":
         _kernels._WARMED = True  # as if done already: warm_up returns at once
+        _kernels._CHUNKS_WARMED = 1 << 62  # and so does warm_chunk_threads
     dt = DeformationTransfer(h.V, h.F, c.V, c.F, datasets.triangle_pairs_horse_camel(), backend=backend)
     fac = dt._factor_for(np.zeros(0, np.int64)).fac
     if variant == "warm-solve":
         fac.solve(np.zeros((fac.n, 3 * transfer._PIPELINE_POSES)))
-    if variant in ("tables", "touched"):
+    if variant == "tables":
         f = dt._factor_for(np.zeros(0, np.int64))
         dt._robust.nb()
         (f.native.AtW if f.native is not None else f.AtW)()
-    if variant == "touched":
-        pool = _kernels.span_pool()
-        meet = threading.Barrier(pool._max_workers)  # one task per thread
-
-        def touch(_):
-            meet.wait()
-            np.ones(3 << 20)  # 24 MiB written and freed: this thread's arena grows, faulted in
-
-        list(pool.map(touch, range(pool._max_workers)))
     log: dict = {}
     for name in ("_stacked", "_prepare", "_finish"):
         _wrap(dt, name, log)
@@ -165,7 +156,7 @@ def main(argv=None) -> int:
     if a.runs < 1:
         print(f"error: --runs should be at least 1, got {a.runs}")
         return 2
-    variants = ("cold", "plain", "warm-solve", "tables", "touched")
+    variants = ("cold", "plain", "warm-solve", "tables")
     configs = [(b, v) for b in a.backends.split(",") for v in variants]
     raw: dict = {}
     for _ in range(a.runs):  # interleaved: every configuration once per round
