@@ -326,6 +326,21 @@ def test_compiled_factor_stops_at_the_pivot_cholmod_stops_at(where):
     assert np.linalg.norm(Kt @ f.solve(B) - B) < 1e-10 * np.linalg.norm(B)
 
 
+@needs_native
+@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.parametrize("where", [0, "middle", "last"])
+def test_compiled_factor_refuses_a_nan(where):
+    """A NaN on the diagonal (of a leaf's column, a middle one, the root's) is a pivot that is not
+    positive somewhere at or after its column: NotPositiveDefiniteError, not a factor of NaNs."""
+    Kt = _grid_laplacian(12)
+    n = Kt.shape[0]
+    f = CholeskyFactor(Kt, "cholmod")
+    i = int(f._cholmod._supernodal[5][{0: 0, "middle": n // 2, "last": n - 1}[where]])
+    bad = (Kt + sp.csc_matrix(([np.nan], ([i], [i])), shape=(n, n))).tocsc()
+    with pytest.raises(linalg.NotPositiveDefiniteError):
+        CholeskyFactor(bad, "cholmod")
+
+
 def _two_components_and_an_isolated_vertex():
     Vh, Fh = icosphere(2)
     Ve, Fe = icosphere(1, (0.2, 0.2, 0.2))

@@ -384,6 +384,8 @@ int64_t dt_super_panel(const int32_t *super, const int32_t *pi, const int32_t *p
         const double one = 1.0;
         ((dpotrf_f)blas[3])("L", &n_, L, &ld, &info, 1);
         if (info != 0) return k1 + (info > 0 ? info : 1);
+        for (int64_t j = 0; j < nc; j++) /* dpotrf lets a NaN through: its pivots are checked */
+            if (!(L[j * nr + j] > 0.0)) return k1 + j + 1;
         if (m > 0) ((dtrsm_f)blas[2])("R", "L", "T", "N", &m_, &n_, &one, L, &ld, L + nc, &ld, 1, 1, 1, 1);
         return 0;
     }

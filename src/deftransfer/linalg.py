@@ -494,8 +494,9 @@ class _CholmodFactor:
     CHOLMOD's symbolic analysis picks the kind (``Common->supernodal = CHOLMOD_AUTO``: supernodal
     when the flops per nonzero of L reach ``supernodal_switch``, 40), and it is redone only when
     the pattern of K changes. A supernodal factor's numeric factorization is the compiled kernels'
-    (:func:`_super_factor`, on two threads) where they are, else ``cholmod_factorize``'s. :meth:`solve` hands the right-hand sides to the compiled kernels
-    where they are, else to ``cholmod_solve2`` (a supernodal factor: one pass over each supernode
+    (:func:`_super_factor`, on two threads) where they are, else ``cholmod_factorize``'s.
+    :meth:`solve` hands the right-hand sides to the compiled kernels where they are, else to
+    ``cholmod_solve2`` (a supernodal factor: one pass over each supernode
     with dense kernels on the whole block of columns; a simplicial one: four columns at a time). A
     large block is split into two halves solved at once, one on the calling thread and one on the
     module's solve thread, each with its own ``cholmod_common`` and workspace (the factor is only
