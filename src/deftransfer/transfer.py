@@ -284,13 +284,15 @@ def _warm_first_batch(V_src, F_src, V_tgt, F_tgt, formulation: str) -> None:
     "What the first batch pays for"): the allocator's mmap threshold raised and the thread pool
     started (:func:`_kernels.warm_up`), and, where the compiled kernels run whole chunks on threads,
     each chunk thread's arena grown by about a chunk's work arrays (16 poses of the stacked source
-    and of the right-hand side, a quarter more for the rest) and the pages of an output array of
+    and of the right-hand side, a quarter more for the rest; with one usable CPU the chunks run on
+    the calling thread, and this is skipped) and the pages of an output array of
     :data:`_WARM_OUTPUT_POSES` poses faulted in, in the background while the set-up goes on."""
     kn.warm_up()
     n = V_tgt.shape[0] + (F_tgt.shape[0] if formulation == "paper" else 0)  # about the unknowns
     if n <= _PIPELINE_MAX_UNKNOWNS and _native.enabled():
-        rows = V_src.shape[0] + F_src.shape[0] + n
-        kn.warm_chunk_threads(10 * 3 * _NATIVE_POSES * rows)  # 8 bytes a double, a quarter more
+        if kn.span_pool()._max_workers > 1:  # else the chunks run on the calling thread
+            rows = V_src.shape[0] + F_src.shape[0] + n
+            kn.warm_chunk_threads(10 * 3 * _NATIVE_POSES * rows)  # 8 bytes a double, a quarter more
         kn.warm_output(8 * 3 * _WARM_OUTPUT_POSES * V_tgt.shape[0])
 
 
