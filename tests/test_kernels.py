@@ -241,18 +241,20 @@ def test_coordinate_major_offsets_bit_identical_to_vertex_major(rng, monkeypatch
 
 
 def test_chunk_threads_are_warmed_once_each_and_only_for_a_larger_block(monkeypatch):
-    """``warm_chunk_threads``: one block per thread of the chunk pool (the barrier makes the pool
-    start all of its threads), the block capped below the mmap threshold, nothing submitted again
-    for a block no larger than one done (a shut-down pool would refuse it)."""
+    """``warm_chunk_threads``: one block per thread of the chunk pool (two threads give their
+    idents, though one idle thread was there to take both), the block capped below the mmap
+    threshold, nothing submitted again for a block no larger than one done (a shut-down pool would
+    refuse it)."""
     from concurrent.futures import ThreadPoolExecutor
 
     pool = ThreadPoolExecutor(max_workers=2)
     monkeypatch.setattr(kn, "_SPAN_POOL", pool)
     monkeypatch.setattr(kn, "_CHUNKS_WARMED", 0)
-    kn.warm_chunk_threads(1 << 20)
+    pool.submit(int).result()  # one thread started and idle: it could take both blocks but for the barrier
+    done = kn.warm_chunk_threads(1 << 20)
+    assert len({f.result() for f in done}) == 2 and kn._CHUNKS_WARMED == 1 << 20
     pool.shutdown(wait=True)
-    assert len(pool._threads) == 2 and kn._CHUNKS_WARMED == 1 << 20
-    kn.warm_chunk_threads(1 << 19)  # smaller: nothing to do (a submit would raise RuntimeError)
+    assert kn.warm_chunk_threads(1 << 19) == []  # smaller: nothing submitted (it would raise)
     with pytest.raises(RuntimeError):
         kn.warm_chunk_threads(1 << 21)
     monkeypatch.setattr(kn, "_SPAN_POOL", ThreadPoolExecutor(max_workers=1))

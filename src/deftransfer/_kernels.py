@@ -93,16 +93,17 @@ def warm_up() -> None:
     list(pool().map(int, range(pool()._max_workers)))
 
 
-def warm_chunk_threads(nbytes: int) -> None:
+def warm_chunk_threads(nbytes: int) -> list:
     """In the background, each thread of :func:`span_pool` writes and frees a block of ``nbytes``
     (at most just under the mmap threshold that :func:`warm_up` raises, which must have run): the
     allocator arena of that thread grows and its pages are faulted in, so that the work arrays of
     the first batch's chunks there reuse them, as those of later batches do. Returns at once (a
-    set-up goes on meanwhile on the calling thread); done again only for a larger block."""
+    set-up goes on meanwhile on the calling thread) the futures of the blocks (each gives its
+    thread's ident), none if a block at least as large was done already."""
     global _CHUNKS_WARMED
     nbytes = min(int(nbytes), _MMAP_MAX - 2**20)
     if nbytes <= _CHUNKS_WARMED:
-        return
+        return []
     _CHUNKS_WARMED = nbytes
     threads = span_pool()._max_workers
     meet = threading.Barrier(threads, timeout=5.0)  # one block per thread, not two on one
@@ -113,9 +114,9 @@ def warm_chunk_threads(nbytes: int) -> None:
         except threading.BrokenBarrierError:  # pragma: no cover - a thread of the pool is busy
             pass
         np.ones(nbytes // 8)
+        return threading.get_ident()
 
-    for _ in range(threads):
-        span_pool().submit(touch)
+    return [span_pool().submit(touch) for _ in range(threads)]
 
 
 def warm_output(nbytes: int) -> None:
