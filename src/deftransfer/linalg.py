@@ -265,29 +265,23 @@ def _factor_array(L: int, off: int, count: int, dtype) -> np.ndarray:
     return np.frombuffer((ctype * count).from_address(addr), dtype)
 
 
-def _sweep_plan(
-    sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float = 0.5, weight: np.ndarray | None = None
-) -> tuple:
-    """How :func:`_super_solve` shares the supernodes of a factor between two threads.
+def _tree_split(sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float, weight) -> tuple:
+    """The supernodes of a factor shared between two threads: ``(T, G0, G1)``, int32, each in the
+    order of the factor.
 
     The supernodes (CHOLMOD's postorder: a child before its parent, the parent of s the supernode
-    of s's first row below its diagonal block) form a tree; a sweep of one subtree touches only its
-    own rows and its ancestors'. The heaviest subtree (by entries of L, or by ``weight`` per
-    supernode) is split, its root put in
-    the top set T, until none weighs more than ``top`` of the whole; the subtrees left are dealt
-    to two groups, heaviest first to the lighter group. Returns ``(T, G0, G1, trows, fwd_rows)``:
-    the supernodes of each set in the order of the factor (int32), the rows of T's columns, and the
-    row indices with those of a group's supernodes that fall in T moved to the rows
-    ``n + g·|trows| + slot`` beyond the factor's (so that a group's forward sweep gathers its
-    updates of T apart from the other group's).
+    of s's first row below its diagonal block) form a tree; a sweep or a factorization of one
+    subtree touches only its own rows and its ancestors'. The heaviest subtree (by ``weight`` per
+    supernode) is split, its root put in the top set T, until none weighs more than ``top`` of the
+    whole; the subtrees left are dealt to two groups, heaviest first to the lighter group.
     """
-    ns, n = sup.size - 1, int(sup[-1])
+    ns = sup.size - 1
     nc, nr = np.diff(sup).astype(np.int64), np.diff(pi).astype(np.int64)
     col_sn = np.repeat(np.arange(ns), nc)
     below = nr > nc
     parent = np.full(ns, -1, np.int64)
     parent[below] = col_sn[rows[pi[:-1][below].astype(np.int64) + nc[below]]]
-    weight = (nc * nr - nc * (nc - 1) // 2 if weight is None else np.asarray(weight)).tolist()
+    weight = np.asarray(weight).tolist()
     sub, first, par = list(weight), list(range(ns)), parent.tolist()
     children: list = [[] for _ in range(ns)]
     postorder = True
@@ -314,7 +308,26 @@ def _sweep_plan(
         g = int(load[1] < load[0])
         load[g] -= w
         group[first[s_] : s_ + 1] = g
-    T = np.sort(np.asarray(T, np.int64))
+    i32 = np.int32
+    return (
+        np.sort(np.asarray(T, i32)),
+        np.flatnonzero(group == 0).astype(i32),
+        np.flatnonzero(group == 1).astype(i32),
+    )
+
+
+def _sweep_plan(sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float = 0.5) -> tuple:
+    """How :func:`_super_solve` shares the supernodes of a factor between two threads: the
+    :func:`_tree_split` by entries of L, and the rows it moves. Returns ``(T, G0, G1, trows,
+    fwd_rows)``: the supernodes of each set, the rows of T's columns, and the row indices with those
+    of a group's supernodes that fall in T moved to the rows ``n + g·|trows| + slot`` beyond the
+    factor's (so that a group's forward sweep gathers its updates of T apart from the other
+    group's)."""
+    n = int(sup[-1])
+    nc, nr = np.diff(sup).astype(np.int64), np.diff(pi).astype(np.int64)
+    T, G0, G1 = _tree_split(sup, pi, rows, top, nc * nr - nc * (nc - 1) // 2)
+    group = np.full(sup.size - 1, -1, np.int64)
+    group[G0], group[G1] = 0, 1
     trows = np.concatenate([np.arange(sup[t], sup[t + 1]) for t in T]) if T.size else np.zeros(0, np.int64)
     slot = np.full(n, -1, np.int64)
     slot[trows] = np.arange(trows.size)
@@ -322,11 +335,20 @@ def _sweep_plan(
     fwd = rows.astype(np.int64)
     moved = (g_entry >= 0) & (slot[fwd] >= 0)
     fwd[moved] = n + g_entry[moved] * trows.size + slot[fwd[moved]]
-    i32 = np.int32
-    return (
-        T.astype(i32), np.flatnonzero(group == 0).astype(i32), np.flatnonzero(group == 1).astype(i32),
-        trows, fwd.astype(i32),
-    )  # fmt: skip
+    return T, G0, G1, trows, fwd.astype(np.int32)
+
+
+def _both(f, a: tuple, b: tuple, at_once: bool) -> tuple:
+    """``(f(*a), f(*b))``: b on a thread of :func:`_kernels.pool` while a runs here when
+    ``at_once``, else one after the other (the results the same either way)."""
+    if not at_once:
+        return f(*a), f(*b)
+    fut = _kernels.pool().submit(f, *b)
+    try:
+        first = f(*a)
+    finally:
+        second = fut.result()
+    return first, second
 
 
 def _super_solve(kern, views: tuple, plan: tuple, B: np.ndarray, both: bool) -> np.ndarray:
@@ -352,15 +374,7 @@ def _super_solve(kern, views: tuple, plan: tuple, B: np.ndarray, both: bool) -> 
         kern.super_sweep(sup, pi, px, idx, x, order, W, back)
 
     def groups(idx, back):
-        if both and G0.size and G1.size:
-            fut = _kernels.pool().submit(sweep, G1, idx, back)
-            try:
-                sweep(G0, idx, back)
-            finally:
-                fut.result()
-        else:
-            sweep(G0, idx, back)
-            sweep(G1, idx, back)
+        _both(sweep, (G0, idx, back), (G1, idx, back), both and G0.size and G1.size)
 
     groups(fwd, False)
     W[trows] += W[n : n + t]
@@ -375,7 +389,7 @@ def _factor_plan(kern, views: tuple, Ap: np.ndarray, Ai: np.ndarray) -> dict:
     """What :func:`_super_factor` needs for a supernodal factor (``views`` of
     :meth:`_CholmodFactor._supernodal_views`) of K (lower triangle ``Ap``, ``Ai``), made once per
     analysis: where K's entries go (:func:`_native._super_dest`), the supernodes shared between two
-    groups of subtrees and a top set as for the solve (:func:`_sweep_plan`, weighed by the
+    groups of subtrees and a top set as for the solve (:func:`_tree_split`, weighed by the
     factorization's multiply-adds, ``nc²(nr − nc) + nc³/3 + nc(nr − nc)²`` per supernode, a top set
     up to 0.3 of them), the top blocks' places in the groups' update buffers, the split point of
     each top update (the column that halves its lower triangle), and the work arrays of two threads.
@@ -387,7 +401,7 @@ def _factor_plan(kern, views: tuple, Ap: np.ndarray, Ai: np.ndarray) -> dict:
     aptr, src, dest = kern.super_dest(sup, pi, px, rows, iperm, Ap, Ai)
     nc, nr = np.diff(sup).astype(np.float64), np.diff(pi).astype(np.float64)
     m = nr - nc
-    T, G0, G1 = _sweep_plan(sup, pi, rows, 0.3, nc * nc * m + nc**3 / 3 + nc * m * m)[:3]
+    T, G0, G1 = _tree_split(sup, pi, rows, 0.3, nc * nc * m + nc**3 / 3 + nc * m * m)
     tslot = np.full(sup.size - 1, -1, np.int64)
     sizes = (nc[T] * nr[T]).astype(np.int64)
     tslot[T] = np.cumsum(sizes) - sizes
@@ -425,17 +439,7 @@ def _super_factor(kern, views: tuple, plan: dict, ax: np.ndarray, both: bool) ->
         order = plan["G0" if g == 0 else "G1"]
         return kern.super_factor(fac, order, *assembly, U[g], W[g], rel[g], blas)
 
-    def at_once(f, a, b):
-        if not both:
-            return f(*a), f(*b)
-        fut = _kernels.pool().submit(f, *b)
-        try:
-            first = f(*a)
-        finally:
-            second = fut.result()
-        return first, second
-
-    for err in at_once(group, (0,), (1,)):
+    for err in _both(group, (0,), (1,), both):
         if err:
             return err
     kern.super_assemble(fac, T, *assembly, U[0], U[1])
@@ -447,8 +451,11 @@ def _super_factor(kern, views: tuple, plan: dict, ax: np.ndarray, both: bool) ->
         if c is None:
             errs = (kern.super_update(fac, t, 0, m, W[0], rel[0], blas),)
         else:
-            errs = at_once(
-                kern.super_update, (fac, t, 0, c, W[0], rel[0], blas), (fac, t, c, m, W[1], rel[1], blas)
+            errs = _both(
+                kern.super_update,
+                (fac, t, 0, c, W[0], rel[0], blas),
+                (fac, t, c, m, W[1], rel[1], blas),
+                both,
             )
         if any(errs):
             return -1
@@ -551,11 +558,10 @@ class _CholmodFactor:
                 raise MemoryError("CHOLMOD's symbolic analysis failed (out of memory)")
         self.n = n
         self._simplicial = self._supernodal = None
-        if self._compiled_factor():
-            ok, minor = True, ctypes.c_size_t.from_address(self._L.value + _OFF_MINOR).value
-        else:
-            ok = _CHOLMOD.cholmod_factorize(ctypes.byref(self._A), self._L, self._common)
-            minor = ctypes.c_size_t.from_address(self._L.value + _OFF_MINOR).value
+        ok = self._compiled_factor() or _CHOLMOD.cholmod_factorize(
+            ctypes.byref(self._A), self._L, self._common
+        )
+        minor = ctypes.c_size_t.from_address(self._L.value + _OFF_MINOR).value
         if minor < n:
             raise NotPositiveDefiniteError(f"system matrix is not positive definite (column {minor})")
         if not ok:
