@@ -236,27 +236,25 @@ def _super_sweep(lib, sup, pi, px, sidx, Lx, order, Y, back: bool) -> None:
     in CHOLMOD's layout (int32 ``super``, ``pi``, ``px`` of nsuper + 1 entries, row indices
     ``sidx``, values ``Lx``): forward ``L y = b`` in that order, or back ``Lᵀ z = y`` from its
     last; rows on the factor's ordering (and any rows beyond n that ``sidx`` names)."""
-    n, ns = Y.shape[0], sup.size - 1
-    if ns < 0 or pi.size != ns + 1 or px.size != ns + 1 or (ns and sup[ns] > n):
+    args = _factor_args(sup, pi, px, sidx, Lx, "super_sweep", order)
+    if sup.size > 1 and sup[-1] > Y.shape[0]:
         raise ValueError("super_sweep: the factor and the block do not agree")
-    if ns and (sidx.size < pi[ns] or Lx.size < px[ns]):
-        raise ValueError("super_sweep: the factor's arrays are too short")
-    if order.size and (order.min() < 0 or order.max() >= ns):
-        raise ValueError("super_sweep: a supernode is out of range")
     lib.dt_super_sweep(
-        _c(sup, _I4, "super"), _c(pi, _I4, "pi"), _c(px, _I4, "px"), _c(sidx, _I4, "sidx"),
-        _c(Lx, _F8, "Lx"), _c(order, _I4, "order"), order.size, _c(Y, _F8, "Y"), Y.shape[1], int(back),
-    )  # fmt: skip
+        *args, _c(Lx, _F8, "Lx"), _c(order, _I4, "order"), order.size, _c(Y, _F8, "Y"), Y.shape[1], int(back)
+    )
 
 
-def _factor_args(sup, pi, px, sidx, Lx, name: str) -> list:
-    """The addresses of a supernodal factor's index arrays (CHOLMOD's layout, as for super_sweep),
-    checked against each other and against the values Lx (unless None)."""
+def _factor_args(sup, pi, px, sidx, Lx, name: str, order=None) -> list:
+    """The addresses of a supernodal factor's index arrays (CHOLMOD's layout: int32 ``super``,
+    ``pi``, ``px`` of nsuper + 1 entries, row indices ``sidx``), checked against each other, against
+    the values Lx (unless None) and against a list of supernodes ``order`` (unless None)."""
     ns = sup.size - 1
     if ns < 0 or pi.size != ns + 1 or px.size != ns + 1:
         raise ValueError(f"{name}: the factor's arrays do not agree")
     if ns and (sidx.size < pi[ns] or (Lx is not None and Lx.size < px[ns])):
         raise ValueError(f"{name}: the factor's arrays are too short")
+    if order is not None and order.size and (order.min() < 0 or order.max() >= ns):
+        raise ValueError(f"{name}: a supernode is out of range")
     return [_c(sup, _I4, "super"), _c(pi, _I4, "pi"), _c(px, _I4, "px"), _c(sidx, _I4, "sidx")]
 
 
@@ -288,11 +286,10 @@ def _super_factor(lib, fac, order, aptr, src, dest, ax, tslot, U, W, rel, blas) 
     updates subtracted (of the supernodes with ``tslot ≥ 0``, into ``U``); W and rel the work arrays
     (at least the largest m² doubles and m ints, m a supernode's rows below its block). Returns 0,
     1 + the column of a pivot that is not positive, or -1 (the structure is not this K's)."""
-    sup = fac[0]
-    args = _factor_args(*fac, "super_factor")
-    ns = sup.size - 1
-    if order.size and (order.min() < 0 or order.max() >= ns) or aptr.size != ns + 1 or tslot.size != ns:
-        raise ValueError("super_factor: a supernode is out of range")
+    args = _factor_args(*fac, "super_factor", order)
+    ns = fac[0].size - 1
+    if aptr.size != ns + 1 or tslot.size != ns:
+        raise ValueError("super_factor: the assembly's arrays do not agree")
     if src.size != dest.size or (src.size and src.max() >= ax.size):
         raise ValueError("super_factor: the assembly's arrays do not agree")
     return lib.dt_super_factor(
@@ -305,12 +302,11 @@ def _super_factor(lib, fac, order, aptr, src, dest, ax, tslot, U, W, rel, blas) 
 def _super_assemble(lib, fac, order, aptr, src, dest, ax, tslot, U0, U1) -> None:
     """:func:`dt_super_assemble`: the blocks of the supernodes ``order`` zeroed, K's values put in, and
     for those with ``tslot ≥ 0`` the groups' updates added, ``(K + U0) + U1`` (unless U0 is None)."""
-    sup = fac[0]
     if (U0 is None) != (U1 is None):
         raise ValueError("super_assemble: give both update buffers or neither")
-    args = _factor_args(*fac, "super_assemble")
-    if order.size and (order.min() < 0 or order.max() >= sup.size - 1) or tslot.size != sup.size - 1:
-        raise ValueError("super_assemble: a supernode is out of range")
+    args = _factor_args(*fac, "super_assemble", order)
+    if aptr.size != fac[0].size or tslot.size != fac[0].size - 1:
+        raise ValueError("super_assemble: the assembly's arrays do not agree")
     lib.dt_super_assemble(
         *args[:3], _c(fac[4], _F8, "Lx"), _c(order, _I4, "order"), order.size, _c(aptr, np.int64, "aptr"),
         _c(src, np.int64, "src"), _c(dest, np.int64, "dest"), _c(ax, _F8, "ax"),
