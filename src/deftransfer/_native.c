@@ -7,9 +7,9 @@
  *
  * Compiled with -ffp-contract=off: no fused multiply-adds, so that stack, spmm and finish give the
  * same bits as the numpy operations they replace (same operations, same order); only the
- * back-substitutions (simplicial and supernodal), which replace CHOLMOD's and agree with it to
- * round-off, fuse them, written out as fma() (MSUB) so that every loop of them rounds alike however
- * the compiler vectorises it.
+ * back-substitutions (simplicial and supernodal) and the supernodal factorization, which replace
+ * CHOLMOD's and agree with it to round-off, fuse them, written out as fma() (MSUB, MADD) so that
+ * every loop of them rounds alike however the compiler vectorises it.
  */
 #include <math.h>
 #include <stdint.h>
