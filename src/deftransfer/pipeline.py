@@ -33,6 +33,7 @@ from . import geometry as geo
 from ._checks import as_index_pairs, as_mesh, check_coordinate_range, check_pose_scale
 from .errors import InputError
 from .io._atomic import check_destination, name_max
+from .io.regions import read_index_file, read_scalar_file
 from .transfer import DeformationTransfer
 
 if TYPE_CHECKING:
@@ -840,87 +841,6 @@ def _check_stats_path(stats_path, out_dir: Path, outputs: Sequence[Path], read: 
         raise InputError(
             f"cannot write {stats_path}: it is also an input ({read[real]}); choose another name"
         )
-
-
-def _read_number_lines(path: Path, what: str) -> np.ndarray:
-    """The whitespace-separated numbers of a text file (``#`` starts a comment), as strings."""
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"cannot read {what} file {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: {what} file is not text (expected numbers, one or more a line)") from None
-    words = []
-    for line_no, line in enumerate(text.splitlines(), 1):
-        words += [(line_no, w) for w in line.split("#", 1)[0].split()]
-    if not words:
-        raise InputError(f"{path}: {what} file holds no numbers")
-    return words
-
-
-def _load_npy(path: Path, what: str) -> np.ndarray:
-    try:
-        a = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot read {what} file as .npy ({exc})") from None
-    if not isinstance(a, np.ndarray) or a.ndim != 1 or a.size == 0:
-        raise InputError(
-            f"{path}: {what} should be a non-empty 1-D array, got shape {getattr(a, 'shape', '?')}"
-        )
-    return a
-
-
-def read_index_file(path, n: int, what: str = "index") -> np.ndarray:
-    """Vertex indices from a hand-written or exported list: ``.txt`` (whitespace separated, ``#``
-    comments) or ``.npy`` (1-D integers). Checked against ``n`` vertices; sorted, unique (k,) int64.
-
-    Raises
-    ------
-    InputError
-        Unreadable file, a word that is not an integer (with its line), an index out of range.
-    """
-    path = Path(path)
-    if path.suffix.lower() == ".npy":
-        a = _load_npy(path, what)
-        if not np.issubdtype(a.dtype, np.integer):
-            raise InputError(f"{path}: {what} file should hold integers, got dtype {a.dtype}")
-        idx = a.astype(np.int64)
-    else:
-        words = _read_number_lines(path, what)
-        idx = np.empty(len(words), np.int64)
-        for k, (line_no, w) in enumerate(words):
-            try:
-                idx[k] = int(w)
-            except ValueError:
-                raise InputError(f"{path}, line {line_no}: {w!r} is not a vertex index") from None
-    out = (idx < 0) | (idx >= n)
-    if out.any():
-        raise InputError(f"{path}: vertex index {int(idx[out][0])} out of range: the target has {n} vertices")
-    return np.unique(idx)
-
-
-def read_scalar_file(path, n: int, what: str = "weight") -> np.ndarray:
-    """One number per vertex (or per face): ``.txt`` (whitespace separated, ``#`` comments) or
-    ``.npy`` (1-D, no pickles). Returns (len,) float64; the length is checked by the caller."""
-    path = Path(path)
-    if path.suffix.lower() == ".npy":
-        a = _load_npy(path, what)
-        if not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
-            raise InputError(f"{path}: {what} file should hold numbers, got dtype {a.dtype}")
-        w = a.astype(np.float64)
-    else:
-        words = _read_number_lines(path, what)
-        w = np.empty(len(words))
-        for k, (line_no, word) in enumerate(words):
-            try:
-                w[k] = float(word)
-            except ValueError:
-                raise InputError(f"{path}, line {line_no}: {word!r} is not a number") from None
-    if w.size != n:
-        raise InputError(f"{path}: {w.size} {what}s, but the target has {n} vertices (one a vertex)")
-    if not np.all(np.isfinite(w)) or np.any(w <= 0):
-        raise InputError(f"{path}: {what}s should be finite and > 0 (hold a region at rest with --rest-mask)")
-    return w
 
 
 def _region_options(

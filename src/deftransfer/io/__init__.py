@@ -24,6 +24,7 @@ One module per file format, and private modules for what the formats share:
 ``poses``                  pose sequences (:func:`read_poses`) and pattern expansion (:func:`expand_pose_args`)
 ``corrfile``               the correspondence .npz format (:func:`save_correspondence`, ...)
 ``pairs``                  triangle pairs as text (:func:`read_triangle_pairs`)
+``regions``                per-vertex region files: index lists and weights (:func:`read_index_file`, ...)
 ``jsonfile``               :func:`write_json`
 ``npzseq``                 one-file pose sequences as a numpy archive (float64)
 ``usd``                    USD layers: sequences as time-sampled meshes, UsdSkel blendshape sets (``pxr``, lazily)
@@ -79,6 +80,7 @@ from .corrfile import (
 )
 from .jsonfile import write_json
 from .pairs import read_triangle_pairs
+from .regions import read_index_file, read_scalar_file
 from .poses import expand_pose_args, read_poses
 from .sequences import (
     SEQUENCE_EXTENSIONS,
@@ -109,6 +111,8 @@ __all__ = [
     "load_correspondence",
     "check_mesh_matches",
     "read_triangle_pairs",
+    "read_index_file",
+    "read_scalar_file",
     "write_json",
     "SEQUENCE_EXTENSIONS",
     "SET_EXTENSIONS",
