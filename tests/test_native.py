@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+import deftransfer._assembly as asm
 import deftransfer._kernels as kn
 import deftransfer._native as nat
+import deftransfer._terms as terms
 import deftransfer.transfer as tr
 from _meshes import bend, icosphere
 from deftransfer import linalg
@@ -87,8 +89,8 @@ def test_spmm_bit_identical_to_scipy(rng):
     ref[nz] += np.repeat(b0[nz], T, axis=1)
     assert np.array_equal(R, ref)
     none = np.zeros(0, np.int64)
-    ja = tr._NativeArrays(Bp, Bi, M.data, b0, none, None, M, M, None)
-    assert np.array_equal(tr._rhs(XE.reshape(500, 3, T), M, b0, ja), ref)
+    ja = asm.NativeArrays(Bp, Bi, M.data, b0, none, None, M, M, None)
+    assert np.array_equal(asm.rhs(XE.reshape(500, 3, T), M, b0, ja), ref)
 
 
 @needs_native
@@ -368,8 +370,8 @@ def test_finish_bit_identical_to_numpy(case, rng, monkeypatch):
     f = dt._factor_for(idx)
     assert f.native is not None and f.native.perm is not None  # the solution on the factor's rows
     XE = dt._stacked(X)
-    Rn = tr._rhs(XE, f.B, f.b0, f.native)  # compiled, on the factor's rows
-    R = tr._rhs(XE, f.B, f.b0)  # scipy, on the free rows
+    Rn = asm.rhs(XE, f.B, f.b0, f.native)  # compiled, on the factor's rows
+    R = asm.rhs(XE, f.B, f.b0)  # scipy, on the free rows
     if idx.size:
         Rn -= f.native.Kfc @ pos
         R -= f.Kfc @ pos
@@ -393,7 +395,7 @@ def test_finish_refuses_non_finite(rng):
     dt = DeformationTransfer(V, F, V, F, _identity_pairs(F))
     f = dt._factor_for(dt._held)
     XE = dt._stacked(V[None])
-    Y = f.fac.solve_ordered(tr._rhs(XE, f.B, f.b0, f.native))
+    Y = f.fac.solve_ordered(asm.rhs(XE, f.B, f.b0, f.native))
     Y[2, 1] = np.inf
     with pytest.raises(FloatingPointError, match="non-finite"):
         dt._finish(f, np.zeros(0, np.int64), np.empty((1, V.shape[0], 3)), (0, 1), (XE, None), Y)
@@ -496,10 +498,10 @@ def test_area_ratio_of_the_stacking_is_the_robust_checks(rng):
     E = XE[V.shape[0] :]
     assert A is not None and np.array_equal(A, np.einsum("fct,fct->tf", E, E) / dt._robust.da0)
     f = dt._factor_for(dt._held)
-    R0 = tr._rhs(XE, f.B, f.b0, f.native)
+    R0 = asm.rhs(XE, f.B, f.b0, f.native)
     R1 = R0.copy()
-    n0 = tr._robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R0)
-    n1 = tr._robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R1, ratio=A)
+    n0 = terms.robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R0)
+    n1 = terms.robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R1, ratio=A)
     assert n0[1] > 0 and np.array_equal(n0, n1) and np.array_equal(R0, R1)
 
 

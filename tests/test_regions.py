@@ -124,7 +124,7 @@ def test_all_ones_weights_equal_the_unweighted_transfer():
     P = identity_pairs(Fs)
     base = DeformationTransfer(Vs, Fs, Vs, Fs, P).transfer(X)
     for w in (np.ones(Fs.shape[0]), np.ones(Vs.shape[0])):
-        Y = DeformationTransfer(Vs, Fs, Vs, Fs, P, face_weights=w).transfer(X)
+        Y = DeformationTransfer(Vs, Fs, Vs, Fs, P, weights=w).transfer(X)
         assert np.abs(Y - base).max() < 1e-12
 
 
@@ -133,8 +133,8 @@ def test_weights_change_the_balance_and_per_vertex_weights_average_onto_faces():
     X = bend(V, 0.4)
     P = identity_pairs(F)
     w = np.where(V[:, 0] > 0, 10.0, 1.0)
-    a = DeformationTransfer(V, F, V, F, P, face_weights=w).transfer(X)
-    b = DeformationTransfer(V, F, V, F, P, face_weights=w[F].mean(axis=1)).transfer(X)
+    a = DeformationTransfer(V, F, V, F, P, weights=w).transfer(X)
+    b = DeformationTransfer(V, F, V, F, P, weights=w[F].mean(axis=1)).transfer(X)
     assert np.abs(a - b).max() < 1e-12
 
 
@@ -142,7 +142,7 @@ def test_rest_mask_displacement_is_exactly_zero():
     V, F = icosphere(3)
     P = identity_pairs(F)
     mask = np.flatnonzero(V[:, 0] > 0.5)
-    dt = DeformationTransfer(V, F, V, F, P, rest_vertices=mask)
+    dt = DeformationTransfer(V, F, V, F, P, rest_mask=mask)
     Y = dt.transfer(np.stack([bend(V, 0.4), bend(V, -0.3)]))
     assert np.abs(Y[:, mask] - V[mask]).max() == 0.0
     assert (
@@ -156,10 +156,12 @@ def test_rest_mask_displacement_is_exactly_zero():
     [
         ({"unmatched": "nearest"}, "unmatched should be one of"),
         ({"region_depth": -1.0}, "region_depth should be"),
-        ({"face_weights": np.ones(7)}, "face_weights should have shape"),
-        ({"face_weights": "zeros"}, "face_weights should be numbers"),
-        ({"rest_vertices": [0, 10**6]}, "rest_vertices: index 1000000 out of range"),
-        ({"rest_vertices": [[0, 1]]}, "rest_vertices should be a 1-D integer array"),
+        ({"weights": np.ones(7)}, "regions.weights should have shape"),
+        ({"weights": np.array(["zeros"])}, "weights should be a 1-D array or a file name"),
+        ({"rest_mask": [0, 10**6]}, "regions.rest_mask: index 1000000 out of range"),
+        ({"rest_mask": [[0, 1]]}, "rest_mask should be a 1-D array or a file name"),
+        ({"rest_mask": [0.5, 1.0]}, "rest_mask should hold vertex indices"),
+        ({"shape_weights": [1.0]}, "unknown option.*shape_weights.*Regions has"),
     ],
 )
 def test_bad_region_options_are_refused(kwargs, match):
@@ -172,7 +174,7 @@ def test_zero_or_negative_weights_are_refused():
     V, F = icosphere(1)
     for w in (np.zeros(F.shape[0]), -np.ones(F.shape[0]), np.full(F.shape[0], np.nan)):
         with pytest.raises(InputError, match="finite and > 0"):
-            DeformationTransfer(V, F, V, F, identity_pairs(F), face_weights=w)
+            DeformationTransfer(V, F, V, F, identity_pairs(F), weights=w)
 
 
 def test_border_band_is_empty_on_the_horse_and_rings_a_cut_sphere():
@@ -247,7 +249,7 @@ def test_stabilize_removes_the_source_rigid_motion(rng):
         got = geo.translation_free_errors(dt.transfer(moved), dt.transfer(bend(V, 0.3)))
         assert got.max() < 1e-10  # the same pose, moved rigidly, gives the same result
     assert geo.translation_free_errors(plain, bend(V, 0.3)).max() < 1e-10
-    for bad, match in (("some", "stabilize should be 'all'"), ([0, 1], "at least 3 vertices")):
+    for bad, match in (("some", "stabilize is a file .*read_regions"), ([0, 1], "at least 3 vertices")):
         with pytest.raises(InputError, match=match):
             DeformationTransfer(V, F, V, F, P, stabilize=bad)
 
@@ -267,11 +269,11 @@ def test_rigid_part_moves_rigidly():
     part = np.flatnonzero(V[:, 0] > 0.4)
     X = bend(V, 0.6)
     free = DeformationTransfer(V, F, V, F, P).transfer(X)
-    dt = DeformationTransfer(V, F, V, F, P, rigid_parts=[part])
+    dt = DeformationTransfer(V, F, V, F, P, rigid_masks=[part])
     Y = dt.transfer(np.stack([X, bend(V, -0.4)]))
     assert _procrustes_residual(free[part], V[part]) > 1e-2  # the bend deforms it without the mask
     for y in Y:
         assert _procrustes_residual(y[part], V[part]) < 2e-5  # with it: rigid (3e-6 measured, weight 1e4)
     assert np.abs(dt.transfer(V) - V).max() < 1e-10  # the rest pose stays the rest pose
-    with pytest.raises(InputError, match="rigid part 0: no target triangle"):
-        DeformationTransfer(V, F, V, F, P, rigid_parts=[[0]])
+    with pytest.raises(InputError, match=r"rigid_masks\[0\]: no target triangle"):
+        DeformationTransfer(V, F, V, F, P, rigid_masks=[[0]])

@@ -164,7 +164,7 @@ def test_unmatched_target_faces_are_filled(rng):
     assert dt.report.n_filled_faces == int((~keep).sum())
     assert np.abs(dt.transfer(V) - V).max() < 1e-10
     with pytest.raises(InputError, match="lie on no matched triangle"):
-        DeformationTransfer(V, F, V, F, identity_pairs(F)[:10], fill_unmatched=False)
+        DeformationTransfer(V, F, V, F, identity_pairs(F)[:10], unmatched="none")
 
 
 def test_degenerate_target_faces_left_out_and_output_finite():
@@ -303,7 +303,7 @@ def test_unmatched_set_depths_equal_the_whole_graph_search():
     from scipy.sparse.csgraph import connected_components, dijkstra
 
     from deftransfer import datasets
-    from deftransfer.transfer import _set_depths
+    from deftransfer._assembly import _set_depths
 
     c = datasets.load_camel()
     V, F = c.V, c.F
@@ -365,7 +365,7 @@ def test_placement_operators_are_the_plain_centroid_means(rng, two_parts):
         Vt, Ft = np.r_[Vt, Vt + 3.0], np.r_[Ft, Ft + Vt.shape[0]]
         P = np.r_[P, P + [0, Ft.shape[0] // 2]]
     dt = DeformationTransfer(Vs, Fs, Vt, Ft, P)
-    pl, pairs, label = dt._placement, dt.pairs, dt._label
+    pl, pairs, label = dt._layout.placement, dt.pairs, dt._label
     real = pairs[pairs[:, 0] < Fs.shape[0]]
     glob = np.zeros(Vs.shape[0])
     for s, _ in real:

@@ -297,7 +297,7 @@ def test_backend_refusals(monkeypatch):
     V, F = icosphere(0)
     P = np.c_[np.arange(len(F)), np.arange(len(F))]
     with pytest.raises(
-        InputError, match=r"backend should be one of \('cholespy', 'cholmod', 'igl', 'scipy'\), got 'mkl'"
+        InputError, match=r"backend should be one of None, 'cholmod', 'cholespy', 'igl', 'scipy', got 'mkl'"
     ):
         DeformationTransfer(V, F, V, F, P, backend="mkl")
     import deftransfer.linalg as la

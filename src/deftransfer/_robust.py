@@ -32,25 +32,12 @@ border 4.2 √A), so the rule never fires there.
 from __future__ import annotations
 
 import threading
-from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 
 from . import geometry as geo
-
-
-class RobustParams(NamedTuple):
-    """Thresholds of the detector (see the module notes)."""
-
-    tau: float = 10.0  # neighbour outlier ratio e_f
-    stretch: float = 20.0  # largest singular value of S_f
-    grow: float = 8.0  # a face whose double area grows by more than this is a candidate ...
-    shrink: float = 16.0  # ... and one whose double area shrinks by more than this
-    iters: int = 4  # peeling passes
-    odd: float = 4.0  # border patches: a face is odd if σ_max > odd or σ_min < 1/odd ...
-    rings: int = 3  # ... and its patch reaches within this many vertex rings of a long boundary loop
-    loop: float = 0.5  # a long loop: at least this times √(source area)
+from .options import RobustParams
 
 
 def border_band(V: np.ndarray, F: np.ndarray, p: RobustParams) -> np.ndarray:
