@@ -7,7 +7,7 @@ import os
 import time
 from pathlib import Path
 
-from deftransfer import batch as db
+from deftransfer.batch import work as dbw
 
 
 def write_jobs(path: Path, jobs) -> Path:
@@ -19,8 +19,8 @@ def write_jobs(path: Path, jobs) -> Path:
 def clear_worker_cache() -> None:
     """Empty this process's solver cache and factorization counts (the libraries of different tests
     have equal hashes)."""
-    db._SOLVERS.clear()
-    db._FACTORIZATIONS.clear()
+    dbw._SOLVERS.clear()
+    dbw._FACTORIZATIONS.clear()
 
 
 def wait_for_group_exit(pgid: int, timeout: float = 10.0) -> None:

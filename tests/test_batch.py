@@ -18,6 +18,9 @@ import pytest
 from _batchjobs import clear_worker_cache, wait_for_group_exit, write_jobs
 from _meshes import bend, icosphere
 from deftransfer import batch as db
+from deftransfer.batch import jobs as dbj
+from deftransfer.batch import plan as dbp
+from deftransfer.batch import work as dbw
 from deftransfer.cli import main
 from deftransfer.geometry import bounding_box_diagonal
 from deftransfer.io import read_mesh, save_correspondence, write_mesh
@@ -99,16 +102,16 @@ GOOD = {"correspondence": "wide.npz", "poses": "clips/clip-0/*.obj", "output": "
         ([{**GOOD, "output": db.SUMMARY_NAME}], r"is the name of the batch summary"),
         (
             [{**GOOD, "formulation": "magic"}],
-            r"'formulation' should be one of \['gradient', 'paper'\], got 'magic'",
+            r"formulation should be one of 'gradient', 'paper', got 'magic'",
         ),
-        ([{**GOOD, "format": "stl"}], r"'format' should be one of \['obj', 'ply', 'off'\]"),
+        ([{**GOOD, "format": "stl"}], r"format should be one of 'obj', 'ply', 'off'"),
         ([7], r"job 1 should be a mapping"),
     ],
 )
 def test_bad_jobs_are_refused_up_front(tmp_path, capsys, jobs, match):
     make_library(tmp_path, n_clips=2, n_frames=2)
     bad = write_jobs(tmp_path / "bad.json", jobs)
-    with pytest.raises(db.InputError, match=match):
+    with pytest.raises(dbj.InputError, match=match):
         db.read_jobs(bad, tmp_path / "out")
     assert main(["batch", str(bad), "-o", str(tmp_path / "out"), "--workers", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -129,7 +132,7 @@ def test_bad_jobs_are_refused_up_front(tmp_path, capsys, jobs, match):
 )
 def test_bad_jobs_files(tmp_path, name, text, match):
     (tmp_path / name).write_text(text)
-    with pytest.raises(db.InputError, match=match):
+    with pytest.raises(dbj.InputError, match=match):
         db.read_jobs(tmp_path / name, tmp_path / "out")
 
 
@@ -147,8 +150,8 @@ def test_jobs_file_size_is_bounded_and_paths_are_relative_to_it(tmp_path, monkey
         str(tmp_path / "out" / "w" / "f-001.ply"),
         str(tmp_path / "out" / "w" / "f-000.ply"),
     )
-    monkeypatch.setattr(db, "MAX_JOBS_BYTES", 20)
-    with pytest.raises(db.InputError, match=r"jobs.yaml is \d+ bytes; the limit is 20"):
+    monkeypatch.setattr(dbj, "MAX_JOBS_BYTES", 20)
+    with pytest.raises(dbj.InputError, match=r"jobs.yaml: the file is \d+ bytes, more than the 20 bytes"):
         db.read_jobs(yaml_jobs, tmp_path / "out")
 
 
@@ -158,7 +161,7 @@ def test_output_through_a_symlink_out_of_the_folder_is_refused(tmp_path):
     (tmp_path / "elsewhere").mkdir()
     (tmp_path / "out" / "link").symlink_to(tmp_path / "elsewhere")
     bad = write_jobs(jobs, [{**GOOD, "output": "link/w"}])
-    with pytest.raises(db.InputError, match=r"leads out of the output folder \(through a symlink\)"):
+    with pytest.raises(dbj.InputError, match=r"leads out of the output folder \(through a symlink\)"):
         db.read_jobs(bad, tmp_path / "out")
 
 
@@ -174,7 +177,7 @@ def test_serial_batch_equals_transfer_and_resumes(tmp_path, capsys):
     got = outputs(out)
     assert len(got) == 2 * 3 * 5
     # one factorization per correspondence although every job has 3 chunks
-    assert sorted(db._FACTORIZATIONS.values()) == [1, 1]
+    assert sorted(dbw._FACTORIZATIONS.values()) == [1, 1]
     s = summary(out)
     assert s["ok"] and s["totals"] == {"n_poses": 30, "written": 30, "skipped": 0, "failed": 0}
     for name in TARGETS:
@@ -225,7 +228,7 @@ def test_a_correspondence_changed_after_planning_is_refused(tmp_path):
     chunks, skipped = db.plan_chunks(planned)
     assert skipped == [0, 0] and [len(c.poses) for c in chunks] == [2, 2]
     (tmp_path / "wide.npz").write_bytes((tmp_path / "tall.npz").read_bytes())
-    res = db._run_chunk(next(c for c in chunks if c.correspondence.endswith("wide.npz")))
+    res = dbw.run_chunk(next(c for c in chunks if c.correspondence.endswith("wide.npz")))
     assert res["failed"] == 2 and "changed after the batch was planned" in res["errors"][0]
 
 
@@ -242,7 +245,7 @@ def test_stale_temporaries_of_dead_writers_are_removed(tmp_path):
     other = folder / f".notes.txt.{dead.stdout.strip()}-0-q.tmp"
     for p in (stale, live, other):
         p.write_text("half")
-    assert db._remove_stale_temporaries(planned) == 1
+    assert dbp._remove_stale_temporaries(planned) == 1
     assert not stale.exists() and live.exists() and other.exists()
 
 

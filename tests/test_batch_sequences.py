@@ -13,6 +13,9 @@ import pytest
 from _batchjobs import clear_worker_cache, wait_for_group_exit, write_jobs
 from deftransfer import batch as db
 from deftransfer import datasets
+from deftransfer.batch import jobs as dbj
+from deftransfer.batch import run as dbr
+from deftransfer.batch import work as dbw
 from deftransfer.cli import main
 from deftransfer.errors import InputError
 from deftransfer.geometry import bounding_box_diagonal
@@ -62,14 +65,14 @@ def test_a_task_reads_exactly_its_frames(lib, tmp_path):
         path = str(lib / name)
         full = load_sequence(path)[0]
         for start, stop in ((0, 1), (2, 5), (5, 6)):
-            assert np.array_equal(db._read_frames(path, start, stop, corr, None), full[start:stop])
-    assert np.array_equal(db._read_frames(str(tmp_path / "z.npz"), 1, 4, corr, None), X[1:4])
+            assert np.array_equal(dbw._read_frames(path, start, stop, corr, None), full[start:stop])
+    assert np.array_equal(dbw._read_frames(str(tmp_path / "z.npz"), 1, 4, corr, None), X[1:4])
     head = read_sequence_header(lib / "gallop.usdc")
     assert (head.n_frames, head.n_vertices, head.fps) == (N_FRAMES, len(h.V), 30.0)
     assert head.names[0] == "gallop-00" and np.array_equal(head.F, h.F)
     st = os.stat(lib / "gallop.npz")
-    with pytest.raises(db.InputError, match="changed after the batch was planned"):
-        db._read_frames(str(lib / "gallop.npz"), 0, 1, corr, (st.st_size + 1, st.st_mtime_ns))
+    with pytest.raises(dbj.InputError, match="changed after the batch was planned"):
+        dbw._read_frames(str(lib / "gallop.npz"), 0, 1, corr, (st.st_size + 1, st.st_mtime_ns))
 
 
 @pytest.mark.parametrize("ext", [".npz", ".usdc"])
@@ -123,7 +126,7 @@ def test_folder_and_sequence_in_one_file_out(lib, tmp_path):
     out = tmp_path / "out"
     res = db.run_batch(jobs, out, workers=0, chunk_size=4)
     n = N_FRAMES + 3
-    assert res.ok and res.totals()["written"] == 3 * n and sorted(db._FACTORIZATIONS.values()) == [1]
+    assert res.ok and res.totals()["written"] == 3 * n and sorted(dbw._FACTORIZATIONS.values()) == [1]
     names = [f"pose-{i}" for i in range(N_FRAMES, n)] + [f"gallop-{i:02d}" for i in range(N_FRAMES)]
     meshes = np.stack([read_mesh(out / "camel" / "poses" / f"{k}.ply")[0] for k in names])
     c = datasets.load_camel()
@@ -181,7 +184,7 @@ def test_an_interrupted_file_output_resumes_from_its_parts(lib, tmp_path, monkey
     def stop(job):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(db, "_assemble", stop)
+    monkeypatch.setattr(dbr, "_assemble", stop)
     with pytest.raises(KeyboardInterrupt):
         db.run_batch(jobs, out, workers=0, chunk_size=2)
     monkeypatch.undo()
@@ -194,7 +197,7 @@ def test_an_interrupted_file_output_resumes_from_its_parts(lib, tmp_path, monkey
     assert sorted(p.name for p in parts.iterdir()) == [f"frames-{s:06d}-{s + 2:06d}.npz" for s in (0, 2, 4)]
     (parts / "frames-000002-000004.npz").unlink()  # as if the run had stopped before this chunk
     (parts / ".frames-000002-000004.npz.99999999-0-x.tmp").write_bytes(b"half")  # a dead writer's
-    db._FACTORIZATIONS.clear()
+    dbw._FACTORIZATIONS.clear()
     res = db.run_batch(jobs, out, workers=0, chunk_size=4)  # another chunk size: the parts still fit
     j = res.jobs[0]
     assert res.ok and res.stale_removed == 1 and (j.written, j.reused, j.skipped) == (N_FRAMES, 4, 0)
@@ -213,7 +216,7 @@ def test_parts_of_other_inputs_are_not_reused(lib, tmp_path, monkeypatch):
         tmp_path / "jobs.json",
         [{"correspondence": str(lib / "hc.npz"), "poses": str(seq), "output": "c.npz"}],
     )
-    monkeypatch.setattr(db, "_assemble", lambda job: (_ for _ in ()).throw(KeyboardInterrupt))
+    monkeypatch.setattr(dbr, "_assemble", lambda job: (_ for _ in ()).throw(KeyboardInterrupt))
     with pytest.raises(KeyboardInterrupt):
         db.run_batch(jobs, tmp_path / "out", workers=0, chunk_size=2)
     monkeypatch.undo()
@@ -307,7 +310,7 @@ def test_bad_sequence_jobs_exit_2_with_nothing_run(lib, tmp_path, capsys, case):
         (out / "f").write_text("a file where the job's folder would be\n")
     bad = write_jobs(tmp_path / "bad.json", jobs)
     before = sorted(os.listdir(out)) if out.exists() else None
-    with pytest.raises(db.InputError, match=match):
+    with pytest.raises(dbj.InputError, match=match):
         db.read_jobs(bad, out)
     assert main(["batch", str(bad), "-o", str(out), "--workers", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -380,10 +383,10 @@ def test_a_killed_batch_of_sequence_outputs_resumes_from_its_parts(tmp_path):
 @pytest.mark.parametrize("name", ["take.v2", "clips/run.001", "g.npz", "g.usdc"])
 def test_dotted_folder_names_and_sequence_files_are_outputs(tmp_path, name):
     """A name with a dot that is not a file format's extension is a folder; a sequence extension a file."""
-    assert db._output_name(name, tmp_path, "job 1") == os.path.normpath(name)
+    assert dbj._output_name(name, tmp_path, "job 1") == os.path.normpath(name)
 
 
 @pytest.mark.parametrize("name", ["g.obj", "g.PLY", "clips/g.glb", "g.abc"])
 def test_outputs_named_like_other_files_are_refused(tmp_path, name):
     with pytest.raises(InputError, match="a file format that batch does not write"):
-        db._output_name(name, tmp_path, "job 1")
+        dbj._output_name(name, tmp_path, "job 1")
