@@ -10,14 +10,14 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-# The package with its runtime dependencies (wheels from the registry).
+# The package with its core dependencies (wheels from the registry): what the demo needs.
 $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
-# ... plus the test extras (and matplotlib, so that the figure scripts' test runs too).
+# ... plus every extra and the test tools (and matplotlib, so that the figure scripts' test runs too).
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[test,figures]'
+	$(BIN)/python -m pip install --quiet -e '.[all,test,figures]'
 	touch $@ $(VENV)/.installed
 
 # The Khronos glTF validator (npm) that the glTF tests run with node; installed once, skipped without npm.

@@ -43,6 +43,7 @@ def _inputs():
 def _correspondences(rounds: int) -> tuple[dict, list, object]:
     """Whole correspondences, compiled and not in turn; then one more compiled run, not timed, that
     records its query batches (positions and normals in the solver's order) and its solver."""
+    from deftransfer import _closest as cl
     from deftransfer import _native
     from deftransfer import correspondence as co
 
@@ -53,7 +54,7 @@ def _correspondences(rounds: int) -> tuple[dict, list, object]:
 
     def recording(self, V):
         o = self._order
-        N = np.take(co._vertex_normals(V, self.F_src, self._incid), o, axis=0)
+        N = np.take(cl.vertex_normals(V, self.F_src, self._incid), o, axis=0)
         batches.append((np.take(V, o, axis=0), N))
         seen["solver"] = self
         return plain_closest(self, V)
@@ -93,13 +94,13 @@ def _searches(batches: list, solver, repeats: int) -> dict:
     28 batches; medians over ``repeats``)."""
     import igl
 
+    from deftransfer import _closest as cl
     from deftransfer import _native
-    from deftransfer import correspondence as co
 
     V, F = solver.V_tgt, solver.F_tgt
     aabb = igl.AABB()
     aabb.init(V, F)
-    tree = co._HintedTree(_native.kernels(), V, F)
+    tree = cl.HintedTree(_native.kernels(), V, F)
     kd = solver.centroid_tree
     inc = solver._tgt_incid
     fn = solver._tn
@@ -117,7 +118,7 @@ def _searches(batches: list, solver, repeats: int) -> dict:
         hint = None
         for P, N in batches:
             s = time.perf_counter()
-            co._aabb_query(aabb, V, F, P)
+            cl._aabb_query(aabb, V, F, P)
             t[names[0]] += time.perf_counter() - s
             s = time.perf_counter()
             tree.squared_distance(V, F, P)
@@ -126,7 +127,7 @@ def _searches(batches: list, solver, repeats: int) -> dict:
             _, I, _ = tree.squared_distance(V, F, P, hint)
             t[names[2]] += time.perf_counter() - s
             s = time.perf_counter()
-            co.closest_valid_points(P, N, V, F, aabb, fn, kd, cand, inc)
+            cl.closest_valid_points(P, N, V, F, aabb, fn, kd, cand, inc)
             t[names[3]] += time.perf_counter() - s
             s = time.perf_counter()
             tree.closest_valid(P, N, fn, inc, cand, hint)

@@ -52,7 +52,7 @@ CASES = {
 PARTS = ("load_correspondence_s", "read_s", "factor_s", "solve_s", "write_s")
 IMPORTS = {
     "python (no imports)": "pass",
-    "deftransfer.cli + pipeline + transfer": "import deftransfer.cli, deftransfer.pipeline, deftransfer.transfer",
+    "deftransfer.cli + pipeline + transfer": "import deftransfer.cli, deftransfer.workflows, deftransfer.transfer",
     "pxr (usd-core: Sdf, Tf, Vt, what the writer imports)": "from pxr import Sdf, Tf, Vt",
 }
 
@@ -64,7 +64,7 @@ def prepare(work: Path) -> dict:
     from deftransfer.io import save_correspondence, write_mesh
     from deftransfer.io.sequences import write_sequence
     from deftransfer.markers import read_markers
-    from deftransfer.pipeline import DEMO_MARKERS
+    from deftransfer.workflows.demo import DEMO_MARKERS
 
     work.mkdir(parents=True, exist_ok=True)
     horse, camel = datasets.load_horse(), datasets.load_camel()

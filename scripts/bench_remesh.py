@@ -5,7 +5,7 @@
 For the meshes as bundled (and, with ``--dense``, for copies subdivided once with ``igl.upsample``:
 the same surfaces with four times the triangles, horse 33,705 and camel 87,532 vertices), the
 correspondence is computed directly and on copies resampled by
-:func:`deftransfer.pipeline.correspond_resampled` for every edge length × method × carry-back
+:func:`deftransfer.workflows.correspond_resampled` for every edge length × method × carry-back
 mode; horse-01..10 are then transferred onto the camel (its own topology) and compared with the
 paper's camel-01..10 (:func:`deftransfer.geometry.pose_errors` on the camel's original vertices:
 upsampling keeps them first). Prints a table and writes ``bench_remesh.json`` and ``bench_remesh.md``.
@@ -26,8 +26,8 @@ from deftransfer import datasets
 from deftransfer import geometry as geo
 from deftransfer.correspondence import compute_correspondence
 from deftransfer.markers import read_markers
-from deftransfer.pipeline import correspond_resampled
 from deftransfer.transfer import DeformationTransfer
+from deftransfer.workflows import correspond_resampled
 
 
 def _upsample(V, F):

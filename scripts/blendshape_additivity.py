@@ -52,8 +52,8 @@ def measure(data: Path, work: Path) -> dict:
     from deftransfer import geometry as geo
     from deftransfer.io import load_correspondence, read_poses
     from deftransfer.io.sequences import BlendshapeSet, write_blendshapes
-    from deftransfer.pipeline import correspond_files
     from deftransfer.transfer import DeformationTransfer
+    from deftransfer.workflows import correspond_files
 
     face, head = data / "sumner-face-poses-rescaled", data / "sumner-head-poses"
     corr_path = work / "face_head.npz"

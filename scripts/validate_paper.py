@@ -83,7 +83,7 @@ def main(argv=None) -> int:
                 markers = perturb_markers(markers, V_t, args.perturb)
             params = CorrespondenceParams(markers="hard" if args.hard_markers else "soft")
             if args.remesh:
-                from deftransfer.pipeline import correspond_resampled
+                from deftransfer.workflows import correspond_resampled
 
                 rc = correspond_resampled(
                     V_s,

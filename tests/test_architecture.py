@@ -1,7 +1,9 @@
 """The package's rooms and the one-way flow between them (docs/architecture.md), checked on the source.
 
-The stages work on arrays and import neither the files layer's workflow nor each other's internals;
-only the workflow layer (``pipeline``) and the command line join them. Checked with ``ast`` on the
+The stages work on arrays and import neither the files layer nor the workflows; only the workflow
+layer (``workflows``, ``batch``) and the command line join them; no room reaches into another's
+private names; each optional library is imported in its own rooms; the code stays within its size
+limits. Checked with ``ast`` on the
 source files, so a violation fails here rather than in a review.
 """
 
@@ -15,7 +17,6 @@ import pytest
 import deftransfer as dt
 
 SRC = Path(dt.__file__).resolve().parent
-MAX_FUNCTION_LINES = 80
 
 
 def _modules() -> dict[str, Path]:
@@ -57,48 +58,144 @@ def test_import_parser_sees_relative_imports():
     assert "numpy" in _imports_of("transfer")
 
 
+#: The stages work on arrays: none imports the files layer, the workflows, batch or the command line.
+STAGES = ("preprocess", "correspondence", "transfer", "geometry", "landmarks", "linalg", "options")
+OUTER = ("deftransfer.io", "deftransfer.workflows", "deftransfer.batch", "deftransfer.cli")
+
+
+def _room(name: str) -> str:
+    """The room of a module: its package below ``deftransfer`` (``io``, ``workflows``, ``batch``,
+    ``viz``), or the module itself."""
+    return name.split(".")[0]
+
+
+@pytest.mark.parametrize("module", STAGES)
+def test_stages_import_no_outer_layer(module):
+    imported = _imports_of(module)
+    bad = sorted(i for i in imported if any(i == o or i.startswith(o + ".") for o in OUTER))
+    assert not bad, f"{module} imports {bad}"
+
+
+def test_workflows_and_batch_flow_one_way():
+    for name in _modules():
+        if _room(name) == "workflows":
+            bad = {i for i in _imports_of(name) if i.startswith(("deftransfer.cli", "deftransfer.batch"))}
+            assert not bad, f"{name} imports {sorted(bad)}"
+        if _room(name) == "batch":
+            wf = {i for i in _imports_of(name) if i.startswith("deftransfer.workflows")}
+            assert wf <= {"deftransfer.workflows.common"}, f"{name} imports {sorted(wf)}"
+
+
+def _private_imports(path: Path, name: str):
+    """``(module, name)`` of every ``from X import _name`` in a file, X dotted below deftransfer."""
+    package = name.split(".")[:-1] if path.name != "__init__.py" else name.split(".")
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            base = package[: len(package) - (node.level - 1)] if node.level > 1 else package
+            mod = ".".join([*base, node.module] if node.module else base)
+            for a in node.names:
+                if a.name.startswith("_") and not a.name.startswith("__"):
+                    yield mod, a.name
+
+
+def test_no_private_name_crosses_a_room():
+    """A room may use its own private helpers, never another room's (``from ..workflows import _x``)."""
+    modules = _modules()
+    crossing = sorted(
+        f"{name} imports {mod}.{n}"
+        for name, path in modules.items()
+        for mod, n in _private_imports(path, name)
+        if _room(mod) != _room(name) and f"{mod}.{n}".strip(".") not in modules  # a module is no name
+    )
+    assert not crossing, crossing
+
+
 @pytest.mark.parametrize(
-    "module, forbidden",
+    "library, owners",
     [
-        ("preprocess", "deftransfer.correspondence"),
-        ("transfer", "deftransfer.io"),
-        ("transfer", "deftransfer.pipeline"),
-        ("correspondence", "deftransfer.io"),
-        ("correspondence", "deftransfer.pipeline"),
-        ("preprocess", "deftransfer.pipeline"),
-        ("geometry", "deftransfer.io"),
-        ("pipeline", "deftransfer.cli"),
+        ("polyscope", {"viz"}),
+        ("pymeshlab", {"preprocess"}),
+        ("pxr", {"io"}),
+        ("pygltflib", {"io"}),
+        ("dask", {"batch"}),
+        ("distributed", {"batch"}),
+        ("cvxopt", {"linalg"}),
+        ("bpy", {"blender"}),
     ],
 )
-def test_one_way_flow(module, forbidden):
-    imported = _imports_of(module)
-    assert not any(i == forbidden or i.startswith(forbidden + ".") for i in imported), (
-        f"{module} imports {forbidden}"
-    )
-
-
-@pytest.mark.parametrize("library, owner", [("polyscope", "viz"), ("pymeshlab", "preprocess")])
-def test_one_module_imports_each_heavy_library(library, owner):
+def test_each_optional_library_has_its_rooms(library, owners):
     users = {n for n in _modules() if any(i.split(".")[0] == library for i in _imports_of(n))}
-    assert users <= {owner}, f"{library} imported outside {owner}: {sorted(users - {owner})}"
+    assert {_room(u) for u in users} <= owners, f"{library} imported in {sorted(users)}"
 
 
-def _function_lengths():
+#: Size limits of the code: a function's parameters and lines of code (no blank, comment or
+#: docstring lines), a class's lines, a module's lines; the workflows' and batch's files are smaller.
+MAX_PARAMETERS = 12
+MAX_FUNCTION_CODE_LINES = 60
+MAX_CLASS_LINES = 300
+MAX_MODULE_LINES = 1200
+MAX_WORKFLOW_LINES = 600
+
+
+def _code_lines(lines: list[str], node) -> int:
+    docs = set()
+    for n in ast.walk(node):
+        body = getattr(n, "body", None)
+        if (
+            isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))
+            and body
+            and isinstance(body[0], ast.Expr)
+            and isinstance(body[0].value, ast.Constant)
+            and isinstance(body[0].value.value, str)
+        ):
+            docs.update(range(body[0].lineno, body[0].end_lineno + 1))
+    count = 0
+    for i in range(node.lineno, node.end_lineno + 1):
+        text = lines[i - 1].strip()
+        if text and not text.startswith("#") and i not in docs:
+            count += 1
+    return count
+
+
+def _sizes():
+    """(kind, where, size) of every function, class and module of the package."""
     for name, path in _modules().items():
-        for node in ast.walk(ast.parse(path.read_text())):
+        text = path.read_text()
+        lines = text.splitlines()
+        yield "module", name, len(lines)
+        for node in ast.walk(ast.parse(text)):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                body = node.body
-                doc = (
-                    body[0].end_lineno - body[0].lineno + 1
-                    if body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
-                    else 0
-                )
-                yield f"{name}.{node.name}", node.end_lineno - node.lineno + 1 - doc
+                a = node.args
+                params = [*a.posonlyargs, *a.args, *a.kwonlyargs]
+                n = len(params) + (a.vararg is not None) + (a.kwarg is not None)
+                n -= bool(params) and params[0].arg in ("self", "cls")
+                yield "parameters", f"{name}.{node.name}", n
+                yield "function", f"{name}.{node.name}", _code_lines(lines, node)
+            elif isinstance(node, ast.ClassDef):
+                yield "class", f"{name}.{node.name}", node.end_lineno - node.lineno + 1
 
 
-def test_no_function_is_too_long():
-    long = {f: n for f, n in _function_lengths() if n > MAX_FUNCTION_LINES}
-    assert not long, f"functions over {MAX_FUNCTION_LINES} lines of code: {long}"
+def test_code_sizes_within_limits():
+    over = []
+    for kind, where, n in _sizes():
+        limit = {
+            "parameters": MAX_PARAMETERS,
+            "function": MAX_FUNCTION_CODE_LINES,
+            "class": MAX_CLASS_LINES,
+            "module": MAX_WORKFLOW_LINES if _room(where) in ("workflows", "batch") else MAX_MODULE_LINES,
+        }[kind]
+        if n > limit:
+            over.append(f"{kind} {where}: {n} > {limit}")
+    assert not over, over
+
+
+def test_size_check_sees_an_oversized_function():
+    """The size check counts what it claims: a long function and a wide one are seen."""
+    body = "\n".join(f"    x{i} = {i}  # a comment" for i in range(61))
+    code = f'def f(a, b, c, d, e, f, g, h, i, j, k, l, m):\n    """doc\n\n    more"""\n\n    # note\n{body}\n'
+    node = ast.parse(code).body[0]
+    assert _code_lines(code.splitlines(), node) == 62  # the def line and 61 statements
+    assert len(node.args.args) == 13 > MAX_PARAMETERS
 
 
 def test_front_door_names_are_the_modules_own():

@@ -134,4 +134,4 @@ def test_rigid_masks_may_repeat(setup, capsys):
     code, _, err = run(
         capsys, "transfer", d / "c.npz", d / "pose-1.obj", "-o", d / "fresh", "--rigid-mask", d / "bad.txt"
     )
-    assert code == 2 and "rigid part 0: no target triangle" in err and not (d / "fresh").exists()
+    assert code == 2 and "bad.txt (--rigid-mask): no target triangle" in err and not (d / "fresh").exists()

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+import deftransfer._closest as cl
 import deftransfer._native as nat
 import deftransfer.correspondence as corr
 from _meshes import bend, icosphere
@@ -36,7 +37,7 @@ def _libigl(V, F, P):
 
 def _distance2(V, F, P):
     """Squared distance of each point P[i] to the triangle F[i] (the numpy routine)."""
-    C = corr._closest_points_on_triangles(P, V[F[:, 0]], V[F[:, 1]], V[F[:, 2]])
+    C = cl._closest_points_on_triangles(P, V[F[:, 0]], V[F[:, 1]], V[F[:, 2]])
     return np.sum((P - C) ** 2, axis=1)
 
 
@@ -125,7 +126,7 @@ def test_argument_checks(rng):
         K.bvh_closest(tree, P[:, :2], None, *out)
     with pytest.raises(TypeError, match="C-contiguous"):
         K.bvh_closest(tree, np.asfortranarray(P), None, *out)
-    inc = corr._incidence(F, V.shape[0])
+    inc = cl.incidence(F, V.shape[0])
     ptr, ind = inc.indptr.astype(np.int64), inc.indices.astype(np.int64)
     fn = corr.geo.face_normals(V, F)
     valid_out = (np.empty(5, np.int64), np.empty((5, 3)), np.empty(5, np.int64), np.empty(5, bool))
@@ -141,7 +142,7 @@ def _numpy_closest_valid(V, F, P, N, candidates):
     tree.init(V, F)
     fn = corr.geo.face_normals(V, F)
     ct = cKDTree(V[F].mean(axis=1))
-    return corr.closest_valid_points(P, N, V, F, tree, fn, ct, candidates, corr._incidence(F, V.shape[0]))
+    return cl.closest_valid_points(P, N, V, F, tree, fn, ct, candidates, cl.incidence(F, V.shape[0]))
 
 
 @pytest.mark.parametrize("candidates", [4, 16, 40])
@@ -154,17 +155,17 @@ def test_closest_valid_points_compiled_equal_the_numpy_search(candidates, rng):
     N = rng.normal(size=P.shape)
     N /= np.linalg.norm(N, axis=1, keepdims=True)
     C0, f0, v0 = _numpy_closest_valid(V, F, P, N, candidates)
-    tree = corr._HintedTree(K, V, F)
+    tree = cl.HintedTree(K, V, F)
     fn = corr.geo.face_normals(V, F)
-    C1, f1, v1, I1 = tree.closest_valid(P, N, fn, corr._incidence(F, V.shape[0]), candidates)
+    C1, f1, v1, I1 = tree.closest_valid(P, N, fn, cl.incidence(F, V.shape[0]), candidates)
     assert 0.2 < v0.mean() < 1.0 and (~v0).any()  # the fallback searches ran, some found nothing
     assert np.array_equal(I1, _libigl(V, F, P)[1])  # one closest face each: the same rings
     # The same valid points; the faces too but where two candidates share the closest edge or corner.
     assert np.array_equal(v1, v0) and np.abs(C1[v1] - C0[v0]).max() <= 1e-12
     assert np.mean(f1 == f0) > 0.95
     # Through the public function (a tree that takes a starting face) and from the last answer.
-    C2, f2, v2 = corr.closest_valid_points(
-        P, N, V, F, tree, fn, None, candidates, corr._incidence(F, V.shape[0]), hint=I1
+    C2, f2, v2 = cl.closest_valid_points(
+        P, N, V, F, tree, fn, None, candidates, cl.incidence(F, V.shape[0]), hint=I1
     )
     assert np.array_equal(f2, f1) and np.array_equal(C2[v2], C1[v1])
 
@@ -181,10 +182,10 @@ def test_nearest_centroids_found_by_the_hierarchy_equal_scipys(candidates, rng):
     fn_one = np.tile(-fn[target], (F.shape[0], 1))  # every other face's normal against N
     fn_one[target] = fn[target]
     P = V[F[target]].mean(axis=0) + 0.3 * rng.normal(size=(600, 3))
-    inc = corr._incidence(F, V.shape[0])
-    C, face, valid, I = corr._HintedTree(K, V, F).closest_valid(P, N, fn_one, inc, candidates)
+    inc = cl.incidence(F, V.shape[0])
+    C, face, valid, I = cl.HintedTree(K, V, F).closest_valid(P, N, fn_one, inc, candidates)
     _, knn = cKDTree(V[F].mean(axis=1)).query(P, k=candidates)
-    rings = corr._face_rings(inc, F, I)
+    rings = cl._face_rings(inc, F, I)
     expect = (knn == target).any(axis=1) | (rings == target).any(axis=1) | (I == target)
     assert expect.any() and (~expect).any()
     assert np.array_equal(valid, expect) and np.all(face[valid] == target)

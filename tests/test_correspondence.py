@@ -10,11 +10,10 @@ from scipy.spatial import cKDTree
 from _meshes import bend, icosphere, random_rotation
 from deftransfer import geometry as geo
 from deftransfer._checks import InputError
+from deftransfer._closest import _closest_points_on_triangles, closest_valid_points
 from deftransfer.correspondence import (
     CorrespondenceParams,
     CorrespondenceSolver,
-    _closest_points_on_triangles,
-    closest_valid_points,
     compute_correspondence,
     fit_similarity,
     match_triangles,

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+import deftransfer._closest as cl
 import deftransfer.correspondence as corr
 from _meshes import bend, icosphere
 from deftransfer import geometry as geo
@@ -30,7 +31,7 @@ def test_padded_positions_share_the_batch_evenly_between_thread_slices(n, thread
     s = max(int(np.floor((n + 1) / threads + 0.5)), 1)  # igl::parallel_for's slice length
     slices = np.arange(0, n, s)
     for k in sorted({1, 2, 3, n // 3, n // 2, n - 1, n}):
-        pos = corr._padded_positions(k, n, threads)
+        pos = cl._padded_positions(k, n, threads)
         assert pos.shape == (k,) and pos.dtype == np.int64
         assert np.all(np.diff(pos) > 0) and pos[0] >= 0 and pos[-1] < n
         share = np.bincount(np.searchsorted(slices, pos, side="right") - 1, minlength=slices.size)
@@ -51,7 +52,7 @@ def test_aabb_query_equals_the_plain_query(k, threads, rng, monkeypatch):
     tree.init(V, F)
     P = rng.normal(size=(k, 3))
     P0 = P.copy()
-    d2, I, C = corr._aabb_query(tree, V, F, P)
+    d2, I, C = cl._aabb_query(tree, V, F, P)
     r2, rI, rC = tree.squared_distance(V, F, P)
     assert np.array_equal(d2, r2) and np.array_equal(I, rI) and np.array_equal(C, rC)
     assert np.array_equal(P, P0)
@@ -59,12 +60,12 @@ def test_aabb_query_equals_the_plain_query(k, threads, rng, monkeypatch):
 
 def test_aabb_threads_reads_the_environment(monkeypatch):
     monkeypatch.setenv("IGL_NUM_THREADS", "5")
-    assert corr._aabb_threads() == 5
+    assert cl._aabb_threads() == 5
     for bad in ("0", "-2", "many"):
         monkeypatch.setenv("IGL_NUM_THREADS", bad)
-        assert corr._aabb_threads() >= 1
+        assert cl._aabb_threads() >= 1
     monkeypatch.delenv("IGL_NUM_THREADS")
-    assert corr._aabb_threads() >= 1
+    assert cl._aabb_threads() >= 1
 
 
 def _nearest_compatible_brute(cq, nq, cr, nr, radius, candidates):
@@ -121,7 +122,7 @@ def test_faces_within_holds_every_face_within_the_radius(rng):
     A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
     near = np.zeros(F.shape[0], bool)
     for i in range(P.shape[0]):  # every face with a point within radius[i] of P[i], by brute force
-        Q = corr._closest_points_on_triangles(np.broadcast_to(P[i], A.shape), A, B, C)
+        Q = cl._closest_points_on_triangles(np.broadcast_to(P[i], A.shape), A, B, C)
         near |= np.linalg.norm(Q - P[i], axis=1) <= radius[i]
     assert near.any() and set(np.flatnonzero(near)) <= set(faces.tolist())
 
@@ -168,7 +169,7 @@ def test_solver_run_twice_gives_the_same_result(rng):
 
 @pytest.mark.parametrize("k, threads, block", [(10, 2, 3), (12345, 2, 4096), (9000, 3, 1000), (5, 1, 4096)])
 def test_dealt_order_is_a_permutation_of_whole_blocks(k, threads, block):
-    order = corr._dealt_order(k, threads, block)
+    order = cl._dealt_order(k, threads, block)
     assert np.array_equal(np.sort(order), np.arange(k))
     b = order // block
     # Consecutive within a block, and the groups hold every threads-th block.
@@ -222,14 +223,14 @@ def test_incremental_anderson_equals_the_history_rebuilt_every_step(m, rng):
 
 def test_morton_order_is_a_permutation_along_the_curve(rng):
     P = rng.random((500, 3))
-    o = corr._morton_order(P, bits=4)
+    o = cl.morton_order(P, bits=4)
     assert np.array_equal(np.sort(o), np.arange(500))
     # Points of one octant of the bounding box come together, the octants in the order of the key's
     # top bits (z, y, x: the last coordinate's bit is the most significant).
     top = np.floor((P[o] - P.min(0)) / (P.max(0) - P.min(0)).max() * 2).astype(int).clip(0, 1)
     oct_ = top[:, 2] << 2 | top[:, 1] << 1 | top[:, 0]
     assert np.all(np.diff(oct_) >= 0)
-    assert np.array_equal(corr._morton_order(np.zeros((3, 3))), [0, 1, 2])
+    assert np.array_equal(cl.morton_order(np.zeros((3, 3))), [0, 1, 2])
 
 
 def test_sorted_aabb_answers_like_libigls_in_the_meshs_numbering(rng):
@@ -238,7 +239,7 @@ def test_sorted_aabb_answers_like_libigls_in_the_meshs_numbering(rng):
     V0, F0 = V.copy(), F.copy()
     tree = igl.AABB()
     tree.init(V, F)
-    sorted_tree = corr._SortedAABB(V, F)
+    sorted_tree = cl._SortedAABB(V, F)
     P = rng.normal(size=(3000, 3))
     d2, I, C = sorted_tree.squared_distance(V, F, P)
     r2, rI, rC = tree.squared_distance(V, F, P)
@@ -251,9 +252,9 @@ def test_first_factorization_on_a_second_thread_gives_the_same_result(rng, monke
     V, F = icosphere(3, (1.0, 0.7, 0.5))
     Vt = bend(V, 0.3)
     M = np.c_[(idx := rng.choice(V.shape[0], 12, replace=False)), idx]
-    monkeypatch.setattr(corr, "_overlaps", lambda unknowns: False)
+    monkeypatch.setattr(corr, "overlaps", lambda unknowns: False)
     inline = CorrespondenceSolver(V, F, Vt, F, M, FAST)
-    monkeypatch.setattr(corr, "_overlaps", lambda unknowns: True)
+    monkeypatch.setattr(corr, "overlaps", lambda unknowns: True)
     threaded = CorrespondenceSolver(V, F, Vt, F, M, FAST)
     assert np.array_equal(inline._first[1], threaded._first[1])
     xa, _ = inline.solve()
@@ -269,7 +270,7 @@ def test_morton_keys_interleave_the_bits_of_each_point(rng):
     keys = [
         int("".join(format(int(x), f"0{bits}b")[i] for i in range(bits) for x in row[::-1]), 2) for row in X
     ]
-    assert np.array_equal(corr._morton_order(P, bits), np.argsort(keys, kind="stable"))
+    assert np.array_equal(cl.morton_order(P, bits), np.argsort(keys, kind="stable"))
 
 
 def test_target_tree_sorted_plain_or_hinted_gives_the_same_correspondence(rng, monkeypatch):
@@ -285,13 +286,13 @@ def test_target_tree_sorted_plain_or_hinted_gives_the_same_correspondence(rng, m
         plain = CorrespondenceSolver(V, F, Vt, F, M, FAST)
         assert isinstance(plain._tree, igl.AABB)
         trees["plain"] = plain.solve()[0]
-        mp.setattr(corr, "_SORTED_AABB_MIN_FACES", 0)
+        mp.setattr(cl, "_SORTED_AABB_MIN_FACES", 0)
         sorted_ = CorrespondenceSolver(V, F, Vt, F, M, FAST)
-        assert isinstance(sorted_._tree, corr._SortedAABB)
+        assert isinstance(sorted_._tree, cl._SortedAABB)
         trees["sorted"] = sorted_.solve()[0]
     if _native.load():
         hinted = CorrespondenceSolver(V, F, Vt, F, M, FAST)
-        assert isinstance(hinted._tree, corr._HintedTree)
+        assert isinstance(hinted._tree, cl.HintedTree)
         trees["hinted"] = hinted.solve()[0]
     # The same closest faces up to which of two faces sharing a closest edge is reported, and the
     # closest points to round-off.

@@ -7,7 +7,7 @@ import pytest
 
 from _meshes import tetrahedron
 from deftransfer.errors import InputError
-from deftransfer.marker_session import MarkerSession, _vertex_from_pick
+from deftransfer.marker_session import MarkerSession, vertex_from_pick
 from deftransfer.markers import CANONICAL_HEADER, read_marker_confidences, read_markers, write_markers
 
 # ---------------------------------------------------------------------------------------------------
@@ -95,10 +95,10 @@ def test_marker_session_save_load_round_trip(tmp_path):
 
 def test_vertex_from_pick():
     V, F = tetrahedron()
-    assert _vertex_from_pick(F, V, "vertex", 2) == 2
-    assert _vertex_from_pick(F, V, "face", 1, bary=np.array([0.1, 0.2, 0.7])) == F[1, 2]
-    assert _vertex_from_pick(F, V, "edge", 0, position=(0.9, 0.05, 0.0)) == 1
-    assert _vertex_from_pick(F, V, "edge", 0) is None
+    assert vertex_from_pick(F, V, "vertex", 2) == 2
+    assert vertex_from_pick(F, V, "face", 1, bary=np.array([0.1, 0.2, 0.7])) == F[1, 2]
+    assert vertex_from_pick(F, V, "edge", 0, position=(0.9, 0.05, 0.0)) == 1
+    assert vertex_from_pick(F, V, "edge", 0) is None
 
 
 # ---------------------------------------------------------------------------------------------------

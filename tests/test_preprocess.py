@@ -23,9 +23,9 @@ from deftransfer import geometry as geo
 from deftransfer._checks import InputError
 from deftransfer.cli import main
 from deftransfer.io import load_correspondence, read_mesh, write_mesh
-from deftransfer.pipeline import correspond_preprocessed, correspond_resampled
 from deftransfer.preprocess import carry_pairs_back, clean_mesh, remap_markers, remesh
 from deftransfer.transfer import DeformationTransfer
+from deftransfer.workflows import correspond_preprocessed, correspond_resampled
 
 # ----------------------------------------------------------------------------------------------------
 # dirty copies of a clean mesh
@@ -551,7 +551,7 @@ def test_cli_correspond_remesh_keeps_the_target_topology(tmp_path, pair, capsys)
         main([*args[:3], "--triangle-pairs", str(tp), "-o", str(tmp_path / "c4.npz"), "--remesh", "0.05"])
         == 2
     )
-    assert "--clean and --remesh work with --markers only" in capsys.readouterr().err
+    assert "--clean and --remesh work with --markers or --auto only" in capsys.readouterr().err
 
 
 def test_cli_correspond_clean_stores_the_cleaned_target(tmp_path, pair, capsys):
@@ -585,7 +585,7 @@ def test_cli_correspond_clean_stores_the_cleaned_target(tmp_path, pair, capsys):
     V, F = read_mesh(tmp_path / "out" / "pose.obj")
     assert V.shape == ct.V.shape and np.array_equal(F, ct.F)
     assert main([*args, "-o", str(tmp_path / "c2.npz"), "--close-holes", "3"]) == 2
-    assert "close_holes is a cleaning option" in capsys.readouterr().err
+    assert "-close-holes is a cleaning option" in capsys.readouterr().err
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -288,7 +288,7 @@ def test_set_api_matches_transferring_shapes_as_poses(corr):
     d, (Vs, Fs, Vt, Ft, P), X = corr
     s = _source_set(Vs, Fs)
     write_blendshapes(d / "s.usdc", s)
-    from deftransfer.pipeline import blendshapes_files
+    from deftransfer.workflows import blendshapes_files
 
     stats = blendshapes_files(d / "c.npz", d / "s.usdc", d / "t.glb")
     t = read_blendshapes(d / "t.glb")
@@ -408,7 +408,7 @@ def test_pxr_and_pygltflib_are_imported_lazily_and_only_by_their_modules():
     import subprocess
     import sys
 
-    code = "import sys, deftransfer.io, deftransfer.cli, deftransfer.pipeline; print(sorted({'pxr', 'pygltflib'} & set(sys.modules)))"
+    code = "import sys, deftransfer.io, deftransfer.cli, deftransfer.workflows; print(sorted({'pxr', 'pygltflib'} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
     assert out.stdout.strip() == "[]"
     src = Path(__file__).resolve().parents[1] / "src" / "deftransfer"

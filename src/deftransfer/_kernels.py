@@ -17,7 +17,7 @@ import threading
 
 import numpy as np
 
-from .geometry import _rescaled_offsets
+from .geometry import rescaled_offsets
 
 #: Doubles per work block of the fourth-vertex computation: small enough to stay in cache.
 _BLOCK_DOUBLES = 150_000
@@ -153,7 +153,7 @@ def fourth_vertex_offsets_vm(Xm: np.ndarray, F: np.ndarray) -> np.ndarray:
     -----
     ``v4 − v1 = c / sqrt(|c|)`` with ``c = (v2 − v1) × (v3 − v1)``. Where ``|c|²`` overflows or
     underflows (coordinates beyond about 1e77 or below 1e-77), the entry is recomputed on edges
-    scaled by an exact power of two (``geometry._rescaled_offsets``).
+    scaled by an exact power of two (``geometry.rescaled_offsets``).
     """
     a = Xm[F[:, 0]]
     e1 = Xm[F[:, 1]] - a
@@ -172,7 +172,7 @@ def fourth_vertex_offsets_vm(Xm: np.ndarray, F: np.ndarray) -> np.ndarray:
     c *= scale[:, None, :]
     if n2.size and not (n2.min() >= _TINY and n2.max() <= 1.0 / _TINY):  # a NaN fails both
         f, t = np.nonzero(~((n2 >= _TINY) & (n2 <= 1.0 / _TINY)))  # out of range, zero or not finite
-        c[f, :, t] = _rescaled_offsets(e1[f, :, t], e2[f, :, t])
+        c[f, :, t] = rescaled_offsets(e1[f, :, t], e2[f, :, t])
     return c
 
 
@@ -223,7 +223,7 @@ def _offsets_cm_block(Xc: np.ndarray, F: np.ndarray) -> np.ndarray:
     c *= scale
     if n2.size and not (n2.min() >= _TINY and n2.max() <= 1.0 / _TINY):  # a NaN fails both
         tt, f = np.nonzero(~((n2 >= _TINY) & (n2 <= 1.0 / _TINY)))  # out of range, zero or not finite
-        c[:, tt, f] = _rescaled_offsets(e1[:, tt, f].T, e2[:, tt, f].T).T
+        c[:, tt, f] = rescaled_offsets(e1[:, tt, f].T, e2[:, tt, f].T).T
     return c
 
 

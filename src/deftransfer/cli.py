@@ -43,22 +43,29 @@ def _format_iteration(s) -> str:
 def cmd_correspond(args) -> int:
     from ._progress import correspondence_progress
     from .correspondence import CorrespondenceParams
-    from .pipeline import correspond_files
+    from .options import CorrespondOptions
+    from .workflows.correspond import correspond_files
 
+    options = CorrespondOptions(
+        markers=args.markers,
+        triangle_pairs=args.triangle_pairs,
+        auto=args.auto,
+        one_based=args.one_based,
+        up=args.up,
+        forward=args.forward,
+        force=args.force,
+        clean=args.clean,
+        close_holes=args.close_holes,
+        remesh_edge=args.remesh,
+    )
     shown = correspondence_progress(_format_iteration, args.quiet)
     try:
         correspond_files(
             args.source,
             args.target,
             args.output,
-            markers=args.markers,
-            triangle_pairs=args.triangle_pairs,
-            auto={"up": args.up, "forward": args.forward, "force": args.force} if args.auto else None,
-            one_based=args.one_based,
+            options,
             params=CorrespondenceParams(markers="hard") if args.hard_markers else None,
-            clean=args.clean,
-            close_holes=args.close_holes,
-            remesh_edge=args.remesh,
             stats_path=args.stats,
             log=None if args.quiet else shown.write,
             progress=None if args.quiet else shown,
@@ -69,7 +76,7 @@ def cmd_correspond(args) -> int:
 
 
 def cmd_propose_markers(args) -> int:
-    from .pipeline import propose_marker_files
+    from .workflows.correspond import propose_marker_files
 
     propose_marker_files(
         args.source,
@@ -111,35 +118,66 @@ def _add_auto_options(p) -> None:
     )
 
 
+def _transfer_options(args):
+    """The :class:`~deftransfer.options.TransferOptions` of ``transfer`` / ``blendshapes``."""
+    from .options import TransferOptions
+
+    return TransferOptions(
+        formulation=args.formulation,
+        weighting=args.weighting,
+        backend=args.backend,
+        unmatched=args.unmatched,
+        region_depth=args.region_depth,
+        hold_regions=not args.no_hold_regions,
+        robust=not args.no_robust,
+    )
+
+
+def _regions(args):
+    """The :class:`~deftransfer.options.Regions` of the region flags (files, read by the workflow)."""
+    from .options import Regions
+
+    return Regions(
+        weights=args.weights,
+        rest_mask=args.rest_mask,
+        rigid_masks=tuple(args.rigid_mask or ()),
+        pin=args.pin,
+        stabilize=args.stabilize,
+    )
+
+
+def _output_options(args):
+    """The :class:`~deftransfer.options.OutputOptions` of the output flags."""
+    from .options import OutputOptions
+
+    return OutputOptions(
+        format=args.format,
+        normals=not args.no_normals,
+        overwrite=args.overwrite,
+        fps=getattr(args, "fps", None),
+        start_frame=getattr(args, "start_frame", 1.0),
+        sparse_tol=getattr(args, "sparse_tol", None),
+    )
+
+
 def cmd_transfer(args) -> int:
     from ._progress import transfer_log
-    from .pipeline import transfer_files
+    from .workflows.transfer import transfer_files
 
+    options, regions, output_options = _transfer_options(args), _regions(args), _output_options(args)
     log = transfer_log(args.quiet)
     try:
         transfer_files(
             args.correspondence,
             args.poses,
             args.output,
+            options=options,
+            regions=regions,
+            output_options=output_options,
             source=args.source,
             target=args.target,
             stats_path=args.stats,
             log=None if args.quiet else log,
-            formulation=args.formulation,
-            weighting=args.weighting,
-            backend=args.backend,
-            ext=args.format,
-            overwrite=args.overwrite,
-            unmatched=args.unmatched,
-            robust=not args.no_robust,
-            hold_regions=not args.no_hold_regions,
-            weights=args.weights,
-            rest_mask=args.rest_mask,
-            pin=args.pin,
-            stabilize=args.stabilize,
-            rigid_masks=args.rigid_mask or (),
-            fps=args.fps,
-            start_frame=args.start_frame,
         )
     finally:
         log.close()
@@ -181,19 +219,16 @@ def cmd_batch(args) -> int:
 
 
 def cmd_blendshapes(args) -> int:
-    from .pipeline import blendshapes_files
+    from .workflows.blendshapes import blendshapes_files
 
     blendshapes_files(
         args.correspondence,
         args.source_set,
         args.output,
+        options=_transfer_options(args),
+        regions=_regions(args),
+        output_options=_output_options(args),
         neutral=args.neutral,
-        sparse_tol=args.sparse_tol,
-        formulation=args.formulation,
-        weighting=args.weighting,
-        backend=args.backend,
-        ext=args.format,
-        overwrite=args.overwrite,
         stats_path=args.stats,
         log=None if args.quiet else _say,
     )
@@ -213,7 +248,7 @@ def _add_sequence_options(t) -> None:
     t.add_argument("--start-frame", type=float, default=1.0, help="one-file output: first frame number (1)")
 
 
-def _add_blendshapes_parser(sub, FORMULATIONS, WEIGHTINGS, BACKENDS) -> None:
+def _add_blendshapes_parser(sub) -> None:
     """The ``blendshapes`` subcommand."""
     b = sub.add_parser("blendshapes", help="transfer a named blendshape set (folder, glTF, USD) in one batch")
     b.add_argument("correspondence", type=Path, help="correspondence file from 'deftransfer correspond'")
@@ -237,20 +272,16 @@ def _add_blendshapes_parser(sub, FORMULATIONS, WEIGHTINGS, BACKENDS) -> None:
         metavar="TOL",
         help="USD output: leave out offsets shorter than TOL x the bounding-box diagonal (default 1e-6)",
     )
-    b.add_argument("--formulation", choices=FORMULATIONS, default="gradient")
-    b.add_argument("--weighting", choices=WEIGHTINGS, default="uniform")
-    b.add_argument("--backend", choices=BACKENDS, default=None, help="sparse Cholesky backend")
-    b.add_argument(
-        "--format", choices=("obj", "ply", "off"), default="obj", help="folder output: mesh format"
-    )
-    b.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    _add_solver_options(b)
+    _add_region_options(b)
+    _add_output_options(b, "replace an existing output")
     b.add_argument("--stats", type=Path, help="write timings as JSON")
     b.add_argument("-q", "--quiet", action="store_true")
     b.set_defaults(func=cmd_blendshapes)
 
 
 def cmd_clean(args) -> int:
-    from .pipeline import clean_file
+    from .workflows.clean import clean_file
 
     clean_file(
         args.input,
@@ -265,7 +296,7 @@ def cmd_clean(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .pipeline import run_demo
+    from .workflows.demo import run_demo
 
     run_demo(args.output, log=None if args.quiet else _say)
     return 0
@@ -457,16 +488,27 @@ def _add_correspond_parsers(sub) -> None:
     pm.set_defaults(func=cmd_propose_markers)
 
 
-def _add_region_options(t: argparse.ArgumentParser) -> None:
-    """The transfer's options for unmatched regions, broken source triangles, weights and masks."""
-    from .transfer import UNMATCHED
+def _add_solver_options(t: argparse.ArgumentParser) -> None:
+    """The fields of :class:`~deftransfer.options.TransferOptions` as flags."""
+    from .options import BACKENDS, FORMULATIONS, REGION_DEPTH, UNMATCHED, WEIGHTINGS
 
+    t.add_argument("--formulation", choices=FORMULATIONS, default="gradient")
+    t.add_argument("--weighting", choices=WEIGHTINGS, default="uniform")
+    t.add_argument("--backend", choices=BACKENDS, default=None, help="sparse Cholesky backend")
     t.add_argument(
         "--unmatched",
         choices=UNMATCHED,
         default="auto",
         help="unmatched target triangles: small gaps take their neighbours' deformation and large "
-        "regions stay at rest (auto), all take their neighbours' (fill), all stay at rest (identity)",
+        "regions stay at rest (auto), all take their neighbours' (fill), all stay at rest (identity), "
+        "none get a term (none)",
+    )
+    t.add_argument(
+        "--region-depth",
+        type=float,
+        default=REGION_DEPTH,
+        metavar="D",
+        help=f"--unmatched auto: an unmatched set deeper than D x sqrt(target area) stays at rest ({REGION_DEPTH:g})",
     )
     t.add_argument(
         "--no-robust",
@@ -474,17 +516,21 @@ def _add_region_options(t: argparse.ArgumentParser) -> None:
         help="transfer every source gradient as it is (no check for broken source triangles)",
     )
     t.add_argument(
+        "--no-hold-regions",
+        action="store_true",
+        help="do not hold the vertices inside unmatched regions at their rest position",
+    )
+
+
+def _add_region_options(t: argparse.ArgumentParser) -> None:
+    """The fields of :class:`~deftransfer.options.Regions` as flags (files)."""
+    t.add_argument(
         "--stabilize",
         nargs="?",
         const="all",
         metavar="all|FILE",
         help="remove each source pose's rigid motion, fitted on all source vertices (all) or on the "
         "vertices listed in FILE (off by default)",
-    )
-    t.add_argument(
-        "--no-hold-regions",
-        action="store_true",
-        help="do not hold the vertices inside unmatched regions at their rest position",
     )
     t.add_argument(
         "--weights", type=Path, metavar="FILE", help="per-vertex weights of the target (.txt or .npy)"
@@ -505,6 +551,15 @@ def _add_region_options(t: argparse.ArgumentParser) -> None:
     t.add_argument(
         "--pin", type=Path, metavar="FILE", help="target vertices held at their rest position (.txt/.npy)"
     )
+
+
+def _add_output_options(t: argparse.ArgumentParser, overwrite_help: str) -> None:
+    """The fields of :class:`~deftransfer.options.OutputOptions` that every writing command has."""
+    from .options import MESH_FORMATS
+
+    t.add_argument("--format", choices=MESH_FORMATS, default="obj", help="folder output: mesh format")
+    t.add_argument("--no-normals", action="store_true", help="write no vertex normals (OBJ vn, glTF NORMAL)")
+    t.add_argument("--overwrite", action="store_true", help=overwrite_help)
 
 
 def _add_batch_parser(sub) -> None:
@@ -535,9 +590,6 @@ def _add_batch_parser(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .linalg import BACKENDS
-    from .transfer import FORMULATIONS, WEIGHTINGS
-
     p = argparse.ArgumentParser(
         prog="deftransfer",
         description="Deformation transfer for triangle meshes (Sumner & Popović 2004).",
@@ -556,17 +608,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("-o", "--output", type=Path, required=True, help=_TRANSFER_OUTPUT_HELP)
     t.add_argument("--source", type=Path, help="check that this is the correspondence's source mesh")
     t.add_argument("--target", type=Path, help="check that this is the correspondence's target mesh")
-    t.add_argument("--formulation", choices=FORMULATIONS, default="gradient")
-    t.add_argument("--weighting", choices=WEIGHTINGS, default="uniform")
-    t.add_argument("--backend", choices=BACKENDS, default=None, help="sparse Cholesky backend")
-    t.add_argument("--format", choices=("obj", "ply", "off"), default="obj", help="output format")
-    t.add_argument("--overwrite", action="store_true", help="replace poses already in the output folder")
+    _add_solver_options(t)
     _add_region_options(t)
+    _add_output_options(t, "replace poses already in the output folder")
     t.add_argument("--stats", type=Path, help="write timings and per-pose replacement counts as JSON")
     _add_sequence_options(t)
     t.add_argument("-q", "--quiet", action="store_true")
     t.set_defaults(func=cmd_transfer)
-    _add_blendshapes_parser(sub, FORMULATIONS, WEIGHTINGS, BACKENDS)
+    _add_blendshapes_parser(sub)
     _add_batch_parser(sub)
 
     d = sub.add_parser("demo", help="the bundled horse gallop transferred onto the camel")

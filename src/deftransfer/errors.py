@@ -25,7 +25,19 @@ __all__ = [
     "NotPositiveDefiniteError",
     "MissingDependencyError",
     "ViewerError",
+    "missing_extra",
 ]
+
+#: The extra of the package that brings each optional library (``pip install 'deftransfer[extra]'``).
+EXTRAS = {
+    "pymeshlab": "clean",
+    "polyscope": "view",
+    "usd-core": "usd",
+    "pygltflib": "gltf",
+    "dask.distributed": "batch",
+    "cvxopt": "cholmod",
+    "bpy": "blender",
+}
 
 
 class DeftransferError(Exception):
@@ -46,3 +58,16 @@ class MissingDependencyError(DeftransferError, ImportError):
 
 class ViewerError(DeftransferError):
     """The viewer could not start (no display, no GL backend) or was asked for something it cannot do."""
+
+
+def missing_extra(package: str, what: str) -> MissingDependencyError:
+    """The one-line error for an optional library that is not installed: what needs it and the
+    ``pip install`` that brings it.
+
+    >>> print(missing_extra("pygltflib", "glTF files"))
+    glTF files need pygltflib, which is not installed: pip install 'deftransfer[gltf]'
+    """
+    return MissingDependencyError(
+        f"{what} need{'s' if not what.endswith('s') else ''} {package}, which is not installed: "
+        f"pip install 'deftransfer[{EXTRAS[package]}]'"
+    )

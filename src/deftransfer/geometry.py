@@ -115,7 +115,7 @@ def cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 _TINY_SQUARED_AREA = 2.0**-900
 
 
-def _rescaled_offsets(e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
+def rescaled_offsets(e1: np.ndarray, e2: np.ndarray) -> np.ndarray:
     """``c / sqrt(|c|)``, ``c = e1 × e2``, for edge rows (k, 3), computed on edges scaled by an exact
     power of two so that ``|c|²`` neither overflows nor underflows.
 
@@ -173,7 +173,7 @@ def fourth_vertex_offsets(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     out = c * scale[..., None]
     if n2.size and not (n2.min() >= _TINY_SQUARED_AREA and n2.max() <= 1.0 / _TINY_SQUARED_AREA):
         bad = ~((n2 >= _TINY_SQUARED_AREA) & (n2 <= 1.0 / _TINY_SQUARED_AREA))  # zero, tiny, huge or NaN
-        out[bad] = _rescaled_offsets(e1[bad], e2[bad])
+        out[bad] = rescaled_offsets(e1[bad], e2[bad])
     return out
 
 

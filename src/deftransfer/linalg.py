@@ -40,7 +40,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import _kernels, _native
-from .errors import InputError, NotPositiveDefiniteError
+from .errors import InputError, NotPositiveDefiniteError, missing_extra
 
 __all__ = [
     "BACKENDS",
@@ -226,6 +226,9 @@ def check_backend(backend: str | None) -> str:
     if backend not in BACKENDS:
         raise InputError(f"backend should be one of {BACKENDS}, got {backend!r}")
     if not _AVAILABLE[backend]:
+        if backend == "cholmod":
+            exc = missing_extra("cvxopt", "the cholmod backend")
+            raise type(exc)(f"{exc}; available here: {', '.join(available_backends())}")
         raise InputError(
             f"backend {backend!r} is not installed here; available: {', '.join(available_backends())}"
         )

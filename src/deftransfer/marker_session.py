@@ -4,7 +4,7 @@
 for review (each with a confidence, e.g. from an automatic proposer) and an undo history, and saves
 and loads them through :mod:`deftransfer.markers` (the canonical file format, with the confidences
 of accepted proposals in the pairs' trailing comments). The clicking layer that drives it is
-:class:`deftransfer.viz.MarkerPicker`; :func:`_vertex_from_pick` turns a polyscope pick (a vertex, or
+:class:`deftransfer.viz.MarkerPicker`; :func:`vertex_from_pick` turns a polyscope pick (a vertex, or
 a face with barycentric coordinates, or a position) into a vertex.
 
 Everything here is numpy only, so the editing logic is tested without a window.
@@ -19,7 +19,7 @@ import numpy as np
 
 from .errors import InputError
 from .markers import (
-    _check_confidences,
+    check_confidences,
     read_marker_confidences,
     read_markers,
     validate_markers,
@@ -86,7 +86,7 @@ class MarkerSession:
         self._pairs: list[tuple[int, int, float]] = []
         self._proposals: list[tuple[int, int, float]] = []
         if markers is not None and len(markers):
-            self._pairs = self._checked_triples(markers, confidences, "markers")
+            self._pairs = _checked_triples(markers, confidences, self.n_source, self.n_target, "markers")
         self.pending_source: int | None = None
         self.pending_target: int | None = None
         self.current = 0
@@ -127,38 +127,9 @@ class MarkerSession:
         return f"{len(self._pairs)} pairs{todo}; pick a vertex on the source or on the target"
 
     def _snapshot(self) -> None:
-        self._history.append(
-            (
-                tuple(self._pairs),
-                tuple(self._proposals),
-                self.pending_source,
-                self.pending_target,
-                self.current,
-                self.dirty,
-            )
-        )
+        state = (self.pending_source, self.pending_target, self.current, self.dirty)
+        self._history.append((tuple(self._pairs), tuple(self._proposals), *state))
 
-    def _checked_triples(self, markers, confidences, name: str) -> list[tuple[int, int, float]]:
-        A = validate_markers(markers, self.n_source, self.n_target, name)
-        C = _check_confidences(confidences, len(A))
-        if C is None:
-            C = np.full(len(A), _NO_CONFIDENCE)
-        return [(int(s), int(t), float(c)) for (s, t), c in zip(A.tolist(), C.tolist())]
-
-    def _check(self, v, side: str) -> int:
-        n = self.n_source if side == "source" else self.n_target
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-            raise InputError(f"{side} vertex should be an integer, got {v!r}")
-        v = int(v)
-        if not 0 <= v < n:
-            raise InputError(f"{side} vertex {v} is out of range: the {side} has {n} vertices")
-        col = 0 if side == "source" else 1
-        for i, p in enumerate(self._pairs):
-            if p[col] == v:
-                raise InputError(f"{side} vertex {v} is already in pair {i} ({p[0]} ↔ {p[1]})")
-        return v
-
-    # -- editing ---------------------------------------------------------------------------------
     def add_source(self, v: int) -> tuple[int, int] | None:
         """Pick a source vertex; returns the completed pair if a target vertex was waiting.
 
@@ -167,7 +138,7 @@ class MarkerSession:
         InputError
             If ``v`` is out of range or already in a pair.
         """
-        v = self._check(v, "source")
+        v = _check_vertex(self._pairs, v, "source", self.n_source)
         self._snapshot()
         if self.pending_target is not None:
             pair = (v, self.pending_target)
@@ -186,7 +157,7 @@ class MarkerSession:
         InputError
             If ``v`` is out of range or already in a pair.
         """
-        v = self._check(v, "target")
+        v = _check_vertex(self._pairs, v, "target", self.n_target)
         self._snapshot()
         if self.pending_source is not None:
             pair = (self.pending_source, v)
@@ -230,23 +201,11 @@ class MarkerSession:
 
     # -- proposals -------------------------------------------------------------------------------
     def propose(self, markers, confidences=None) -> int:
-        """Put pairs up for review (replacing the proposals waiting); undoable.
-
-        Proposals equal to a pair already made are left out.
-
-        Parameters
-        ----------
-        markers : (k, 2) int64
-            Proposed pairs (source vertex, target vertex), in range of the meshes.
-        confidences : (k,) float, optional
-            Their confidences in ``[0, 1]`` (NaN: unknown).
-
-        Returns
-        -------
-        int
-            Number of proposals waiting.
-        """
-        triples = self._checked_triples(markers, confidences, "proposals")
+        """Put pairs up for review (replacing the proposals waiting); undoable. ``markers`` (k, 2):
+        (source vertex, target vertex) in range of the meshes; ``confidences`` (k,) in ``[0, 1]``
+        (NaN: unknown). Proposals equal to a pair already made are left out. Returns the number of
+        proposals waiting."""
+        triples = _checked_triples(markers, confidences, self.n_source, self.n_target, "proposals")
         made = set(self.pairs)
         self._snapshot()
         self._proposals = [p for p in triples if p[:2] not in made]
@@ -285,8 +244,8 @@ class MarkerSession:
         """
         i = self._proposal_index(i)
         s, t, c = self._proposals[i]
-        self._check(s, "source")
-        self._check(t, "target")
+        _check_vertex(self._pairs, s, "source", self.n_source)
+        _check_vertex(self._pairs, t, "target", self.n_target)
         self._snapshot()
         self._pairs.append(self._proposals.pop(i))
         self.select(i)
@@ -314,20 +273,9 @@ class MarkerSession:
         Proposals without a confidence (NaN) count as accepted only for ``min_confidence <= 0``.
         """
         self._snapshot()
-        used_s, used_t = {s for s, _, _ in self._pairs}, {t for _, t, _ in self._pairs}
-        keep = []
-        for s, t, c in self._proposals:
-            if (
-                (c >= min_confidence or (np.isnan(c) and min_confidence <= 0))
-                and s not in used_s
-                and t not in used_t
-            ):
-                self._pairs.append((s, t, c))
-                used_s.add(s)
-                used_t.add(t)
-            else:
-                keep.append((s, t, c))
-        n = len(self._proposals) - len(keep)
+        taken, keep = _take_confident(self._pairs, self._proposals, min_confidence)
+        self._pairs += taken
+        n = len(taken)
         if n == 0:
             self._history.pop()
             return 0
@@ -372,13 +320,13 @@ class MarkerSession:
         A = read_markers(path, one_based=one_based, n_source=self.n_source, n_target=self.n_target)
         C = read_marker_confidences(path)
         self._snapshot()
-        self._pairs = self._checked_triples(A, C, str(path))
+        self._pairs = _checked_triples(A, C, self.n_source, self.n_target, str(path))
         self.pending_source = self.pending_target = None
         self.dirty = False
         return len(self._pairs)
 
 
-def _vertex_from_pick(
+def vertex_from_pick(
     F: np.ndarray, V: np.ndarray, element_type: str, index: int, bary=None, position=None
 ) -> int | None:
     """The vertex meant by a pick on a surface mesh: the vertex itself, the face corner with the largest
@@ -390,3 +338,42 @@ def _vertex_from_pick(
     if position is not None:
         return int(np.argmin(np.sum((V - np.asarray(position)) ** 2, axis=1)))
     return None
+
+
+def _checked_triples(markers, confidences, n_source: int, n_target: int, name: str) -> list:
+    """Marker pairs and their confidences as (source, target, confidence) triples, checked."""
+    A = validate_markers(markers, n_source, n_target, name)
+    C = check_confidences(confidences, len(A))
+    if C is None:
+        C = np.full(len(A), _NO_CONFIDENCE)
+    return [(int(s), int(t), float(c)) for (s, t), c in zip(A.tolist(), C.tolist())]
+
+
+def _check_vertex(pairs: list, v, side: str, n: int) -> int:
+    """A picked vertex of ``side`` as an int: in range and in no pair yet."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        raise InputError(f"{side} vertex should be an integer, got {v!r}")
+    v = int(v)
+    if not 0 <= v < n:
+        raise InputError(f"{side} vertex {v} is out of range: the {side} has {n} vertices")
+    col = 0 if side == "source" else 1
+    for i, p in enumerate(pairs):
+        if p[col] == v:
+            raise InputError(f"{side} vertex {v} is already in pair {i} ({p[0]} ↔ {p[1]})")
+    return v
+
+
+def _take_confident(pairs: list, proposals: list, min_confidence: float) -> tuple[list, list]:
+    """The proposals to accept (confidence ≥ ``min_confidence``, NaN only for ``min_confidence <= 0``,
+    both vertices free, in order) and those left to review."""
+    used_s, used_t = {s for s, _, _ in pairs}, {t for _, t, _ in pairs}
+    taken, keep = [], []
+    for s, t, c in proposals:
+        ok = c >= min_confidence or (np.isnan(c) and min_confidence <= 0)
+        if ok and s not in used_s and t not in used_t:
+            taken.append((s, t, c))
+            used_s.add(s)
+            used_t.add(t)
+        else:
+            keep.append((s, t, c))
+    return taken, keep

@@ -638,7 +638,7 @@ def _canonical_text(markers: np.ndarray, confidences: np.ndarray | None, comment
     return "\n".join(lines) + "\n"
 
 
-def _check_confidences(confidences, n: int) -> np.ndarray | None:
+def check_confidences(confidences, n: int) -> np.ndarray | None:
     if confidences is None:
         return None
     try:
@@ -686,7 +686,7 @@ def write_markers(path: str | os.PathLike, markers, confidences=None, comment: s
         file PATH: reason"``).
     """
     A = validate_markers(markers, None, None)
-    text = _canonical_text(A, _check_confidences(confidences, A.shape[0]), comment)
+    text = _canonical_text(A, check_confidences(confidences, A.shape[0]), comment)
     try:
         data = text.encode("utf-8")
     except UnicodeEncodeError as exc:

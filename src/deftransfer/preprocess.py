@@ -39,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from . import geometry as geo
 from ._checks import as_mesh, whole_numbers
-from .errors import InputError, MissingDependencyError
+from .errors import InputError, MissingDependencyError, missing_extra
 from .markers import validate_markers
 
 __all__ = [
@@ -72,10 +72,7 @@ def _pymeshlab():
     try:
         import pymeshlab
     except ImportError as exc:  # pragma: no cover - pymeshlab is a dependency of the package
-        raise MissingDependencyError(
-            f"mesh preprocessing needs pymeshlab, which cannot be imported ({exc}); "
-            "install it with `pip install pymeshlab`"
-        ) from exc
+        raise missing_extra("pymeshlab", "cleaning and remeshing") from exc
     return pymeshlab
 
 

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from .._checks import as_mesh
-from ..errors import InputError, MissingDependencyError
+from ..errors import InputError, missing_extra
 from ._atomic import add_output_kind, atomic_write
 from .npzseq import check_names
 
@@ -67,10 +67,8 @@ def _pygltflib():
     """:mod:`pygltflib`, imported on first use."""
     try:
         import pygltflib
-    except ImportError as exc:
-        raise MissingDependencyError(
-            f"glTF files need the pygltflib package (pip install pygltflib): {exc}"
-        ) from None
+    except ImportError:
+        raise missing_extra("pygltflib", "glTF files") from None
     return pygltflib
 
 

@@ -3,13 +3,14 @@ sets) and per-vertex scalars (weights), as text (whitespace separated, ``#`` com
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["read_index_file", "read_scalar_file"]
+__all__ = ["read_index_file", "read_scalar_file", "read_regions"]
 
 
 def _read_number_lines(path: Path, what: str) -> np.ndarray:
@@ -91,3 +92,46 @@ def read_scalar_file(path, n: int, what: str = "weight") -> np.ndarray:
     if not np.all(np.isfinite(w)) or np.any(w <= 0):
         raise InputError(f"{path}: {what}s should be finite and > 0 (hold a region at rest with --rest-mask)")
     return w
+
+
+def read_regions(regions, n_src: int, n_tgt: int):
+    """The region inputs with every file read and checked against the meshes.
+
+    Parameters
+    ----------
+    regions : deftransfer.options.Regions or None
+        Arrays and / or file names.
+    n_src, n_tgt : int
+        Vertex counts of the source (for ``stabilize``) and the target (everything else).
+
+    Returns
+    -------
+    deftransfer.options.Regions
+        The same inputs, files replaced by their arrays (index files: sorted unique int64; weights:
+        one positive number per target vertex).
+
+    Raises
+    ------
+    InputError
+        An unreadable file, a bad word (with its line), an index out of range, a weight count that is
+        not the target's vertex count.
+    """
+    from dataclasses import replace
+
+    from ..options import Regions
+
+    if regions is None:
+        return Regions()
+    read = {}
+    for name, path in regions.files().items():
+        if name == "weights":
+            read[name] = read_scalar_file(path, n_tgt)
+        elif name == "stabilize":
+            read[name] = read_index_file(path, n_src, "stabilize")
+        elif name != "rigid_masks" and not name.startswith("rigid_masks["):
+            read[name] = read_index_file(path, n_tgt, name.replace("_", " "))
+    masks = tuple(
+        read_index_file(m, n_tgt, "rigid mask") if isinstance(m, (str, os.PathLike)) else m
+        for m in regions.rigid_masks
+    )
+    return replace(regions, **read, rigid_masks=masks)

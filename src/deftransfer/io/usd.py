@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from .._checks import as_mesh
-from ..errors import InputError, MissingDependencyError
+from ..errors import InputError, missing_extra
 from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
 from .npzseq import SequenceHeader, check_names, default_names
 
@@ -77,10 +77,8 @@ def _pxr():
     """The pxr modules this file uses, imported on first use."""
     try:
         from pxr import Sdf, Tf, Usd, UsdGeom, UsdSkel, Vt
-    except ImportError as exc:
-        raise MissingDependencyError(
-            f"USD files need the usd-core package (pip install usd-core): {exc}"
-        ) from None
+    except ImportError:
+        raise missing_extra("usd-core", "USD files") from None
     return Sdf, Tf, Usd, UsdGeom, UsdSkel, Vt
 
 
@@ -88,10 +86,8 @@ def _sdf():
     """The layer-level pxr modules the writers use (``Usd`` and its schema registry are not needed)."""
     try:
         from pxr import Sdf, Tf, Vt
-    except ImportError as exc:
-        raise MissingDependencyError(
-            f"USD files need the usd-core package (pip install usd-core): {exc}"
-        ) from None
+    except ImportError:
+        raise missing_extra("usd-core", "USD files") from None
     return Sdf, Tf, Vt
 
 

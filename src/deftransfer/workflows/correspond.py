@@ -1,0 +1,285 @@
+"""``deftransfer correspond`` and ``deftransfer propose-markers``: two mesh files and markers (a
+marker file, automatic ones, or triangle pairs) → a correspondence file or a marker file."""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .. import geometry as geo
+from .._checks import as_index_pairs
+from ..errors import InputError
+from ..options import CorrespondOptions
+from ..utils import peak_rss_mib
+from .common import Log, quiet
+from .preprocessed import correspond_preprocessed
+
+if TYPE_CHECKING:
+    from ..correspondence import CorrespondenceParams, CorrespondenceResult, IterationStats
+
+
+def _pairs_from_file(path, F_src, F_tgt) -> tuple[np.ndarray, dict, dict]:
+    """A triangle-pair file checked against the meshes: (pairs, file params, stats)."""
+    from ..io import read_triangle_pairs
+
+    pairs = as_index_pairs(
+        read_triangle_pairs(path),
+        F_src.shape[0],
+        F_tgt.shape[0],
+        str(path),
+        ("source triangle", "target triangle"),
+    )
+    pairs = geo.unique_pairs(pairs, F_tgt.shape[0])
+    cov = geo.pair_coverage(pairs, F_src.shape[0], F_tgt.shape[0])
+    params = {"method": "triangle-pairs", "triangle_pairs_file": str(path)}
+    return pairs, params, {"coverage_source": cov[0], "coverage_target": cov[1]}
+
+
+@dataclass(frozen=True, eq=False)
+class _MarkerRun:
+    """What :func:`_pairs_from_markers` found: the pairs, the target to store, the file's params."""
+
+    pairs: np.ndarray
+    V_tgt: np.ndarray
+    F_tgt: np.ndarray
+    params: dict
+    stats: dict
+    result: CorrespondenceResult
+
+
+def _propose(V_src, F_src, V_tgt, F_tgt, options: dict, log: Log):
+    """Automatic marker pairs (:func:`deftransfer.landmarks.propose_markers`), refused when unreliable
+    unless ``options["force"]``."""
+    from ..landmarks import propose_markers
+
+    options = dict(options)
+    force = bool(options.pop("force", False))
+    prop = propose_markers(V_src, F_src, V_tgt, F_tgt, **options)
+    c = prop.confidence
+    log(
+        f"proposed {len(prop.markers)} marker pairs in {prop.time_s:.2f} s (confidence median "
+        f"{float(np.median(c)) if c.size else 0.0:.2f}, min {float(c.min()) if c.size else 0.0:.2f}; alignment "
+        f"residual {prop.alignment.residual:.3g}, ambiguity {prop.alignment.ambiguity:.2f})"
+    )
+    if not prop.reliable:
+        if not force:
+            raise InputError(
+                f"automatic markers are unreliable: {prop.reason}; check the meshes, give --up/--forward hints, "
+                "or pass --force to use them anyway"
+            )
+        log(f"warning: automatic markers are unreliable ({prop.reason}); used anyway (--force)")
+    if len(prop.markers) < 3:
+        raise InputError(f"automatic markers: only {len(prop.markers)} pairs, the correspondence needs 3")
+    return prop
+
+
+def _pairs_from_markers(names, meshes, markers, opts: CorrespondOptions, params, log, progress) -> _MarkerRun:
+    """The paper's correspondence from marker pairs, on the meshes as read or preprocessed."""
+    from ..correspondence import compute_correspondence
+
+    V_src, F_src, V_tgt, F_tgt = meshes
+    if opts.clean or opts.remesh_edge is not None:
+        pre = correspond_preprocessed(
+            V_src,
+            F_src,
+            V_tgt,
+            F_tgt,
+            markers,
+            clean=opts.clean,
+            close_holes=opts.close_holes,
+            remesh_edge=opts.remesh_edge,
+            params=params,
+            progress=progress,
+        )
+        for line in pre.describe():
+            log(line)
+        res, pairs, V_tgt, F_tgt, stats = pre.correspondence, pre.pairs, pre.V_tgt, pre.F_tgt, pre.stats()
+    else:
+        res = compute_correspondence(
+            V_src, F_src, V_tgt, F_tgt, markers, params, progress=progress, names=names
+        )
+        pairs, stats = res.pairs, res.stats()
+    if pairs.shape[0] == 0:
+        raise InputError(
+            f"no triangle pairs found: no triangle of the deformed source {names[0]} came close to a "
+            f"target triangle facing the same way; check that {names[2]} pairs matching features"
+        )
+    log(
+        f"marker RMS ÷ diagonal: {res.marker_rms_before:.4g} before alignment, {res.marker_rms_after:.4g} after, "
+        f"{res.marker_rms_deformed:.4g} on the deformed source"
+    )
+    file_params = {"method": "markers", "markers_file": names[2], **stats["params"]}
+    return _MarkerRun(pairs, V_tgt, F_tgt, file_params, stats, res)
+
+
+def _markers_of(opts: CorrespondOptions, meshes, log: Log):
+    """The marker pairs (l, 2) and how to name them: read from a file, given, or proposed."""
+    from ..markers import read_markers, validate_markers
+
+    V_src, F_src, V_tgt, F_tgt = meshes
+    if opts.auto:
+        prop = _propose(V_src, F_src, V_tgt, F_tgt, {**opts.auto_options, "force": opts.force}, log)
+        return prop.markers, "the proposed markers", prop
+    if isinstance(opts.markers, (str, os.PathLike)):
+        M = read_markers(
+            opts.markers, one_based=opts.one_based, n_source=V_src.shape[0], n_target=V_tgt.shape[0]
+        )
+        log(f"markers {opts.markers}: {M.shape[0]} pairs")
+        return M, str(opts.markers), None
+    M = validate_markers(opts.markers, V_src.shape[0], V_tgt.shape[0])
+    log(f"markers: {M.shape[0]} pairs given")
+    return M, "the given markers", None
+
+
+def _correspondence(opts, meshes, names, params, log, progress):
+    """(pairs, target to store, file params, stats) of the request ``opts``."""
+    from ..correspondence import CorrespondenceParams
+
+    if opts.triangle_pairs is not None:
+        pairs, file_params, stats = _pairs_from_file(opts.triangle_pairs, meshes[1], meshes[3])
+        return pairs, meshes[2], meshes[3], file_params, stats
+    M, label, proposal = _markers_of(opts, meshes, log)
+    run = _pairs_from_markers(
+        (*names, label), meshes, M, opts, params or CorrespondenceParams(), log, progress
+    )
+    file_params, stats = run.params, dict(run.stats)
+    if proposal is not None:
+        file_params = {**file_params, "method": "auto", "markers_file": None}
+        stats["proposal"] = {
+            **proposal.stats(),
+            "markers": proposal.markers.tolist(),
+            "confidence": proposal.confidence.tolist(),
+        }
+    elif not isinstance(opts.markers, (str, os.PathLike)):
+        file_params = {**file_params, "markers_file": None}
+    return run.pairs, run.V_tgt, run.F_tgt, file_params, stats
+
+
+def correspond_files(
+    source: str | os.PathLike,
+    target: str | os.PathLike,
+    output: str | os.PathLike,
+    options: CorrespondOptions,
+    *,
+    params: CorrespondenceParams | None = None,
+    stats_path: str | os.PathLike | None = None,
+    log: Log | None = None,
+    progress: Callable[[IterationStats], None] | None = None,
+) -> dict:
+    """``deftransfer correspond``: two mesh files and markers → a correspondence file.
+
+    Parameters
+    ----------
+    source, target : path
+        Source and target rest meshes (.obj, .ply, .off).
+    output : path
+        The correspondence file to write (.npz, :func:`deftransfer.io.save_correspondence`).
+    options : CorrespondOptions
+        Where the markers come from (a marker file, the pairs themselves, an automatic proposal, or
+        triangle pairs stored as given) and how the meshes are prepared (cleaning, remeshing).
+    params : CorrespondenceParams, optional
+        The correspondence's weights and schedule.
+    stats_path : path, optional
+        Also write the returned statistics as JSON.
+    log : callable, optional
+        Receives progress lines.
+    progress : callable, optional
+        Receives an :class:`~deftransfer.correspondence.IterationStats` after every solve.
+
+    Returns
+    -------
+    dict
+        Timings (``time_s``, ``total_s``), ``coverage_source``, ``coverage_target``, ``n_pairs``,
+        ``peak_rss_mib`` and, for markers, the correspondence's statistics (with ``proposal`` for
+        automatic markers).
+
+    Raises
+    ------
+    InputError
+        A bad file or output path; nothing is written then.
+    """
+    from ..io import check_outputs, read_mesh, save_correspondence, write_json
+
+    log = log or quiet
+    files = [f for f in (options.markers, options.triangle_pairs) if isinstance(f, (str, os.PathLike))]
+    check_outputs([(output, "correspondence"), (stats_path or None, "json")], inputs=(source, target, *files))
+    t0 = time.perf_counter()
+    V_src, F_src = read_mesh(source)
+    V_tgt, F_tgt = read_mesh(target)
+    log(f"source {source}: {V_src.shape[0]} vertices, {F_src.shape[0]} triangles")
+    log(f"target {target}: {V_tgt.shape[0]} vertices, {F_tgt.shape[0]} triangles")
+    meshes = (V_src, F_src, V_tgt, F_tgt)
+    pairs, V_tgt, F_tgt, file_params, stats = _correspondence(
+        options, meshes, (str(source), str(target)), params, log, progress
+    )
+    save_correspondence(output, V_src, F_src, V_tgt, F_tgt, pairs, file_params)
+    stats["time_s"] = stats.get("time_s", time.perf_counter() - t0)
+    stats.update(total_s=time.perf_counter() - t0, peak_rss_mib=peak_rss_mib(), n_pairs=int(pairs.shape[0]))
+    log(
+        f"{pairs.shape[0]} triangle pairs; coverage {100 * stats['coverage_source']:.2f}% of source, "
+        f"{100 * stats['coverage_target']:.2f}% of target triangles; correspondence {stats['time_s']:.2f} s, "
+        f"peak memory {stats['peak_rss_mib']:.0f} MiB; wrote {output}"
+    )
+    if stats_path:
+        write_json(stats_path, stats)
+    return stats
+
+
+def propose_marker_files(
+    source: str | os.PathLike,
+    target: str | os.PathLike,
+    output: str | os.PathLike,
+    *,
+    up=None,
+    forward=None,
+    force: bool = False,
+    stats_path: str | os.PathLike | None = None,
+    log: Log | None = None,
+) -> dict:
+    """``deftransfer propose-markers``: marker pairs proposed from two mesh files, with confidences.
+
+    The marker file is the canonical one (:func:`deftransfer.markers.write_markers`), each pair with
+    its confidence in a trailing comment (``12 345  # confidence 0.873``), so that every marker reader
+    of the toolkit reads it and ``deftransfer pick --markers`` opens it for review.
+
+    Parameters
+    ----------
+    source, target : path
+        Source and target rest meshes.
+    output : path
+        The marker file to write.
+    up, forward : (3,) array_like, optional
+        Axis hints (:func:`deftransfer.landmarks.align_meshes`).
+    force : bool
+        Write the proposal even when it is unreliable (it is refused otherwise, and nothing written).
+    stats_path : path, optional
+        Also write the proposal's statistics as JSON.
+    log : callable, optional
+        Receives progress lines.
+
+    Returns
+    -------
+    dict
+        :meth:`deftransfer.landmarks.MarkerProposal.stats`.
+    """
+    from ..io import check_outputs, read_mesh, write_json
+    from ..markers import write_markers
+
+    log = log or quiet
+    check_outputs([(output, None), (stats_path or None, "json")], inputs=(source, target))
+    V_src, F_src = read_mesh(source)
+    V_tgt, F_tgt = read_mesh(target)
+    prop = _propose(V_src, F_src, V_tgt, F_tgt, {"up": up, "forward": forward, "force": force}, log)
+    verdict = "reliable" if prop.reliable else f"UNRELIABLE ({prop.reason})"
+    comment = f"proposed by deftransfer propose-markers from {source} and {target}: {verdict}"
+    write_markers(output, prop.markers, confidences=prop.confidence, comment=comment)
+    log(f"wrote {len(prop.markers)} marker pairs to {output} (review them with 'deftransfer pick --markers')")
+    stats = prop.stats()
+    if stats_path:
+        write_json(stats_path, stats)
+    return stats
