@@ -15,8 +15,9 @@ The names below are loaded on first use, so ``import deftransfer`` itself is che
 starts without importing libigl, cvxopt or polyscope). The stages live in their own modules:
 :mod:`deftransfer.io` (mesh, pose and correspondence files), :mod:`deftransfer.markers`,
 :mod:`deftransfer.preprocess` (pymeshlab), :mod:`deftransfer.correspondence`,
-:mod:`deftransfer.transfer`, :mod:`deftransfer.viz` (polyscope), and the workflow that joins them,
-:mod:`deftransfer.pipeline`; the errors are in :mod:`deftransfer.errors`.
+:mod:`deftransfer.transfer`, :mod:`deftransfer.viz` (polyscope), and the workflows that join them,
+:mod:`deftransfer.workflows` and :mod:`deftransfer.batch`; the options that travel between them are
+in :mod:`deftransfer.options`, the errors in :mod:`deftransfer.errors`.
 """
 
 from __future__ import annotations
@@ -39,6 +40,10 @@ _EXPORTS = {
     "CorrespondenceParams": "correspondence",
     "CorrespondenceResult": "correspondence",
     "DeformationTransfer": "transfer",
+    "TransferOptions": "options",
+    "Regions": "options",
+    "OutputOptions": "options",
+    "CorrespondOptions": "options",
     "deformation_transfer": "transfer",
     "pose_errors": "geometry",
     "DeftransferError": "errors",
@@ -62,6 +67,10 @@ __all__ = [
     "CorrespondenceResult",
     "DeformationTransfer",
     "deformation_transfer",
+    "TransferOptions",
+    "Regions",
+    "OutputOptions",
+    "CorrespondOptions",
     "pose_errors",
     "DeftransferError",
     "InputError",
@@ -82,6 +91,7 @@ if TYPE_CHECKING:  # pragma: no cover - for type checkers and IDEs only
     from .geometry import pose_errors
     from .io import load_correspondence, read_mesh, read_poses, save_correspondence, write_mesh
     from .markers import read_markers, write_markers
+    from .options import CorrespondOptions, OutputOptions, Regions, TransferOptions
     from .transfer import DeformationTransfer, deformation_transfer
 
 
