@@ -29,6 +29,8 @@ import importlib
 
 _EXPORTS = {
     "correspond_files": "correspond",
+    "correspond_meshes": "correspond",
+    "Correspondence": "correspond",
     "propose_marker_files": "correspond",
     "correspond_preprocessed": "preprocessed",
     "correspond_resampled": "preprocessed",

@@ -136,16 +136,65 @@ def _markers_of(opts: CorrespondOptions, meshes, log: Log):
     return M, "the given markers", None
 
 
-def _correspondence(opts, meshes, names, params, log, progress):
-    """(pairs, target to store, file params, stats) of the request ``opts``."""
+@dataclass(frozen=True, eq=False)
+class Correspondence:
+    """What :func:`correspond_meshes` found: what to store in a correspondence file and the statistics.
+
+    Attributes
+    ----------
+    pairs : (k, 2) int64
+        (source face, target face) on the stored meshes.
+    V_tgt, F_tgt : arrays
+        The target to store (the cleaned target with ``clean``, else the target as given).
+    params : dict
+        The correspondence file's ``params``: the method, the marker file, the solver's settings.
+    stats : dict
+        Timings, coverage, marker residuals; ``proposal`` for automatic markers.
+    """
+
+    pairs: np.ndarray
+    V_tgt: np.ndarray
+    F_tgt: np.ndarray
+    params: dict
+    stats: dict
+
+
+def correspond_meshes(
+    meshes: tuple,
+    options: CorrespondOptions,
+    *,
+    params: CorrespondenceParams | None = None,
+    names: tuple[str, str] = ("the source", "the target"),
+    log: Log | None = None,
+    progress: Callable[[IterationStats], None] | None = None,
+) -> Correspondence:
+    """The correspondence of two meshes in memory, as :func:`correspond_files` computes it.
+
+    Parameters
+    ----------
+    meshes : (V_src, F_src, V_tgt, F_tgt)
+        The rest meshes, checked arrays.
+    options : CorrespondOptions
+        Where the markers come from and how the meshes are prepared.
+    params : CorrespondenceParams, optional
+    names : (str, str)
+        How to name the two meshes in messages (their file names, or object names).
+    log, progress : callable, optional
+        As for :func:`correspond_files`.
+
+    Returns
+    -------
+    Correspondence
+    """
     from ..correspondence import CorrespondenceParams
 
-    if opts.triangle_pairs is not None:
-        pairs, file_params, stats = _pairs_from_file(opts.triangle_pairs, meshes[1], meshes[3])
-        return pairs, meshes[2], meshes[3], file_params, stats
-    M, label, proposal = _markers_of(opts, meshes, log)
+    log = log or quiet
+    if options.triangle_pairs is not None:
+        pairs, file_params, stats = _pairs_from_file(options.triangle_pairs, meshes[1], meshes[3])
+        return Correspondence(pairs, meshes[2], meshes[3], file_params, stats)
+    M, label, proposal = _markers_of(options, meshes, log)
     run = _pairs_from_markers(
-        (*names, label), meshes, M, opts, params or CorrespondenceParams(), log, progress
+        (*names, label), meshes, M, options, params or CorrespondenceParams(), log, progress
     )
     file_params, stats = run.params, dict(run.stats)
     if proposal is not None:
@@ -155,9 +204,9 @@ def _correspondence(opts, meshes, names, params, log, progress):
             "markers": proposal.markers.tolist(),
             "confidence": proposal.confidence.tolist(),
         }
-    elif not isinstance(opts.markers, (str, os.PathLike)):
+    elif not isinstance(options.markers, (str, os.PathLike)):
         file_params = {**file_params, "markers_file": None}
-    return run.pairs, run.V_tgt, run.F_tgt, file_params, stats
+    return Correspondence(run.pairs, run.V_tgt, run.F_tgt, file_params, stats)
 
 
 def correspond_files(
@@ -214,10 +263,11 @@ def correspond_files(
     log(f"source {source}: {V_src.shape[0]} vertices, {F_src.shape[0]} triangles")
     log(f"target {target}: {V_tgt.shape[0]} vertices, {F_tgt.shape[0]} triangles")
     meshes = (V_src, F_src, V_tgt, F_tgt)
-    pairs, V_tgt, F_tgt, file_params, stats = _correspondence(
-        options, meshes, (str(source), str(target)), params, log, progress
+    res = correspond_meshes(
+        meshes, options, params=params, names=(str(source), str(target)), log=log, progress=progress
     )
-    save_correspondence(output, V_src, F_src, V_tgt, F_tgt, pairs, file_params)
+    pairs, stats = res.pairs, res.stats
+    save_correspondence(output, V_src, F_src, res.V_tgt, res.F_tgt, pairs, res.params)
     stats["time_s"] = stats.get("time_s", time.perf_counter() - t0)
     stats.update(total_s=time.perf_counter() - t0, peak_rss_mib=peak_rss_mib(), n_pairs=int(pairs.shape[0]))
     log(
