@@ -114,7 +114,9 @@ def _add_auto_options(p) -> None:
     p.add_argument("--up", type=_axis, help="up axis hint for the automatic alignment (x, -y, +z or 0,1,0)")
     p.add_argument("--forward", type=_axis, help="forward axis hint for the automatic alignment")
     p.add_argument(
-        "--force", action="store_true", help="use automatic markers even when they are flagged unreliable"
+        "--force",
+        action="store_true",
+        help="go on with markers (automatic or from a file) or a correspondence that the checks flag as unreliable",
     )
 
 

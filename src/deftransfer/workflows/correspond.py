@@ -15,6 +15,7 @@ from .. import geometry as geo
 from .._checks import as_index_pairs
 from ..errors import InputError
 from ..options import CorrespondOptions
+from ..plausibility import assess
 from ..utils import peak_rss_mib
 from .common import Log, quiet
 from .preprocessed import correspond_preprocessed
@@ -117,23 +118,64 @@ def _pairs_from_markers(names, meshes, markers, opts: CorrespondOptions, params,
     return _MarkerRun(pairs, V_tgt, F_tgt, file_params, stats, res)
 
 
+def _read_marker_file(opts: CorrespondOptions, meshes):
+    """The marker file's pairs; a file that fits only the other order of the meshes is named so."""
+    from ..markers import read_markers
+    from ..plausibility import swapped_markers_fit
+
+    V_src, V_tgt = meshes[0], meshes[2]
+    counts = {"n_source": V_src.shape[0], "n_target": V_tgt.shape[0]}
+    try:
+        return read_markers(opts.markers, one_based=opts.one_based, **counts)
+    except InputError as exc:
+        if "out of range" not in str(exc):
+            raise
+        try:
+            M = read_markers(
+                opts.markers,
+                one_based=opts.one_based,
+                n_source=counts["n_target"],
+                n_target=counts["n_source"],
+            )
+        except InputError:
+            raise exc from None
+        fit = swapped_markers_fit(V_src, V_tgt, M)
+        if fit is None:
+            raise
+        raise InputError(
+            f"{exc}; but every marker fits the meshes the other way round (alignment residual "
+            f"{fit.residual:.3g} of the diagonal): the source and target meshes look swapped, give the source mesh first"
+        ) from None
+
+
 def _markers_of(opts: CorrespondOptions, meshes, log: Log):
-    """The marker pairs (l, 2) and how to name them: read from a file, given, or proposed."""
-    from ..markers import read_markers, validate_markers
+    """The marker pairs (l, 2), how to name them, the proposal (automatic markers) and the
+    markers' check (:func:`deftransfer.plausibility.check_markers`)."""
+    from ..markers import validate_markers
+    from ..plausibility import check_markers
 
     V_src, F_src, V_tgt, F_tgt = meshes
+    prop = None
     if opts.auto:
         prop = _propose(V_src, F_src, V_tgt, F_tgt, {**opts.auto_options, "force": opts.force}, log)
-        return prop.markers, "the proposed markers", prop
-    if isinstance(opts.markers, (str, os.PathLike)):
-        M = read_markers(
-            opts.markers, one_based=opts.one_based, n_source=V_src.shape[0], n_target=V_tgt.shape[0]
-        )
+        M, label = prop.markers, "the proposed markers"
+    elif isinstance(opts.markers, (str, os.PathLike)):
+        M, label = _read_marker_file(opts, meshes), str(opts.markers)
         log(f"markers {opts.markers}: {M.shape[0]} pairs")
-        return M, str(opts.markers), None
-    M = validate_markers(opts.markers, V_src.shape[0], V_tgt.shape[0])
-    log(f"markers: {M.shape[0]} pairs given")
-    return M, "the given markers", None
+    else:
+        M, label = validate_markers(opts.markers, V_src.shape[0], V_tgt.shape[0]), "the given markers"
+        log(f"markers: {M.shape[0]} pairs given")
+    check = check_markers(V_src, V_tgt, M, opts.one_based and not opts.auto)
+    _refuse_or_warn(check[1], opts.force, log)
+    return M, label, prop, check
+
+
+def _refuse_or_warn(problems: list[str], force: bool, log: Log) -> None:
+    """Refuse on the first problem (one line), or with ``force`` warn about each and go on."""
+    if problems and not force:
+        raise InputError(f"{problems[0]} (pass --force to use them anyway)")
+    for p in problems:
+        log(f"warning: {p}; going on (--force)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -191,8 +233,14 @@ def correspond_meshes(
     log = log or quiet
     if options.triangle_pairs is not None:
         pairs, file_params, stats = _pairs_from_file(options.triangle_pairs, meshes[1], meshes[3])
-        return Correspondence(pairs, meshes[2], meshes[3], file_params, stats)
-    M, label, proposal = _markers_of(options, meshes, log)
+        found = assess(meshes, pairs, (stats["coverage_source"], stats["coverage_target"]))
+        log(found.summary())
+        _refuse_or_warn(found.problems, options.force, log)
+        stats["plausibility"] = found.measures
+        return Correspondence(
+            pairs, meshes[2], meshes[3], {**file_params, "plausibility": found.measures}, stats
+        )
+    M, label, proposal, check = _markers_of(options, meshes, log)
     run = _pairs_from_markers(
         (*names, label), meshes, M, options, params or CorrespondenceParams(), log, progress
     )
@@ -206,6 +254,17 @@ def correspond_meshes(
         }
     elif not isinstance(options.markers, (str, os.PathLike)):
         file_params = {**file_params, "markers_file": None}
+    found = assess(
+        (meshes[0], meshes[1], run.V_tgt, run.F_tgt),
+        run.pairs,
+        (stats["coverage_source"], stats["coverage_target"]),
+        (check[0], []),
+        run.result.marker_rms_deformed,
+    )
+    log(found.summary())
+    _refuse_or_warn(found.problems, options.force, log)
+    stats["plausibility"] = found.measures
+    file_params = {**file_params, "plausibility": found.measures}
     return Correspondence(run.pairs, run.V_tgt, run.F_tgt, file_params, stats)
 
 
