@@ -126,7 +126,7 @@ def test_argument_checks(rng):
         K.bvh_closest(tree, P[:, :2], None, *out)
     with pytest.raises(TypeError, match="C-contiguous"):
         K.bvh_closest(tree, np.asfortranarray(P), None, *out)
-    inc = cl.incidence(F, V.shape[0])
+    inc = cl.vertex_face_incidence(F, V.shape[0])
     ptr, ind = inc.indptr.astype(np.int64), inc.indices.astype(np.int64)
     fn = corr.geo.face_normals(V, F)
     valid_out = (np.empty(5, np.int64), np.empty((5, 3)), np.empty(5, np.int64), np.empty(5, bool))
@@ -142,7 +142,9 @@ def _numpy_closest_valid(V, F, P, N, candidates):
     tree.init(V, F)
     fn = corr.geo.face_normals(V, F)
     ct = cKDTree(V[F].mean(axis=1))
-    return cl.closest_valid_points(P, N, V, F, tree, fn, ct, candidates, cl.incidence(F, V.shape[0]))
+    return cl.closest_valid_points(
+        P, N, V, F, tree, fn, ct, candidates, cl.vertex_face_incidence(F, V.shape[0])
+    )
 
 
 @pytest.mark.parametrize("candidates", [4, 16, 40])
@@ -157,7 +159,7 @@ def test_closest_valid_points_compiled_equal_the_numpy_search(candidates, rng):
     C0, f0, v0 = _numpy_closest_valid(V, F, P, N, candidates)
     tree = cl.HintedTree(K, V, F)
     fn = corr.geo.face_normals(V, F)
-    C1, f1, v1, I1 = tree.closest_valid(P, N, fn, cl.incidence(F, V.shape[0]), candidates)
+    C1, f1, v1, I1 = tree.closest_valid(P, N, fn, cl.vertex_face_incidence(F, V.shape[0]), candidates)
     assert 0.2 < v0.mean() < 1.0 and (~v0).any()  # the fallback searches ran, some found nothing
     assert np.array_equal(I1, _libigl(V, F, P)[1])  # one closest face each: the same rings
     # The same valid points; the faces too but where two candidates share the closest edge or corner.
@@ -165,7 +167,7 @@ def test_closest_valid_points_compiled_equal_the_numpy_search(candidates, rng):
     assert np.mean(f1 == f0) > 0.95
     # Through the public function (a tree that takes a starting face) and from the last answer.
     C2, f2, v2 = cl.closest_valid_points(
-        P, N, V, F, tree, fn, None, candidates, cl.incidence(F, V.shape[0]), hint=I1
+        P, N, V, F, tree, fn, None, candidates, cl.vertex_face_incidence(F, V.shape[0]), hint=I1
     )
     assert np.array_equal(f2, f1) and np.array_equal(C2[v2], C1[v1])
 
@@ -182,7 +184,7 @@ def test_nearest_centroids_found_by_the_hierarchy_equal_scipys(candidates, rng):
     fn_one = np.tile(-fn[target], (F.shape[0], 1))  # every other face's normal against N
     fn_one[target] = fn[target]
     P = V[F[target]].mean(axis=0) + 0.3 * rng.normal(size=(600, 3))
-    inc = cl.incidence(F, V.shape[0])
+    inc = cl.vertex_face_incidence(F, V.shape[0])
     C, face, valid, I = cl.HintedTree(K, V, F).closest_valid(P, N, fn_one, inc, candidates)
     _, knn = cKDTree(V[F].mean(axis=1)).query(P, k=candidates)
     rings = cl._face_rings(inc, F, I)

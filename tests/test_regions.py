@@ -117,6 +117,70 @@ def test_a_spiky_horse_pose_gives_the_clean_camel():
     assert np.sqrt(np.mean(off**2)) < 5e-4
 
 
+def _spiked(X, F, rng, k=8, amount=0.10, along_normal=True):
+    """X with k random vertices pushed out by ``amount`` of the diagonal (along ± the normal, or in a
+    random direction): a captured pose's spikes."""
+    idx = rng.choice(len(X), k, replace=False)
+    d = (
+        vertex_normals(X, F)[idx] * rng.choice([-1.0, 1.0], size=(k, 1))
+        if along_normal
+        else rng.normal(size=(k, 3))
+    )
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    out = X.copy()
+    out[idx] += amount * geo.bounding_box_diagonal(X) * d
+    return out, idx
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("along_normal", [True, False])
+def test_spiked_horse_poses_give_the_clean_poses_camels(along_normal):
+    """Eight vertices of each of horse-01..10 pushed out by a tenth of the diagonal: the camels are
+    the clean poses' (to 1 % of the diagonal everywhere; 0.1 % apart from a spike in a region the
+    clean pose stretches sixfold) and as close to the paper's camels."""
+    h, c = datasets.load_horse(), datasets.load_camel()
+    dt = DeformationTransfer(h.V, h.F, c.V, c.F, datasets.triangle_pairs_horse_camel())
+    rng = np.random.default_rng(11 + along_normal)
+    X = np.stack([_spiked(x, h.F, rng, along_normal=along_normal)[0] for x in h.poses])
+    clean = dt.transfer(np.array(h.poses))
+    assert not dt.last_replaced.any()
+    Y = dt.transfer(X)
+    assert dt.last_replaced.min() >= 8
+    off = np.linalg.norm(Y - clean, axis=2) / geo.bounding_box_diagonal(c.V)
+    assert off.max() < 1e-2 and np.median(off.max(axis=1)) < 1e-3
+    _, mx_clean = geo.pose_errors(clean, c.poses)
+    _, mx = geo.pose_errors(Y, c.poses)
+    assert mx.mean() <= mx_clean.mean() + 1e-3
+
+
+def test_spike_test_sees_a_lone_vertex_whatever_the_pose_s_rigid_motion_and_scale():
+    from deftransfer import _robust as rb
+    from deftransfer.transfer import _stacked
+
+    V, F = icosphere(3)
+    X = bend(V, 0.4)
+    X[17] += 1.0 * (X[17] - X.mean(axis=0))  # one vertex thrown out of the surface
+    tables = rb.spike_tables(V, F)
+    p = rb.RobustParams()
+    ring = np.flatnonzero((F == 17).any(axis=1))
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    for Y, s in ((X, 1.0), (2.5 * X @ Q.T + 4.0, 2.5), (bend(V, 0.4), 1.0)):
+        XE = _stacked(Y[None], F, np.array(F, np.int64), None)
+        tt = np.zeros(F.shape[0], np.int64)
+        t, v = rb.spike_vertices(XE, tt, np.arange(F.shape[0]), F, tables, p, np.array([s]))
+        if Y is X or s != 1.0:
+            assert 17 in v  # the lone vertex (and perhaps neighbours it drags along) is suspect
+            G = rb._Grad(XE, 0, len(V), F, geo.inverse_frames(V, F), s)
+            faces, S, keep = rb.spike_repairs(G, rb.ring_neighbours(F, len(V)), v, p, tables)
+            assert np.array_equal(faces, ring) and keep.all()  # only the spike is repaired, and kept
+            if s == 1.0:  # repaired: the gradients the bend gives there, to 5 % (the sphere is coarse)
+                clean = geo.deformation_gradients(V, bend(V, 0.4), F)[faces]
+                assert np.abs(S - clean).max() < 0.05 * np.abs(clean).max()
+        else:
+            assert v.size == 0  # the clean bent sphere has no spike
+
+
 # -- weights and masks -------------------------------------------------------------------------------
 def test_all_ones_weights_equal_the_unweighted_transfer():
     Vs, Fs = icosphere(2)

@@ -26,13 +26,13 @@ def vertex_normals(V: np.ndarray, F: np.ndarray, incidence: sp.csr_matrix | None
     # np.take of whole rows gathers several times faster than fancy indexing (docs/performance.md).
     A, B, C = (np.take(V, F[:, j], axis=0) for j in range(3))
     c = geo.cross_rows(B - A, C - A)
-    N = (incidence(F, V.shape[0]) if incidence is None else incidence) @ c
+    N = (vertex_face_incidence(F, V.shape[0]) if incidence is None else incidence) @ c
     norm = np.linalg.norm(N, axis=1, keepdims=True)
     np.divide(N, norm, out=N, where=norm > 0)
     return N
 
 
-def incidence(F: np.ndarray, n: int) -> sp.csr_matrix:
+def vertex_face_incidence(F: np.ndarray, n: int) -> sp.csr_matrix:
     """Vertex-face incidence (n, m): 1 where vertex i is a corner of face j."""
     m = F.shape[0]
     return sp.csr_matrix((np.ones(3 * m), (F.ravel(), np.repeat(np.arange(m), 3))), shape=(n, m))

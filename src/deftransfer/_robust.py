@@ -16,6 +16,19 @@ in two stages so that a clean pose costs almost nothing:
    the not-yet-flagged faces sharing a vertex with f. Repeated (at most ``iters`` times) so that a
    spike a few faces wide is peeled from outside in.
 
+*Spike test* on the vertices of the candidates (a captured pose's lone vertex thrown out of the
+surface: its triangles are each only moderately stretched, and half the faces around them are
+stretched too, so neither test above sees all of them), and of the faces whose double area grew by
+more than ``spike_grow`` (3): a vertex is a spike if its Laplacian grew,
+``(|L x|_v − |L X|_v) / (s ℓ_v) > spike`` (3.5), with ``L x_v = x_v − mean of its neighbours``, ``X``
+the rest pose, ``ℓ_v`` the vertex's mean rest edge length and ``s`` the pose's overall scale — or
+by more than ``spike_size`` (0.06) times √(source area), whichever is less (on a coarse part of the
+mesh a spike is few edges long but as large); boundary vertices, whose Laplacian is one-sided,
+are left to the other tests. Every
+face around a spike is flagged and takes the gradient it has with the spike put back at the mean of
+its neighbours (so a spike in a stretched region keeps the region's stretch). On the paper's horse poses and gallop the largest value is 2.4; a
+vertex pushed out by a tenth of the diagonal gives 4.3 to 70.
+
 A flagged face's gradient is replaced by the polar rotation of the median of its clean neighbours,
 grown inwards ring by ring over a flagged patch (the identity where no clean face is reached).
 
@@ -32,6 +45,7 @@ border 4.2 √A), so the rule never fires there.
 from __future__ import annotations
 
 import threading
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -120,6 +134,169 @@ def ring_neighbours(F: np.ndarray, n: int) -> np.ndarray:
     rows = np.repeat(np.arange(m), cnt)
     out[rows, np.arange(A.indices.size) - A.indptr[rows]] = A.indices
     return out
+
+
+class LazySpikes:
+    """:func:`spike_tables` of the rest mesh (V, F), computed on the first call and kept (under a
+    lock, as :class:`LazyRings`)."""
+
+    def __init__(self, V: np.ndarray, F: np.ndarray):
+        self._V, self._F, self._data = V, F, None
+        self._lock = threading.Lock()
+
+    def __call__(self) -> SpikeTables:
+        with self._lock:
+            if self._data is None:
+                self._data = spike_tables(self._V, self._F)
+            return self._data
+
+
+class SpikeTables(NamedTuple):
+    """The rest mesh's tables of the spike test (:func:`spike_tables`)."""
+
+    indptr: np.ndarray  # the vertex adjacency (CSR)
+    indices: np.ndarray
+    deg: np.ndarray  # neighbours per vertex
+    LX: np.ndarray  # |L X|_v, the rest Laplacian's length
+    LXv: np.ndarray  # L X_v (n, 3)
+    ell: np.ndarray  # the mean rest edge length at each vertex
+    vf_ptr: np.ndarray  # the faces around each vertex (CSR)
+    vf_idx: np.ndarray
+    size: float  # √(rest area)
+    boundary: np.ndarray  # (n,) bool: on a boundary edge (a one-sided Laplacian: never a spike)
+
+    def reach(self, v: np.ndarray, p) -> np.ndarray:
+        """How far the Laplacian of vertices v may grow: ``min(spike ℓ_v, spike_size √A)``."""
+        return np.minimum(p.spike * self.ell[v], p.spike_size * self.size)
+
+
+def spike_tables(V: np.ndarray, F: np.ndarray) -> SpikeTables:
+    """The vertex adjacency, rest Laplacian, mean edge lengths and vertex → faces of (V, F)."""
+    n, m = V.shape[0], F.shape[0]
+    E = np.unique(np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1), axis=0)
+    i, j = np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]]
+    length = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+    A = sp.csr_matrix((np.r_[length, length], (i, j)), shape=(n, n))
+    A.sort_indices()
+    deg = np.maximum(np.diff(A.indptr), 1)
+    ell = np.asarray(A.sum(axis=1)).ravel() / deg
+    ones = sp.csr_matrix((np.ones(A.nnz), A.indices, A.indptr), shape=(n, n))
+    LXv = V - (ones @ V) / deg[:, None]
+    inc = sp.csr_matrix((np.ones(3 * m), (F.ravel(), np.repeat(np.arange(m), 3))), shape=(n, m))
+    inc.sort_indices()
+    size = float(np.sqrt(0.5 * geo.double_areas(V, F).sum()))
+    key, cnt = np.unique(
+        np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1),
+        axis=0,
+        return_counts=True,
+    )
+    boundary = np.zeros(n, bool)
+    boundary[key[cnt == 1].ravel()] = True
+    return SpikeTables(
+        A.indptr,
+        A.indices,
+        deg,
+        np.linalg.norm(LXv, axis=1),
+        LXv,
+        ell,
+        inc.indptr,
+        inc.indices,
+        size,
+        boundary,
+    )
+
+
+def _gather(ptr: np.ndarray, idx: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The CSR rows ``rows`` concatenated: ``(owner, entries)``, owner the position in ``rows``."""
+    cnt = ptr[rows + 1] - ptr[rows]
+    start = np.repeat(ptr[rows] - np.r_[0, np.cumsum(cnt)[:-1]], cnt)
+    return np.repeat(np.arange(rows.size), cnt), idx[start + np.arange(cnt.sum())]
+
+
+def _growth(X, v: np.ndarray, tb: SpikeTables, p, scale) -> np.ndarray:
+    """``(|L x|_v − |L X|_v) / (s reach_v)`` of vertices v (k,); ``X(idx, rows)`` gives the positions
+    of vertices ``idx`` (in the poses of the vertices ``v[rows]``), ``scale`` the pose scale s."""
+    rows, nbr = _gather(tb.indptr, tb.indices, v)
+    mean = np.zeros((v.size, 3))
+    np.add.at(mean, rows, X(nbr, rows))
+    Lx = np.linalg.norm(X(v, np.arange(v.size)) - mean / tb.deg[v][:, None], axis=1)
+    return (Lx - tb.LX[v]) / (scale * tb.reach(v, p))
+
+
+def spike_vertices(XE: np.ndarray, tt, ff, F: np.ndarray, tb: SpikeTables, p, scale) -> tuple:
+    """The spike test on the vertices of candidate faces ``ff`` of poses ``tt`` (k,) of the stacked
+    poses XE (n_s + m_s, 3, T): the ``(t, v)`` pairs of the suspect vertices."""
+    n = len(tb.deg)
+    key = np.unique(tt[:, None] * np.int64(n) + F[ff])  # (pose, vertex) pairs, unique
+    t, v = key // n, key % n
+    t, v = t[~tb.boundary[v]], v[~tb.boundary[v]]
+    hit = _growth(lambda idx, rows: XE[idx, :, t[rows]], v, tb, p, np.asarray(scale)[t]) > 1.0
+    return t[hit], v[hit]
+
+
+def _repaired(
+    G, nb: np.ndarray, v: np.ndarray, X: np.ndarray, bad: np.ndarray, tb: SpikeTables
+) -> np.ndarray:
+    """Where spikes v go: the mean of their neighbours plus the rest Laplacian carried by the median
+    gradient of the clean faces around their faces (the identity where there is none)."""
+    owner, ring = _gather(tb.vf_ptr, tb.vf_idx, v)
+    M = _median_of_clean(G, nb, ring, bad)
+    Mv = np.tile(np.eye(3).ravel(), (v.size, 1))
+    for i in range(v.size):
+        m = M[owner == i]
+        m = m[np.isfinite(m).all(axis=1)]
+        if m.size:
+            Mv[i] = np.median(m, axis=0)
+    r, nbr = _gather(tb.indptr, tb.indices, v)
+    mean = np.zeros((v.size, 3))
+    np.add.at(mean, r, X[nbr])
+    return mean / tb.deg[v][:, None] + np.einsum("kij,kj->ki", Mv.reshape(-1, 3, 3), tb.LXv[v])
+
+
+#: A repaired spike face is kept if ``‖S − M‖_F / ‖M‖_F`` to the median of its clean neighbours is at
+#: most this (on the paper's clean horse poses and gallop 99.9 % of the faces are within 1.2 of the
+#: median of their neighbours, all within 4.6: where a pose stretches a region sixfold).
+_REPAIR_AGREEMENT = 3.0
+
+
+def spike_repairs(G, nb: np.ndarray, suspects: np.ndarray, p, tb: SpikeTables):
+    """The spikes among ``suspects`` (vertices of one pose that passed :func:`spike_vertices`), each
+    put back where its neighbourhood says: ``(faces, S, keep)``, the spikes' faces (sorted), their
+    gradients (len(faces), 3, 3) with the spikes repaired, and which of them agree with the clean
+    faces around (the others take the usual replacement).
+
+    A spike drags its neighbours' Laplacians along (by about 1/degree of its own), so only the
+    suspects whose growth is the largest among their suspect neighbours are repaired, and the test
+    is made again, a few rounds, so that neighbouring spikes are repaired one after the other. A
+    repaired spike goes to ``mean of its neighbours + M_v L X_v`` (:func:`_repaired`): the rest
+    pose's Laplacian carried by ``M_v``, the element-wise median of the gradients of the clean faces
+    around the suspects' faces."""
+    X = G.XE[: G.n_s, :, G.t].copy()
+    bad = np.zeros(G.F.shape[0], bool)
+    bad[_gather(tb.vf_ptr, tb.vf_idx, suspects)[1]] = True
+    fixed = np.zeros(0, np.int64)
+    for _ in range(4):
+        g = _growth(lambda idx, rows: X[idx], suspects, tb, p, G.scale)
+        hit = g > 1.0
+        if not hit.any():
+            break
+        rows, nbr = _gather(tb.indptr, tb.indices, suspects)
+        best = np.full(G.n_s, -np.inf)
+        best[suspects[hit]] = g[hit]
+        most = np.full(suspects.size, -np.inf)
+        np.maximum.at(most, rows, best[nbr])
+        v = suspects[hit & (g >= most)]  # the largest growth among its suspect neighbours
+        X[v] = _repaired(G, nb, v, X, bad, tb)
+        fixed = np.union1d(fixed, v)
+    faces = geo.unique_ints(_gather(tb.vf_ptr, tb.vf_idx, fixed)[1])
+    x = X[G.F[faces]]
+    e1, e2 = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]
+    S = np.stack([e1, e2, geo.rescaled_offsets(e1, e2)], axis=-1) @ G.Vinv[faces]
+    # A repair is kept where it agrees with the clean faces around (an isolated spike); in a cluster
+    # of broken triangles the neighbours' mean is no better, and the face takes the usual replacement.
+    M = _median_of_clean(G, nb, faces, bad)
+    keep = np.isfinite(M).all(axis=1) & (_ratio(S.reshape(-1, 9), M) <= _REPAIR_AGREEMENT)
+    return faces, S, keep
 
 
 def _frames(XE, n_s, F, faces, t):
@@ -228,10 +405,13 @@ def _outliers(G: _Grad, nb, faces, bad, tau) -> np.ndarray:
     return _ratio(G.of(faces).reshape(-1, 9), _median_of_clean(G, nb, faces, bad)) > tau
 
 
-def flag_faces(G: _Grad, nb: np.ndarray, candidates: np.ndarray, p: RobustParams) -> np.ndarray:
+def flag_faces(G: _Grad, nb: np.ndarray, candidates: np.ndarray, p: RobustParams, spikes=None) -> np.ndarray:
     """The flagged faces of one pose (sorted indices), testing only ``candidates`` and, once a face
-    is flagged, its neighbours (see the module notes)."""
+    is flagged, its neighbours (see the module notes); ``spikes``: faces flagged already (around
+    spike vertices)."""
     bad = np.zeros(G.F.shape[0], bool)
+    if spikes is not None:
+        bad[spikes] = True
     bad[candidates[_collapsed(G.frames(candidates))]] = True
     live = candidates[~bad[candidates]]
     S = G.of(live)
@@ -274,9 +454,18 @@ def replacements(G: _Grad, nb: np.ndarray, flagged: np.ndarray) -> np.ndarray:
     return R
 
 
+def _candidates(cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The (pose, face) pairs of a (T, m) candidate mask, found through the faces that are candidates
+    in some pose (few)."""
+    some = np.flatnonzero(cand.any(axis=0))
+    tt, k = np.nonzero(cand[:, some])
+    return tt, some[k]
+
+
 def robust_poses(
-    XE: np.ndarray, n_s: int, F: np.ndarray, Vinv: np.ndarray, da0: np.ndarray, nb, p, border=None, ratio=None
-):
+    XE: np.ndarray, n_s: int, F: np.ndarray, Vinv: np.ndarray, da0: np.ndarray, nb, p, border=None, ratio=None,
+    spikes=None,
+):  # fmt: skip
     """For stacked poses XE (n_s + m_s, 3, T): per pose, the flagged faces, their gradients and
     their replacements, as a list of ``(faces, S, R)`` (None where nothing is flagged).
 
@@ -284,7 +473,8 @@ def robust_poses(
     called only if a pose has a candidate face. ``border``: ``(band, adj)`` of :func:`border_band`
     and the face adjacency, for the border-patch rule; None (or an empty band) leaves it out.
     ``ratio``: the area ratios ``|e|² / da0`` (T, m_s) if the caller has them already (the compiled
-    stacking computes them), else computed here."""
+    stacking computes them), else computed here. ``spikes``: the tables of the spike test (a
+    :class:`LazySpikes`), or None to leave it out."""
     T = XE.shape[2]
     if ratio is None:
         E = XE[n_s:]
@@ -297,28 +487,42 @@ def robust_poses(
     scale = np.sqrt(area)
     cand = (ratio > (p.grow * area)[:, None]) | (ratio < (area / p.shrink)[:, None])
     out: list = [None] * T
-    some = np.flatnonzero(cand.any(axis=0))  # faces that are candidates in some pose (few)
-    tt, k = np.nonzero(cand[:, some])
-    ff = some[k]
+    tt, ff = _candidates(cand)
     todo = np.zeros(T, bool)
     if tt.size:
         nb = nb() if callable(nb) else nb
         todo[tt[_suspects(XE, n_s, F, Vinv, nb, tt, ff, p, scale)]] = True
+    st = sv = np.zeros(0, np.int64)
+    if spikes is not None:  # vertices of faces grown by a smaller factor are spike-tested
+        s_tt, s_ff = _candidates(cand | (ratio > (p.spike_grow * area)[:, None]))
+        if s_tt.size:
+            spikes = spikes() if callable(spikes) else spikes
+            st, sv = spike_vertices(XE, s_tt, s_ff, F, spikes, p, scale)
+            todo[st] = True
+            nb = nb() if callable(nb) else nb
     with_border = border is not None and border[0].size > 0
     for t in np.flatnonzero(todo | with_border):
         G = _Grad(XE, t, n_s, F, Vinv, scale[t])
-        flagged = flag_faces(G, nb, np.flatnonzero(cand[t]), p) if todo[t] else np.zeros(0, np.int64)
+        flagged, fixed = np.zeros(0, np.int64), None
+        if np.any(st == t):
+            fixed = spike_repairs(G, nb, sv[st == t], p, spikes)
+        if todo[t]:
+            flagged = flag_faces(G, nb, np.flatnonzero(cand[t]), p, None if fixed is None else fixed[0])
         patch = np.zeros(0, np.int64)
         if with_border:
             patch = border_patches(G.of(np.arange(F.shape[0])), border[1], border[0], p, scale[t])
         faces = geo.unique_ints(np.r_[flagged, patch])
         if faces.size == 0:
             continue
-        S = G.S[faces].copy()
+        S = G.of(faces).copy()  # every flagged face's gradient (a spike's faces were not all tested)
         R = np.tile(np.eye(3), (faces.size, 1, 1))
         own = np.isin(faces, flagged) & ~np.isin(faces, patch)
         if own.any():  # the patch faces take the identity, the others the grown polar rotation
             R[np.flatnonzero(np.isin(faces, flagged))] = replacements(G, nb, flagged)
             R[~own] = np.eye(3)
+        if fixed is not None:  # a spike's faces: their gradients with the spike repaired
+            good = fixed[0][fixed[2]]
+            at = np.isin(faces, good) & ~np.isin(faces, patch)
+            R[at] = fixed[1][np.searchsorted(fixed[0], faces[at])]
         out[t] = (faces, S, R)
     return out

@@ -190,6 +190,7 @@ class RobustSetup(NamedTuple):
     nb: rb.LazyRings
     params: rb.RobustParams
     border: tuple  # (band faces, face adjacency) of the border-patch rule; the band may be empty
+    spikes: rb.LazySpikes
 
 
 def robust_setup(V_src, F_src, deg_s, Vinv_src, params) -> RobustSetup:
@@ -199,7 +200,8 @@ def robust_setup(V_src, F_src, deg_s, Vinv_src, params) -> RobustSetup:
     params = params or rb.RobustParams()
     band = rb.border_band(V_src, F_src, params)
     adj = geo.face_adjacency(F_src, V_src.shape[0]) if band.size else np.zeros((0, 2), np.int64)
-    return RobustSetup(V_src.shape[0], F_src, Vinv_src, da0, nb, params, (band, adj))
+    spikes = rb.LazySpikes(V_src, F_src)  # built when a pose first has a candidate face
+    return RobustSetup(V_src.shape[0], F_src, Vinv_src, da0, nb, params, (band, adj), spikes)
 
 
 def robust_correction(setup: RobustSetup, XE, pairs, AtW, R, skip=None, ratio=None) -> np.ndarray:
@@ -214,7 +216,16 @@ def robust_correction(setup: RobustSetup, XE, pairs, AtW, R, skip=None, ratio=No
     counts = np.zeros(T, np.int64)
     m_s = setup.F.shape[0]
     found = rb.robust_poses(
-        XE, setup.n_s, setup.F, setup.Vinv, setup.da0, setup.nb, setup.params, setup.border, ratio
+        XE,
+        setup.n_s,
+        setup.F,
+        setup.Vinv,
+        setup.da0,
+        setup.nb,
+        setup.params,
+        setup.border,
+        ratio,
+        setup.spikes,
     )
     for t, hit in enumerate(found):
         if hit is None:

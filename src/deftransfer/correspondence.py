@@ -37,10 +37,10 @@ from ._checks import InputError, as_mesh, check_coordinate_range
 from ._closest import (
     HintedTree,
     closest_valid_points,
-    incidence,
     morton_order,
     overlaps,
     target_aabb,
+    vertex_face_incidence,
     vertex_normals,
 )
 from .geometry import nearest_compatible_faces as _nearest_compatible
@@ -365,7 +365,7 @@ class CorrespondenceSolver:
         with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(1) as ex:
             first = ex.submit(_factor_and_solve, self._K0, self._b0, backend) if overlap else None
             self._diag_pos = _diagonal_positions(self._K0)
-            self._incid = incidence(F_src, n)
+            self._incid = vertex_face_incidence(F_src, n)
             self._order = morton_order(V_src)  # the order of the closest-point queries
             # Free-row index of each vertex (-1 if eliminated).
             self._row = -np.ones(self.N, np.int64)
@@ -375,7 +375,7 @@ class CorrespondenceSolver:
             # Unshrunk node boxes: the fallback's queries, off the surface, run a third faster
             # (docs/performance.md).
             self.centroid_tree = cKDTree(V_tgt[F_tgt].mean(axis=1), balanced_tree=False, compact_nodes=False)
-            self._tgt_incid = incidence(F_tgt, V_tgt.shape[0])
+            self._tgt_incid = vertex_face_incidence(F_tgt, V_tgt.shape[0])
             # Last: libigl holds the GIL while it builds the tree, and the other thread needs it to
             # prepare the factorization (its factorization proper does not).
             self._tree = target_aabb(V_tgt, F_tgt)

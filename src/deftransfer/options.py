@@ -133,6 +133,13 @@ class RobustParams:
         ... and its patch reaches within this many vertex rings of a long boundary loop ...
     loop : float
         ... at least this times √(source area) long.
+    spike : float
+        A vertex of a candidate face is a spike if its Laplacian grew by more than this many of its
+        mean rest edge lengths (times the pose's scale); its faces are flagged.
+    spike_size : float
+        ... or by more than this times √(source area), whichever is less.
+    spike_grow : float
+        The vertices of faces whose double area grew by more than this are spike-tested too.
     """
 
     tau: float = 10.0
@@ -143,9 +150,12 @@ class RobustParams:
     odd: float = 4.0
     rings: int = 3
     loop: float = 0.5
+    spike: float = 3.5
+    spike_size: float = 0.06
+    spike_grow: float = 3.0
 
     def __post_init__(self):
-        for name in ("tau", "stretch", "grow", "shrink", "odd", "loop"):
+        for name in ("tau", "stretch", "grow", "shrink", "odd", "loop", "spike", "spike_size", "spike_grow"):
             object.__setattr__(self, name, _number("robust_params", name, getattr(self, name), strict=True))
         for name in ("iters", "rings"):
             v = getattr(self, name)
