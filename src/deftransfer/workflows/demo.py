@@ -62,27 +62,59 @@ def _demo_correspondence(out: Path, say: Log):
     return horse, camel, res
 
 
+#: What the demo writes into ``OUT/data`` for the command-line examples (the README's).
+DATA_FILES = (
+    "horse.obj",
+    "camel.obj",
+    "horse_camel.cons",
+    "gallop.npz",
+    *(f"poses/horse-{i:02d}.obj" for i in range(1, 11)),
+)
+
+
 def _check_demo_outputs(out: Path) -> None:
     """The demo's folders and files, checked by the output policy before any work."""
-    for folder in (out, out / "camel-gallop"):
+    for folder in (out, out / "camel-gallop", out / "data", out / "data" / "poses"):
         if os.path.lexists(folder) and not folder.is_dir():
             raise InputError(f"output folder {folder} exists and is not a folder")
     names = [
         "horse_camel.npz",
         "summary.json",
         *(f"camel-gallop/camel-gallop-{i:02d}.obj" for i in range(1, 49)),
+        *(f"data/{n}" for n in DATA_FILES),
     ]
     for name in names:
         check_destination(out / name)
+
+
+def _write_data(out: Path, horse, camel) -> None:
+    """The bundled data as files, in ``out/data``: the two rest meshes, the markers, horse-01..10 and
+    the 48-frame gallop as one sequence."""
+    from .. import datasets
+    from ..io import atomic_write, write_mesh, write_sequence
+
+    d = out / "data"
+    (d / "poses").mkdir(parents=True, exist_ok=True)
+    write_mesh(d / "horse.obj", horse.V, horse.F)
+    write_mesh(d / "camel.obj", camel.V, camel.F)
+    with atomic_write(d / "horse_camel.cons", "wb") as fh:
+        fh.write(datasets.marker_path(DEMO_MARKERS).read_bytes())
+    for i, X in enumerate(horse.poses, start=1):
+        write_mesh(d / "poses" / f"horse-{i:02d}.obj", X, horse.F)
+    names = [f"horse-gallop-{i:02d}" for i in range(1, 49)]
+    write_sequence(
+        d / "gallop.npz", horse.gallop, horse.F, names, fps=24.0, meta={"source": "the bundled horse gallop"}
+    )
 
 
 def run_demo(out_dir: str | os.PathLike, log: Log | None = None) -> dict:
     """``deftransfer demo``: markers → correspondence → the horse gallop on the camel, from ``assets/``.
 
     Writes ``out_dir/horse_camel.npz`` (the correspondence), ``out_dir/camel-gallop/*.obj`` (the 48
-    transferred frames) and ``out_dir/summary.json`` (horse-01..10 transferred against the paper's
-    own camel-01..10, ÷ the bounding-box diagonal). The data are Sumner & Popović 2004's (research
-    use; cite the paper).
+    transferred frames), ``out_dir/summary.json`` (horse-01..10 transferred against the paper's
+    own camel-01..10, ÷ the bounding-box diagonal) and ``out_dir/data/`` (:data:`DATA_FILES`: the
+    bundled meshes, markers and poses as files, for the command-line examples). The data are Sumner &
+    Popović 2004's (research use; cite the paper).
 
     Parameters
     ----------
@@ -120,7 +152,7 @@ def run_demo(out_dir: str | os.PathLike, log: Log | None = None) -> dict:
         write_mesh(gdir / f"camel-gallop-{i:02d}.obj", V, camel.F)
     say(
         f"gallop: {gallop.shape[0]} frames in one batch, {1000 * per_pose:.2f} ms per pose (the first batch "
-        f"of a new solver; scripts/bench_transfer.py times the steady state); wrote {gdir}/"
+        f"of a new solver; the benchmarks time the steady state); wrote {gdir}/"
     )
     rms, mx = geo.pose_errors(dt.transfer(horse.poses), camel.poses)
     say(
@@ -139,5 +171,9 @@ def run_demo(out_dir: str | os.PathLike, log: Log | None = None) -> dict:
         "mean_max": float(mx.mean()),
     }
     write_json(out / "summary.json", summary)
-    say(f"results in {out}/ (correspondence horse_camel.npz, camel-gallop/*.obj, summary.json)")
+    _write_data(out, horse, camel)
+    say(
+        f"results in {out}/ (correspondence horse_camel.npz, camel-gallop/*.obj, summary.json); the bundled "
+        f"horse, camel, markers and poses as files for the command-line examples in {out / 'data'}/"
+    )
     return summary
