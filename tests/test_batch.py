@@ -20,6 +20,7 @@ from _meshes import bend, icosphere
 from deftransfer import batch as db
 from deftransfer.batch import jobs as dbj
 from deftransfer.batch import plan as dbp
+from deftransfer.batch import run as dbr
 from deftransfer.batch import work as dbw
 from deftransfer.cli import main
 from deftransfer.geometry import bounding_box_diagonal
@@ -382,3 +383,23 @@ def test_bench_subdivided_pairs_point_at_the_children_of_each_target_face():
     child_centroids = V2[F2[sub[:, 1]]].mean(axis=1).reshape(4, len(pairs), 3).mean(axis=0)
     assert np.abs(child_centroids - V[F[pairs[:, 1]]].mean(axis=1)).max() < 1e-12
     assert np.array_equal(sub[:, 0], np.tile(pairs[:, 0], 4))
+
+
+def test_the_cost_model_runs_a_small_library_serially_and_a_large_one_on_a_cluster(tmp_path, monkeypatch):
+    jobs = make_library(tmp_path, n_clips=2, n_frames=3)
+    bad = write_jobs(jobs, [GOOD])
+    planned = db.read_jobs(bad, tmp_path / "out")
+    chunks, _ = db.plan_chunks(planned, 64)
+    n, why = dbr.choose_workers(chunks, cpus=2)
+    assert n == 0 and "serially" in why
+    assert dbr.choose_workers(chunks, cpus=1)[0] == 0
+    monkeypatch.setattr(dbr, "POSE_BYTE_S", 1.0)  # as if every byte took a second: the cluster pays off
+    n, why = dbr.choose_workers(chunks, cpus=2)
+    assert n == 2 and "cluster of 2" in why
+
+
+def test_the_summary_line_says_none_failed(tmp_path, capsys):
+    jobs = make_library(tmp_path, n_clips=1, n_frames=2)
+    assert main(["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out")]) == 0
+    err = capsys.readouterr().err
+    assert "running serially" in err and "none failed (1 jobs)" in err

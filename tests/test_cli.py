@@ -308,3 +308,41 @@ def test_propose_markers_and_correspond_auto_on_the_horse_and_camel(tmp_path, ca
     stats = json.loads((tmp_path / "s.json").read_text())
     assert np.array_equal(np.array(stats["proposal"]["markers"]), M)
     assert load_correspondence(tmp_path / "c.npz").params["method"] == "auto"
+
+
+def test_a_mesh_given_before_the_correspondence_is_named(meshes, capsys):
+    d, _ = meshes
+    code, _, _ = run(
+        capsys,
+        "correspond",
+        d / "src.obj",
+        d / "tgt.ply",
+        "--triangle-pairs",
+        d / "pairs.txt",
+        "-o",
+        d / "c.npz",
+    )
+    assert code == 0
+    code, _, err = run(capsys, "transfer", d / "pose-1.obj", d / "c.npz", "-o", d / "out")
+    assert code == 2 and "the correspondence comes first" in err and f"transfer {d / 'c.npz'} POSE" in err
+    assert not (d / "out").exists()
+
+
+def test_interactive_views_without_a_display_say_what_works(meshes, capsys, monkeypatch):
+    d, _ = meshes
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    run(
+        capsys,
+        "correspond",
+        d / "src.obj",
+        d / "tgt.ply",
+        "--triangle-pairs",
+        d / "pairs.txt",
+        "-o",
+        d / "c.npz",
+    )
+    code, _, err = run(capsys, "view", "play", d / "c.npz", d / "pose-1.obj")
+    assert code == 2 and "view transforms CORR POSE --screenshot" in err
+    code, _, err = run(capsys, "pick", d / "src.obj", d / "tgt.ply", "-o", d / "m.txt")
+    assert code == 2 and "propose-markers" in err and not (d / "m.txt").exists()

@@ -23,7 +23,8 @@ in :mod:`deftransfer.options`, the errors in :mod:`deftransfer.errors`.
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING
+
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (the command line starts faster)
 
 __version__ = "0.1.0"
 

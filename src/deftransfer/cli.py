@@ -310,6 +310,11 @@ def cmd_view(args) -> int:
     from .io import expand_pose_args, load_correspondence, read_mesh, read_poses
 
     shot = getattr(args, "screenshot", None)
+    if args.view == "play" and not viz.have_display():
+        raise InputError(
+            "view play opens an interactive window, and there is no display (DISPLAY is not set); to look at "
+            "a transferred pose without one, render it: deftransfer view transforms CORR POSE --screenshot FILE.png"
+        )
     if shot is not None:
         from .io import check_output_path
 
@@ -366,6 +371,12 @@ def cmd_pick(args) -> int:
     from .io import check_output_path, read_mesh
     from .marker_session import MarkerSession
 
+    if not viz.have_display():
+        raise InputError(
+            "pick opens an interactive window, and there is no display (DISPLAY is not set); propose markers "
+            "without one with deftransfer propose-markers SOURCE TARGET -o MARKERS, or render the meshes "
+            "with deftransfer view meshes SOURCE TARGET --markers MARKERS --screenshot FILE.png"
+        )
     check_output_path(args.output, inputs=(args.source, args.target))
     V_s, F_s = read_mesh(args.source)
     V_t, F_t = read_mesh(args.target)
@@ -492,7 +503,7 @@ def _add_correspond_parsers(sub) -> None:
 
 def _add_solver_options(t: argparse.ArgumentParser) -> None:
     """The fields of :class:`~deftransfer.options.TransferOptions` as flags."""
-    from .options import BACKENDS, FORMULATIONS, REGION_DEPTH, UNMATCHED, WEIGHTINGS
+    from ._choices import BACKENDS, FORMULATIONS, REGION_DEPTH, UNMATCHED, WEIGHTINGS
 
     t.add_argument("--formulation", choices=FORMULATIONS, default="gradient")
     t.add_argument("--weighting", choices=WEIGHTINGS, default="uniform")
@@ -557,7 +568,7 @@ def _add_region_options(t: argparse.ArgumentParser) -> None:
 
 def _add_output_options(t: argparse.ArgumentParser, overwrite_help: str) -> None:
     """The fields of :class:`~deftransfer.options.OutputOptions` that every writing command has."""
-    from .options import MESH_FORMATS
+    from ._choices import MESH_FORMATS
 
     t.add_argument("--format", choices=MESH_FORMATS, default="obj", help="folder output: mesh format")
     t.add_argument("--no-normals", action="store_true", help="write no vertex normals (OBJ vn, glTF NORMAL)")
@@ -582,7 +593,7 @@ def _add_batch_parser(sub) -> None:
         "--workers",
         type=int,
         metavar="N",
-        help="local worker processes (default: one per core); 0 runs serially, without Dask",
+        help="local worker processes; 0 runs serially, without Dask (default: serially unless a cluster of one worker per core pays off)",
     )
     w.add_argument("--scheduler", metavar="ADDRESS", help="run on this Dask scheduler (tcp://host:8786)")
     b.add_argument("--chunk", type=int, default=64, metavar="K", help="poses per task (default 64)")

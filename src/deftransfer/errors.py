@@ -17,12 +17,10 @@ InputError
 
 from __future__ import annotations
 
-import numpy as np
-
 __all__ = [
     "DeftransferError",
     "InputError",
-    "NotPositiveDefiniteError",
+    "NotPositiveDefiniteError",  # noqa: F822 - made on first use (__getattr__)
     "MissingDependencyError",
     "ViewerError",
     "missing_extra",
@@ -48,10 +46,6 @@ class InputError(DeftransferError, ValueError):
     """User input (an argument, an array, a file's content) is not what was expected."""
 
 
-class NotPositiveDefiniteError(DeftransferError, np.linalg.LinAlgError):
-    """The system matrix is singular or indefinite (e.g. an unconstrained degree of freedom)."""
-
-
 class MissingDependencyError(DeftransferError, ImportError):
     """An optional package that this step needs is not installed."""
 
@@ -71,3 +65,22 @@ def missing_extra(package: str, what: str) -> MissingDependencyError:
         f"{what} need{'s' if not what.endswith('s') else ''} {package}, which is not installed: "
         f"pip install 'deftransfer[{EXTRAS[package]}]'"
     )
+
+
+def _not_positive_definite_error() -> type:
+    import numpy as np
+
+    class NotPositiveDefiniteError(DeftransferError, np.linalg.LinAlgError):
+        """The system matrix is singular or indefinite (e.g. an unconstrained degree of freedom)."""
+
+    NotPositiveDefiniteError.__module__ = __name__
+    return NotPositiveDefiniteError
+
+
+def __getattr__(name: str):
+    """``NotPositiveDefiniteError`` derives from numpy's ``LinAlgError``; the class is made on first
+    use, so that importing the errors (the command line does, before it parses) loads no numpy."""
+    if name == "NotPositiveDefiniteError":
+        cls = globals()[name] = _not_positive_definite_error()
+        return cls
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

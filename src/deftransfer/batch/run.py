@@ -289,6 +289,44 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
+#: The cost model of :func:`choose_workers`: seconds to start a local cluster of worker processes
+#: (spawning them and importing the toolkit in each), to load and factor one solver, and per byte
+#: of pose input read, solved and written (the horse → camel: 61 poses of 1.4 MB, 3 solvers, about
+#: 3.8 s serially; the same on two local workers 7.1 s).
+CLUSTER_START_S = 3.0
+SOLVER_S = 0.3
+POSE_BYTE_S = 3e-8
+
+
+def choose_workers(chunks, cpus: int) -> tuple[int, str]:
+    """Local workers for a batch (0: serially) and why: a local cluster only where the model says it
+    pays off, ``CLUSTER_START_S + work / cpus + SOLVER_S × solvers`` (every worker factors its own)
+    below three quarters of the serial ``work = SOLVER_S × solvers + POSE_BYTE_S × bytes``, and only
+    where dask is installed."""
+    solvers = len({c.solver_key for c in chunks})
+    total = 0
+    for path in {p for c in chunks for p in c.poses}:  # a sequence file once, for all its frames
+        try:
+            total += os.path.getsize(path)
+        except OSError:
+            pass
+    serial = SOLVER_S * solvers + POSE_BYTE_S * total
+    cluster = CLUSTER_START_S + serial / max(cpus, 1) + SOLVER_S * solvers
+    if cpus <= 1 or cluster >= 0.75 * serial:
+        return 0, (
+            f"running serially: a local cluster would not pay off here (about {CLUSTER_START_S:.0f} s to start "
+            f"against about {serial:.1f} s of work; --workers N runs one anyway)"
+        )
+    try:
+        import dask.distributed  # noqa: F401
+    except ImportError:
+        return (
+            0,
+            "running serially: dask is not installed (pip install 'deftransfer[batch]' for worker processes)",
+        )
+    return cpus, f"running on a local cluster of {cpus} workers (about {serial:.0f} s of work serially)"
+
+
 def _dask_client(workers: int, scheduler: str | None):
     """A ``dask.distributed.Client``: to ``scheduler``, or to a new local cluster of processes."""
     try:
@@ -427,8 +465,9 @@ def run_batch(
         Output folder (created if missing); job ``output`` folders go below it, and the summary
         :data:`SUMMARY_NAME` into it.
     workers : int, optional
-        Worker processes of a local Dask cluster (one thread each); default
-        :func:`default_workers`; 0 runs the chunks one after the other in this process, without Dask.
+        Worker processes of a local Dask cluster (one thread each); 0 runs the chunks one after the
+        other in this process, without Dask; by default :func:`choose_workers` decides (serially
+        unless a cluster of :func:`default_workers` pays off).
     scheduler : str, optional
         Address of a running Dask scheduler (``tcp://host:8786``) to run on instead. Its workers
         must have deftransfer installed and see the files under the same paths.
@@ -457,8 +496,7 @@ def run_batch(
 
     say = log or quiet
     t0 = time.perf_counter()
-    n_workers = default_workers() if workers is None else workers
-    if n_workers < 0:
+    if workers is not None and workers < 0:
         raise InputError(f"workers should be 0 (serial) or more, got {workers}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -475,6 +513,10 @@ def run_batch(
     stale = _remove_stale_temporaries(jobs)
     _remove_unusable_parts(jobs, overwrite)
     chunks, skipped = plan_chunks(jobs, chunk_size, overwrite)
+    n_workers = workers
+    if workers is None and scheduler is None:
+        n_workers, why = choose_workers(chunks, default_workers())
+        say(why)
     return _execute(jobs, chunks, skipped, summary, n_workers, scheduler, stale, overwrite, t0, say, progress)
 
 
@@ -535,8 +577,11 @@ def _execute(
         )
         write_json(summary, result.to_json())
     t = result.totals()
-    say(
-        f"wrote {t['written']} poses, skipped {t['skipped']}, {t['failed']} failed "
-        f"({sum(j.status == 'failed' for j in result.jobs)} of {len(jobs)} jobs); summary {summary}"
+    n_failed = sum(j.status == "failed" for j in result.jobs)
+    failed = (
+        f"{t['failed']} failed in {n_failed} of {len(jobs)} jobs"
+        if n_failed
+        else f"none failed ({len(jobs)} jobs)"
     )
+    say(f"wrote {t['written']} poses, skipped {t['skipped']}, {failed}; summary {summary}")
     return result

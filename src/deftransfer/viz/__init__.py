@@ -509,11 +509,11 @@ def init(backend: str | None = None) -> str:
     """
     ps = _ps()
     if not ps.is_initialized():
-        if backend in (None, "auto", "openGL3_glfw") and not _have_display():
+        if backend in (None, "auto", "openGL3_glfw") and not have_display():
             # Checked here: polyscope would print several lines and fail again at exit.
             raise ViewerError(
                 "there is no display for an interactive window (DISPLAY is not set); "
-                "write a picture with --screenshot FILE (headless EGL) instead"
+                "render a picture headless instead (deftransfer view meshes|matches|transforms --screenshot FILE)"
             )
         ps.set_use_prefs_file(False)  # never write .polyscope.ini
         ps.set_program_name("deftransfer")
@@ -531,7 +531,7 @@ def init(backend: str | None = None) -> str:
     return ps.get_render_engine_backend_name()
 
 
-def _have_display() -> bool:
+def have_display() -> bool:
     """Whether a window can be opened: always on macOS and Windows, with X11 or Wayland elsewhere."""
     import sys
 
@@ -577,7 +577,7 @@ def show(
     if frames is None and ps.is_headless():
         raise ViewerError(
             f"polyscope runs headless ({ps.get_render_engine_backend_name()}, no display): there is no window "
-            "to open; write a picture with --screenshot FILE instead"
+            "to open; render a picture instead (deftransfer view meshes|matches|transforms --screenshot FILE)"
         )
     _set_camera(size, view_dir, 1, None, margin)
     ps.show(frames)

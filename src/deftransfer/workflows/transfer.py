@@ -188,7 +188,7 @@ def transfer_files(
         The statistics of :func:`transfer_pose_files` or :func:`transfer_sequence` plus
         ``load_correspondence_s`` and ``peak_rss_mib``.
     """
-    from ..io import check_mesh_matches, check_output_path, expand_pose_args, load_correspondence, read_mesh
+    from ..io import check_mesh_matches, check_output_path, expand_pose_args, read_mesh
     from ..io.sequences import is_sequence_file
 
     wo = output_options or OutputOptions()
@@ -196,7 +196,7 @@ def transfer_files(
         inputs = (correspondence, source, target, *poses)
         check_output_path(stats_path, inputs=inputs, kind="json", overwrite=wo.overwrite)
     t = time.perf_counter()
-    corr = load_correspondence(correspondence)
+    corr = _load_first(correspondence, poses)
     load_s = time.perf_counter() - t
     for path, role in ((source, "source"), (target, "target")):
         if path is not None:
@@ -213,6 +213,29 @@ def transfer_files(
 
         write_json(stats_path, stats)
     return stats
+
+
+def _load_first(correspondence, poses):
+    """The correspondence file; a mesh given first with the correspondence among the poses is named
+    as the argument-order mistake it is."""
+    from ..io import MESH_EXTENSIONS, load_correspondence
+
+    try:
+        return load_correspondence(correspondence)
+    except InputError:
+        if Path(correspondence).suffix.lower() not in MESH_EXTENSIONS:
+            raise
+        for p in poses:
+            if Path(p).suffix.lower() == ".npz" and os.path.isfile(p):
+                try:
+                    load_correspondence(p)
+                except InputError:
+                    continue
+                raise InputError(
+                    f"{correspondence} is a mesh and {p} a correspondence: the correspondence comes first "
+                    f"(deftransfer transfer {p} POSE [POSE ...] -o OUT)"
+                ) from None
+        raise
 
 
 def _joined(blocks: list[np.ndarray]) -> np.ndarray:
