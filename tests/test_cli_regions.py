@@ -63,6 +63,32 @@ def test_all_ones_weights_file_equals_no_weights(setup, capsys):
     assert np.abs(read_mesh(d / "out" / "pose-1.obj")[0] - plain).max() < 1e-12
 
 
+def test_a_weights_file_weighs_on_two_different_meshes(tmp_path, capsys):
+    """Between two different shapes a weights file changes the result, to what the weighted API
+    gives (on a mesh onto itself every term is met and weights change nothing, so that is no test)."""
+    from deftransfer.transfer import DeformationTransfer
+
+    Vs, Fs = icosphere(2)
+    Vt, Ft = icosphere(2, (1.3, 0.7, 0.6))
+    Vt = Vt + 0.02 * np.random.default_rng(4).normal(size=Vt.shape)
+    write_mesh(tmp_path / "s.obj", Vs, Fs)
+    write_mesh(tmp_path / "t.obj", Vt, Ft)
+    write_mesh(tmp_path / "pose-1.obj", bend(Vs, 0.4), Fs)
+    np.savetxt(tmp_path / "pairs.txt", np.c_[np.arange(len(Fs)), np.arange(len(Fs))], fmt="%d")
+    args = ("--triangle-pairs", tmp_path / "pairs.txt", "-o", tmp_path / "c.npz")
+    assert run(capsys, "correspond", tmp_path / "s.obj", tmp_path / "t.obj", *args)[0] == 0
+    w = np.where(Vt[:, 0] > 0, 30.0, 1.0)
+    np.savetxt(tmp_path / "w.txt", w)
+    assert transfer(tmp_path, capsys)[0] == 0
+    plain = read_mesh(tmp_path / "out" / "pose-1.obj")[0]
+    assert transfer(tmp_path, capsys, "--weights", tmp_path / "w.txt")[0] == 0
+    weighted = read_mesh(tmp_path / "out" / "pose-1.obj")[0]
+    P = np.c_[np.arange(len(Fs)), np.arange(len(Fs))]
+    api = DeformationTransfer(Vs, Fs, Vt, Ft, P, weights=w).transfer(bend(Vs, 0.4))
+    assert np.abs(weighted - api).max() < 1e-9  # the file's weights, as given
+    assert np.abs(weighted - plain).max() > 1e-3  # and they weigh
+
+
 @pytest.mark.parametrize(
     "flag, content, match",
     [

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _data import SHARED_DATA  # noqa: E402
 from deftransfer import datasets
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 needs_shared = pytest.mark.skipif(not SHARED_DATA.is_dir(), reason=f"source data {SHARED_DATA} not present")
 
 # Git blob sha1 of each marker file as listed in the data set's SOURCES.md: the copies must be verbatim.

@@ -1,4 +1,5 @@
-"""Face → head on the paper's data (/work/shared/data, skipped without it): the acceptance bounds.
+"""Face → head on the paper's data (``../shared/data`` beside the checkout, skipped without it): the
+acceptance bounds.
 
 The four captured expressions, markers → correspondence → transfer with default settings, against
 the paper's own heads. One-sided bounds (measured when they were set: mean RMS 0.0031, max 0.0178,
@@ -7,16 +8,13 @@ moving-part error 0.223; see docs/results.md).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-DATA = Path("/work/shared/data")
-pytestmark = [
-    pytest.mark.slow,
-    pytest.mark.skipif(not (DATA / "sumner-head-poses").is_dir(), reason="needs the face and head data"),
-]
+from _data import SHARED_DATA as DATA
+from _data import needs_shared
+
+pytestmark = [pytest.mark.slow, needs_shared("sumner-head-poses"), needs_shared("sumner-face-poses-rescaled")]
 
 
 EXPRESSIONS = ("01-anger", "03-fury", "04-grin", "05-laugh")

@@ -14,6 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from _data import SHARED_DATA as DATA  # noqa: E402
 from deftransfer._checks import InputError
 from deftransfer.io import (
     CorrespondenceFile,
@@ -30,7 +31,6 @@ from deftransfer.io import (
     write_mesh,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 CAMEL = DATA / "sumner-camel-poses" / "camel-reference.obj"
 PAIRS = DATA / "markers" / "yeduk3" / "correspondence-horse-camel.txt"
 

@@ -29,7 +29,7 @@ from deftransfer.landmarks import (
 )
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-DATA = Path("/work/shared/data")
+from _data import SHARED_DATA as DATA  # noqa: E402
 
 #: Spike directions and lengths of the test shape: different lengths, so that no symmetry remains.
 _DIRS = np.array([[1.0, 0, 0], [-0.3, 1, 0.1], [0.2, -0.5, 1], [-0.6, -0.7, -0.4], [0.4, 0.3, -1]])
@@ -265,7 +265,7 @@ def test_validate_auto_bad_data_dir(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not DATA.is_dir(), reason="needs /work/shared/data")
+@pytest.mark.skipif(not DATA.is_dir(), reason="needs ../shared/data beside the checkout")
 def test_face_head_is_flagged_unreliable():
     """The held-out partial face against a full head: the checks must say so, not propose silently."""
     from deftransfer.io import read_mesh

@@ -13,6 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from _data import SHARED_DATA as DATA  # noqa: E402
 from deftransfer import markers as markers_mod
 from deftransfer._checks import InputError
 from deftransfer.markers import (
@@ -24,7 +25,6 @@ from deftransfer.markers import (
     write_markers,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 ASSETS = Path(__file__).resolve().parents[1] / "assets" / "markers"
 MARKER_ROOTS = [DATA / "markers", ASSETS]
 

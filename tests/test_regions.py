@@ -193,13 +193,17 @@ def test_all_ones_weights_equal_the_unweighted_transfer():
 
 
 def test_weights_change_the_balance_and_per_vertex_weights_average_onto_faces():
+    """On two different shapes (where not every term can be met) weights change the result, and a
+    per-vertex map is the per-face map of its triangles' means."""
     V, F = icosphere(2)
+    Vt, _ = icosphere(2, (1.3, 0.7, 0.6))
     X = bend(V, 0.4)
     P = identity_pairs(F)
-    w = np.where(V[:, 0] > 0, 10.0, 1.0)
-    a = DeformationTransfer(V, F, V, F, P, weights=w).transfer(X)
-    b = DeformationTransfer(V, F, V, F, P, weights=w[F].mean(axis=1)).transfer(X)
+    w = np.where(Vt[:, 0] > 0, 10.0, 1.0)
+    a = DeformationTransfer(V, F, Vt, F, P, weights=w).transfer(X)
+    b = DeformationTransfer(V, F, Vt, F, P, weights=w[F].mean(axis=1)).transfer(X)
     assert np.abs(a - b).max() < 1e-12
+    assert np.abs(a - DeformationTransfer(V, F, Vt, F, P).transfer(X)).max() > 1e-3
 
 
 def test_rest_mask_displacement_is_exactly_zero():

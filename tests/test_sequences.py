@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _data import SHARED_DATA  # noqa: E402
 from _meshes import bend, icosphere
 from deftransfer import geometry as geo
 from deftransfer.cli import main
@@ -30,15 +31,6 @@ from deftransfer.io.sequences import (
 )
 from deftransfer.transfer import DeformationTransfer
 
-# shared/ sits beside the checkout; a worktree one level deeper falls back to the team's copy.
-SHARED_DATA = next(
-    (
-        p
-        for p in (Path(__file__).resolve().parents[2] / "shared" / "data", Path("/work/shared/data"))
-        if p.is_dir()
-    ),
-    Path(__file__).resolve().parents[2] / "shared" / "data",
-)
 F32 = 2.0**-24
 
 

@@ -88,9 +88,10 @@ def test_area_weighting_is_a_different_energy(rng):
     assert np.abs(b - c).max() < 1e-10
 
 
-def _reference_solve(Vs, Fs, Vt, Ft, P, W):
+def _reference_solve(Vs, Fs, Vt, Ft, P, W, face_weights=None):
     """An independent solve of eq. 9: per-pair dense blocks assembled in a Python loop, unknowns
-    (vertices, fourth vertices), one translation fixed by least-norm (lsqr), then aligned."""
+    (vertices, fourth vertices), one translation fixed by least-norm (lsqr), then aligned; with
+    ``face_weights`` each pair's rows scaled by the square root of its target face's weight."""
     n, m = Vt.shape[0], Ft.shape[0]
     rows, cols, vals = [], [], []
     rhs = []
@@ -103,11 +104,12 @@ def _reference_solve(Vs, Fs, Vt, Ft, P, W):
         for l in range(3):
             r = 3 * i + l
             coef = {a: -Vinv[:, l].sum(), b: Vinv[0, l], c: Vinv[1, l], n + t: Vinv[2, l]}
+            sw = 1.0 if face_weights is None else np.sqrt(face_weights[t])
             for col, v in coef.items():
                 rows.append(r)
                 cols.append(col)
-                vals.append(v)
-            rhs.append(S[s][:, l])
+                vals.append(sw * v)
+            rhs.append(sw * S[s][:, l])
     A = sp.csr_matrix((vals, (rows, cols)), shape=(3 * len(P), n + m))
     C = np.array(rhs)
     X = np.stack(
@@ -124,6 +126,24 @@ def test_agrees_with_independent_reference_solve(rng):
     ours = DeformationTransfer(Vs, Fs, Vt, Ft, P).transfer(W)
     ref = _reference_solve(Vs, Fs, Vt, Ft, P, W)
     assert geo.translation_free_errors(ours, ref).max() < 1e-8 * geo.bounding_box_diagonal(Vt)
+
+
+def test_weights_agree_with_the_weighted_reference_solve_on_two_different_meshes(rng):
+    """Weights matter only where the terms cannot all be met: on two different shapes the weighted
+    transfer is the weighted least squares of eq. 9 (an independent solve), and differs from the
+    unweighted one."""
+    Vs, Fs = icosphere(1, (1.0, 0.8, 0.6))
+    Vt, Ft = icosphere(1, (1.2, 0.7, 0.5))
+    Vt = Vt + 0.03 * rng.normal(size=Vt.shape)
+    P = identity_pairs(Fs)
+    W = bend(Vs, 0.5)
+    w_face = np.where(Vt[Ft].mean(axis=1)[:, 0] > 0, 25.0, 1.0)
+    diag = geo.bounding_box_diagonal(Vt)
+    ours = DeformationTransfer(Vs, Fs, Vt, Ft, P, weights=w_face).transfer(W)
+    ref = _reference_solve(Vs, Fs, Vt, Ft, P, W, face_weights=w_face)
+    assert geo.translation_free_errors(ours, ref).max() < 1e-8 * diag
+    plain = DeformationTransfer(Vs, Fs, Vt, Ft, P).transfer(W)
+    assert geo.translation_free_errors(ours, plain).max() > 1e-3 * diag  # the weights did something
 
 
 def test_anchored_normal_matrix_is_spd(rng):
