@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -403,3 +404,70 @@ def test_the_summary_line_says_none_failed(tmp_path, capsys):
     assert main(["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out")]) == 0
     err = capsys.readouterr().err
     assert "running serially" in err and "none failed (1 jobs)" in err
+
+
+def _peer(behaviour: str):
+    """A TCP server on loopback that accepts one connection and stays silent or sends junk."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    stop = threading.Event()
+
+    def serve():
+        srv.settimeout(0.2)
+        conns = []
+        while not stop.is_set():
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                continue
+            conns.append(c)
+            if behaviour == "junk":
+                c.sendall(b"\xff\x00not dask at all\r\n" * 64)
+        for c in conns:
+            c.close()
+        srv.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return f"tcp://127.0.0.1:{srv.getsockname()[1]}", stop
+
+
+@pytest.mark.parametrize(
+    "address, match",
+    [
+        ("bogus://127.0.0.1:1", "unknown scheme 'bogus'"),
+        ("tcp://127.0.0.1:notaport", "a port 1..65535"),
+        ("tcp://127.0.0.1:0", "a port 1..65535"),
+        ("", "expected an address"),
+    ],
+)
+def test_bad_scheduler_addresses_are_refused_before_any_work(tmp_path, capsys, address, match):
+    jobs = make_library(tmp_path, n_clips=1, n_frames=1)
+    code = main(["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out"), "--scheduler", address])
+    err = capsys.readouterr().err
+    assert code == 2 and re.search(match, err) and err.count("\n") == 1 and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "behaviour, match", [("silent", "did not answer within"), ("junk", "cannot connect")]
+)
+def test_a_peer_that_is_no_scheduler_is_refused_within_the_timeout(
+    tmp_path, capsys, monkeypatch, behaviour, match
+):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(dbr, "CONNECT_TIMEOUT_S", 2.0)
+    address, stop = _peer(behaviour)
+    jobs = make_library(tmp_path, n_clips=1, n_frames=1)
+    t = time.monotonic()
+    try:
+        code = main(
+            ["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out"), "--scheduler", address]
+        )
+    finally:
+        stop.set()
+    err = capsys.readouterr().err
+    assert code == 2 and match in err.strip().splitlines()[-1], err
+    assert time.monotonic() - t < 60

@@ -327,6 +327,64 @@ def choose_workers(chunks, cpus: int) -> tuple[int, str]:
     return cpus, f"running on a local cluster of {cpus} workers (about {serial:.0f} s of work serially)"
 
 
+#: Seconds a scheduler has to answer, connection and handshake together.
+CONNECT_TIMEOUT_S = 30.0
+
+
+def check_scheduler_address(address: str) -> None:
+    """A Dask scheduler address as ``scheme://host:port`` with a scheme Dask knows and, for the
+    network schemes, a port 1..65535; InputError naming what is wrong."""
+    import re
+
+    m = re.fullmatch(r"(?:([a-z][a-z0-9+.-]*)://)?([^/]*)", address.strip())
+    if not m or not m.group(2):
+        raise InputError(f"--scheduler {address!r}: expected an address such as tcp://host:8786")
+    scheme = m.group(1) or "tcp"
+    try:
+        from distributed.comm.registry import backends
+    except ImportError:
+        exc = missing_extra("dask.distributed", "batch on a scheduler")
+        raise type(exc)(f"{exc} (or run serially with --workers 0)") from None
+
+    if scheme not in backends:
+        raise InputError(
+            f"--scheduler {address!r}: unknown scheme {scheme!r} (Dask knows {', '.join(sorted(backends))})"
+        )
+    if scheme in ("tcp", "tls", "ws", "wss"):
+        host, _, port = m.group(2).rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise InputError(
+                f"--scheduler {address!r}: expected host:port with a port 1..65535, got {m.group(2)!r}"
+            )
+
+
+def _connect(Client, scheduler: str):
+    """A client of the scheduler, or one line saying why not: a bad address, no answer within
+    :data:`CONNECT_TIMEOUT_S` (a peer that accepts and never speaks Dask), or anything the peer
+    sends that is not Dask's protocol."""
+    check_scheduler_address(scheduler)
+    box: dict = {}
+
+    def connect():
+        try:
+            box["client"] = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except BaseException as exc:  # relayed below as one line, whatever the peer did
+            box["error"] = exc
+
+    t = threading.Thread(target=connect, name="deftransfer-connect", daemon=True)
+    t.start()
+    t.join(CONNECT_TIMEOUT_S + 5.0)
+    if t.is_alive():
+        raise InputError(
+            f"the Dask scheduler {scheduler} did not answer within {CONNECT_TIMEOUT_S:.0f} s (is it a Dask scheduler?)"
+        )
+    if "error" in box:
+        exc = box["error"]
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        raise InputError(f"cannot connect to the Dask scheduler {scheduler}: {why}") from None
+    return box["client"]
+
+
 def _dask_client(workers: int, scheduler: str | None):
     """A ``dask.distributed.Client``: to ``scheduler``, or to a new local cluster of processes."""
     try:
@@ -337,10 +395,7 @@ def _dask_client(workers: int, scheduler: str | None):
         exc = missing_extra("dask.distributed", "batch with workers")
         raise type(exc)(f"{exc} (or run serially with --workers 0)") from None
     if scheduler is not None:
-        try:
-            return Client(scheduler, timeout=30)
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"cannot connect to the Dask scheduler {scheduler}: {exc}") from None
+        return _connect(Client, scheduler)
     # Ctrl-C reaches every process of the terminal's group; the worker processes ignore it (they
     # inherit the ignored SIGINT) and this process, which gets KeyboardInterrupt, closes the cluster.
     in_main = threading.current_thread() is threading.main_thread()
@@ -498,6 +553,8 @@ def run_batch(
     t0 = time.perf_counter()
     if workers is not None and workers < 0:
         raise InputError(f"workers should be 0 (serial) or more, got {workers}")
+    if scheduler is not None:
+        check_scheduler_address(scheduler)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output folder {out} exists and is not a folder")
