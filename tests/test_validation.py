@@ -304,8 +304,14 @@ def test_backend_refusals(monkeypatch):
 
     monkeypatch.setitem(la._AVAILABLE, "cholmod", False)
     monkeypatch.setitem(la._AVAILABLE, "cholespy", False)
-    with pytest.raises(InputError, match=r"backend 'cholmod' is not installed here; available: igl, scipy"):
+    from deftransfer.errors import MissingDependencyError
+
+    with pytest.raises(
+        MissingDependencyError, match=r"pip install 'deftransfer\[cholmod\]'; available here: igl, scipy"
+    ):
         DeformationTransfer(V, F, V, F, P, backend="cholmod")
+    with pytest.raises(InputError, match=r"backend 'cholespy' is not installed here; available: igl, scipy"):
+        DeformationTransfer(V, F, V, F, P, backend="cholespy")
 
 
 def test_coordinates_out_of_range():

@@ -148,7 +148,7 @@ def _read_marker_file(opts: CorrespondOptions, meshes):
         ) from None
 
 
-def _markers_of(opts: CorrespondOptions, meshes, log: Log):
+def _markers_of(opts: CorrespondOptions, meshes, names, log: Log):
     """The marker pairs (l, 2), how to name them, the proposal (automatic markers) and the
     markers' check (:func:`deftransfer.plausibility.check_markers`)."""
     from ..markers import validate_markers
@@ -165,6 +165,10 @@ def _markers_of(opts: CorrespondOptions, meshes, log: Log):
     else:
         M, label = validate_markers(opts.markers, V_src.shape[0], V_tgt.shape[0]), "the given markers"
         log(f"markers: {M.shape[0]} pairs given")
+    if not (opts.clean or opts.remesh_edge is not None):  # else the cleaned meshes are checked
+        from ..correspondence import check_correspondence_inputs
+
+        check_correspondence_inputs(V_src, F_src, V_tgt, F_tgt, M, (*names, label))
     check = check_markers(V_src, V_tgt, M, opts.one_based and not opts.auto)
     _refuse_or_warn(check[1], opts.force, log)
     return M, label, prop, check
@@ -240,7 +244,7 @@ def correspond_meshes(
         return Correspondence(
             pairs, meshes[2], meshes[3], {**file_params, "plausibility": found.measures}, stats
         )
-    M, label, proposal, check = _markers_of(options, meshes, log)
+    M, label, proposal, check = _markers_of(options, meshes, names, log)
     run = _pairs_from_markers(
         (*names, label), meshes, M, options, params or CorrespondenceParams(), log, progress
     )
