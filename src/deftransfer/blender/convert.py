@@ -139,10 +139,14 @@ def match_mesh(V, F, V_ref, F_ref, *, axes: str, name: str, role: str, where: st
         return MeshMatch(dev, tol)
     for other, (_, said) in AXES.items():
         if other != axes and _deviation(to_file(V, other), V_ref) <= tol:
+            how = (
+                "without conversion"
+                if other == "NONE"
+                else f"{said} (as Blender's importers turn such files)"
+            )
             raise InputError(
-                f"{role} '{name}' is the {role} mesh of the correspondence {where} {said} (as Blender's "
-                f"importers turn files of the other convention): set Axes to '{other}' "
-                f"(scene.deftransfer.axes = '{other}') to convert"
+                f"{role} '{name}' is the {role} mesh of the correspondence {where} {how}: set Axes to "
+                f"'{other}' (scene.deftransfer.axes = '{other}')"
             )
     d = np.abs(to_file(V, axes) - V_ref).max(axis=1)
     raise InputError(

@@ -222,12 +222,18 @@ def _setup(op, context) -> _Setup:
     )
 
 
+def _panel_value(v):
+    """A panel setting as the option value: a float property (single precision) as the shortest
+    decimal that rounds to it, so that 0.05 on the panel is the option 0.05."""
+    return float(np.format_float_positional(np.float32(v))) if isinstance(v, float) else v
+
+
 def _solver(s: _Setup, context):
     """The factored transfer of the panel's options and the target's region groups."""
     from ..transfer import DeformationTransfer
 
     settings = _settings(context)
-    options = convert.transfer_options({k: getattr(settings, k) for k in _TRANSFER_FIELDS})
+    options = convert.transfer_options({k: _panel_value(getattr(settings, k)) for k in _TRANSFER_FIELDS})
     regions = convert.regions_from_groups(
         scene.vertex_groups(s.tgt),
         s.V_tgt.shape[0],
