@@ -91,8 +91,22 @@ def npz_bytes(arrays: dict, *, allow_pickle: bool = False) -> bytes:
             info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
             info.external_attr = 0o644 << 16
             with z.open(info, "w") as f:
-                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=allow_pickle)
+                a = np.asanyarray(value)
+                if a.dtype == object and allow_pickle:
+                    _write_object_npy(f, a)
+                else:
+                    np.lib.format.write_array(f, a, allow_pickle=allow_pickle)
     return buf.getvalue()
+
+
+def _write_object_npy(f, a: np.ndarray) -> None:
+    """An object array as an .npy entry: numpy's header, then the pickle of its items as a list.
+
+    numpy's own writer pickles the array itself, naming numpy's internal module (``numpy.core`` or
+    ``numpy._core`` by version), so its bytes would depend on the numpy installed; the reader refuses
+    the entry from its header's ``|O`` type before any byte of the pickle is read."""
+    np.lib.format.write_array_header_1_0(f, {"descr": "|O", "fortran_order": False, "shape": a.shape})
+    pickle.dump(a.tolist(), f, protocol=4)
 
 
 def correspondence_entries(V_src, F_src, V_tgt, F_tgt, pairs, params) -> dict:
