@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 OUT    ?= demo-out
 
-.PHONY: demo test lint clean gui-tools
+.PHONY: demo test lint clean gui-tools blender-extension
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -15,10 +15,27 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
-# ... plus every extra and the test tools (and matplotlib, so that the figure scripts' test runs too).
+# ... plus every extra and the test tools (and matplotlib, so that the figure scripts' test runs too),
+# and Blender as a Python module for the add-on's tests (bpy: Python 3.11 only, with numpy < 2). Where
+# bpy cannot be installed, the rest is installed without it and the Blender tests skip.
 $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[all,test,figures]'
+	$(BIN)/python -m pip install --quiet -e '.[all,test,figures,blender]' || \
+	  (echo "bpy could not be installed: the Blender tests will be skipped" && \
+	   $(BIN)/python -m pip install --quiet -e '.[all,test,figures]')
 	touch $@ $(VENV)/.installed
+
+# The wheels the Blender extension bundles for this machine's platform, for the packaging test (which
+# never reaches the network); skipped without bpy.
+BLENDER_WHEELS := .blender-wheels
+$(BLENDER_WHEELS)/.done: scripts/build_blender_extension.py | $(VENV)/.installed-test
+	@if $(BIN)/python -c 'import bpy' >/dev/null 2>&1; then \
+	  $(BIN)/python scripts/build_blender_extension.py --download-only --wheels $(BLENDER_WHEELS) && touch $@ || \
+	  echo "could not download the extension's wheels: the packaging test will skip"; \
+	else echo "bpy not installed: the Blender packaging test will be skipped"; fi
+
+# The Blender extension, one zip per platform (downloads the wheels it bundles).
+blender-extension: $(VENV)/.installed-test
+	$(BIN)/python scripts/build_blender_extension.py --wheels $(BLENDER_WHEELS) --out dist/blender
 
 # The Khronos glTF validator (npm) that the glTF tests run with node; installed once, skipped without npm.
 NODE_DIR := .node
@@ -42,7 +59,7 @@ gui-tools:
 	  fi; \
 	fi
 
-test: $(VENV)/.installed-test gui-tools $(NODE_DIR)/node_modules/gltf-validator/package.json
+test: $(VENV)/.installed-test gui-tools $(NODE_DIR)/node_modules/gltf-validator/package.json $(BLENDER_WHEELS)/.done
 	$(BIN)/python -m pytest
 
 lint: $(VENV)/.installed-test
@@ -50,4 +67,4 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff format --check src tests scripts
 
 clean:
-	rm -rf $(VENV) $(NODE_DIR) $(OUT) .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) $(NODE_DIR) $(BLENDER_WHEELS) $(OUT) .pytest_cache .ruff_cache .hypothesis
