@@ -13,11 +13,11 @@ import json
 import subprocess
 import sys
 import sysconfig
-import tomllib
 import zipfile
 from pathlib import Path
 
 import pytest
+import tomllib
 
 bpy = pytest.importorskip(
     "bpy",
