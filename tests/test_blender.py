@@ -107,10 +107,11 @@ def test_transfer_shape_keys_matches_the_api(pair, tmp_path):
     assert np.array_equal(key_positions(tgt, "Basis"), _f32(Vt))
     Y = _api_transfer(tmp_path / "c.npz", _f32(_poses(Vs)))
     for k, name in enumerate(("bend", "unbend", "squash")):
-        assert keys.key_blocks[name].relative_key == keys.reference_key
+        assert keys.key_blocks[name].relative_key == keys.reference_key and keys.key_blocks[name].value == 0
         err = np.abs(key_positions(tgt, name) - Y[k]).max() / diagonal(Vt)
         assert err < TOL, (name, err)
     assert np.abs(Y[0] - Vt).max() / diagonal(Vt) > 0.05  # the keys do move
+    assert np.array_equal(evaluated(tgt), _f32(Vt))  # ... once dialled in: the new keys are at 0
 
 
 def test_existing_keys_are_replaced_and_others_kept(pair, tmp_path):

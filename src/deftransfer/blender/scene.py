@@ -127,6 +127,7 @@ def write_shape_keys(ob: bpy.types.Object, names: list[str], X: np.ndarray) -> t
         kb = keys.key_blocks.get(name)
         if kb is None or kb == basis:
             kb = ob.shape_key_add(name=name, from_mix=False)
+            kb.value = 0.0  # a new key does not change how the mesh looks until it is dialled in
             added += 1
         else:
             replaced += 1
