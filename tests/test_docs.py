@@ -79,6 +79,8 @@ def test_there_are_docs_with_examples():
 
 @pytest.mark.parametrize("page", [p for p in PAGES if python_blocks(p.read_text())], ids=lambda p: p.name)
 def test_python_examples_run(page, tmp_path, monkeypatch):
+    if "import bpy" in page.read_text():
+        pytest.importorskip("bpy", reason="the page's examples run in Blender: pip install -e '.[blender]'")
     monkeypatch.chdir(tmp_path)
     namespace: dict = {"__name__": f"docs.{page.stem}"}
     for i, block in enumerate(python_blocks(page.read_text())):

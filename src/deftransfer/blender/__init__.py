@@ -30,14 +30,17 @@ def _classes() -> tuple:
 
 
 def register() -> None:
-    """Register the add-on's classes and the scene's settings with Blender."""
+    """Register the add-on's classes and the scene's settings with Blender (once: calling it again
+    while registered changes nothing)."""
     import bpy
 
     from . import properties
 
     for cls in _classes():
-        bpy.utils.register_class(cls)
-    properties.register_settings()
+        if not cls.is_registered:
+            bpy.utils.register_class(cls)
+    if not hasattr(bpy.types.Scene, "deftransfer"):
+        properties.register_settings()
 
 
 def unregister() -> None:
