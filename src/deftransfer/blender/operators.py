@@ -234,12 +234,11 @@ def _solver(s: _Setup, context):
 
     settings = _settings(context)
     options = convert.transfer_options({k: _panel_value(getattr(settings, k)) for k in _TRANSFER_FIELDS})
-    regions = convert.regions_from_groups(
-        scene.vertex_groups(s.tgt),
-        s.V_tgt.shape[0],
-        {k: getattr(settings, k) for k in ("weights", "rest_mask", "pin", "rigid_prefix", "stabilize")},
-        s.tgt.name,
-    )
+    named = {k: getattr(settings, k) for k in ("weights", "rest_mask", "pin", "rigid_prefix", "stabilize")}
+    groups = (
+        scene.vertex_groups(s.tgt) if any(named.values()) else {}
+    )  # a loop over the vertices: only if asked
+    regions = convert.regions_from_groups(groups, s.V_tgt.shape[0], named, s.tgt.name)
     return DeformationTransfer(s.V_src, s.F_src, s.V_tgt, s.F_tgt, s.pairs, options, regions)
 
 
