@@ -337,3 +337,58 @@ def test_register_and_unregister(scene):
     from deftransfer.blender.convert import transfer_options
 
     assert transfer_options(panel_options) == TransferOptions()  # the panel's defaults are the API's
+
+
+class _Layout:
+    """A stand-in for Blender's UI layout that records what the panel draws."""
+
+    def __init__(self, log):
+        self.log, self.use_property_split = log, False
+
+    def column(self, **_):
+        return self
+
+    box = column
+
+    def prop(self, data, name, **_):
+        self.log.append(("prop", name))
+
+    def prop_search(self, data, name, *_a, **_k):
+        self.log.append(("prop_search", name))
+
+    def label(self, **_):
+        pass
+
+    def operator(self, idname, **_):
+        op = type("Op", (), {})()
+        self.log.append(("operator", idname, op))
+        return op
+
+
+def test_panel_buttons_carry_the_panel_settings(pair):
+    import types
+
+    from deftransfer.blender.panel import DEFTRANSFER_PT_panel as Panel
+
+    src, tgt, _ = pair
+    s = bpy.context.scene.deftransfer
+    s.source, s.target, s.marker_mode, s.marker_prefix = src, tgt, "GROUPS", "mk."
+    log = []
+    fake = types.SimpleNamespace(
+        layout=_Layout(log),
+        **{n: getattr(Panel, n) for n in ("_draw_markers", "_draw_options", "_draw_regions")},
+    )
+    Panel.draw(fake, bpy.context)
+    ops = {entry[1]: entry[2] for entry in log if entry[0] == "operator"}
+    assert set(ops) == {
+        "deftransfer.correspond",
+        "deftransfer.transfer_shape_keys",
+        "deftransfer.transfer_animation",
+    }
+    assert (ops["deftransfer.correspond"].markers, ops["deftransfer.correspond"].source) == (
+        "groups:mk.",
+        "Src",
+    )
+    assert all(op.target == "Tgt" for op in ops.values())
+    drawn = {entry[1] for entry in log if entry[0] in ("prop", "prop_search")}
+    assert set(operators._TRANSFER_FIELDS) | {"weights", "rest_mask", "pin", "rigid_prefix", "axes"} <= drawn

@@ -52,7 +52,9 @@ def _reported(work):
         try:
             lines = work(self, context)
         except (DeftransferError, OSError) as exc:
-            text = str(exc) if isinstance(exc, DeftransferError) else f"{exc.strerror or exc}: {exc.filename}"
+            text = str(exc)
+            if isinstance(exc, OSError) and exc.filename:
+                text = f"{exc.filename}: {exc.strerror or exc}"
             self.report({"ERROR"}, text.splitlines()[0] if text else type(exc).__name__)
             return {"CANCELLED"}
         for line in lines:
