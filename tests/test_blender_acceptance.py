@@ -105,6 +105,7 @@ def test_animation_with_automatic_markers(horse_camel, tmp_path):
     horse_frames = np.stack([evaluated(src, f) for f in range(1, 11)])
     assert np.abs(horse_frames - horse.poses).max() < 1e-5  # frame k shows horse-k
     camel_frames = np.stack([evaluated(tgt, f) for f in range(1, 11)])
+    assert tgt["deftransfer_correspondence"] == "//Horse_Camel.corr.npz"  # beside the .blend, relative
     corr = load_correspondence(bpy.path.abspath(tgt["deftransfer_correspondence"]))
     Y = DeformationTransfer(corr.V_src, corr.F_src, corr.V_tgt, corr.F_tgt, corr.pairs).transfer(horse_frames)
     err = np.abs(camel_frames - Y).max(axis=(1, 2)) / diagonal(camel.V)
