@@ -29,7 +29,7 @@ $(VENV)/.installed-test: pyproject.toml | $(BIN)/python
 BLENDER_WHEELS := .blender-wheels
 $(BLENDER_WHEELS)/.done: scripts/build_blender_extension.py | $(VENV)/.installed-test
 	@if $(BIN)/python -c 'import bpy' >/dev/null 2>&1; then \
-	  $(BIN)/python scripts/build_blender_extension.py --download-only --wheels $(BLENDER_WHEELS) && touch $@ || \
+	  $(BIN)/python scripts/build_blender_extension.py --download-only --host --wheels $(BLENDER_WHEELS) && touch $@ || \
 	  echo "could not download the extension's wheels: the packaging test will skip"; \
 	else echo "bpy not installed: the Blender packaging test will be skipped"; fi
 

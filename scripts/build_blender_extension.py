@@ -50,12 +50,26 @@ PLATFORMS = {
     "macos-arm64": ["macosx_14_0_arm64", "macosx_12_0_arm64", "macosx_11_0_arm64"],
     "macos-x64": ["macosx_10_15_x86_64", "macosx_10_14_x86_64", "macosx_10_9_x86_64"],
 }
+#: (sys.platform, machine) → this machine's Blender platform.
+HOSTS = {
+    ("linux", "x86_64"): "linux-x64",
+    ("win32", "AMD64"): "windows-x64",
+    ("darwin", "arm64"): "macos-arm64",
+    ("darwin", "x86_64"): "macos-x64",
+}
 EXTENSION_INIT = '''"""Deformation transfer (Sumner & Popovic 2004) in Blender: see deftransfer.blender."""
 
 from deftransfer.blender import register, unregister
 
 __all__ = ["register", "unregister"]
 '''
+
+
+def host_platform() -> str | None:
+    """This machine's Blender platform, or None where the extension has no wheels for it."""
+    import platform
+
+    return HOSTS.get((sys.platform, platform.machine()))
 
 
 def version() -> str:
@@ -204,9 +218,14 @@ def main(argv=None) -> None:
         "--wheels", type=Path, default=ROOT / ".blender-wheels", help="the downloaded wheels' folder"
     )
     ap.add_argument("--platforms", nargs="+", choices=sorted(PLATFORMS), default=sorted(PLATFORMS))
+    ap.add_argument("--host", action="store_true", help="only this machine's platform")
     ap.add_argument("--download-only", action="store_true", help="fetch the wheels, build nothing")
     ap.add_argument("--offline", action="store_true", help="use the wheels already downloaded")
     args = ap.parse_args(argv)
+    if args.host:
+        if host_platform() is None:
+            raise SystemExit(f"the extension has no wheels for this machine ({sys.platform})")
+        args.platforms = [host_platform()]
     if not args.offline:
         for platform in args.platforms:
             download(args.wheels, platform)

@@ -9,6 +9,7 @@ reaches the network.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -49,29 +50,25 @@ def _top_levels(wheel: zipfile.ZipFile) -> set[str]:
     return {n.removesuffix(".py") for n in names if not n.endswith((".dist-info", ".data", ".libs"))}
 
 
+def _host() -> str | None:
+    spec = importlib.util.spec_from_file_location("build_blender_extension", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.host_platform()
+
+
 @pytest.fixture(scope="module")
 def extension(tmp_path_factory):
-    if not (WHEELS / "linux-x64").is_dir() or sys.platform != "linux":
+    host = _host()
+    if host is None:
+        pytest.skip(f"the extension bundles no wheels for this machine ({sys.platform})")
+    if not (WHEELS / host).is_dir():
         pytest.skip(
             "the extension's wheels are not downloaded: make .blender-wheels/.done (or make test) first"
         )
     out = tmp_path_factory.mktemp("ext")
-    res = subprocess.run(
-        [
-            sys.executable,
-            str(SCRIPT),
-            "--offline",
-            "--wheels",
-            str(WHEELS),
-            "--platforms",
-            "linux-x64",
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    cmd = [sys.executable, str(SCRIPT), "--offline", "--host", "--wheels", str(WHEELS), "--out", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
     (zip_path,) = out.glob("*.zip")
     return zip_path
@@ -82,7 +79,7 @@ def test_the_zip_holds_the_manifest_the_add_on_and_its_wheels(extension):
         names = z.namelist()
         manifest = tomllib.loads(z.read("blender_manifest.toml").decode())
     assert manifest["id"] == "deftransfer" and manifest["blender_version_min"] == "4.2.0"
-    assert manifest["platforms"] == ["linux-x64"]
+    assert manifest["platforms"] == [_host()]
     wheels = sorted(n for n in names if n.startswith("wheels/"))
     assert sorted(w.removeprefix("./") for w in manifest["wheels"]) == wheels
     assert not any("numpy" in w for w in wheels)  # Blender's own
