@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from _meshes import bend, icosphere
 from deftransfer import batch as db
 from deftransfer.batch import jobs as dbj
 from deftransfer.batch import plan as dbp
+from deftransfer.batch import run as dbr
 from deftransfer.batch import work as dbw
 from deftransfer.cli import main
 from deftransfer.geometry import bounding_box_diagonal
@@ -382,3 +384,90 @@ def test_bench_subdivided_pairs_point_at_the_children_of_each_target_face():
     child_centroids = V2[F2[sub[:, 1]]].mean(axis=1).reshape(4, len(pairs), 3).mean(axis=0)
     assert np.abs(child_centroids - V[F[pairs[:, 1]]].mean(axis=1)).max() < 1e-12
     assert np.array_equal(sub[:, 0], np.tile(pairs[:, 0], 4))
+
+
+def test_the_cost_model_runs_a_small_library_serially_and_a_large_one_on_a_cluster(tmp_path, monkeypatch):
+    jobs = make_library(tmp_path, n_clips=2, n_frames=3)
+    bad = write_jobs(jobs, [GOOD])
+    planned = db.read_jobs(bad, tmp_path / "out")
+    chunks, _ = db.plan_chunks(planned, 64)
+    n, why = dbr.choose_workers(chunks, cpus=2)
+    assert n == 0 and "serially" in why
+    assert dbr.choose_workers(chunks, cpus=1)[0] == 0
+    monkeypatch.setattr(dbr, "POSE_BYTE_S", 1.0)  # as if every byte took a second: the cluster pays off
+    n, why = dbr.choose_workers(chunks, cpus=2)
+    assert n == 2 and "cluster of 2" in why
+
+
+def test_the_summary_line_says_none_failed(tmp_path, capsys):
+    jobs = make_library(tmp_path, n_clips=1, n_frames=2)
+    assert main(["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out")]) == 0
+    err = capsys.readouterr().err
+    assert "running serially" in err and "none failed (1 jobs)" in err
+
+
+def _peer(behaviour: str):
+    """A TCP server on loopback that accepts one connection and stays silent or sends junk."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    stop = threading.Event()
+
+    def serve():
+        srv.settimeout(0.2)
+        conns = []
+        while not stop.is_set():
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                continue
+            conns.append(c)
+            if behaviour == "junk":
+                c.sendall(b"\xff\x00not dask at all\r\n" * 64)
+        for c in conns:
+            c.close()
+        srv.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return f"tcp://127.0.0.1:{srv.getsockname()[1]}", stop
+
+
+@pytest.mark.parametrize(
+    "address, match",
+    [
+        ("bogus://127.0.0.1:1", "unknown scheme 'bogus'"),
+        ("tcp://127.0.0.1:notaport", "a port 1..65535"),
+        ("tcp://127.0.0.1:0", "a port 1..65535"),
+        ("", "expected an address"),
+    ],
+)
+def test_bad_scheduler_addresses_are_refused_before_any_work(tmp_path, capsys, address, match):
+    jobs = make_library(tmp_path, n_clips=1, n_frames=1)
+    code = main(["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out"), "--scheduler", address])
+    err = capsys.readouterr().err
+    assert code == 2 and re.search(match, err) and err.count("\n") == 1 and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "behaviour, match", [("silent", "did not answer within"), ("junk", "cannot connect")]
+)
+def test_a_peer_that_is_no_scheduler_is_refused_within_the_timeout(
+    tmp_path, capsys, monkeypatch, behaviour, match
+):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(dbr, "CONNECT_TIMEOUT_S", 2.0)
+    address, stop = _peer(behaviour)
+    jobs = make_library(tmp_path, n_clips=1, n_frames=1)
+    t = time.monotonic()
+    try:
+        code = main(
+            ["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out"), "--scheduler", address]
+        )
+    finally:
+        stop.set()
+    err = capsys.readouterr().err
+    assert code == 2 and match in err.strip().splitlines()[-1], err
+    assert time.monotonic() - t < 60

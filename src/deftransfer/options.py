@@ -60,22 +60,7 @@ __all__ = [
     "CorrespondOptions",
 ]
 
-#: ``"gradient"``: vertices only (Botsch et al. 2006), the default (it is the faster one);
-#: ``"paper"``: vertices and the target's fourth vertices as unknowns (Sumner & Popović 2004, eq. 8).
-FORMULATIONS = ("gradient", "paper")
-#: ``"uniform"``: every matched pair weighs the same (the paper's energy, eq. 9);
-#: ``"area"``: each pair weighted by its target triangle's area (the usual Poisson form).
-WEIGHTINGS = ("uniform", "area")
-#: What unmatched target triangles do: ``"auto"`` (small gaps take their neighbours' deformation,
-#: large regions stay at rest), ``"fill"`` (all take their neighbours'), ``"identity"`` (all stay at
-#: rest), ``"none"`` (they get no term: a target vertex on no matched triangle is then an error).
-UNMATCHED = ("auto", "fill", "identity", "none")
-#: The sparse Cholesky backends (:mod:`deftransfer.linalg`).
-BACKENDS = ("cholmod", "cholespy", "igl", "scipy")
-#: Mesh formats of folder outputs.
-MESH_FORMATS = ("obj", "ply", "off")
-#: ``unmatched="auto"``: an unmatched set deeper than this times √(target area) is a region.
-REGION_DEPTH = 0.05
+from ._choices import BACKENDS, FORMULATIONS, MESH_FORMATS, REGION_DEPTH, UNMATCHED, WEIGHTINGS
 
 
 def _fail(where: str, name: str, expected: str, value: Any) -> InputError:
@@ -133,6 +118,13 @@ class RobustParams:
         ... and its patch reaches within this many vertex rings of a long boundary loop ...
     loop : float
         ... at least this times √(source area) long.
+    spike : float
+        A vertex of a candidate face is a spike if its Laplacian grew by more than this many of its
+        mean rest edge lengths (times the pose's scale); its faces are flagged.
+    spike_size : float
+        ... or by more than this times √(source area), whichever is less.
+    spike_grow : float
+        The vertices of faces whose double area grew by more than this are spike-tested too.
     """
 
     tau: float = 10.0
@@ -143,9 +135,12 @@ class RobustParams:
     odd: float = 4.0
     rings: int = 3
     loop: float = 0.5
+    spike: float = 3.5
+    spike_size: float = 0.06
+    spike_grow: float = 3.0
 
     def __post_init__(self):
-        for name in ("tau", "stretch", "grow", "shrink", "odd", "loop"):
+        for name in ("tau", "stretch", "grow", "shrink", "odd", "loop", "spike", "spike_size", "spike_grow"):
             object.__setattr__(self, name, _number("robust_params", name, getattr(self, name), strict=True))
         for name in ("iters", "rings"):
             v = getattr(self, name)

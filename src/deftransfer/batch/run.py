@@ -289,6 +289,102 @@ def default_workers() -> int:
         return os.cpu_count() or 1
 
 
+#: The cost model of :func:`choose_workers`: seconds to start a local cluster of worker processes
+#: (spawning them and importing the toolkit in each), to load and factor one solver, and per byte
+#: of pose input read, solved and written (the horse → camel: 61 poses of 1.4 MB, 3 solvers, about
+#: 3.8 s serially; the same on two local workers 7.1 s).
+CLUSTER_START_S = 3.0
+SOLVER_S = 0.3
+POSE_BYTE_S = 3e-8
+
+
+def choose_workers(chunks, cpus: int) -> tuple[int, str]:
+    """Local workers for a batch (0: serially) and why: a local cluster only where the model says it
+    pays off, ``CLUSTER_START_S + work / cpus + SOLVER_S × solvers`` (every worker factors its own)
+    below three quarters of the serial ``work = SOLVER_S × solvers + POSE_BYTE_S × bytes``, and only
+    where dask is installed."""
+    solvers = len({c.solver_key for c in chunks})
+    total = 0
+    for path in {p for c in chunks for p in c.poses}:  # a sequence file once, for all its frames
+        try:
+            total += os.path.getsize(path)
+        except OSError:
+            pass
+    serial = SOLVER_S * solvers + POSE_BYTE_S * total
+    cluster = CLUSTER_START_S + serial / max(cpus, 1) + SOLVER_S * solvers
+    if cpus <= 1 or cluster >= 0.75 * serial:
+        return 0, (
+            f"running serially: a local cluster would not pay off here (about {CLUSTER_START_S:.0f} s to start "
+            f"against about {serial:.1f} s of work; --workers N runs one anyway)"
+        )
+    try:
+        import dask.distributed  # noqa: F401
+    except ImportError:
+        return (
+            0,
+            "running serially: dask is not installed (pip install 'deftransfer[batch]' for worker processes)",
+        )
+    return cpus, f"running on a local cluster of {cpus} workers (about {serial:.0f} s of work serially)"
+
+
+#: Seconds a scheduler has to answer, connection and handshake together.
+CONNECT_TIMEOUT_S = 30.0
+
+
+def check_scheduler_address(address: str) -> None:
+    """A Dask scheduler address as ``scheme://host:port`` with a scheme Dask knows and, for the
+    network schemes, a port 1..65535; InputError naming what is wrong."""
+    import re
+
+    m = re.fullmatch(r"(?:([a-z][a-z0-9+.-]*)://)?([^/]*)", address.strip())
+    if not m or not m.group(2):
+        raise InputError(f"--scheduler {address!r}: expected an address such as tcp://host:8786")
+    scheme = m.group(1) or "tcp"
+    try:
+        from distributed.comm.registry import backends
+    except ImportError:
+        exc = missing_extra("dask.distributed", "batch on a scheduler")
+        raise type(exc)(f"{exc} (or run serially with --workers 0)") from None
+
+    if scheme not in backends:
+        raise InputError(
+            f"--scheduler {address!r}: unknown scheme {scheme!r} (Dask knows {', '.join(sorted(backends))})"
+        )
+    if scheme in ("tcp", "tls", "ws", "wss"):
+        host, _, port = m.group(2).rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            raise InputError(
+                f"--scheduler {address!r}: expected host:port with a port 1..65535, got {m.group(2)!r}"
+            )
+
+
+def _connect(Client, scheduler: str):
+    """A client of the scheduler, or one line saying why not: a bad address, no answer within
+    :data:`CONNECT_TIMEOUT_S` (a peer that accepts and never speaks Dask), or anything the peer
+    sends that is not Dask's protocol."""
+    check_scheduler_address(scheduler)
+    box: dict = {}
+
+    def connect():
+        try:
+            box["client"] = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
+        except BaseException as exc:  # relayed below as one line, whatever the peer did
+            box["error"] = exc
+
+    t = threading.Thread(target=connect, name="deftransfer-connect", daemon=True)
+    t.start()
+    t.join(CONNECT_TIMEOUT_S + 5.0)
+    if t.is_alive():
+        raise InputError(
+            f"the Dask scheduler {scheduler} did not answer within {CONNECT_TIMEOUT_S:.0f} s (is it a Dask scheduler?)"
+        )
+    if "error" in box:
+        exc = box["error"]
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        raise InputError(f"cannot connect to the Dask scheduler {scheduler}: {why}") from None
+    return box["client"]
+
+
 def _dask_client(workers: int, scheduler: str | None):
     """A ``dask.distributed.Client``: to ``scheduler``, or to a new local cluster of processes."""
     try:
@@ -299,10 +395,7 @@ def _dask_client(workers: int, scheduler: str | None):
         exc = missing_extra("dask.distributed", "batch with workers")
         raise type(exc)(f"{exc} (or run serially with --workers 0)") from None
     if scheduler is not None:
-        try:
-            return Client(scheduler, timeout=30)
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"cannot connect to the Dask scheduler {scheduler}: {exc}") from None
+        return _connect(Client, scheduler)
     # Ctrl-C reaches every process of the terminal's group; the worker processes ignore it (they
     # inherit the ignored SIGINT) and this process, which gets KeyboardInterrupt, closes the cluster.
     in_main = threading.current_thread() is threading.main_thread()
@@ -427,8 +520,9 @@ def run_batch(
         Output folder (created if missing); job ``output`` folders go below it, and the summary
         :data:`SUMMARY_NAME` into it.
     workers : int, optional
-        Worker processes of a local Dask cluster (one thread each); default
-        :func:`default_workers`; 0 runs the chunks one after the other in this process, without Dask.
+        Worker processes of a local Dask cluster (one thread each); 0 runs the chunks one after the
+        other in this process, without Dask; by default :func:`choose_workers` decides (serially
+        unless a cluster of :func:`default_workers` pays off).
     scheduler : str, optional
         Address of a running Dask scheduler (``tcp://host:8786``) to run on instead. Its workers
         must have deftransfer installed and see the files under the same paths.
@@ -457,9 +551,10 @@ def run_batch(
 
     say = log or quiet
     t0 = time.perf_counter()
-    n_workers = default_workers() if workers is None else workers
-    if n_workers < 0:
+    if workers is not None and workers < 0:
         raise InputError(f"workers should be 0 (serial) or more, got {workers}")
+    if scheduler is not None:
+        check_scheduler_address(scheduler)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output folder {out} exists and is not a folder")
@@ -475,6 +570,10 @@ def run_batch(
     stale = _remove_stale_temporaries(jobs)
     _remove_unusable_parts(jobs, overwrite)
     chunks, skipped = plan_chunks(jobs, chunk_size, overwrite)
+    n_workers = workers
+    if workers is None and scheduler is None:
+        n_workers, why = choose_workers(chunks, default_workers())
+        say(why)
     return _execute(jobs, chunks, skipped, summary, n_workers, scheduler, stale, overwrite, t0, say, progress)
 
 
@@ -535,8 +634,11 @@ def _execute(
         )
         write_json(summary, result.to_json())
     t = result.totals()
-    say(
-        f"wrote {t['written']} poses, skipped {t['skipped']}, {t['failed']} failed "
-        f"({sum(j.status == 'failed' for j in result.jobs)} of {len(jobs)} jobs); summary {summary}"
+    n_failed = sum(j.status == "failed" for j in result.jobs)
+    failed = (
+        f"{t['failed']} failed in {n_failed} of {len(jobs)} jobs"
+        if n_failed
+        else f"none failed ({len(jobs)} jobs)"
     )
+    say(f"wrote {t['written']} poses, skipped {t['skipped']}, {failed}; summary {summary}")
     return result
