@@ -37,6 +37,7 @@ import hashlib
 import json
 import math
 import os
+import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -358,30 +359,39 @@ class Regions:
         def convert(name, value):
             if name == "stabilize" and value == "all":
                 return value
-            items = value if name == "rigid_masks" and isinstance(value, list) else [value]
-            if name != "rigid_masks" and isinstance(value, list):
-                items = [None]
-            if not all(isinstance(i, str) and i for i in items):
-                what = "a list of file names" if name == "rigid_masks" else "a file name"
+            many = name == "rigid_masks"
+            items = value if many and isinstance(value, list) else [value]
+            if not all(isinstance(i, str) and i for i in items) or (not many and isinstance(value, list)):
+                what = "a list of file names" if many else "a file name"
                 raise InputError(f"{where}: '{name}' should be {what}, got {value!r}")
-            paths = [Path(base) / os.path.expanduser(i) for i in items]
-            return tuple(paths) if name == "rigid_masks" else paths[0]
+            paths = tuple(Path(base) / os.path.expanduser(i) for i in items)
+            return paths if many else paths[0]
 
         return _from_mapping(cls, raw, where, convert)
 
 
+#: Largest region file digested for a key (bytes); a larger one digests as its size.
+_MAX_DIGEST_BYTES = 1 << 30
+
+
 def _file_digest(path: Path) -> bytes:
-    """SHA-256 of a region file's bytes (a missing or unreadable file digests as its error)."""
-    h = hashlib.sha256()
+    """SHA-256 of a region file's bytes; a missing, unreadable, oversized file or one that is not a
+    regular file (a FIFO, a device: opened without blocking, judged on the descriptor) digests as
+    what it is, and its reader refuses it later with a message."""
     try:
-        with open(path, "rb") as fh:
-            if not os.path.isfile(path):
-                return b"not a regular file"
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except OSError as exc:
-        return f"{type(exc).__name__}".encode()
-    return h.digest()
+        return type(exc).__name__.encode()
+    with os.fdopen(fd, "rb") as fh:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            return b"not a regular file"
+        if st.st_size > _MAX_DIGEST_BYTES:
+            return f"{st.st_size} bytes".encode()
+        h = hashlib.sha256()
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+        return h.digest()
 
 
 @dataclass(frozen=True)

@@ -257,9 +257,17 @@ def _parse_job(i: int, raw: dict, base: Path, out_dir: Path, head: tuple[str, st
 
 def _regions_key(regions: Regions, label: str) -> str:
     """The regions' key, every file named in them present and regular."""
+    import stat
+
+    from ..io._input import file_kind
+
     for name, path in regions.files().items():
-        if not os.path.isfile(path):
-            raise InputError(f"{name} {path}: no such file")
+        try:
+            mode = os.stat(path).st_mode
+        except OSError as exc:
+            raise InputError(f"{name} {path}: {(exc.strerror or 'cannot be read').lower()}") from None
+        if not stat.S_ISREG(mode):
+            raise InputError(f"{name} {path}: it is {file_kind(mode)}, not a regular file")
     return regions.key()
 
 
