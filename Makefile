@@ -10,13 +10,16 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-# The package with its runtime dependencies (wheels from the registry).
-$(VENV)/.installed: pyproject.toml | $(BIN)/python
+# The package with its runtime dependencies (wheels from the registry); the install builds the compiled
+# kernels in place (setup.py), again whenever their source or the build changes.
+NATIVE := setup.py src/deftransfer/_native.c
+
+$(VENV)/.installed: pyproject.toml $(NATIVE) | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
 # ... plus the test extras (and matplotlib, so that the figure scripts' test runs too).
-$(VENV)/.installed-test: pyproject.toml | $(BIN)/python
+$(VENV)/.installed-test: pyproject.toml $(NATIVE) | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e '.[test,figures]'
 	touch $@ $(VENV)/.installed
 

@@ -1,9 +1,18 @@
 """The compiled kernels (deftransfer._native) against the numpy and CHOLMOD paths they replace: stack,
 right-hand side and finish bit for bit, the back-substitution to round-off and independent of how the
 columns are blocked; the transfer with them against the transfer without them; the fallback when
-they cannot be built."""
+no library passes the loader's checks; each level built runs the kernels' tests."""
 
 from __future__ import annotations
+
+import ctypes.util
+import json
+import os
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -456,34 +465,6 @@ def test_kernels_check_their_arguments():
         K.super_panel((one, one, np.array([0, 4], np.int32), one, np.ones(3)), 0, None)
 
 
-def test_without_a_compiler_the_numpy_path_runs(tmp_path, monkeypatch, rng):
-    """A compiler that fails: no library, the reason kept, the transfer as without the kernels."""
-    monkeypatch.setenv(nat.ENV, "1")
-    monkeypatch.setenv(nat.CACHE_ENV, str(tmp_path / "cache"))
-    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
-    monkeypatch.setattr(nat, "_KERNELS", None)
-    monkeypatch.setattr(nat, "_FAILED", False)
-    monkeypatch.setattr(nat, "_compiler", lambda: ["false"])
-    monkeypatch.setattr(nat.tempfile, "tempdir", str(tmp_path / "tmp"))
-    assert nat.kernels() is None and "compiling _native.c failed" in nat.load_error
-    assert not list((tmp_path / "cache").glob("*.so"))
-    V, F = icosphere(1)
-    dt = DeformationTransfer(V, F, V, F, _identity_pairs(F))
-    assert dt.report.kernels == "numpy"
-    assert np.abs(dt.transfer(2.0 * V + 1.0) - (2.0 * V + 1.0)).max() < 1e-10
-
-
-@needs_native
-def test_built_once_into_the_cache(tmp_path, monkeypatch):
-    """A fresh cache directory gets one library, named by the hash of source, flags and CPU; the next
-    load finds it and compiles nothing."""
-    monkeypatch.setenv(nat.CACHE_ENV, str(tmp_path))
-    lib = nat._library()
-    assert lib.parent == tmp_path and lib.is_file()
-    monkeypatch.setattr(nat, "_compile", lambda *a: pytest.fail("compiled again"))
-    assert nat._library() == lib and len(list(tmp_path.iterdir())) == 1
-
-
 @needs_native
 def test_area_ratio_of_the_stacking_is_the_robust_checks(rng):
     """The ratio |e|² / da0 that the compiled stacking writes equals the robust check's own einsum bit
@@ -501,21 +482,6 @@ def test_area_ratio_of_the_stacking_is_the_robust_checks(rng):
     n0 = tr._robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R0)
     n1 = tr._robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R1, ratio=A)
     assert n0[1] > 0 and np.array_equal(n0, n1) and np.array_equal(R0, R1)
-
-
-@needs_native
-def test_a_folder_others_can_write_is_not_used(tmp_path, monkeypatch):
-    """The library is only built into, and loaded from, a folder that is ours and not group- or
-    world-writable: otherwise the private folder in the temporary directory is used."""
-    shared = tmp_path / "shared"
-    shared.mkdir()
-    shared.chmod(0o777)
-    monkeypatch.setenv(nat.CACHE_ENV, str(shared))
-    monkeypatch.setattr(nat.tempfile, "tempdir", str(tmp_path / "tmp"))
-    (tmp_path / "tmp").mkdir()
-    lib = nat._library()
-    assert lib.parent.parent == tmp_path / "tmp" and not list(shared.iterdir())
-    assert oct(lib.parent.stat().st_mode & 0o777) == "0o700"
 
 
 @needs_native
@@ -597,3 +563,254 @@ def test_degenerate_faces_agree_with_numpy(monkeypatch):
     for (Vc, Fc), g in zip(cases, got):
         assert np.array_equal(g, geo.degenerate_faces(Vc, Fc))
     assert not got[0].any() and got[2][5] and got[2][9] and got[3][20]
+
+
+# The loader: the build's record and the checks a library passes before it is loaded.
+
+
+def _copy_build(folder: Path) -> dict:
+    """The build's record and its libraries copied from the package into ``folder``; the record."""
+    record = nat.read_record(nat._HERE)
+    folder.mkdir(mode=0o755)
+    for name in [nat._RECORD] + [e["file"] for e in record["libraries"]]:
+        shutil.copy(nat._HERE / name, folder / name)
+    return record
+
+
+@pytest.fixture
+def build(tmp_path, monkeypatch):
+    """``(folder, record)``: a copy of the package's build, loaded as the package's is (the best level,
+    whatever level this process was made to load)."""
+    monkeypatch.delenv(nat.LEVEL_ENV, raising=False)
+    return tmp_path / "pkg", _copy_build(tmp_path / "pkg")
+
+
+def _best(record: dict) -> dict:
+    return max(record["libraries"], key=lambda e: e["rank"])
+
+
+def _replace(path: Path, data: bytes) -> None:
+    """``path`` replaced by a new file holding ``data`` (a library loaded from it stays mapped whole:
+    truncating a mapped file in place would kill this process with SIGBUS when the pages are read)."""
+    path.unlink()
+    path.write_bytes(data)
+
+
+def _write_record(folder: Path, record: dict) -> None:
+    (folder / nat._RECORD).write_text(json.dumps(record))
+
+
+def _best_for_this_cpu(folder: Path, record: dict) -> str:
+    """The best level of ``record`` that the CPU runs, as the baseline library of ``folder`` says."""
+    libs = sorted(record["libraries"], key=lambda e: e["rank"])
+    if not libs[0]["rank"]:
+        return libs[0]["level"]
+    cpu = nat._open(folder, libs[0]).dt_cpu_level()
+    return max((e for e in libs if e["rank"] <= cpu), key=lambda e: e["rank"])["level"]
+
+
+@needs_native
+def test_the_loaded_library_is_the_best_level_this_cpu_runs(tmp_path, monkeypatch):
+    """A copy of the build loads the best level built that the baseline library says this CPU runs,
+    and the library loaded reports that level (it is checked on loading); the kernels work."""
+    forced = os.environ.get(nat.LEVEL_ENV)
+    monkeypatch.delenv(nat.LEVEL_ENV, raising=False)
+    record = _copy_build(tmp_path / "pkg")
+    kern, level, skipped = nat._load(tmp_path / "pkg")
+    assert level == _best_for_this_cpu(tmp_path / "pkg", record) and not skipped
+    if not forced:
+        assert nat.level == level  # the package's own load
+    X = np.zeros((1, 3, 3))
+    assert kern.stack(X, np.array([[0, 1, 2]], np.int64), np.empty((4, 3, 1))) == 0
+
+
+def _without_library(monkeypatch, folder: Path) -> None:
+    """The loader pointed at ``folder`` as if it were the package's, nothing loaded yet."""
+    monkeypatch.setenv(nat.ENV, "1")
+    monkeypatch.delenv(nat.LEVEL_ENV, raising=False)
+    monkeypatch.setattr(nat, "_HERE", folder)
+    for name, value in (("_KERNELS", None), ("_FAILED", False), ("load_error", None), ("level", None)):
+        monkeypatch.setattr(nat, name, value)
+
+
+@needs_native
+def test_without_a_library_the_numpy_path_runs_and_says_so_once(build, tmp_path, monkeypatch):
+    """A build whose libraries are missing: one warning naming the numpy kernels and their cost, the
+    reason kept, no second warning, and the transfer as without the kernels."""
+    folder, record = build
+    for e in record["libraries"]:
+        (folder / e["file"]).unlink()
+    _without_library(monkeypatch, folder)
+    with pytest.warns(
+        UserWarning, match=r"not used \(.*cannot be opened.*numpy kernels run, about 6x slower"
+    ):
+        assert nat.kernels() is None
+    assert "cannot be opened" in nat.load_error and not nat.enabled()
+    V, F = icosphere(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once: no second warning
+        dt = DeformationTransfer(V, F, V, F, _identity_pairs(F))
+    assert dt.report.kernels == "numpy"
+    assert np.abs(dt.transfer(2.0 * V + 1.0) - (2.0 * V + 1.0)).max() < 1e-10
+
+
+def test_explicitly_disabled_kernels_say_nothing(monkeypatch):
+    monkeypatch.setenv(nat.ENV, "0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert nat.kernels() is None
+
+
+@needs_native
+def test_a_truncated_or_foreign_library_is_refused_and_a_lower_level_runs(build, tmp_path):
+    """The best library truncated (a partial copy), then replaced by another level's library (a whole
+    ELF file, not the one built): neither is loaded, the next level is, and why is said; with every
+    library truncated, none is loaded."""
+    folder, record = build
+    if len(record["libraries"]) < 2:
+        pytest.skip("one level built")
+    best = _best(record)
+    lib = folder / best["file"]
+    data = lib.read_bytes()
+    _replace(lib, data[: len(data) // 2])
+    _, level, skipped = nat._load(folder)
+    assert level != best["level"] and "truncated" in skipped[0] and best["level"] in skipped[0]
+    other = next(e for e in record["libraries"] if e is not best)
+    _replace(lib, (folder / other["file"]).read_bytes().ljust(best["size"], b"\0")[: best["size"]])
+    _, level, skipped = nat._load(folder)
+    assert level != best["level"] and "SHA-256 differs" in skipped[0]
+    for e in record["libraries"]:
+        _replace(folder / e["file"], b"\x7fELF" + b"\0" * 60)
+    with pytest.raises(nat.RefusedLibraryError, match="truncated"):
+        nat._load(folder)
+
+
+@needs_native
+def test_a_library_without_the_kernels_is_refused(build, tmp_path):
+    """A record that names a foreign library (the C maths library, as if the build had made it):
+    loaded, found to lack the kernels' symbols, refused, and the next level runs."""
+    libm = ctypes.util.find_library("m")
+    path = next((Path(d) / libm for d in ("/lib/x86_64-linux-gnu", "/usr/lib/x86_64-linux-gnu", "/lib64",
+                                            "/usr/lib64", "/lib", "/usr/lib") if libm and (Path(d) / libm).is_file()), None)  # fmt: skip
+    if path is None:
+        pytest.skip("no C maths library file found")
+    folder, record = build
+    best = _best(record)
+    data = path.read_bytes()
+    _replace(folder / best["file"], data)
+    best.update(size=len(data), sha256=nat._sha256(data))
+    _write_record(folder, record)
+    if len(record["libraries"]) == 1:
+        with pytest.raises(nat.RefusedLibraryError, match="lacks dt_build_level"):
+            nat._load(folder)
+    else:
+        _, level, skipped = nat._load(folder)
+        assert level != best["level"] and "lacks dt_build_level" in skipped[0]
+
+
+@needs_native
+@pytest.mark.skipif(not hasattr(os, "getuid"), reason="POSIX owners and modes")
+def test_a_library_or_record_others_can_write_or_own_is_refused(build, tmp_path):
+    """Writable by all, by a group that is not the owner's own (as root; its own group is accepted),
+    owned by another user (as root), a symbolic link, a FIFO (not waited on), a folder writable by all: refused before loading."""
+    folder, record = build
+    best = _best(record)
+    lib = folder / best["file"]
+    checks = [(lambda: lib.chmod(0o646), "can be written by other users")]
+    if os.getuid() == 0:  # root's own group is private (named after it, no other member): accepted
+        os.chown(lib, 0, 0)
+        lib.chmod(0o664)
+        assert nat._open(folder, best).dt_build_level() == best["rank"]
+        checks += [(lambda: (lib.chmod(0o664), os.chown(lib, -1, 12345)), "can be written by other users"),
+                   (lambda: os.chown(lib, 12345, -1), "belongs to another user")]  # fmt: skip
+    for change, message in checks:
+        change()
+        with pytest.raises(nat.RefusedLibraryError, match=message):
+            nat._open(folder, best)
+        shutil.copy(nat._HERE / best["file"], tmp_path / "fresh")
+        lib.unlink()
+        shutil.move(tmp_path / "fresh", lib)
+    lib.rename(tmp_path / "elsewhere.so")
+    lib.symlink_to(tmp_path / "elsewhere.so")
+    with pytest.raises(nat.RefusedLibraryError, match="cannot be opened"):
+        nat._open(folder, best)
+    lib.unlink()
+    os.mkfifo(lib)
+    with pytest.raises(nat.RefusedLibraryError, match="not a regular file"):
+        nat._open(folder, best)
+    folder.chmod(0o757)
+    with pytest.raises(nat.RefusedLibraryError, match=r"pkg can be written by other users"):
+        nat.read_record(folder)
+
+
+@needs_native
+def test_a_record_that_is_not_the_builds_is_refused(build, tmp_path):
+    """The record not JSON, naming a file outside the folder, or a size beyond any library; a
+    ``_native.c`` beside the libraries that is not the one they were built from (a source checkout
+    whose kernels were not rebuilt after an edit)."""
+    folder, record = build
+    (folder / nat._RECORD).write_text("{")
+    with pytest.raises(nat.RefusedLibraryError, match="record .* is not valid"):
+        nat._load(folder)
+    for key, value in (("file", "../elsewhere.so"), ("size", 1 << 40), ("rank", "3")):
+        bad = json.loads(json.dumps(record))
+        bad["libraries"][0][key] = value
+        _write_record(folder, bad)
+        with pytest.raises(nat.RefusedLibraryError, match="is not valid"):
+            nat._load(folder)
+    _write_record(folder, record)
+    (folder / nat._SOURCE).write_text("/* edited */\n")
+    with pytest.raises(nat.RefusedLibraryError, match="built from another _native.c: rebuild"):
+        nat._load(folder)
+
+
+@needs_native
+@pytest.mark.parametrize("level", ["x86-64-v9", ""])
+def test_a_forced_level_must_be_built_and_run_here(level, build, tmp_path, monkeypatch):
+    """``DEFTRANSFER_NATIVE_LEVEL`` names a level built that the CPU runs, or nothing is loaded; empty
+    means the best."""
+    folder, record = build
+    monkeypatch.setenv(nat.LEVEL_ENV, level)
+    if level:
+        with pytest.raises(nat.RefusedLibraryError, match="not a level built"):
+            nat._load(folder)
+    else:
+        assert nat._load(folder)[1] == _best_for_this_cpu(folder, record)
+
+
+def _levels_built() -> list:
+    try:
+        return sorted(e["level"] for e in nat.read_record(nat._HERE)["libraries"])
+    except nat.RefusedLibraryError:
+        return []
+
+
+@pytest.mark.slow
+@needs_native
+@pytest.mark.parametrize("level", [lv for lv in _levels_built() if lv != nat.level])
+def test_each_level_built_passes_the_kernels_tests(level):
+    """The kernels' own tests (this file's, the numpy kernels', the closest points') in a process
+    that loads the library of ``level``, for each level built but the one this process runs (the
+    suite's own run tests that):
+    each level is a separate compilation of the one source, with and without fused multiply-adds."""
+    here = Path(__file__).parent
+    env = {**os.environ, nat.LEVEL_ENV: level}
+    probe = "import deftransfer._native as n; n.load(); print(n.level, n.load_error)"
+    ran = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True)
+    assert ran.stdout.split()[0] == level, ran.stdout + ran.stderr
+    tests = [here / f for f in ("test_native.py", "test_kernels.py", "test_closest_points.py")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-q",
+        "-p",
+        "no:cacheprovider",
+        "-x",
+        "-m",
+        "not slow",
+        *map(str, tests),
+    ]
+    ran = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=here.parent, timeout=600)
+    assert ran.returncode == 0, ran.stdout[-3000:] + ran.stderr[-2000:]
+    assert " passed" in ran.stdout and " skipped" not in ran.stdout.splitlines()[-1], ran.stdout[-500:]

@@ -1,5 +1,7 @@
-/* Compiled kernels of the transfer's per-pose work; see _native.py (which builds this file once per
- * machine and calls it through ctypes) for what each computes and the numpy path it replaces.
+/* Compiled kernels of the transfer's per-pose work; see _native.py (which loads the library built
+ * from this file and calls it through ctypes) for what each computes and the numpy path it replaces.
+ * setup.py builds it when the package is built, once per x86-64 instruction-set level
+ * (DT_BUILD_LEVEL: 1 baseline, 2 x86-64-v2, 3 x86-64-v3; 0 a generic build elsewhere).
  *
  * Layouts: a batch of T poses is vertex-major, (n, 3, T), so that the (n, 3T) matrix of the sparse
  * products and of the back-substitution has column c*T + t for coordinate c of pose t. Every array
@@ -17,6 +19,35 @@
 
 #define TINY 0x1p-900
 #define HUGE_N2 0x1p900
+
+#ifndef DT_BUILD_LEVEL
+#define DT_BUILD_LEVEL 0
+#endif
+
+/* The instruction-set level this library was compiled for (DT_BUILD_LEVEL). */
+int64_t dt_build_level(void) { return DT_BUILD_LEVEL; }
+
+/* The highest x86-64 level that this CPU and the operating system support (the OS's saving of the
+ * AVX registers included: libgcc's and compiler-rt's checks read XCR0): 1 (baseline), 2 (x86-64-v2:
+ * SSE4.2, POPCNT, ...), 3 (x86-64-v3: AVX2, FMA, BMI2, ...); 0 on other machines. Called in the
+ * baseline library only, before a library of a higher level is loaded. */
+int64_t dt_cpu_level(void)
+{
+#if defined(__x86_64__) && defined(__GNUC__)
+    __builtin_cpu_init();
+#if !defined(__clang__) && __GNUC__ >= 12
+    if (__builtin_cpu_supports("x86-64-v3")) return 3;
+    if (__builtin_cpu_supports("x86-64-v2")) return 2;
+#else /* the level's features that every compiler names; a CPU with these has the others */
+    if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") && __builtin_cpu_supports("bmi2"))
+        return 3;
+    if (__builtin_cpu_supports("sse4.2") && __builtin_cpu_supports("popcnt")) return 2;
+#endif
+    return 1;
+#else
+    return 0;
+#endif
+}
 
 /* XE[v, c, t] = X[t, v, c] for the n vertices; for the m faces the fourth-vertex offsets
  * XE[n + f, :, t] = c / sqrt(|c|), c = (x2 - x1) x (x3 - x1), 0 where |c| = 0. Returns how many

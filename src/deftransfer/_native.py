@@ -16,166 +16,256 @@ multiply-adds), the solves, the factorization and the closest points to round-of
 once. tests/test_native.py checks each against its numpy path; docs/performance.md has what they
 save.
 
-The file is compiled once per machine (``cc -O3 -march=native``, the compiler that built Python)
-into a cache directory, ``$DEFTRANSFER_CACHE_DIR`` or ``$XDG_CACHE_HOME/deftransfer`` (default
-``~/.cache/deftransfer``), under a name that hashes the source, the flags and the CPU, and loaded
-from there (about a millisecond) by every later process; a folder that someone else owns or can
-write to is not used (then a private folder in the temporary directory). Without a compiler, or with
-``DEFTRANSFER_NATIVE=0``, :func:`kernels` returns None and the numpy and CHOLMOD paths run; why is
-in :data:`load_error`.
+The library is built when the package is built (``setup.py``: once per x86-64 instruction-set level,
+or one generic build elsewhere), never at run time. On first use the baseline library tells which
+levels the CPU runs (:data:`level` is the one loaded), and the best is loaded after it has been
+verified: listed in the build's record ``_native_build.json`` with its size and SHA-256, a regular
+file owned by root, by the user or by whoever installed the package, writable by nobody else, in a
+folder that is the same (and, in a source checkout, built from the ``_native.c`` beside it). A
+library that fails a check is not loaded (a lower level is tried); without one, or with
+``DEFTRANSFER_NATIVE=0``, :func:`kernels` returns None and the numpy and CHOLMOD paths run; why is in
+:data:`load_error`, and one warning says so (unless ``DEFTRANSFER_NATIVE=0`` asked for it).
 """
 
 from __future__ import annotations
 
 import ctypes
 import hashlib
+import json
 import os
-import platform
-import shlex
-import subprocess
-import sysconfig
-import tempfile
+import re
+import stat
 import threading
 import types
+import warnings
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-#: Set ``DEFTRANSFER_NATIVE=0`` to run the numpy / CHOLMOD paths even where the kernels build.
+#: Set ``DEFTRANSFER_NATIVE=0`` to run the numpy / CHOLMOD paths even where the kernels are built.
 ENV = "DEFTRANSFER_NATIVE"
-#: Where the compiled library is kept (default: ``$XDG_CACHE_HOME/deftransfer``).
-CACHE_ENV = "DEFTRANSFER_CACHE_DIR"
+#: Set to a level of the build (``x86-64``, ``x86-64-v2``, ``x86-64-v3``) to load that library rather
+#: than the best this CPU runs (to test each); a level the CPU cannot run is refused.
+LEVEL_ENV = "DEFTRANSFER_NATIVE_LEVEL"
+#: What the numpy kernels cost, against the compiled ones, per pose of the gallop (docs/performance.md).
+FALLBACK_COST = "about 6x slower per pose"
 
-_SOURCE = Path(__file__).with_name("_native.c")
-_FLAGS = ("-O3", "-std=c99", "-fPIC", "-shared", "-ffp-contract=off", "-fno-math-errno")
-_ARCH = ("-march=native",)  # dropped if the compiler refuses it
-_BUILD_TIMEOUT_S = 120
+_HERE = Path(__file__).resolve().parent
+_RECORD = "_native_build.json"
+_SOURCE = "_native.c"
+_MAX_RECORD_BYTES = 1 << 16
+_MAX_LIBRARY_BYTES = 1 << 26
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+_FILE_NAME = re.compile(r"_native_[a-z0-9_]+\.(so|dylib)")
+#: The functions every library exports (the kernels of :func:`_wrap` and the level's two).
+SYMBOLS = (
+    "dt_build_level", "dt_cpu_level", "dt_stack", "dt_spmm", "dt_solve", "dt_super_sweep", "dt_super_dest",
+    "dt_super_factor", "dt_super_assemble", "dt_super_panel", "dt_super_update", "dt_inverse_frames",
+    "dt_degenerate_faces", "dt_finish", "dt_bvh_build", "dt_closest_valid", "dt_bvh_closest",
+)  # fmt: skip
 
 _KERNELS = None
 _FAILED = False
 _LOCK = threading.Lock()
 #: Why the kernels are not available (None if they are, or were not tried yet).
 load_error: str | None = None
+#: The instruction-set level of the library loaded (``"x86-64-v3"``, ``"generic"``, …), None if none is.
+level: str | None = None
+
+
+class RefusedLibraryError(Exception):
+    """A compiled library, or the build's record of them, that fails a check; never loaded."""
 
 
 def enabled() -> bool:
-    """False when ``DEFTRANSFER_NATIVE=0`` or the kernels failed to build in this process."""
+    """False when ``DEFTRANSFER_NATIVE=0`` or the kernels failed to load in this process."""
     return not _FAILED and os.environ.get(ENV, "1").strip() != "0"
 
 
 def kernels():
     """The kernels (a namespace: stack, spmm, solve, finish, inverse_frames, degenerate_faces,
     super_sweep, super_dest, super_factor, super_assemble, super_panel, super_update, bvh_build,
-    bvh_closest, closest_valid), built or loaded on first call; None
-    when :func:`enabled` is False or they cannot be built (the numpy paths run then)."""
-    global _KERNELS, _FAILED, load_error
+    bvh_closest, closest_valid), loaded on first call; None when :func:`enabled` is False or no
+    library passes the checks (the numpy paths run then, and one warning says so)."""
+    global _KERNELS, _FAILED, load_error, level
     if not enabled():
         return None
     if _KERNELS is None:
         with _LOCK:
             if _KERNELS is None and not _FAILED:
                 try:
-                    _KERNELS = _wrap(ctypes.CDLL(str(_library())))
-                except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
-                    _FAILED, load_error = True, f"{type(exc).__name__}: {exc}"
+                    _KERNELS, level, skipped = _load(_HERE)
+                except RefusedLibraryError as exc:
+                    _FAILED, load_error = True, str(exc)
+                    warnings.warn(
+                        f"the compiled kernels are not used ({exc}): the numpy kernels run, {FALLBACK_COST}",
+                        UserWarning,
+                        stacklevel=2,
+                    )
                     return None
+                if skipped:
+                    warnings.warn(
+                        f"the compiled kernels of level {level} run ({'; '.join(skipped)})",
+                        UserWarning,
+                        stacklevel=2,
+                    )
     return _KERNELS
 
 
 def load() -> bool:
-    """Build (or load) the kernels now; True if they are available."""
+    """Load the kernels now; True if they are available."""
     return kernels() is not None
 
 
-def _cpu_tag() -> str:
-    """What the compiled code depends on: the machine, and on Linux the CPU's feature flags."""
-    tag = platform.machine()
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as fh:
-            for line in fh:
-                if line.startswith(("flags", "Features")):
-                    return tag + line
-    except OSError:
-        pass
-    return tag + platform.processor()
-
-
-def _cache_dirs() -> list[Path]:
-    """Where the library may be kept, in order: ``$DEFTRANSFER_CACHE_DIR``, else the user's cache
-    directory; then a private folder in the temporary directory."""
-    base = os.environ.get(CACHE_ENV)
-    out = []
-    if base:
-        out.append(Path(base))
-    else:
-        xdg = os.environ.get("XDG_CACHE_HOME")
-        try:
-            out.append((Path(xdg) if xdg else Path.home() / ".cache") / "deftransfer")
-        except RuntimeError:  # no home directory
-            pass
-    uid = os.getuid() if hasattr(os, "getuid") else 0
-    out.append(Path(tempfile.gettempdir()) / f"deftransfer-{uid}")
-    return out
-
-
-def _private(folder: Path) -> bool:
-    """True if ``folder`` is ours and nobody else can write to it (a library is only loaded from
-    such a folder)."""
-    try:
-        st = folder.stat()
-    except OSError:
-        return False
-    if not hasattr(os, "getuid"):  # pragma: no cover - not POSIX
-        return True
-    return st.st_uid == os.getuid() and not st.st_mode & 0o022
-
-
-def _compiler() -> list[str]:
-    """The C compiler: ``$CC``, else the one Python was built with (``sysconfig``), else ``cc``."""
-    return shlex.split(os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc")
-
-
-def _library() -> Path:
-    """The compiled library: from the cache, or compiled into it now (atomically: a temporary file
-    renamed, so that processes building at once each see a whole library)."""
-    src = _SOURCE.read_bytes()
-    cc = _compiler()
-    key = hashlib.sha256(b"\0".join([src, " ".join(cc + list(_FLAGS)).encode(), _cpu_tag().encode()]))
-    name = f"native-{key.hexdigest()[:16]}.so"
-    for folder in _cache_dirs():
-        try:
-            folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-        except OSError:
-            continue
-        if not _private(folder):
-            continue
-        lib = folder / name
-        if lib.is_file():
-            return lib
-        if os.access(folder, os.W_OK):
-            _compile(cc, folder, lib)
-            return lib
-    raise RuntimeError("no private, writable cache directory for the compiled kernels")
-
-
-def _compile(cc: list[str], folder: Path, lib: Path) -> None:
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
-    os.close(fd)
-    try:
-        for arch in (_ARCH, ()):
-            cmd = [*cc, *_FLAGS, *arch, str(_SOURCE), "-o", tmp, "-lm"]
-            run = subprocess.run(cmd, capture_output=True, text=True, timeout=_BUILD_TIMEOUT_S)
-            if run.returncode == 0:
-                os.replace(tmp, lib)
-                return
-        last = (run.stderr or run.stdout).strip().splitlines()
-        raise RuntimeError(
-            f"compiling {_SOURCE.name} failed: {last[-1] if last else f'exit {run.returncode}'}"
+def _load(folder: Path) -> tuple:
+    """``(kernels, level, skipped)``: the kernels of the best verified library of the build recorded
+    in ``folder`` that this CPU runs, its level, and why the better ones were skipped. Raises
+    :class:`RefusedLibraryError` if there is none."""
+    record = read_record(folder)
+    libs = sorted(record["libraries"], key=lambda e: e["rank"])
+    if not libs:
+        raise RefusedLibraryError("no compiled library was built for this platform")
+    source = folder / _SOURCE
+    if source.is_file() and _sha256(source.read_bytes()) != record["source_sha256"]:
+        raise RefusedLibraryError(
+            f"they were built from another {_SOURCE}: rebuild them (pip install -e . or make)"
         )
+    if libs[0]["rank"] == 0:
+        runs = libs[:1]  # a generic build
+    else:
+        cpu = _open(folder, libs[0]).dt_cpu_level()
+        runs = [e for e in libs if 1 <= e["rank"] <= cpu]
+    forced = os.environ.get(LEVEL_ENV, "").strip()
+    if forced:
+        runs = [e for e in runs if e["level"] == forced]
+        if not runs:
+            built = ", ".join(e["level"] for e in libs)
+            raise RefusedLibraryError(
+                f"{LEVEL_ENV}={forced} is not a level built ({built}) that this CPU runs"
+            )
+    skipped = []
+    for entry in reversed(runs):
+        try:
+            return _wrap(_open(folder, entry)), entry["level"], skipped
+        except RefusedLibraryError as exc:
+            skipped.append(f"{entry['level']} skipped: {exc}")
+    raise RefusedLibraryError("; ".join(skipped))
+
+
+def read_record(folder: Path) -> dict:
+    """The build's record of its libraries in ``folder`` (``_native_build.json``), checked as the
+    libraries are (:func:`_checked_open`) and for its form. Raises :class:`RefusedLibraryError`."""
+    fd, st = _checked_open(folder / _RECORD)
+    try:
+        data = os.read(fd, _MAX_RECORD_BYTES + 1)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        os.close(fd)
+    try:
+        if len(data) > _MAX_RECORD_BYTES:
+            raise ValueError("too large")
+        record = json.loads(data.decode("utf-8"))
+        libs = record["libraries"]
+        ok = isinstance(libs, list) and len(libs) <= 16 and _HEX64.fullmatch(str(record["source_sha256"]))
+        for e in libs if ok else ():
+            ok = ok and isinstance(e, dict) and isinstance(e.get("level"), str)
+            ok = ok and type(e.get("rank")) is int and 0 <= e["rank"] <= 4
+            ok = ok and _FILE_NAME.fullmatch(str(e.get("file"))) is not None
+            ok = ok and type(e.get("size")) is int and 0 < e["size"] <= _MAX_LIBRARY_BYTES
+            ok = ok and _HEX64.fullmatch(str(e.get("sha256"))) is not None
+        if not ok:
+            raise ValueError("unexpected entries")
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise RefusedLibraryError(f"the build's record {folder / _RECORD} is not valid ({exc})") from None
+    return record
+
+
+def _open(folder: Path, entry: dict):
+    """The library of ``entry`` (of :func:`read_record`) loaded with ctypes, after checking that it
+    is the file the build wrote (:func:`_checked_open`, its size and SHA-256), that it exports
+    :data:`SYMBOLS` and that it was built for the entry's level. Raises :class:`RefusedLibraryError`."""
+    path = folder / entry["file"]
+    fd, st = _checked_open(path)
+    try:
+        if st.st_size != entry["size"]:
+            raise RefusedLibraryError(
+                f"{path} has {st.st_size} bytes, not the {entry['size']} built (truncated?)"
+            )
+        chunks, total = [], 0
+        while total <= entry["size"]:  # one byte more than built: a file grown since is seen too
+            chunk = os.read(fd, entry["size"] + 1 - total)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            total += len(chunk)
+        data = b"".join(chunks)
+        if len(data) != entry["size"] or _sha256(data) != entry["sha256"]:
+            raise RefusedLibraryError(f"{path} is not the library that was built (its SHA-256 differs)")
+        try:  # by its name, not by /proc/self/fd: the loader takes an fd's name it saw before as loaded
+            lib = ctypes.CDLL(str(path))
+        except OSError as exc:
+            raise RefusedLibraryError(f"{path} does not load ({exc})") from None
+    finally:
+        os.close(fd)
+    missing = [name for name in SYMBOLS if not hasattr(lib, name)]
+    if missing:
+        raise RefusedLibraryError(f"{path} lacks {', '.join(missing[:3])}")
+    lib.dt_build_level.restype = lib.dt_cpu_level.restype = ctypes.c_int64
+    lib.dt_build_level.argtypes = lib.dt_cpu_level.argtypes = []
+    if lib.dt_build_level() != entry["rank"]:
+        raise RefusedLibraryError(f"{path} was built for another level")
+    return lib
+
+
+def _checked_open(path: Path) -> tuple:
+    """``(fd, stat)`` of ``path`` opened for reading, without following a symbolic link or waiting on
+    a FIFO, after checking that it is a regular file and that it and its folder are trusted
+    (:func:`_check_trusted`). Raises :class:`RefusedLibraryError`."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_NONBLOCK", 0))
+    except OSError as exc:
+        raise RefusedLibraryError(f"{path} cannot be opened ({exc.strerror})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise RefusedLibraryError(f"{path} is not a regular file")
+        _check_trusted(path, st)
+        _check_trusted(path.parent, os.stat(path.parent))
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd, st
+
+
+def _check_trusted(path: Path, st: os.stat_result) -> None:
+    """Raise :class:`RefusedLibraryError` unless ``path`` (its ``st``) is owned by root, by this user or by
+    the owner of this module (whoever installed the package: its Python code is trusted as much),
+    and nobody else can write to it: not writable by all, nor by a group other than its owner's own
+    (the private group of a user whose umask is 002)."""
+    if not hasattr(os, "getuid"):  # pragma: no cover - not POSIX
+        return
+    if st.st_uid not in (0, os.getuid(), os.stat(__file__).st_uid):
+        raise RefusedLibraryError(f"{path} belongs to another user (uid {st.st_uid})")
+    if st.st_mode & stat.S_IWOTH or (st.st_mode & stat.S_IWGRP and not _private_group(st)):
+        raise RefusedLibraryError(f"{path} can be written by other users (mode {stat.S_IMODE(st.st_mode):o})")
+
+
+def _private_group(st: os.stat_result) -> bool:
+    """True if the group of the file ``st`` is its owner's private group (named after the owner, no
+    other member)."""
+    try:
+        import grp
+        import pwd
+
+        owner = pwd.getpwuid(st.st_uid).pw_name
+        group = grp.getgrgid(st.st_gid)
+    except (ImportError, KeyError):  # pragma: no cover - unnamed user or group
+        return False
+    return group.gr_name == owner and set(group.gr_mem) <= {owner}
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
 
 
 _F8, _I4 = np.float64, np.int32
