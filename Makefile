@@ -18,8 +18,10 @@ $(VENV)/.installed: pyproject.toml $(NATIVE) | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
-# ... plus the test extras (and matplotlib, so that the figure scripts' test runs too).
+# ... plus the test extras (and matplotlib, so that the figure scripts' test runs too), and the build
+# backend itself, with which tests/test_wheel.py builds the wheel without fetching anything.
 $(VENV)/.installed-test: pyproject.toml $(NATIVE) | $(BIN)/python
+	$(BIN)/python -m pip install --quiet 'setuptools>=77'
 	$(BIN)/python -m pip install --quiet -e '.[test,figures]'
 	touch $@ $(VENV)/.installed
 
