@@ -2,8 +2,8 @@
 
 Backends, each optional but scipy:
 
-* ``"cholmod"``: CHOLMOD called through ctypes in the library that cvxopt's wheel ships
-  (:class:`_CholmodFactor`), the default for :class:`CholeskyFactor`. CHOLMOD chooses a simplicial
+* ``"cholmod"``: CHOLMOD called through ctypes in the library that cvxopt links
+  (:class:`_CholmodFactor`; found through cvxopt's ``cvxopt.cholmod`` module), the default for :class:`CholeskyFactor`. CHOLMOD chooses a simplicial
   or a supernodal factorization from the flops per nonzero of L (simplicial for the transfer's
   systems, supernodal for the correspondence's denser one). Its symbolic analysis is kept, so that
   :meth:`CholeskyFactor.refactor` with the same pattern redoes only the numeric factorization; all
@@ -33,7 +33,6 @@ import heapq
 import os
 import threading
 import weakref
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
@@ -129,22 +128,22 @@ class _Dense(ctypes.Structure):
 
 
 def _load_cholmod():
-    """CHOLMOD as shipped in cvxopt's wheel, loaded after cvxopt (so it uses cvxopt's BLAS).
+    """CHOLMOD as cvxopt links it, found through cvxopt's own ``cvxopt.cholmod`` module (its symbols are
+    looked up in that module's dependencies, whatever the library's file is called or wherever the
+    wheel or the system keeps it), so it uses cvxopt's BLAS.
 
     Raises ImportError when cvxopt or its CHOLMOD is missing, or the library is not the version whose
     structures this module lays out (its defaults are checked at their offsets).
     """
-    import cvxopt
-    import cvxopt.cholmod  # noqa: F401 - loads the library and its BLAS
+    import cvxopt.cholmod
 
-    libdir = Path(cvxopt.__file__).resolve().parent.parent / "cvxopt.libs"
-    found = sorted(libdir.glob("libcholmod*.so*"))
-    if not found:
-        raise ImportError(f"no CHOLMOD library in {libdir}")
     try:
-        lib = ctypes.CDLL(str(found[0]))
-    except OSError as exc:
-        raise ImportError(f"cannot load {found[0]}: {exc}") from None
+        lib = ctypes.CDLL(cvxopt.cholmod.__file__)
+        lib.cholmod_version  # noqa: B018 - resolved here: an AttributeError if CHOLMOD is not behind it
+    except (OSError, AttributeError) as exc:
+        raise ImportError(
+            f"cvxopt's CHOLMOD cannot be reached through {cvxopt.cholmod.__file__}: {exc}"
+        ) from None
     version = (ctypes.c_int * 3)()
     lib.cholmod_version(version)
     common = ctypes.create_string_buffer(_COMMON_BYTES)
@@ -182,28 +181,24 @@ _BLAS = None
 
 def _blas_table():
     """The addresses of ``dgemm``, ``dsyrk``, ``dtrsm`` and ``dpotrf`` (Fortran) for the compiled
-    factorization's large dense steps: those of the OpenBLAS in cvxopt's wheel, built single-threaded
-    (so that each of :func:`_super_factor`'s two threads has a core) with its work buffers handed out
-    under a mutex (two threads may call it at once); None if it does not load (the kernel's own loops
-    then run every step; cvxopt's ATLAS ran these steps slower than those, docs/performance-solver.md)."""
+    factorization's large dense steps: those of the BLAS that cvxopt links, found as CHOLMOD is,
+    through its ``cvxopt.base`` module. In cvxopt's wheel that is an OpenBLAS built single-threaded,
+    so that each of :func:`_super_factor`'s two threads has a core, which hands out its work buffers
+    under a mutex, so that two threads may call it at once. None if it does not load: the kernel's
+    own loops then run every step (cvxopt's ATLAS ran these steps slower than those,
+    docs/performance-solver.md)."""
     global _BLAS
     if _BLAS is None:
         _BLAS = False
         try:
-            import cvxopt
+            import cvxopt.base  # the module that links cvxopt's BLAS and LAPACK
 
-            libdir = Path(cvxopt.__file__).resolve().parent.parent / "cvxopt.libs"
-            for path in sorted(libdir.glob("libopenblas*.so*")):
-                try:
-                    lib = ctypes.CDLL(str(path))
-                    names = ("dgemm_", "dsyrk_", "dtrsm_", "dpotrf_")
-                    _BLAS = (ctypes.c_void_p * 4)(
-                        *[ctypes.cast(getattr(lib, f), ctypes.c_void_p).value for f in names]
-                    )
-                    break
-                except (OSError, AttributeError):  # pragma: no cover - the wheel ships it
-                    continue
-        except ImportError:  # pragma: no cover - the cholmod backend needs cvxopt anyway
+            lib = ctypes.CDLL(cvxopt.base.__file__)
+            names = ("dgemm_", "dsyrk_", "dtrsm_", "dpotrf_")
+            _BLAS = (ctypes.c_void_p * 4)(
+                *[ctypes.cast(getattr(lib, f), ctypes.c_void_p).value for f in names]
+            )
+        except (ImportError, OSError, AttributeError):  # pragma: no cover - the cholmod backend needs cvxopt
             pass
     return _BLAS or None
 
