@@ -31,12 +31,14 @@ MANIFEST = "_native_build.json"
 # libm, and CPython's -fwrapv (defined signed overflow blocks the loops' index widening).
 _COMMON = ["-O3", "-std=c99", "-ffp-contract=off", "-fno-math-errno", "-fno-wrapv", "-g0"]
 
-# The x86-64 psABI levels, as feature flags (older compilers lack -march=x86-64-vN); a level's flags
-# include the lower levels'. x86-64-v4 (AVX-512) is not built: the kernels are bound by memory
-# bandwidth, and it could not be tested on the machines this project is developed on.
+# The x86-64 psABI levels built: the baseline and x86-64-v3 (AVX2, FMA, ...), as feature flags (older
+# compilers lack -march=x86-64-v3); a CPU of level 2 runs the baseline. Measured on the gallop
+# (scripts/bench_levels.py, docs/performance.md): x86-64-v2's library (SSE4.2, POPCNT) runs as fast as
+# the baseline's, not worth a library; x86-64-v4 (AVX-512) is not built: the kernels are bound by
+# memory bandwidth, and it could not be tested on the machines this project is developed on.
 _V2 = ["-mcx16", "-msahf", "-mpopcnt", "-msse3", "-mssse3", "-msse4.1", "-msse4.2"]
 _V3 = [*_V2, "-mavx", "-mavx2", "-mbmi", "-mbmi2", "-mf16c", "-mfma", "-mlzcnt", "-mmovbe", "-mxsave"]
-X86_64_LEVELS = {"x86_64": (1, []), "x86_64_v2": (2, _V2), "x86_64_v3": (3, _V3)}
+X86_64_LEVELS = {"x86_64": (1, []), "x86_64_v3": (3, _V3)}
 
 
 def _extensions() -> list[Extension]:

@@ -5,7 +5,6 @@ no library passes the loader's checks; each level built runs the kernels' tests.
 
 from __future__ import annotations
 
-import ctypes.util
 import json
 import os
 import shutil
@@ -689,11 +688,11 @@ def test_a_truncated_or_foreign_library_is_refused_and_a_lower_level_runs(build,
 def test_a_library_without_the_kernels_is_refused(build, tmp_path):
     """A record that names a foreign library (the C maths library, as if the build had made it):
     loaded, found to lack the kernels' symbols, refused, and the next level runs."""
-    libm = ctypes.util.find_library("m")
-    path = next((Path(d) / libm for d in ("/lib/x86_64-linux-gnu", "/usr/lib/x86_64-linux-gnu", "/lib64",
-                                            "/usr/lib64", "/lib", "/usr/lib") if libm and (Path(d) / libm).is_file()), None)  # fmt: skip
+    maps = Path("/proc/self/maps")
+    found = [ln.split()[-1] for ln in maps.read_text().splitlines()] if maps.exists() else []
+    path = next((Path(p) for p in found if Path(p).name.startswith("libm.so")), None)  # loaded by numpy
     if path is None:
-        pytest.skip("no C maths library file found")
+        pytest.skip("no C maths library file found among the loaded libraries")
     folder, record = build
     best = _best(record)
     data = path.read_bytes()
@@ -712,7 +711,8 @@ def test_a_library_without_the_kernels_is_refused(build, tmp_path):
 @pytest.mark.skipif(not hasattr(os, "getuid"), reason="POSIX owners and modes")
 def test_a_library_or_record_others_can_write_or_own_is_refused(build, tmp_path):
     """Writable by all, by a group that is not the owner's own (as root; its own group is accepted),
-    owned by another user (as root), a symbolic link, a FIFO (not waited on), a folder writable by all: refused before loading."""
+    owned by another user (as root), a symbolic link, a FIFO (not waited on), a folder writable by
+    all: refused before loading."""
     folder, record = build
     best = _best(record)
     lib = folder / best["file"]

@@ -1,7 +1,7 @@
 /* Compiled kernels of the transfer's per-pose work; see _native.py (which loads the library built
  * from this file and calls it through ctypes) for what each computes and the numpy path it replaces.
  * setup.py builds it when the package is built, once per x86-64 instruction-set level
- * (DT_BUILD_LEVEL: 1 baseline, 2 x86-64-v2, 3 x86-64-v3; 0 a generic build elsewhere).
+ * (DT_BUILD_LEVEL: 1 baseline, 3 x86-64-v3; 0 a generic build elsewhere).
  *
  * Layouts: a batch of T poses is vertex-major, (n, 3, T), so that the (n, 3T) matrix of the sparse
  * products and of the back-substitution has column c*T + t for coordinate c of pose t. Every array

@@ -45,7 +45,7 @@ import numpy as np
 
 #: Set ``DEFTRANSFER_NATIVE=0`` to run the numpy / CHOLMOD paths even where the kernels are built.
 ENV = "DEFTRANSFER_NATIVE"
-#: Set to a level of the build (``x86-64``, ``x86-64-v2``, ``x86-64-v3``) to load that library rather
+#: Set to a level of the build (``x86-64``, ``x86-64-v3``; ``generic`` elsewhere) to load that library rather
 #: than the best this CPU runs (to test each); a level the CPU cannot run is refused.
 LEVEL_ENV = "DEFTRANSFER_NATIVE_LEVEL"
 #: What the numpy kernels cost, against the compiled ones, per pose of the gallop (docs/performance.md).
