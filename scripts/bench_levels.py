@@ -1,7 +1,7 @@
 """The compiled kernels' instruction-set levels against each other: the gallop per pose, in one process.
 
     python scripts/bench_levels.py [--library NAME=PATH ...] [--rounds 21] [--pairs bundled|markers]
-                                   [--out DIR]
+                                   [--no-numpy] [--out DIR]
 
 One transfer solver of the bundled horse → camel is set up once (the bundled triangle pairs, or the
 correspondence from the bundled markers); then every round transfers the 48-frame gallop once with
@@ -9,8 +9,9 @@ each library, in an order rotated every round, the library swapped in between tw
 level of the installed build that this CPU runs (``deftransfer._native``'s record) and each
 ``--library NAME=PATH``, a library compiled from the same ``_native.c`` some other way (say with
 ``-march=native``, as the package compiled it at run time before the kernels were built at install
-time). Alternating batch by batch in one process, the load of a shared machine hits every library
-alike. Prints and writes the median per pose (wall clock, and CPU time of all threads) of each, its
+time), and the numpy kernels (what runs without a library: the same solver, the compiled kernels
+switched off; not with ``--no-numpy``). Alternating batch by batch in one process, the load of a
+shared machine hits every library alike. Prints and writes the median per pose (wall clock, and CPU time of all threads) of each, its
 ratio to the first ``--library`` (or, without one, to the level the loader chooses), and checks that
 every library gives the same poses to 1e-12 of the bounding-box diagonal.
 
@@ -65,6 +66,7 @@ def main(argv=None) -> int:
     ap.add_argument("--library", action="append", default=[], metavar="NAME=PATH")
     ap.add_argument("--rounds", type=int, default=21)
     ap.add_argument("--pairs", choices=("bundled", "markers"), default="bundled")
+    ap.add_argument("--no-numpy", action="store_true", help="leave out the numpy kernels")
     ap.add_argument("--out", type=Path, default=Path("out"))
     args = ap.parse_args(argv)
 
@@ -85,24 +87,30 @@ def main(argv=None) -> int:
         pairs = datasets.triangle_pairs_horse_camel()
     X = np.array(h.gallop)
     dt = DeformationTransfer(h.V, h.F, c.V, c.F, pairs)
+    if not args.no_numpy:
+        libs["numpy"] = None
     names = list(libs)
     wall: dict = {n: [] for n in names}
     cpu: dict = {n: [] for n in names}
     poses = {}
     loaded = nat._KERNELS
+
+    def use(n):  # the library of n, or none (the numpy kernels: nat.enabled() False)
+        nat._KERNELS, nat._FAILED = libs[n], libs[n] is None
+
     try:
         for n in names:  # one batch each first: not timed (the first batch of a library)
-            nat._KERNELS = libs[n]
+            use(n)
             poses[n] = dt.transfer(X)
         for r in range(args.rounds):
             for n in names[r % len(names) :] + names[: r % len(names)]:
-                nat._KERNELS = libs[n]
+                use(n)
                 t, p = time.perf_counter(), time.process_time()
                 dt.transfer(X)
                 wall[n].append(1000 * (time.perf_counter() - t) / X.shape[0])
                 cpu[n].append(1000 * (time.process_time() - p) / X.shape[0])
     finally:
-        nat._KERNELS = loaded
+        nat._KERNELS, nat._FAILED = loaded, False
     diag = geo.bounding_box_diagonal(c.V)
     spread = {n: float(np.abs(poses[n] - poses[ref]).max() / diag) for n in names}
     med = {n: {"wall_ms": statistics.median(wall[n]), "cpu_ms": statistics.median(cpu[n])} for n in names}

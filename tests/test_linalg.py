@@ -184,3 +184,50 @@ def test_cholmod_chooses_simplicial_for_a_sparse_factor_and_supernodal_for_a_den
     A = rng.normal(size=(n, n))
     dense = CholeskyFactor(sp.csc_matrix(A @ A.T + n * np.eye(n)), "cholmod")._cholmod.structure()
     assert dense["supernodal"] and dense["n_supernodes"] >= 1
+
+
+_WITHOUT_CVXOPT = """
+import sys
+sys.modules["cvxopt"] = None  # as if cvxopt were not installed: importing it raises ImportError
+import numpy as np, scipy.sparse as sp, scipy.sparse.linalg as spla
+from deftransfer import _native, linalg
+assert linalg.CHOLMOD_SOURCE == "cholespy" and "cholmod" in linalg.available_backends(), linalg.CHOLMOD_SOURCE
+m = 12  # the 7-point Laplacian of an m^3 grid + 0.01 I: a supernodal factor
+one, D = sp.identity(m), sp.diags([-np.ones(m - 1), 2 * np.ones(m), -np.ones(m - 1)], [-1, 0, 1])
+K = (sp.kron(sp.kron(D, one), one) + sp.kron(sp.kron(one, D), one) + sp.kron(sp.kron(one, one), D)
+     + 0.01 * sp.identity(m**3)).tocsc()
+f = linalg.CholeskyFactor(K, "cholmod")
+B = np.random.default_rng(3).normal(size=(m**3, 20))
+X, ref = f.solve(B), spla.spsolve(K, B)
+assert f._cholmod.structure()["supernodal"]
+assert np.abs(X - ref).max() <= 1e-10 * np.abs(ref).max()
+assert _native.kernels() is None or linalg.BLAS_SOURCE == "scipy", linalg.BLAS_SOURCE
+print("ok", linalg.BLAS_SOURCE)
+"""
+
+
+def test_without_cvxopt_cholmod_comes_from_cholespy_and_agrees_with_superlu():
+    """In a process where cvxopt cannot be imported, the cholmod backend's CHOLMOD is cholespy's (its
+    module exports it), checked by _check_cholmod; a supernodal factor, factored by the compiled
+    kernels with scipy's BLAS where they are, solves as SuperLU does (1e-10 relative)."""
+    import subprocess
+    import sys
+
+    ran = subprocess.run([sys.executable, "-c", _WITHOUT_CVXOPT], capture_output=True, text=True, timeout=300)
+    assert ran.returncode == 0 and ran.stdout.startswith("ok"), ran.stdout + ran.stderr[-3000:]
+
+
+def test_check_cholmod_refuses_a_library_that_is_not_cholmod():
+    """A library without CHOLMOD's functions (the C maths library) is refused."""
+    import ctypes
+    from pathlib import Path
+
+    from deftransfer import linalg
+
+    maps = Path("/proc/self/maps")
+    found = [ln.split()[-1] for ln in maps.read_text().splitlines()] if maps.exists() else []
+    path = next((p for p in found if Path(p).name.startswith("libm.so")), None)
+    if path is None:
+        pytest.skip("no C maths library file found among the loaded libraries")
+    with pytest.raises(AttributeError, match="cholmod_analyze"):
+        linalg._check_cholmod(ctypes.CDLL(path))

@@ -2,8 +2,10 @@
 
 Backends, each optional but scipy:
 
-* ``"cholmod"``: CHOLMOD called through ctypes in the library that cvxopt links
-  (:class:`_CholmodFactor`; found through cvxopt's ``cvxopt.cholmod`` module), the default for :class:`CholeskyFactor`. CHOLMOD chooses a simplicial
+* ``"cholmod"``: CHOLMOD called through ctypes (:class:`_CholmodFactor`), the default for
+  :class:`CholeskyFactor`: the library that cvxopt links, found through its ``cvxopt.cholmod``
+  module, or without cvxopt the copy that cholespy's extension module links and exports
+  (:data:`CHOLMOD_SOURCE` says which). CHOLMOD chooses a simplicial
   or a supernodal factorization from the flops per nonzero of L (simplicial for the transfer's
   systems, supernodal for the correspondence's denser one). Its symbolic analysis is kept, so that
   :meth:`CholeskyFactor.refactor` with the same pattern redoes only the numeric factorization; all
@@ -14,8 +16,8 @@ Backends, each optional but scipy:
   one from 18 columns (or 4 M stored entries) on CHOLMOD's own arrays, its tree of supernodes
   shared between two threads (:func:`_super_solve`). The fastest factorization and
   back-substitution measured here.
-* ``"cholespy"``: CHOLMOD through cholespy (simplicial, from scratch on every factorization); the
-  default when cvxopt's CHOLMOD is missing.
+* ``"cholespy"``: CHOLMOD through cholespy's own interface (simplicial, from scratch on every
+  factorization); the default when no CHOLMOD can be reached for ``"cholmod"``.
 * ``"igl"``: libigl's ``min_quad_with_fixed`` (Eigen's simplicial Cholesky), precomputed once and
   solved for all right-hand sides at once; libigl is a dependency, so it is always available.
 * ``"scipy"``: SuperLU with a symmetric ordering; always available, slowest.
@@ -127,38 +129,46 @@ class _Dense(ctypes.Structure):
     ]
 
 
-def _load_cholmod():
-    """CHOLMOD as cvxopt links it, found through cvxopt's own ``cvxopt.cholmod`` module (its symbols are
-    looked up in that module's dependencies, whatever the library's file is called or wherever the
-    wheel or the system keeps it), so it uses cvxopt's BLAS.
+def _factor_array(L: int, off: int, count: int, dtype) -> np.ndarray:
+    """The ``count`` entries (int32 or float64) of the array that the pointer at ``L + off`` of a
+    ``cholmod_factor`` points to, as a numpy view of CHOLMOD's memory (valid while the factor is)."""
+    ctype = ctypes.c_int if np.dtype(dtype) == np.int32 else ctypes.c_double
+    addr = ctypes.c_void_p.from_address(L + off).value
+    return np.frombuffer((ctype * count).from_address(addr), dtype)
 
-    Raises ImportError when cvxopt or its CHOLMOD is missing, or the library is not the version whose
-    structures this module lays out (its defaults are checked at their offsets).
-    """
-    import cvxopt.cholmod
 
-    try:
-        lib = ctypes.CDLL(cvxopt.cholmod.__file__)
-        lib.cholmod_version  # noqa: B018 - resolved here: an AttributeError if CHOLMOD is not behind it
-    except (OSError, AttributeError) as exc:
-        raise ImportError(
-            f"cvxopt's CHOLMOD cannot be reached through {cvxopt.cholmod.__file__}: {exc}"
-        ) from None
-    version = (ctypes.c_int * 3)()
-    lib.cholmod_version(version)
-    common = ctypes.create_string_buffer(_COMMON_BYTES)
-    lib.cholmod_start(common)
-    head = np.frombuffer(common, np.float64, 6)  # dbound, grow0, grow1, grow2, maxrank, switch
-    ints = (
-        np.frombuffer(common, np.int32, 1, _OFF_SUPERNODAL)[0],
-        np.frombuffer(common, np.int32, 1, _OFF_PRINT)[0],
-        np.frombuffer(common, np.int32, 1, _OFF_FINAL_LL)[0],
-    )
-    lib.cholmod_finish(common)
-    if version[0] != _CHOLMOD_MAJOR or not (
-        head[1] == head[2] == 1.2 and head[5] == 40.0 and ints == (1, 3, 0)
-    ):
-        raise ImportError(f"CHOLMOD {tuple(version)} does not have the layout this module expects")
+#: Where CHOLMOD is reached, in order: the module of cvxopt that links it (cvxopt's wheel ships
+#: CHOLMOD 3.0.6 with its BLAS), then cholespy's extension module, which links CHOLMOD 3 statically and
+#: exports its functions (cholespy is a dependency; this is not part of its documented interface).
+_CHOLMOD_MODULES = (("cvxopt", "cvxopt.cholmod"), ("cholespy", "cholespy._cholespy_core"))
+#: Which of :data:`_CHOLMOD_MODULES` the ``"cholmod"`` backend's CHOLMOD came from (None: none).
+CHOLMOD_SOURCE: str | None = None
+
+
+def _load_cholmod() -> tuple:
+    """``(library, source)``: CHOLMOD from the first module of :data:`_CHOLMOD_MODULES` that imports
+    and passes :func:`_check_cholmod`, its symbols looked up in that module's own file and its
+    dependencies (whatever CHOLMOD's file is called or wherever a wheel or the system keeps it).
+    Raises ImportError when none does."""
+    import importlib
+
+    why = []
+    for source, name in _CHOLMOD_MODULES:
+        try:
+            module = importlib.import_module(name)
+            lib = ctypes.CDLL(module.__file__)
+            _check_cholmod(lib)
+        except (ImportError, OSError, AttributeError) as exc:
+            why.append(f"{source}: {exc}")
+            continue
+        return lib, source
+    raise ImportError("no CHOLMOD this module can use (" + "; ".join(why) + ")")
+
+
+def _check_cholmod(lib) -> None:
+    """Check that ``lib`` is a CHOLMOD whose structures this module lays out (version 3 where it
+    says, its defaults at their offsets, and a 2 × 2 factorization read back through the factor's
+    offsets), and declare its functions. Raises ImportError (AttributeError if it lacks one)."""
     vp, dp = ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p)
     lib.cholmod_analyze.restype = vp
     lib.cholmod_analyze.argtypes = [vp, vp]
@@ -168,39 +178,101 @@ def _load_cholmod():
     lib.cholmod_change_factor.argtypes = [ctypes.c_int] * 5 + [vp, vp]
     lib.cholmod_free_dense.argtypes = [dp, vp]
     lib.cholmod_start.argtypes = lib.cholmod_finish.argtypes = [vp]
-    return lib
+    version = (ctypes.c_int * 3)(_CHOLMOD_MAJOR, -1, -1)
+    if hasattr(lib, "cholmod_version"):  # not in every build
+        lib.cholmod_version(version)
+    common = ctypes.create_string_buffer(_COMMON_BYTES)
+    lib.cholmod_start(common)
+    try:
+        head = np.frombuffer(common, np.float64, 6)  # dbound, grow0, grow1, grow2, maxrank, switch
+        ints = tuple(
+            int(np.frombuffer(common, np.int32, 1, o)[0])
+            for o in (_OFF_SUPERNODAL, _OFF_PRINT, _OFF_FINAL_LL)
+        )
+        if version[0] != _CHOLMOD_MAJOR or not (
+            head[1] == head[2] == 1.2 and head[5] == 40.0 and ints == (1, 3, 0)
+        ):
+            raise ImportError(f"CHOLMOD {tuple(version)} does not have the layout this module expects")
+        ctypes.c_int.from_buffer(common, _OFF_FINAL_LL).value = 1
+        ctypes.c_int.from_buffer(common, _OFF_PRINT).value = 0
+        p, i, x = np.array([0, 1, 2], np.int32), np.array([0, 1], np.int32), np.array([4.0, 9.0])
+        A = _Sparse(2, 2, 2, p.ctypes.data, i.ctypes.data, None, x.ctypes.data, None, -1, 0, 1, 0, 1, 1)
+        L = ctypes.c_void_p(lib.cholmod_analyze(ctypes.byref(A), common))
+        try:
+            ok = bool(L) and lib.cholmod_factorize(ctypes.byref(A), L, common)
+            fields = (
+                (
+                    ctypes.c_size_t.from_address(L.value).value,  # L->n
+                    ctypes.c_size_t.from_address(L.value + _OFF_MINOR).value,
+                    ctypes.c_int.from_address(L.value + _OFF_IS_SUPER).value,
+                    ctypes.c_int.from_address(L.value + _OFF_IS_LL).value,
+                )
+                if ok
+                else ()
+            )
+            if fields != (2, 2, 0, 1) or _factor_array(L.value, _OFF_X, 2, np.float64).tolist() != [2.0, 3.0]:
+                raise ImportError("CHOLMOD's factor does not have the layout this module expects")
+        finally:
+            lib.cholmod_free_factor(ctypes.byref(L), common)
+    finally:
+        lib.cholmod_finish(common)
 
 
 try:  # pragma: no cover - which branch runs depends on the machine
-    _CHOLMOD = _load_cholmod()
+    _CHOLMOD, CHOLMOD_SOURCE = _load_cholmod()
 except ImportError:  # pragma: no cover
     _CHOLMOD = None
 
 _BLAS = None
+#: Whose BLAS :func:`_blas_table` found: ``"cvxopt"``, ``"scipy"`` or None (not looked up, or none).
+BLAS_SOURCE: str | None = None
 
 
 def _blas_table():
-    """The addresses of ``dgemm``, ``dsyrk``, ``dtrsm`` and ``dpotrf`` (Fortran) for the compiled
-    factorization's large dense steps: those of the BLAS that cvxopt links, found as CHOLMOD is,
-    through its ``cvxopt.base`` module. In cvxopt's wheel that is an OpenBLAS built single-threaded,
-    so that each of :func:`_super_factor`'s two threads has a core, which hands out its work buffers
-    under a mutex, so that two threads may call it at once. None if it does not load: the kernel's
-    own loops then run every step (cvxopt's ATLAS ran these steps slower than those,
-    docs/performance-solver.md)."""
-    global _BLAS
+    """The addresses of ``dgemm``, ``dsyrk``, ``dtrsm`` and ``dpotrf`` (Fortran calling convention) for
+    the compiled factorization's large dense steps, or None (the kernel's own loops then run every
+    step): with the CHOLMOD of cvxopt, the BLAS that cvxopt links, found through its ``cvxopt.base``
+    module (in cvxopt's wheel an OpenBLAS built single-threaded, so that each of
+    :func:`_super_factor`'s two threads has a core, which hands out its work buffers under a mutex,
+    so that two threads may call it at once; cvxopt's ATLAS ran these steps slower than the kernel's
+    loops, docs/performance-solver.md); otherwise scipy's, from the function pointers that
+    ``scipy.linalg.cython_blas`` and ``cython_lapack`` publish. Which one: :data:`BLAS_SOURCE`."""
+    global _BLAS, BLAS_SOURCE
     if _BLAS is None:
         _BLAS = False
+        names = ("dgemm", "dsyrk", "dtrsm", "dpotrf")
         try:
+            if CHOLMOD_SOURCE != "cvxopt":
+                raise ImportError("not cvxopt's CHOLMOD")
             import cvxopt.base  # the module that links cvxopt's BLAS and LAPACK
 
             lib = ctypes.CDLL(cvxopt.base.__file__)
-            names = ("dgemm_", "dsyrk_", "dtrsm_", "dpotrf_")
             _BLAS = (ctypes.c_void_p * 4)(
-                *[ctypes.cast(getattr(lib, f), ctypes.c_void_p).value for f in names]
+                *[ctypes.cast(getattr(lib, f + "_"), ctypes.c_void_p).value for f in names]
             )
-        except (ImportError, OSError, AttributeError):  # pragma: no cover - the cholmod backend needs cvxopt
-            pass
+            BLAS_SOURCE = "cvxopt"
+        except (ImportError, OSError, AttributeError):
+            try:
+                from scipy.linalg import cython_blas, cython_lapack
+
+                capi = {**cython_blas.__pyx_capi__, **cython_lapack.__pyx_capi__}
+                _BLAS = (ctypes.c_void_p * 4)(*[_capsule_address(capi[f]) for f in names])
+                BLAS_SOURCE = "scipy"
+            except (ImportError, KeyError, ValueError):  # pragma: no cover - scipy publishes them
+                pass
     return _BLAS or None
+
+
+def _capsule_address(capsule) -> int:
+    """The pointer a PyCapsule holds."""
+    api = ctypes.pythonapi
+    api.PyCapsule_GetName.restype, api.PyCapsule_GetName.argtypes = ctypes.c_char_p, [ctypes.py_object]
+    api.PyCapsule_GetPointer.restype = ctypes.c_void_p
+    api.PyCapsule_GetPointer.argtypes = [ctypes.py_object, ctypes.c_char_p]
+    address = api.PyCapsule_GetPointer(capsule, api.PyCapsule_GetName(capsule))
+    if not address:  # pragma: no cover
+        raise ValueError("an empty capsule")
+    return address
 
 
 #: Backends this module knows.
@@ -250,14 +322,6 @@ def _transposed(A: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     for i in range(0, A.shape[0], _TRANSPOSE_ROWS):
         out[:, i : i + _TRANSPOSE_ROWS] = A[i : i + _TRANSPOSE_ROWS].T
     return out
-
-
-def _factor_array(L: int, off: int, count: int, dtype) -> np.ndarray:
-    """The ``count`` entries (int32 or float64) of the array that the pointer at ``L + off`` of a
-    ``cholmod_factor`` points to, as a numpy view of CHOLMOD's memory (valid while the factor is)."""
-    ctype = ctypes.c_int if np.dtype(dtype) == np.int32 else ctypes.c_double
-    addr = ctypes.c_void_p.from_address(L + off).value
-    return np.frombuffer((ctype * count).from_address(addr), dtype)
 
 
 def _tree_split(sup: np.ndarray, pi: np.ndarray, rows: np.ndarray, top: float, weight) -> tuple:
