@@ -641,7 +641,7 @@ def test_without_a_library_the_numpy_path_runs_and_says_so_once(build, tmp_path,
         (folder / e["file"]).unlink()
     _without_library(monkeypatch, folder)
     with pytest.warns(
-        UserWarning, match=r"not used \(.*cannot be opened.*numpy kernels run, about 6x slower"
+        UserWarning, match=r"not used \(.*cannot be opened.*numpy kernels run, [0-9][-0-9]*x slower per pose"
     ):
         assert nat.kernels() is None
     assert "cannot be opened" in nat.load_error and not nat.enabled()

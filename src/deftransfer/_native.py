@@ -48,8 +48,9 @@ ENV = "DEFTRANSFER_NATIVE"
 #: Set to a level of the build (``x86-64``, ``x86-64-v3``; ``generic`` elsewhere) to load that library rather
 #: than the best this CPU runs (to test each); a level the CPU cannot run is refused.
 LEVEL_ENV = "DEFTRANSFER_NATIVE_LEVEL"
-#: What the numpy kernels cost, against the compiled ones, per pose of the gallop (docs/performance.md).
-FALLBACK_COST = "about 6x slower per pose"
+#: What the numpy kernels cost, against the compiled ones, per pose of the gallop (scripts/bench_levels.py,
+#: bench_compare.py; docs/performance.md).
+FALLBACK_COST = "2-3x slower per pose"
 
 _HERE = Path(__file__).resolve().parent
 _RECORD = "_native_build.json"
