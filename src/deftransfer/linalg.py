@@ -263,6 +263,22 @@ def _blas_table():
     return _BLAS or None
 
 
+_BLAS_CONTROLLER = None
+
+
+def _one_blas_thread():
+    """A context in which the BLAS libraries loaded run each call on the calling thread only
+    (threadpoolctl; its controller made once): scipy's OpenBLAS, called from the factorization's two
+    threads at once with its own threads as well, ran the 175k-face transfer's factorization 20–30×
+    slower than on one (2.9–4.6 s against 0.13–0.17 s)."""
+    global _BLAS_CONTROLLER
+    if _BLAS_CONTROLLER is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS_CONTROLLER = ThreadpoolController()
+    return _BLAS_CONTROLLER.limit(limits=1, user_api="blas")
+
+
 def _capsule_address(capsule) -> int:
     """The pointer a PyCapsule holds."""
     api = ctypes.pythonapi
@@ -489,6 +505,12 @@ def _super_factor(kern, views: tuple, plan: dict, ax: np.ndarray, both: bool) ->
     """
     fac = views[:5]
     blas = _blas_table()
+    with _one_blas_thread() if BLAS_SOURCE == "scipy" else contextlib.nullcontext():
+        return _super_factor_groups(kern, fac, plan, ax, both, blas)
+
+
+def _super_factor_groups(kern, fac: tuple, plan: dict, ax: np.ndarray, both: bool, blas) -> int:
+    """:func:`_super_factor`'s work, with the BLAS table ``blas`` (or None)."""
     m, tslot, T, U, W, rel = (plan[key] for key in ("m_max", "tslot", "T", "U", "W", "rel"))
     for u in U:
         u.fill(0.0)
