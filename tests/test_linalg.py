@@ -12,7 +12,9 @@ import scipy.sparse as sp
 from deftransfer.linalg import CholeskyFactor, NotPositiveDefiniteError, available_backends
 
 BACKENDS = available_backends()
-needs_cholmod = pytest.mark.skipif("cholmod" not in BACKENDS, reason="cvxopt's CHOLMOD is not installed")
+needs_cholmod = pytest.mark.skipif(
+    "cholmod" not in BACKENDS, reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 
 
 def _spd(n: int, seed: int, density: float = 0.02) -> sp.csc_matrix:

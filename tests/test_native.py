@@ -100,7 +100,9 @@ def test_spmm_bit_identical_to_scipy(rng):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("k", [1, 3, 24, 48, 101])
 def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monkeypatch):
     """Relative 1e-12 against CHOLMOD's own solve of the same factor (round-off of another order of
@@ -136,27 +138,33 @@ def _grid_laplacian(m: int) -> sp.csc_matrix:
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("k", [1, 3, 5, 48])
 def test_compiled_supernodal_solve_agrees_with_cholmod_and_with_itself(k, rng, monkeypatch):
-    """On a supernodal factor: three columns on a factor this small go to CHOLMOD's solve, and to
-    the kernel once the factor counts as large; the kernel against CHOLMOD's own supernodal solve to
+    """On a supernodal factor: three columns on a factor this small go to CHOLMOD's solve (where it
+    runs on cvxopt's BLAS; else to the kernel), and to the kernel once the factor counts as large; the kernel against CHOLMOD's own supernodal solve to
     1e-12 relative, residual below 1e-10; the same bits with the two groups of subtrees on two
     threads or one after the other, and for the columns solved one at a time (each column's
     operations do not depend on the block)."""
     Kt = _grid_laplacian(12)
     f = CholeskyFactor(Kt, "cholmod")
     B3 = rng.normal(size=(Kt.shape[0], 3))
-    X3 = f.solve(B3)  # below _SUPER_MIN_COLUMNS: CHOLMOD's solve
+    narrow_to_cholmod = linalg.CHOLMOD_SOURCE == "cvxopt"  # cholespy's CHOLMOD: the reference BLAS
+    X3 = f.solve(B3)  # below _SUPER_MIN_COLUMNS: CHOLMOD's solve (on cvxopt's BLAS)
     monkeypatch.setattr(f._cholmod, "_supernodal", None)
-    assert np.array_equal(f.solve(B3), X3)
+    X3c = f.solve(B3)
+    assert (
+        np.array_equal(X3c, X3) if narrow_to_cholmod else np.abs(X3c - X3).max() <= 1e-12 * np.abs(X3).max()
+    )
     monkeypatch.undo()
     calls, real = [], linalg._super_solve
     monkeypatch.setattr(linalg, "_super_solve", lambda *a: calls.append(1) or real(*a))
     f.solve(B3)
-    assert not calls
+    assert len(calls) == (0 if narrow_to_cholmod else 1)
     monkeypatch.setattr(linalg, "_SUPER_MIN_STORED", 1)  # a "large" factor: the kernel at every width
-    assert np.abs(f.solve(B3) - X3).max() <= 1e-12 * np.abs(X3).max() and len(calls) == 1
+    assert np.abs(f.solve(B3) - X3).max() <= 1e-12 * np.abs(X3).max() and len(calls) == 2 - narrow_to_cholmod
     views = f._cholmod._supernodal
     assert views is not None and f._cholmod._simplicial is None
     T, G0, G1 = f._cholmod._sweep_plan()[:3]
@@ -175,7 +183,9 @@ def test_compiled_supernodal_solve_agrees_with_cholmod_and_with_itself(k, rng, m
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 def test_supernodal_solve_follows_a_refactor(rng):
     """The compiled solve reads the factor's current values: after a refactor of 2K with the same
     pattern the solution halves (to round-off), and after a refactor with a new pattern it solves
@@ -194,7 +204,9 @@ def test_supernodal_solve_follows_a_refactor(rng):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("m", [8, 12])
 def test_sweep_plan_splits_the_tree_of_supernodes(m):
     """The plan of the two-thread solve: every supernode in exactly one of T, G0, G1; T holds the
@@ -251,7 +263,9 @@ def _cholmod_factorize(f):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("m", [12, 16])
 def test_compiled_supernodal_factor_agrees_with_cholmod(m, rng, monkeypatch):
     """The compiled factorization (the default on a supernodal analysis) against CHOLMOD's
@@ -288,7 +302,9 @@ def test_compiled_supernodal_factor_agrees_with_cholmod(m, rng, monkeypatch):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 def test_factor_assembly_places_every_entry_of_the_matrix():
     """The assembly's map (``super_dest``) on its own: the blocks assembled from K and nothing
     factored hold exactly the lower triangle of P K Pᵀ (read back through the structure), and a
@@ -313,7 +329,9 @@ def test_factor_assembly_places_every_entry_of_the_matrix():
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("where", [0, "last"])
 def test_compiled_factor_stops_at_the_pivot_cholmod_stops_at(where):
     """A matrix made indefinite at one diagonal entry (of a leaf's column, or of the root's): the
@@ -335,7 +353,9 @@ def test_compiled_factor_stops_at_the_pivot_cholmod_stops_at(where):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("where", [0, "middle", "last"])
 def test_compiled_factor_refuses_a_nan(where):
     """A NaN on the diagonal (of a leaf's column, a middle one, the root's) is a pivot that is not

@@ -87,6 +87,9 @@ _POOL = None
 #: machine and up to 1.4× slower on a loaded one, on the 701k-face correspondence's (54 M) 0.73–0.85×;
 #: from 24 columns it is as fast on a loaded machine and faster on a quiet one, from 48 1.2–2.2×
 #: faster; the 701k-face transfer's chunks are 7 poses, 21 columns (docs/performance-solver.md).
+#: That is against cvxopt's CHOLMOD, on OpenBLAS; cholespy's CHOLMOD runs on the reference BLAS, so
+#: with it the kernel solves every block (the horse's correspondence solves took 1.7–2.4× as long
+#: with ``cholmod_solve2`` there as with cvxopt's).
 _SUPER_MIN_COLUMNS, _SUPER_MIN_STORED = 18, 4_000_000
 #: The compiled factorization (:func:`_super_factor`) splits the update of a top supernode with more
 #: rows than this below its diagonal block into two column ranges, computed at once on two threads.
@@ -761,7 +764,8 @@ class _CholmodFactor:
         X = np.empty((n, k))
         spans = (self.spans(k) if split else [(0, k)]) if k else []
         simp, sup = self._simplicial, self._supernodal
-        if sup is not None and k < _SUPER_MIN_COLUMNS and sup[2][-1] < _SUPER_MIN_STORED:
+        narrow = k < _SUPER_MIN_COLUMNS and sup is not None and sup[2][-1] < _SUPER_MIN_STORED
+        if narrow and CHOLMOD_SOURCE == "cvxopt":
             sup = None  # a narrow block on a factor that stays in cache: CHOLMOD's solve
         kern = _native.kernels() if simp is not None or sup is not None else None
         if kern is not None and simp is not None:
