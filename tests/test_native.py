@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -693,14 +694,17 @@ def test_a_truncated_or_foreign_library_is_refused_and_a_lower_level_runs(build,
     data = lib.read_bytes()
     _replace(lib, data[: len(data) // 2])
     _, level, skipped = nat._load(folder)
-    assert level != best["level"] and "truncated" in skipped[0] and best["level"] in skipped[0]
+    assert level != best["level"] and skipped[0].startswith(best["level"])
+    assert re.search(
+        rf"has {best['size'] // 2} bytes, not the {best['size']} built \(truncated\?\)", skipped[0]
+    )
     other = next(e for e in record["libraries"] if e is not best)
     _replace(lib, (folder / other["file"]).read_bytes().ljust(best["size"], b"\0")[: best["size"]])
     _, level, skipped = nat._load(folder)
     assert level != best["level"] and "SHA-256 differs" in skipped[0]
     for e in record["libraries"]:
         _replace(folder / e["file"], b"\x7fELF" + b"\0" * 60)
-    with pytest.raises(nat.RefusedLibraryError, match="truncated"):
+    with pytest.raises(nat.RefusedLibraryError, match=r"has 64 bytes, not the \d+ built \(truncated\?\)"):
         nat._load(folder)
 
 

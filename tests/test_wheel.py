@@ -212,7 +212,7 @@ def test_a_truncated_installed_library_is_refused_with_one_warning(installed, tm
     assert ran.returncode == 0, ran.stderr[-3000:]
     lines = ran.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("warning: the compiled kernels are not used"), lines
-    assert "truncated" in lines[0] and re.search(
+    assert re.search(r"has \d+ bytes, not the \d+ built \(truncated\?\)", lines[0]) and re.search(
         r"numpy kernels run, [0-9][-0-9]*x slower per pose$", lines[0]
     )
     summary = json.loads((tmp_path / "demo" / "summary.json").read_text())
