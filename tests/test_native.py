@@ -674,6 +674,13 @@ def test_without_a_library_the_numpy_path_runs_and_says_so_once(build, tmp_path,
     assert np.abs(dt.transfer(2.0 * V + 1.0) - (2.0 * V + 1.0)).max() < 1e-10
 
 
+def test_an_installation_built_without_the_kernels_says_so(tmp_path):
+    """A package folder without the build's record (built where no library compiles): refused with
+    that reason, nothing loaded."""
+    with pytest.raises(nat.RefusedLibraryError, match="none was built with this installation"):
+        nat._load(tmp_path)
+
+
 def test_explicitly_disabled_kernels_say_nothing(monkeypatch):
     monkeypatch.setenv(nat.ENV, "0")
     with warnings.catch_warnings():

@@ -157,6 +157,8 @@ def _load(folder: Path) -> tuple:
 def read_record(folder: Path) -> dict:
     """The build's record of its libraries in ``folder`` (``_native_build.json``), checked as the
     libraries are (:func:`_checked_open`) and for its form. Raises :class:`RefusedLibraryError`."""
+    if not os.path.lexists(folder / _RECORD):
+        raise RefusedLibraryError(f"none was built with this installation (no {folder / _RECORD})")
     fd, st = _checked_open(folder / _RECORD)
     try:
         data = os.read(fd, _MAX_RECORD_BYTES + 1)
