@@ -55,4 +55,5 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff format --check src tests scripts
 
 clean:
-	rm -rf $(VENV) $(NODE_DIR) $(OUT) .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) $(NODE_DIR) $(OUT) .pytest_cache .ruff_cache .hypothesis build \
+	  src/deftransfer/_native_*.so src/deftransfer/_native_build.json
