@@ -10,15 +10,20 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-# The package with its core dependencies (wheels from the registry): what the demo needs.
-$(VENV)/.installed: pyproject.toml | $(BIN)/python
+# The package with its core dependencies (wheels from the registry): what the demo needs. The install
+# builds the compiled kernels in place (setup.py), again whenever their source or the build changes.
+NATIVE := setup.py src/deftransfer/_native.c
+
+$(VENV)/.installed: pyproject.toml $(NATIVE) | $(BIN)/python
 	$(BIN)/python -m pip install --quiet -e .
 	touch $@
 
 # ... plus every extra and the test tools (and matplotlib, so that the figure scripts' test runs too),
-# and Blender as a Python module for the add-on's tests (bpy: Python 3.11 only, with numpy < 2). Where
+# the build backend itself (tests/test_wheel.py builds the wheel without fetching anything), and
+# Blender as a Python module for the add-on's tests (bpy: Python 3.11 only, with numpy < 2). Where
 # bpy cannot be installed, the rest is installed without it and the Blender tests skip.
-$(VENV)/.installed-test: pyproject.toml | $(BIN)/python
+$(VENV)/.installed-test: pyproject.toml $(NATIVE) | $(BIN)/python
+	$(BIN)/python -m pip install --quiet 'setuptools>=77'
 	$(BIN)/python -m pip install --quiet -e '.[all,test,figures,blender]' || \
 	  (echo "bpy could not be installed: the Blender tests will be skipped" && \
 	   $(BIN)/python -m pip install --quiet -e '.[all,test,figures]')
@@ -67,4 +72,5 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff format --check src tests scripts
 
 clean:
-	rm -rf $(VENV) $(NODE_DIR) $(BLENDER_WHEELS) $(OUT) .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) $(NODE_DIR) $(BLENDER_WHEELS) $(OUT) .pytest_cache .ruff_cache .hypothesis build \
+	  src/deftransfer/_native_*.so src/deftransfer/_native_build.json

@@ -1,9 +1,18 @@
 """The compiled kernels (deftransfer._native) against the numpy and CHOLMOD paths they replace: stack,
 right-hand side and finish bit for bit, the back-substitution to round-off and independent of how the
 columns are blocked; the transfer with them against the transfer without them; the fallback when
-they cannot be built."""
+no library passes the loader's checks; each level built runs the kernels' tests."""
 
 from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -94,7 +103,9 @@ def test_spmm_bit_identical_to_scipy(rng):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("k", [1, 3, 24, 48, 101])
 def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monkeypatch):
     """Relative 1e-12 against CHOLMOD's own solve of the same factor (round-off of another order of
@@ -130,27 +141,33 @@ def _grid_laplacian(m: int) -> sp.csc_matrix:
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("k", [1, 3, 5, 48])
 def test_compiled_supernodal_solve_agrees_with_cholmod_and_with_itself(k, rng, monkeypatch):
-    """On a supernodal factor: three columns on a factor this small go to CHOLMOD's solve, and to
-    the kernel once the factor counts as large; the kernel against CHOLMOD's own supernodal solve to
+    """On a supernodal factor: three columns on a factor this small go to CHOLMOD's solve (where it
+    runs on cvxopt's BLAS; else to the kernel), and to the kernel once the factor counts as large; the kernel against CHOLMOD's own supernodal solve to
     1e-12 relative, residual below 1e-10; the same bits with the two groups of subtrees on two
     threads or one after the other, and for the columns solved one at a time (each column's
     operations do not depend on the block)."""
     Kt = _grid_laplacian(12)
     f = CholeskyFactor(Kt, "cholmod")
     B3 = rng.normal(size=(Kt.shape[0], 3))
-    X3 = f.solve(B3)  # below _SUPER_MIN_COLUMNS: CHOLMOD's solve
+    narrow_to_cholmod = linalg.CHOLMOD_SOURCE == "cvxopt"  # cholespy's CHOLMOD: the reference BLAS
+    X3 = f.solve(B3)  # below _SUPER_MIN_COLUMNS: CHOLMOD's solve (on cvxopt's BLAS)
     monkeypatch.setattr(f._cholmod, "_supernodal", None)
-    assert np.array_equal(f.solve(B3), X3)
+    X3c = f.solve(B3)
+    assert (
+        np.array_equal(X3c, X3) if narrow_to_cholmod else np.abs(X3c - X3).max() <= 1e-12 * np.abs(X3).max()
+    )
     monkeypatch.undo()
     calls, real = [], linalg._super_solve
     monkeypatch.setattr(linalg, "_super_solve", lambda *a: calls.append(1) or real(*a))
     f.solve(B3)
-    assert not calls
+    assert len(calls) == (0 if narrow_to_cholmod else 1)
     monkeypatch.setattr(linalg, "_SUPER_MIN_STORED", 1)  # a "large" factor: the kernel at every width
-    assert np.abs(f.solve(B3) - X3).max() <= 1e-12 * np.abs(X3).max() and len(calls) == 1
+    assert np.abs(f.solve(B3) - X3).max() <= 1e-12 * np.abs(X3).max() and len(calls) == 2 - narrow_to_cholmod
     views = f._cholmod._supernodal
     assert views is not None and f._cholmod._simplicial is None
     T, G0, G1 = f._cholmod._sweep_plan()[:3]
@@ -169,7 +186,9 @@ def test_compiled_supernodal_solve_agrees_with_cholmod_and_with_itself(k, rng, m
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 def test_supernodal_solve_follows_a_refactor(rng):
     """The compiled solve reads the factor's current values: after a refactor of 2K with the same
     pattern the solution halves (to round-off), and after a refactor with a new pattern it solves
@@ -188,7 +207,9 @@ def test_supernodal_solve_follows_a_refactor(rng):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("m", [8, 12])
 def test_sweep_plan_splits_the_tree_of_supernodes(m):
     """The plan of the two-thread solve: every supernode in exactly one of T, G0, G1; T holds the
@@ -245,7 +266,9 @@ def _cholmod_factorize(f):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("m", [12, 16])
 def test_compiled_supernodal_factor_agrees_with_cholmod(m, rng, monkeypatch):
     """The compiled factorization (the default on a supernodal analysis) against CHOLMOD's
@@ -282,7 +305,9 @@ def test_compiled_supernodal_factor_agrees_with_cholmod(m, rng, monkeypatch):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 def test_factor_assembly_places_every_entry_of_the_matrix():
     """The assembly's map (``super_dest``) on its own: the blocks assembled from K and nothing
     factored hold exactly the lower triangle of P K Pᵀ (read back through the structure), and a
@@ -307,7 +332,9 @@ def test_factor_assembly_places_every_entry_of_the_matrix():
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("where", [0, "last"])
 def test_compiled_factor_stops_at_the_pivot_cholmod_stops_at(where):
     """A matrix made indefinite at one diagonal entry (of a leaf's column, or of the root's): the
@@ -329,7 +356,9 @@ def test_compiled_factor_stops_at_the_pivot_cholmod_stops_at(where):
 
 
 @needs_native
-@pytest.mark.skipif("cholmod" not in available_backends(), reason="cvxopt's CHOLMOD is not installed")
+@pytest.mark.skipif(
+    "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
+)
 @pytest.mark.parametrize("where", [0, "middle", "last"])
 def test_compiled_factor_refuses_a_nan(where):
     """A NaN on the diagonal (of a leaf's column, a middle one, the root's) is a pivot that is not
@@ -458,34 +487,6 @@ def test_kernels_check_their_arguments():
         K.super_panel((one, one, np.array([0, 4], np.int32), one, np.ones(3)), 0, None)
 
 
-def test_without_a_compiler_the_numpy_path_runs(tmp_path, monkeypatch, rng):
-    """A compiler that fails: no library, the reason kept, the transfer as without the kernels."""
-    monkeypatch.setenv(nat.ENV, "1")
-    monkeypatch.setenv(nat.CACHE_ENV, str(tmp_path / "cache"))
-    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))
-    monkeypatch.setattr(nat, "_KERNELS", None)
-    monkeypatch.setattr(nat, "_FAILED", False)
-    monkeypatch.setattr(nat, "_compiler", lambda: ["false"])
-    monkeypatch.setattr(nat.tempfile, "tempdir", str(tmp_path / "tmp"))
-    assert nat.kernels() is None and "compiling _native.c failed" in nat.load_error
-    assert not list((tmp_path / "cache").glob("*.so"))
-    V, F = icosphere(1)
-    dt = DeformationTransfer(V, F, V, F, _identity_pairs(F))
-    assert dt.report.kernels == "numpy"
-    assert np.abs(dt.transfer(2.0 * V + 1.0) - (2.0 * V + 1.0)).max() < 1e-10
-
-
-@needs_native
-def test_built_once_into_the_cache(tmp_path, monkeypatch):
-    """A fresh cache directory gets one library, named by the hash of source, flags and CPU; the next
-    load finds it and compiles nothing."""
-    monkeypatch.setenv(nat.CACHE_ENV, str(tmp_path))
-    lib = nat._library()
-    assert lib.parent == tmp_path and lib.is_file()
-    monkeypatch.setattr(nat, "_compile", lambda *a: pytest.fail("compiled again"))
-    assert nat._library() == lib and len(list(tmp_path.iterdir())) == 1
-
-
 @needs_native
 def test_area_ratio_of_the_stacking_is_the_robust_checks(rng):
     """The ratio |e|² / da0 that the compiled stacking writes equals the robust check's own einsum bit
@@ -503,21 +504,6 @@ def test_area_ratio_of_the_stacking_is_the_robust_checks(rng):
     n0 = terms.robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R0)
     n1 = terms.robust_correction(dt._robust, XE, dt.pairs, f.native.AtW, R1, ratio=A)
     assert n0[1] > 0 and np.array_equal(n0, n1) and np.array_equal(R0, R1)
-
-
-@needs_native
-def test_a_folder_others_can_write_is_not_used(tmp_path, monkeypatch):
-    """The library is only built into, and loaded from, a folder that is ours and not group- or
-    world-writable: otherwise the private folder in the temporary directory is used."""
-    shared = tmp_path / "shared"
-    shared.mkdir()
-    shared.chmod(0o777)
-    monkeypatch.setenv(nat.CACHE_ENV, str(shared))
-    monkeypatch.setattr(nat.tempfile, "tempdir", str(tmp_path / "tmp"))
-    (tmp_path / "tmp").mkdir()
-    lib = nat._library()
-    assert lib.parent.parent == tmp_path / "tmp" and not list(shared.iterdir())
-    assert oct(lib.parent.stat().st_mode & 0o777) == "0o700"
 
 
 @needs_native
@@ -599,3 +585,265 @@ def test_degenerate_faces_agree_with_numpy(monkeypatch):
     for (Vc, Fc), g in zip(cases, got):
         assert np.array_equal(g, geo.degenerate_faces(Vc, Fc))
     assert not got[0].any() and got[2][5] and got[2][9] and got[3][20]
+
+
+# The loader: the build's record and the checks a library passes before it is loaded.
+
+
+def _copy_build(folder: Path) -> dict:
+    """The build's record and its libraries copied from the package into ``folder``; the record."""
+    record = nat.read_record(nat._HERE)
+    folder.mkdir(mode=0o755)
+    for name in [nat._RECORD] + [e["file"] for e in record["libraries"]]:
+        shutil.copy(nat._HERE / name, folder / name)
+    return record
+
+
+@pytest.fixture
+def build(tmp_path, monkeypatch):
+    """``(folder, record)``: a copy of the package's build, loaded as the package's is (the best level,
+    whatever level this process was made to load)."""
+    monkeypatch.delenv(nat.LEVEL_ENV, raising=False)
+    return tmp_path / "pkg", _copy_build(tmp_path / "pkg")
+
+
+def _best(record: dict) -> dict:
+    return max(record["libraries"], key=lambda e: e["rank"])
+
+
+def _replace(path: Path, data: bytes) -> None:
+    """``path`` replaced by a new file holding ``data`` (a library loaded from it stays mapped whole:
+    truncating a mapped file in place would kill this process with SIGBUS when the pages are read)."""
+    path.unlink()
+    path.write_bytes(data)
+
+
+def _write_record(folder: Path, record: dict) -> None:
+    (folder / nat._RECORD).write_text(json.dumps(record))
+
+
+def _best_for_this_cpu(folder: Path, record: dict) -> str:
+    """The best level of ``record`` that the CPU runs, as the baseline library of ``folder`` says."""
+    libs = sorted(record["libraries"], key=lambda e: e["rank"])
+    if not libs[0]["rank"]:
+        return libs[0]["level"]
+    cpu = nat._open(folder, libs[0]).dt_cpu_level()
+    return max((e for e in libs if e["rank"] <= cpu), key=lambda e: e["rank"])["level"]
+
+
+@needs_native
+def test_the_loaded_library_is_the_best_level_this_cpu_runs(tmp_path, monkeypatch):
+    """A copy of the build loads the best level built that the baseline library says this CPU runs,
+    and the library loaded reports that level (it is checked on loading); the kernels work."""
+    forced = os.environ.get(nat.LEVEL_ENV)
+    monkeypatch.delenv(nat.LEVEL_ENV, raising=False)
+    record = _copy_build(tmp_path / "pkg")
+    kern, level, skipped = nat._load(tmp_path / "pkg")
+    assert level == _best_for_this_cpu(tmp_path / "pkg", record) and not skipped
+    if not forced:
+        assert nat.level == level  # the package's own load
+    X = np.zeros((1, 3, 3))
+    assert kern.stack(X, np.array([[0, 1, 2]], np.int64), np.empty((4, 3, 1))) == 0
+
+
+def _without_library(monkeypatch, folder: Path) -> None:
+    """The loader pointed at ``folder`` as if it were the package's, nothing loaded yet."""
+    monkeypatch.setenv(nat.ENV, "1")
+    monkeypatch.delenv(nat.LEVEL_ENV, raising=False)
+    monkeypatch.setattr(nat, "_HERE", folder)
+    for name, value in (("_KERNELS", None), ("_FAILED", False), ("load_error", None), ("level", None)):
+        monkeypatch.setattr(nat, name, value)
+
+
+@needs_native
+def test_without_a_library_the_numpy_path_runs_and_says_so_once(build, tmp_path, monkeypatch):
+    """A build whose libraries are missing: one warning naming the numpy kernels and their cost, the
+    reason kept, no second warning, and the transfer as without the kernels."""
+    folder, record = build
+    for e in record["libraries"]:
+        (folder / e["file"]).unlink()
+    _without_library(monkeypatch, folder)
+    with pytest.warns(
+        UserWarning, match=r"not used \(.*cannot be opened.*numpy kernels run, [0-9][-0-9]*x slower per pose"
+    ):
+        assert nat.kernels() is None
+    assert "cannot be opened" in nat.load_error and not nat.enabled()
+    V, F = icosphere(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # said once: no second warning
+        dt = DeformationTransfer(V, F, V, F, _identity_pairs(F))
+    assert dt.report.kernels == "numpy"
+    assert np.abs(dt.transfer(2.0 * V + 1.0) - (2.0 * V + 1.0)).max() < 1e-10
+
+
+def test_an_installation_built_without_the_kernels_says_so(tmp_path):
+    """A package folder without the build's record (built where no library compiles): refused with
+    that reason, nothing loaded."""
+    with pytest.raises(nat.RefusedLibraryError, match="none was built with this installation"):
+        nat._load(tmp_path)
+
+
+def test_explicitly_disabled_kernels_say_nothing(monkeypatch):
+    monkeypatch.setenv(nat.ENV, "0")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert nat.kernels() is None
+
+
+@needs_native
+def test_a_truncated_or_foreign_library_is_refused_and_a_lower_level_runs(build, tmp_path):
+    """The best library truncated (a partial copy), then replaced by another level's library (a whole
+    ELF file, not the one built): neither is loaded, the next level is, and why is said; with every
+    library truncated, none is loaded."""
+    folder, record = build
+    if len(record["libraries"]) < 2:
+        pytest.skip("one level built")
+    best = _best(record)
+    lib = folder / best["file"]
+    data = lib.read_bytes()
+    _replace(lib, data[: len(data) // 2])
+    _, level, skipped = nat._load(folder)
+    assert level != best["level"] and skipped[0].startswith(best["level"])
+    assert re.search(
+        rf"has {best['size'] // 2} bytes, not the {best['size']} built \(truncated\?\)", skipped[0]
+    )
+    other = next(e for e in record["libraries"] if e is not best)
+    _replace(lib, (folder / other["file"]).read_bytes().ljust(best["size"], b"\0")[: best["size"]])
+    _, level, skipped = nat._load(folder)
+    assert level != best["level"] and "SHA-256 differs" in skipped[0]
+    for e in record["libraries"]:
+        _replace(folder / e["file"], b"\x7fELF" + b"\0" * 60)
+    with pytest.raises(nat.RefusedLibraryError, match=r"has 64 bytes, not the \d+ built \(truncated\?\)"):
+        nat._load(folder)
+
+
+@needs_native
+def test_a_library_without_the_kernels_is_refused(build, tmp_path):
+    """A record that names a foreign library (the C maths library, as if the build had made it):
+    loaded, found to lack the kernels' symbols, refused, and the next level runs."""
+    maps = Path("/proc/self/maps")
+    found = [ln.split()[-1] for ln in maps.read_text().splitlines()] if maps.exists() else []
+    path = next((Path(p) for p in found if Path(p).name.startswith("libm.so")), None)  # loaded by numpy
+    if path is None:
+        pytest.skip("no C maths library file found among the loaded libraries")
+    folder, record = build
+    best = _best(record)
+    data = path.read_bytes()
+    _replace(folder / best["file"], data)
+    best.update(size=len(data), sha256=nat._sha256(data))
+    _write_record(folder, record)
+    if len(record["libraries"]) == 1:
+        with pytest.raises(nat.RefusedLibraryError, match="lacks dt_build_level"):
+            nat._load(folder)
+    else:
+        _, level, skipped = nat._load(folder)
+        assert level != best["level"] and "lacks dt_build_level" in skipped[0]
+
+
+@needs_native
+@pytest.mark.skipif(not hasattr(os, "getuid"), reason="POSIX owners and modes")
+def test_a_library_or_record_others_can_write_or_own_is_refused(build, tmp_path):
+    """Writable by all, by a group that is not the owner's own (as root; its own group is accepted),
+    owned by another user (as root), a symbolic link, a FIFO (not waited on), a folder writable by
+    all: refused before loading."""
+    folder, record = build
+    best = _best(record)
+    lib = folder / best["file"]
+    checks = [(lambda: lib.chmod(0o646), "can be written by other users")]
+    if os.getuid() == 0:  # root's own group is private (named after it, no other member): accepted
+        os.chown(lib, 0, 0)
+        lib.chmod(0o664)
+        assert nat._open(folder, best).dt_build_level() == best["rank"]
+        checks += [(lambda: (lib.chmod(0o664), os.chown(lib, -1, 12345)), "can be written by other users"),
+                   (lambda: os.chown(lib, 12345, -1), "belongs to another user")]  # fmt: skip
+    for change, message in checks:
+        change()
+        with pytest.raises(nat.RefusedLibraryError, match=message):
+            nat._open(folder, best)
+        shutil.copy(nat._HERE / best["file"], tmp_path / "fresh")
+        lib.unlink()
+        shutil.move(tmp_path / "fresh", lib)
+    lib.rename(tmp_path / "elsewhere.so")
+    lib.symlink_to(tmp_path / "elsewhere.so")
+    with pytest.raises(nat.RefusedLibraryError, match="cannot be opened"):
+        nat._open(folder, best)
+    lib.unlink()
+    os.mkfifo(lib)
+    with pytest.raises(nat.RefusedLibraryError, match="not a regular file"):
+        nat._open(folder, best)
+    folder.chmod(0o757)
+    with pytest.raises(nat.RefusedLibraryError, match=r"pkg can be written by other users"):
+        nat.read_record(folder)
+
+
+@needs_native
+def test_a_record_that_is_not_the_builds_is_refused(build, tmp_path):
+    """The record not JSON, naming a file outside the folder, or a size beyond any library; a
+    ``_native.c`` beside the libraries that is not the one they were built from (a source checkout
+    whose kernels were not rebuilt after an edit)."""
+    folder, record = build
+    (folder / nat._RECORD).write_text("{")
+    with pytest.raises(nat.RefusedLibraryError, match="record .* is not valid"):
+        nat._load(folder)
+    for key, value in (("file", "../elsewhere.so"), ("size", 1 << 40), ("rank", "3")):
+        bad = json.loads(json.dumps(record))
+        bad["libraries"][0][key] = value
+        _write_record(folder, bad)
+        with pytest.raises(nat.RefusedLibraryError, match="is not valid"):
+            nat._load(folder)
+    _write_record(folder, record)
+    (folder / nat._SOURCE).write_text("/* edited */\n")
+    with pytest.raises(nat.RefusedLibraryError, match="built from another _native.c: rebuild"):
+        nat._load(folder)
+
+
+@needs_native
+@pytest.mark.parametrize("level", ["x86-64-v9", ""])
+def test_a_forced_level_must_be_built_and_run_here(level, build, tmp_path, monkeypatch):
+    """``DEFTRANSFER_NATIVE_LEVEL`` names a level built that the CPU runs, or nothing is loaded; empty
+    means the best."""
+    folder, record = build
+    monkeypatch.setenv(nat.LEVEL_ENV, level)
+    if level:
+        with pytest.raises(nat.RefusedLibraryError, match="not a level built"):
+            nat._load(folder)
+    else:
+        assert nat._load(folder)[1] == _best_for_this_cpu(folder, record)
+
+
+def _levels_built() -> list:
+    try:
+        return sorted(e["level"] for e in nat.read_record(nat._HERE)["libraries"])
+    except nat.RefusedLibraryError:
+        return []
+
+
+@pytest.mark.slow
+@needs_native
+@pytest.mark.parametrize("level", [lv for lv in _levels_built() if lv != nat.level])
+def test_each_level_built_passes_the_kernels_tests(level):
+    """The kernels' own tests (this file's, the numpy kernels', the closest points') in a process
+    that loads the library of ``level``, for each level built but the one this process runs (the
+    suite's own run tests that):
+    each level is a separate compilation of the one source, with and without fused multiply-adds."""
+    here = Path(__file__).parent
+    env = {**os.environ, nat.LEVEL_ENV: level}
+    probe = "import deftransfer._native as n; n.load(); print(n.level, n.load_error)"
+    ran = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True)
+    assert ran.stdout.split()[0] == level, ran.stdout + ran.stderr
+    tests = [here / f for f in ("test_native.py", "test_kernels.py", "test_closest_points.py")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pytest",
+        "-q",
+        "-p",
+        "no:cacheprovider",
+        "-x",
+        "-m",
+        "not slow",
+        *map(str, tests),
+    ]
+    ran = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=here.parent, timeout=600)
+    assert ran.returncode == 0, ran.stdout[-3000:] + ran.stderr[-2000:]
+    assert " passed" in ran.stdout and " skipped" not in ran.stdout.splitlines()[-1], ran.stdout[-500:]
