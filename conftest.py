@@ -24,4 +24,4 @@ try:
 except ImportError as exc:
     BPY_ERROR = f"bpy (Blender as a Python module) cannot be imported: {exc}; pip install -e '.[blender]'"
 
-collect_ignore = BPY_MODULES if BPY_ERROR else []
+collect_ignore = [*BPY_MODULES, "tests/_blender.py"] if BPY_ERROR else []

@@ -23,6 +23,7 @@ import sysconfig
 from setuptools import Extension, setup
 from setuptools.command.bdist_wheel import bdist_wheel
 from setuptools.command.build_ext import build_ext
+from setuptools.command.build_py import build_py
 
 SOURCE = "src/deftransfer/_native.c"
 MANIFEST = "_native_build.json"
@@ -124,4 +125,19 @@ class WheelPy3None(bdist_wheel):
         return "py3", "none", plat
 
 
-setup(ext_modules=_extensions(), cmdclass={"build_ext": BuildNative, "bdist_wheel": WheelPy3None})
+class BuildPyWithAssets(build_py):
+    """build_py that also puts the repository's ``assets/`` (the bundled horse, camel and marker
+    files that the demo and ``deftransfer.datasets`` read) into the built package as
+    ``deftransfer/_assets``, so that an installed wheel has them; an editable install reads them from
+    the checkout."""
+
+    def run(self) -> None:
+        super().run()
+        if os.path.isdir("assets"):
+            self.copy_tree("assets", os.path.join(self.build_lib, "deftransfer", "_assets"))
+
+
+setup(
+    ext_modules=_extensions(),
+    cmdclass={"build_ext": BuildNative, "bdist_wheel": WheelPy3None, "build_py": BuildPyWithAssets},
+)

@@ -81,8 +81,9 @@ def installed(tmp_path_factory):
     src = tmp / "src-copy"
     ignore = shutil.ignore_patterns("__pycache__", "*.so", "*.dylib", nat._RECORD, "*.egg-info")
     shutil.copytree(ROOT / "src", src / "src", ignore=ignore)
-    for name in ("pyproject.toml", "setup.py", "README.md"):
+    for name in ("pyproject.toml", "setup.py", "README.md", "MANIFEST.in"):
         shutil.copy(ROOT / name, src / name)
+    shutil.copytree(ROOT / "assets", src / "assets")
     dist = tmp / "dist"
     quiet = {**os.environ, "PIP_NO_INDEX": "1", "PIP_DISABLE_PIP_VERSION_CHECK": "1"}
     build = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-cache-dir"]
@@ -121,7 +122,6 @@ def installed(tmp_path_factory):
         "HOME": str(home),
         "XDG_CACHE_HOME": str(home / "cache"),
         "TMPDIR": str(tmp / "tmp"),
-        "DEFTRANSFER_ASSETS": str(datasets.assets_dir()),
         "MPLBACKEND": "Agg",
     }
     return python, env, site, wheel, called
@@ -139,7 +139,8 @@ setup_s = time.perf_counter() - t
 out = solver.transfer(horse.poses)
 np.save(sys.argv[1], out)
 print(json.dumps({"module": dt.__file__, "native": _native.__file__, "level": _native.level,
-                  "error": _native.load_error, "kernels": solver.report.kernels, "setup_s": setup_s}))
+                  "error": _native.load_error, "kernels": solver.report.kernels, "setup_s": setup_s,
+                  "assets": str(datasets.assets_dir())}))
 """
 
 
@@ -168,6 +169,7 @@ def test_the_wheel_runs_its_compiled_kernels_without_a_compiler(installed, tmp_p
     assert Path(info["module"]).is_relative_to(python.parents[1]) and info["native"].startswith(
         str(python.parents[1])
     )
+    assert Path(info["assets"]).is_relative_to(python.parents[1])  # the wheel's own bundled data
     forced = os.environ.get(nat.LEVEL_ENV)
     assert info["kernels"] == "native" and info["error"] is None and (forced or info["level"] == nat.level)
     assert not called.exists(), called.read_text()

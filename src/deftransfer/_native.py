@@ -1,4 +1,4 @@
-"""Compiled kernels of the transfer's per-pose work (C, through ctypes), used where a C compiler is.
+"""Compiled kernels of the transfer's per-pose work and more (C, through ctypes), built with the package.
 
 ``_native.c`` (beside this file) holds the loops: the stacked source poses with their
 fourth-vertex offsets (:meth:`DeformationTransfer._stacked`), the right-hand side's sparse product
@@ -13,7 +13,7 @@ correspondence, a closest-point hierarchy whose queries start from a face given 
 last solve is a near one). Each computes what the numpy, CHOLMOD or libigl path computes — the
 transfer's kernels but the solve bit for bit (the same operations in the same order, no fused
 multiply-adds), the solves, the factorization and the closest points to round-off — and releases the GIL, so that two threads can run two chunks of poses at
-once. tests/test_native.py checks each against its numpy path; docs/performance.md has what they
+once. tests/test_native.py checks each against its numpy path; maintainers/design.md has what they
 save.
 
 The library is built when the package is built (``setup.py``: once per x86-64 instruction-set level,
@@ -49,7 +49,7 @@ ENV = "DEFTRANSFER_NATIVE"
 #: than the best this CPU runs (to test each); a level the CPU cannot run is refused.
 LEVEL_ENV = "DEFTRANSFER_NATIVE_LEVEL"
 #: What the numpy kernels cost, against the compiled ones, per pose of the gallop (scripts/bench_levels.py,
-#: bench_compare.py; docs/performance.md).
+#: bench_compare.py; maintainers/design.md).
 FALLBACK_COST = "2-3x slower per pose"
 
 _HERE = Path(__file__).resolve().parent

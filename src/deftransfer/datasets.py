@@ -77,8 +77,9 @@ def assets_dir() -> Path:
     """Return the folder that holds the bundled data.
 
     That is the repository's ``assets/`` folder, found relative to this package
-    (``src/deftransfer/../../assets``), unless the environment variable ``DEFTRANSFER_ASSETS``
-    names another folder.
+    (``src/deftransfer/../../assets``), or in an installed wheel the copy the build put into the
+    package (``deftransfer/_assets``), unless the environment variable ``DEFTRANSFER_ASSETS`` names
+    another folder.
 
     Returns
     -------
@@ -100,14 +101,15 @@ def assets_dir() -> Path:
                 "deftransfer assets folder (the repository's assets/), or unset it"
             )
         return path
-    path = Path(__file__).resolve().parents[2] / "assets"
-    if not path.is_dir():
-        raise FileNotFoundError(
-            f"the deftransfer assets folder was not found at {path} (it is expected beside src/ in a "
-            f"source checkout); set {ASSETS_ENV_VAR} to its location, or regenerate it with "
-            "`python scripts/make_assets.py ../shared/data --out assets`"
-        )
-    return path
+    here = Path(__file__).resolve().parent
+    for path in (here.parents[1] / "assets", here / "_assets"):  # a checkout's, an installed wheel's
+        if path.is_dir():
+            return path
+    raise FileNotFoundError(
+        f"the deftransfer assets folder was not found (at {here.parents[1] / 'assets'} in a source "
+        f"checkout, {here / '_assets'} in an installed package); set {ASSETS_ENV_VAR} to its location, "
+        "or regenerate it with `python scripts/make_assets.py ../shared/data --out assets`"
+    )
 
 
 def _asset(filename: str) -> Path:

@@ -22,7 +22,7 @@ Backends, each optional but scipy:
   solved for all right-hand sides at once; libigl is a dependency, so it is always available.
 * ``"scipy"``: SuperLU with a symmetric ordering; always available, slowest.
 
-Which one ran is recorded in :attr:`CholeskyFactor.backend`; docs/performance-solver.md has the
+Which one ran is recorded in :attr:`CholeskyFactor.backend`; maintainers/design.md has the
 measurements (scripts/bench_solve.py, scripts/roofline.py). A matrix that is not positive definite
 raises :class:`NotPositiveDefiniteError`, whatever the backend.
 """
@@ -78,7 +78,7 @@ _CHOLMOD_AUTO, _CHOLMOD_INT, _CHOLMOD_REAL, _CHOLMOD_DOUBLE, _CHOLMOD_A = 1, 0, 
 #: Rows per block of the transpositions into and out of CHOLMOD's column-major layout.
 _TRANSPOSE_ROWS = 512
 #: A solve is split in two halves, solved at once on two threads, from this many columns per half
-#: and this many entries (n·k) in all (docs/performance-solver.md has the measurements).
+#: and this many entries (n·k) in all (maintainers/design.md has the measurements).
 _SPLIT_MIN_COLUMNS, _SPLIT_ENTRIES = 4, 100_000
 _POOL = None
 #: A supernodal factor is solved by the compiled kernel from this many columns or from this many
@@ -86,7 +86,7 @@ _POOL = None
 #: three columns and the horse's factor (1.9 M entries) the kernel is as fast as CHOLMOD's on a quiet
 #: machine and up to 1.4× slower on a loaded one, on the 701k-face correspondence's (54 M) 0.73–0.85×;
 #: from 24 columns it is as fast on a loaded machine and faster on a quiet one, from 48 1.2–2.2×
-#: faster; the 701k-face transfer's chunks are 7 poses, 21 columns (docs/performance-solver.md).
+#: faster; the 701k-face transfer's chunks are 7 poses, 21 columns (maintainers/design.md).
 #: That is against cvxopt's CHOLMOD, on OpenBLAS; cholespy's CHOLMOD runs on the reference BLAS, so
 #: with it the kernel solves every block (the horse's correspondence solves took 1.7–2.4× as long
 #: with ``cholmod_solve2`` there as with cvxopt's).
@@ -238,7 +238,7 @@ def _blas_table():
     module (in cvxopt's wheel an OpenBLAS built single-threaded, so that each of
     :func:`_super_factor`'s two threads has a core, which hands out its work buffers under a mutex,
     so that two threads may call it at once; cvxopt's ATLAS ran these steps slower than the kernel's
-    loops, docs/performance-solver.md); otherwise scipy's, from the function pointers that
+    loops, maintainers/design.md); otherwise scipy's, from the function pointers that
     ``scipy.linalg.cython_blas`` and ``cython_lapack`` publish. Which one: :data:`BLAS_SOURCE`."""
     global _BLAS, BLAS_SOURCE
     if _BLAS is None:
@@ -946,7 +946,7 @@ class CholeskyFactor:
                 X = np.empty_like(B)
                 self._solver.solve(B, X)
                 return X
-            # Blocks of right-hand sides: cholespy is faster on narrow blocks (docs/performance.md).
+            # Blocks of right-hand sides: cholespy is faster on narrow blocks (maintainers/design.md).
             X = np.empty_like(B)
             for j in range(0, B.shape[1], _CHOLESPY_BLOCK):
                 Bj = np.ascontiguousarray(B[:, j : j + _CHOLESPY_BLOCK])
