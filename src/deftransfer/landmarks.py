@@ -45,14 +45,19 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
-from scipy.spatial import cKDTree
 
 from . import geometry as geo
 from ._checks import InputError, as_mesh
+from .alignment import (
+    Alignment,
+    _extent,
+    _vertex_areas,
+    _vertex_normals,
+    align_meshes,
+)
 from .correspondence import (
     CorrespondenceParams,
     CorrespondenceResult,
-    Similarity,
     compute_correspondence,
     fit_similarity,
 )
@@ -92,35 +97,6 @@ _TIP_MAX_DIST = 0.15
 _SIGMA_DIST, _SIGMA_GEO, _SIGMA_AGD = 0.1, 0.25, 0.25
 #: ... and of the normals' disagreement ``1 − cos`` (0.5: normals 60° apart).
 _SIGMA_NORMAL = 0.5
-#: Points sampled on each surface for the alignment's ICP.
-_ICP_SAMPLES = 800
-#: Two candidate rotations differing by less than this angle (degrees) count as the same alignment.
-_SAME_ROTATION_DEG = 30.0
-
-
-@dataclass(frozen=True)
-class Alignment:
-    """A similarity mapping the source onto the target, found without markers.
-
-    Attributes
-    ----------
-    similarity : Similarity
-        ``x ↦ s R x + t`` from source coordinates into the target's.
-    residual : float
-        Symmetric RMS closest-point distance of the aligned samples ÷ the target's extent (the diagonal
-        of its bounding box in its principal frame, which does not depend on its orientation).
-    ambiguity : float
-        ``residual`` ÷ the residual of the best candidate whose rotation differs by more than 30°
-        (in (0, 1]; near 1 means another orientation fits about as well). 0 if there is none.
-    residuals : (c,) float64
-        The residuals of the distinct candidates refined (at most 4, rotations more than 30° apart),
-        best first; ``residuals[0] == residual``.
-    """
-
-    similarity: Similarity
-    residual: float
-    ambiguity: float
-    residuals: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -204,170 +180,6 @@ class AutoCorrespondence:
     def pairs(self) -> np.ndarray:
         """(k, 2) int64 triangle pairs (source face, target face)."""
         return self.result.pairs
-
-
-def _vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Lumped (barycentric) vertex areas (n,): a third of the incident triangles' areas."""
-    a = 0.5 * geo.double_areas(V, F)
-    return np.bincount(F.ravel(), weights=np.repeat(a / 3.0, 3), minlength=V.shape[0])
-
-
-def _principal_frame(V: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Area-weighted centroid (3,) and principal axes (3, 3), columns by decreasing variance."""
-    mu = w @ V / w.sum()
-    X = V - mu
-    C = (X * w[:, None]).T @ X / w.sum()
-    evals, E = np.linalg.eigh(C)
-    return mu, E[:, ::-1]
-
-
-def _extent(V: np.ndarray, F: np.ndarray) -> float:
-    """Diagonal of the mesh's bounding box in its principal frame: the usual bounding-box diagonal,
-    but independent of the mesh's orientation (the unit of every distance in this module)."""
-    mu, E = _principal_frame(V, _vertex_areas(V, F))
-    X = (V - mu) @ E
-    return float(np.linalg.norm(X.max(axis=0) - X.min(axis=0)))
-
-
-def _signed_permutations() -> list[np.ndarray]:
-    """All 48 signed permutation matrices of 3 axes."""
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            P = np.zeros((3, 3))
-            P[np.arange(3), perm] = signs
-            out.append(P)
-    return out
-
-
-def _farthest_points(V: np.ndarray, k: int, pool: int = 4000) -> np.ndarray:
-    """k vertex indices by Euclidean farthest-point sampling, from the vertex nearest the centroid.
-
-    The sampling runs over at most ``pool`` vertices picked by index stride, so it depends on the
-    vertex order and the shape only (not on a rotation, translation, scale or the face order).
-    """
-    cand = np.unique(np.linspace(0, V.shape[0] - 1, min(pool, V.shape[0])).astype(np.int64))
-    X = V[cand]
-    k = min(k, X.shape[0])
-    idx = np.empty(k, np.int64)
-    idx[0] = int(np.argmin(np.einsum("ij,ij->i", X - X.mean(axis=0), X - X.mean(axis=0))))
-    d = np.einsum("ij,ij->i", X - X[idx[0]], X - X[idx[0]])
-    for i in range(1, k):
-        idx[i] = int(np.argmax(d))
-        D = X - X[idx[i]]
-        np.minimum(d, np.einsum("ij,ij->i", D, D), out=d)
-    return cand[idx]
-
-
-def _icp(
-    P: np.ndarray, Q: np.ndarray, tree_P, tree_Q, sim: Similarity, iters: int
-) -> tuple[Similarity, float]:
-    """Symmetric point-to-point similarity ICP of samples P (source) onto Q (target).
-
-    Returns the refined similarity and the RMS of both closest-point distance sets (target units).
-    """
-    for _ in range(iters):
-        _, j = tree_Q.query(sim.apply(P))
-        _, i = tree_P.query((Q - sim.t) @ sim.R / sim.s)
-        sim = fit_similarity(np.r_[P, P[i]], np.r_[Q[j], Q])
-    d1, _ = tree_Q.query(sim.apply(P))
-    d2, _ = tree_P.query((Q - sim.t) @ sim.R / sim.s)
-    return sim, float(np.sqrt(0.5 * (np.mean(d1**2) + np.mean(sim.s**2 * d2**2))))
-
-
-def _rotations(E_s: np.ndarray, E_t: np.ndarray) -> list[np.ndarray]:
-    """The 24 proper rotations ``E_t P E_sᵀ`` mapping the source's principal axes onto the target's."""
-    Rs = [E_t @ P @ E_s.T for P in _signed_permutations()]
-    return [R for R in Rs if np.linalg.det(R) > 0]
-
-
-def _candidates(P, Q, starts: list[Similarity], iters: int, coarse: int = 300, keep: int = 4):
-    """ICP from every start on the first ``coarse`` samples (10 iterations); then the ``keep`` best
-    distinct results (rotations more than 30° apart) again on all samples (``iters`` iterations).
-
-    Returns the refined similarities and their residuals (target units), best first.
-    """
-    Pc, Qc = P[:coarse], Q[:coarse]
-    tPc, tQc = cKDTree(Pc), cKDTree(Qc)
-    out = sorted((_icp(Pc, Qc, tPc, tQc, s, 10) for s in starts), key=lambda o: o[1])
-    reps: list[Similarity] = []
-    for sim, _ in out:
-        if all(_rotation_angle_deg(sim.R, r.R) > _SAME_ROTATION_DEG for r in reps):
-            reps.append(sim)
-    tP, tQ = cKDTree(P), cKDTree(Q)
-    fine = sorted((_icp(P, Q, tP, tQ, s, iters) for s in reps[:keep]), key=lambda o: o[1])
-    return [o[0] for o in fine], np.array([o[1] for o in fine])
-
-
-def _rotation_angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
-    """Angle of the rotation ``R1ᵀ R2`` in degrees."""
-    c = np.clip(0.5 * (np.trace(R1.T @ R2) - 1.0), -1.0, 1.0)
-    return float(np.degrees(np.arccos(c)))
-
-
-def _hint_ok(R: np.ndarray, hints: list[np.ndarray]) -> bool:
-    """Whether R keeps each hinted axis within 45° of itself (the axis shared by both meshes)."""
-    return all(float(h @ R @ h) > np.cos(np.pi / 4) for h in hints)
-
-
-def _unit_hint(h, name: str) -> np.ndarray:
-    """A hint axis as a unit (3,) vector, or raise InputError naming it."""
-    a = np.asarray(h, dtype=np.float64).reshape(-1)
-    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) == 0:
-        raise InputError(f"{name} should be a non-zero 3-vector, got {h!r}")
-    return a / np.linalg.norm(a)
-
-
-def align_meshes(
-    V_src, F_src, V_tgt, F_tgt, *, up=None, forward=None, samples: int = _ICP_SAMPLES, iters: int = 30
-) -> Alignment:
-    """Similarity mapping the source onto the target from the two meshes alone.
-
-    Parameters
-    ----------
-    V_src, F_src : (n_s, 3) float64, (m_s, 3) int64
-    V_tgt, F_tgt : (n_t, 3) float64, (m_t, 3) int64
-    up, forward : (3,) array_like, optional
-        An axis that points the same way in both meshes' coordinates (e.g. ``(0, 1, 0)`` for two Y-up
-        characters). Candidates that turn it by more than 45° are discarded; use it where a symmetry
-        of the shapes leaves the orientation ambiguous.
-    samples : int
-        Points sampled on each surface (Euclidean farthest-point sampling) for the ICP.
-    iters : int
-        ICP iterations per candidate.
-
-    Returns
-    -------
-    Alignment
-
-    Notes
-    -----
-    With area-weighted centroids ``μ``, principal axes ``E`` (columns by decreasing variance) and
-    areas ``A``, each candidate starts from ``R₀ = E_t P E_sᵀ``, ``s₀ = √(A_t / A_s)``,
-    ``t₀ = μ_t − s₀ R₀ μ_s`` for the 24 signed permutations ``P`` with ``det R₀ = +1``. Each is refined
-    by ICP whose every step fits ``fit_similarity`` to the closest points both ways, and scored by
-    the symmetric RMS closest-point distance of the samples.
-    """
-    V_src, F_src = as_mesh(V_src, F_src, "source")
-    V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
-    hints = [_unit_hint(h, n) for h, n in ((up, "up"), (forward, "forward")) if h is not None]
-    w_s, w_t = _vertex_areas(V_src, F_src), _vertex_areas(V_tgt, F_tgt)
-    mu_s, E_s = _principal_frame(V_src, w_s)
-    mu_t, E_t = _principal_frame(V_tgt, w_t)
-    s0 = float(np.sqrt(w_t.sum() / w_s.sum()))
-    P = V_src[_farthest_points(V_src, samples)]
-    Q = V_tgt[_farthest_points(V_tgt, samples)]
-    starts = [Similarity(R=R, s=s0, t=mu_t - s0 * R @ mu_s) for R in _rotations(E_s, E_t)]
-    if hints:  # the axes the meshes share: their own frames, unrotated, are one more start
-        starts = [s for s in starts if _hint_ok(s.R, hints)]
-        starts.append(Similarity(R=np.eye(3), s=s0, t=mu_t - s0 * mu_s))
-    sims, res = _candidates(P, Q, starts, iters)
-    ok = [i for i, s in enumerate(sims) if _hint_ok(s.R, hints)]
-    if not ok:
-        raise InputError("no candidate alignment keeps the given up/forward axes within 45°")
-    sims, res = [sims[i] for i in ok], res[ok] / _extent(V_tgt, F_tgt)
-    amb = float(res[0] / res[1]) if len(res) > 1 and res[1] > 0 else 0.0
-    return Alignment(similarity=sims[0], residual=float(res[0]), ambiguity=amb, residuals=res)
 
 
 def _edge_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
@@ -491,16 +303,6 @@ def _confidence(dist, geo_disc, agd_disc=0.0, normal_disc=0.0) -> np.ndarray:
     z = (np.asarray(dist) / _SIGMA_DIST) ** 2 + (np.asarray(geo_disc) / _SIGMA_GEO) ** 2
     z = z + (np.asarray(normal_disc) / _SIGMA_NORMAL) ** 2
     return np.exp(-(z + (np.asarray(agd_disc) / _SIGMA_AGD) ** 2))
-
-
-def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (n, 3); zero where undefined."""
-    N = geo.cross_rows(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    out = np.stack(
-        [np.bincount(F.ravel(), weights=np.repeat(N[:, k], 3), minlength=len(V)) for k in range(3)], 1
-    )
-    norm = np.linalg.norm(out, axis=1, keepdims=True)
-    return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
 
 
 def match_features(fs: FeaturePoints, ft: FeaturePoints, X: np.ndarray, Y: np.ndarray, diag: float):
