@@ -794,23 +794,28 @@ def _boundary_vertices(F: np.ndarray) -> np.ndarray:
     return np.unique(_boundary_edges(F)).astype(np.int64)
 
 
+def _boundary_pieces(V: np.ndarray, F: np.ndarray) -> list[np.ndarray]:
+    """The connected pieces of a mesh's boundary as vertex arrays, longest first (by edge length)."""
+    E = _boundary_edges(F)
+    if not len(E):
+        return []
+    n = len(V)
+    G = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n))
+    k, lab = connected_components(G, directed=False)
+    length = np.bincount(lab[E[:, 0]], weights=np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1), minlength=k)
+    on = np.unique(E)
+    pieces = [on[lab[on] == c] for c in np.argsort(-length, kind="stable") if length[c] > 0]
+    return [p.astype(np.int64) for p in pieces]
+
+
 def _holes(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Vertices of the part's holes: every connected piece of its boundary but the longest (the rim).
 
     A mask's rim is where the scan ends; a hole inside it (a mouth slit, an eye) is a feature that
     the whole may have too. Vertices (k,) int64; empty with fewer than two boundary pieces.
     """
-    E = _boundary_edges(F)
-    if not len(E):
-        return np.zeros(0, np.int64)
-    n = len(V)
-    G = sp.coo_matrix((np.ones(len(E)), (E[:, 0], E[:, 1])), shape=(n, n))
-    k, lab = connected_components(G, directed=False)
-    length = np.bincount(lab[E[:, 0]], weights=np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1), minlength=k)
-    on = np.unique(E)
-    if np.count_nonzero(length) < 2:
-        return np.zeros(0, np.int64)
-    return on[lab[on] != int(np.argmax(length))].astype(np.int64)
+    pieces = _boundary_pieces(V, F)
+    return np.concatenate(pieces[1:]) if len(pieces) > 1 else np.zeros(0, np.int64)
 
 
 def _has_boundary(F: np.ndarray) -> bool:

@@ -40,20 +40,25 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
 
 from . import geometry as geo
 from ._checks import InputError, as_mesh
 from .alignment import (
     Alignment,
+    PartialAlignment,
     _extent,
+    _has_boundary,
+    _inverse,
     _vertex_areas,
     _vertex_normals,
     align_meshes,
+    align_partial,
 )
 from .correspondence import (
     CorrespondenceParams,
@@ -89,6 +94,10 @@ MAX_RESIDUAL = 0.05
 #: ... and if at least this many pairs were proposed (a similarity needs 3 points; a few more to spare).
 MIN_MARKERS = 5
 
+#: A part fits a whole only if its trimmed residual is at most this share of its own size (a scan of
+#: the same kind of surface lies within 1 % of it; :class:`~deftransfer.alignment.PartialAlignment`).
+MAX_PART_RESIDUAL = 0.01
+
 #: Pairs below this confidence are not proposed.
 MIN_PAIR_CONFIDENCE = 0.3
 #: Largest distance (÷ the target's extent) of two matched extremities under the alignment.
@@ -97,6 +106,11 @@ _TIP_MAX_DIST = 0.15
 _SIGMA_DIST, _SIGMA_GEO, _SIGMA_AGD = 0.1, 0.25, 0.25
 #: ... and of the normals' disagreement ``1 − cos`` (0.5: normals 60° apart).
 _SIGMA_NORMAL = 0.5
+#: Radii of the surface heights (÷ the part's extent); the middle one is the landmarks' scale.
+_HEIGHT_RADII = (0.03, 0.05, 0.08)
+#: Scales of a surface landmark's confidence: its distance to its partner (÷ the part's size) and the
+#: RMS difference of the two heights.
+_SIGMA_PART_DIST, _SIGMA_HEIGHT = 0.05, 0.1
 
 
 @dataclass(frozen=True)
@@ -119,6 +133,22 @@ class FeaturePoints:
 
 
 @dataclass(frozen=True)
+class SurfaceLandmarks:
+    """Distinctive places of a surface: the strongest bumps and pits at a scale.
+
+    Attributes
+    ----------
+    vertices : (k,) int64
+        By decreasing ``|heights[:, 1]|`` (surface landmarks), then the holes' ends.
+    heights : (k, r) float64
+        :func:`surface_heights` at the radii of :data:`_HEIGHT_RADII` (NaN at a hole's end).
+    """
+
+    vertices: np.ndarray
+    heights: np.ndarray
+
+
+@dataclass(frozen=True)
 class MarkerProposal:
     """Proposed marker pairs between a source and a target mesh.
 
@@ -135,19 +165,35 @@ class MarkerProposal:
         :data:`MAX_AMBIGUITY`).
     reason : str
         One line saying why not when ``reliable`` is False; empty otherwise.
-    source_features, target_features : FeaturePoints
-        The candidates on each mesh.
+    source_features, target_features : FeaturePoints or SurfaceLandmarks
+        The candidates on each mesh: extremities of whole shapes, or the landmarks of a part and their
+        partners on the whole.
     time_s : float
+    part : {None, "source", "target"}
+        Which mesh was taken as a part of the other (then ``alignment`` is a
+        :class:`~deftransfer.alignment.PartialAlignment`); None for two whole shapes.
     """
 
     markers: np.ndarray
     confidence: np.ndarray
-    alignment: Alignment
+    alignment: Alignment | PartialAlignment
     reliable: bool
     reason: str
-    source_features: FeaturePoints
-    target_features: FeaturePoints
+    source_features: FeaturePoints | SurfaceLandmarks
+    target_features: FeaturePoints | SurfaceLandmarks
     time_s: float = 0.0
+    part: str | None = None
+
+    def describe(self) -> list[str]:
+        """Lines for a log: which mesh was taken as a part of the other and how much of it it covers."""
+        if self.part is None:
+            return []
+        other = "target" if self.part == "source" else "source"
+        return [
+            f"the {self.part} was taken as a part of the {other}: it covers "
+            f"{100 * self.alignment.coverage_whole:.0f}% of the {other}'s area, fits it with a residual "
+            f"of {self.alignment.residual:.4f} of its size"
+        ]
 
     def stats(self) -> dict:
         """A JSON-ready summary (no per-vertex arrays)."""
@@ -165,6 +211,8 @@ class MarkerProposal:
                 int(len(self.source_features.vertices)),
                 int(len(self.target_features.vertices)),
             ],
+            "part": self.part,
+            "part_covers": None if self.part is None else self.alignment.coverage_whole,
             "time_s": self.time_s,
         }
 
@@ -458,6 +506,22 @@ def propose_markers(
     V_src, F_src = as_mesh(V_src, F_src, "source")
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     al = align_meshes(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
+    prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence)
+    if al.residual > MAX_RESIDUAL and (_has_boundary(F_src) or _has_boundary(F_tgt)):
+        pa = align_partial(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
+        if pa.residual <= MAX_PART_RESIDUAL:
+            prop = _part_proposal(V_src, F_src, V_tgt, F_tgt, pa, min_pair_confidence)
+        else:
+            prop = replace(
+                prop,
+                reason=f"{prop.reason}; nor does either fit onto the other as a part (residual "
+                f"{pa.residual:.3f} of the part's size, at most {MAX_PART_RESIDUAL})",
+            )
+    return replace(prop, time_s=time.perf_counter() - t0)
+
+
+def _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence) -> MarkerProposal:
+    """Extremities and path points matched under the alignment of two whole shapes."""
     fs, ft = feature_points(V_src, F_src), feature_points(V_tgt, F_tgt)
     diag = _extent(V_tgt, F_tgt)
     i, j, c = match_features(fs, ft, al.similarity.apply(V_src[fs.vertices]), V_tgt[ft.vertices], diag)
@@ -481,8 +545,44 @@ def propose_markers(
         reason=reason,
         source_features=fs,
         target_features=ft,
-        time_s=time.perf_counter() - t0,
     )
+
+
+def _part_proposal(V_src, F_src, V_tgt, F_tgt, pa: PartialAlignment, min_pair_confidence) -> MarkerProposal:
+    """Surface landmarks and hole ends of the part paired with the whole (:func:`_partial_markers`)."""
+    if pa.part == "source":
+        M, conf, lm_s, lm_t = _partial_markers(V_src, F_src, V_tgt, F_tgt, pa.similarity)
+    else:
+        M, conf, lm_t, lm_s = _partial_markers(V_tgt, F_tgt, V_src, F_src, _inverse(pa.similarity))
+        M = M[:, ::-1]
+    keep = conf >= min_pair_confidence
+    M, conf = _dedupe(M[keep], conf[keep])
+    reason = _part_verdict(pa, conf)
+    return MarkerProposal(
+        markers=np.ascontiguousarray(M),
+        confidence=conf,
+        alignment=pa,
+        reliable=not reason,
+        reason=reason,
+        source_features=lm_s,
+        target_features=lm_t,
+        part=pa.part,
+    )
+
+
+def _part_verdict(pa: PartialAlignment, conf: np.ndarray) -> str:
+    """Why a part's proposal is unreliable (one line), or '' if it passes every check."""
+    if pa.ambiguity > MAX_AMBIGUITY:
+        return (
+            f"the {pa.part} fits onto the other mesh in several places nearly as well (residual ratio "
+            f"{pa.ambiguity:.2f}, at most {MAX_AMBIGUITY}); give an up or forward axis"
+        )
+    if conf.size < MIN_MARKERS:
+        return f"only {conf.size} marker pairs passed the checks (at least {MIN_MARKERS} needed)"
+    med = float(np.median(conf))
+    if med < MIN_CONFIDENCE:
+        return f"median pair confidence {med:.2f} is below {MIN_CONFIDENCE}"
+    return ""
 
 
 def correspond_auto(
@@ -519,3 +619,167 @@ def correspond_auto(
         V_src, F_src, V_tgt, F_tgt, prop.markers, params, names=("source", "target", "proposed markers")
     )
     return AutoCorrespondence(proposal=prop, result=res)
+
+
+# ----------------------------------------------------------------------------------------------------
+# A part onto a whole: landmarks where both surfaces are distinctive
+# ----------------------------------------------------------------------------------------------------
+
+
+def _cluster_sums(V: np.ndarray, F: np.ndarray, clusters: int = 6000):
+    """Vertices gathered about ``clusters`` stride-picked centres: per cluster the area, the area-weighted
+    position sum and normal sum, and the clusters' centroids."""
+    w, N = _vertex_areas(V, F), _vertex_normals(V, F)
+    C = np.unique(np.linspace(0, len(V) - 1, min(clusters, len(V))).astype(np.int64))
+    _, lab = cKDTree(V[C]).query(V)
+    a = np.bincount(lab, weights=w, minlength=len(C))
+    ax = np.stack([np.bincount(lab, weights=w * V[:, k], minlength=len(C)) for k in range(3)], axis=1)
+    an = np.stack([np.bincount(lab, weights=w * N[:, k], minlength=len(C)) for k in range(3)], axis=1)
+    return a, ax, an, ax / np.maximum(a, 1e-300)[:, None]
+
+
+def surface_heights(V, F, radii, vertices=None) -> np.ndarray:
+    """Signed height of vertices above the mean plane of their surroundings, ÷ the radius.
+
+    Parameters
+    ----------
+    V, F : (n, 3) float64, (m, 3) int64
+    radii : sequence of float
+        Radii of the surroundings, in the mesh's units.
+    vertices : (k,) int64, optional
+        Where (default: every vertex).
+
+    Returns
+    -------
+    (k, len(radii)) float64
+        ``h = n̄ · (v − m̄) / r``: positive on a bump (a nose tip, a chin), negative in a pit (an eye's
+        corner, a nostril), near 0 on a flat or saddle-free smooth patch.
+
+    Notes
+    -----
+    ``m̄`` and ``n̄`` are the area-weighted mean position and unit mean normal of the surface within
+    distance r of v (the vertices gathered into 6000 clusters first). On a sphere of radius ρ ≫ r,
+    ``h ≈ r / (4ρ)``: a curvature measured at the scale r, unchanged by a rigid motion or a uniform
+    scale of the mesh and its radii.
+    """
+    V, F = as_mesh(V, F, "mesh")
+    q = np.arange(len(V)) if vertices is None else np.asarray(vertices, np.int64)
+    a, ax, an, cen = _cluster_sums(V, F)
+    tq, tc = cKDTree(V[q]), cKDTree(cen)
+    out = np.empty((len(q), len(radii)))
+    for k, r in enumerate(radii):
+        S = tq.sparse_distance_matrix(tc, r, output_type="coo_matrix")
+        S = sp.csr_matrix((np.ones_like(S.data), (S.row, S.col)), shape=(len(q), len(cen)))
+        m = (S @ ax) / np.maximum(S @ a, 1e-300)[:, None]
+        n = S @ an
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        out[:, k] = np.einsum("ij,ij->i", n, V[q] - m) / r
+    return out
+
+
+def surface_landmarks(V, F, radius: float, *, level: float = 0.1, exclude=None, samples: int = 5000):
+    """The strongest bumps and pits of a surface at a scale: local extrema of :func:`surface_heights`.
+
+    Parameters
+    ----------
+    V, F : (n, 3) float64, (m, 3) int64
+    radius : float
+        The scale, in the mesh's units: heights at ``radius × (0.6, 1, 1.6)`` are returned, extrema
+        are those of the middle one and no two of one sign lie within ``radius``.
+    level : float
+        Smallest ``|h|`` kept.
+    exclude : (n,) bool, optional
+        Vertices that may not be landmarks (a scan's rim).
+    samples : int
+        Heights are computed at this many vertices picked by index stride.
+
+    Returns
+    -------
+    SurfaceLandmarks
+    """
+    V, F = as_mesh(V, F, "mesh")
+    q = np.unique(np.linspace(0, len(V) - 1, min(samples, len(V))).astype(np.int64))
+    if exclude is not None:
+        q = q[~np.asarray(exclude, bool)[q]]
+    radii = radius * np.asarray(_HEIGHT_RADII) / _HEIGHT_RADII[1]
+    H = surface_heights(V, F, radii, q)
+    h = H[:, 1]
+    tree = cKDTree(V[q])
+    taken = np.zeros(len(q), bool)
+    keep = []
+    for i in np.argsort(-np.abs(h), kind="stable"):
+        if abs(h[i]) < level:
+            break
+        if taken[i]:
+            continue
+        nb = np.asarray(tree.query_ball_point(V[q[i]], radius), np.int64)
+        taken[nb[np.sign(h[nb]) == np.sign(h[i])]] = True
+        keep.append(i)
+    keep = np.asarray(keep, np.int64)
+    return SurfaceLandmarks(vertices=q[keep], heights=H[keep])
+
+
+def _hole_ends(V_p: np.ndarray, F_p: np.ndarray, V_w: np.ndarray, F_w: np.ndarray, sim, size: float):
+    """Marker pairs at the two ends of each of the part's holes (a mouth slit's corners) and of the
+    whole's boundary near the mapped hole, along the mapped hole's principal axis: (l, 2) int64 (part,
+    whole) and their distances ÷ the part's size. Holes with fewer than 2 whole boundary vertices
+    within :data:`~deftransfer.alignment._HOLE_TOL` of the size are skipped."""
+    from .alignment import _HOLE_TOL, _boundary_pieces, _boundary_vertices
+
+    B = _boundary_vertices(F_w)
+    rows, dist = [], []
+    if not len(B):
+        return np.zeros((0, 2), np.int64), np.zeros(0)
+    tree = cKDTree(V_w[B])
+    for hole in _boundary_pieces(V_p, F_p)[1:]:
+        X = sim.apply(V_p[hole])
+        near = np.unique(np.concatenate(tree.query_ball_point(X, _HOLE_TOL * size)).astype(np.int64))
+        if len(hole) < 3 or len(near) < 2:
+            continue
+        axis = np.linalg.svd(X - X.mean(axis=0), full_matrices=False)[2][0]
+        a, b = X @ axis, V_w[B[near]] @ axis
+        for i, j in ((np.argmin(a), np.argmin(b)), (np.argmax(a), np.argmax(b))):
+            rows.append((hole[i], B[near[j]]))
+            dist.append(np.linalg.norm(X[i] - V_w[B[near[j]]]) / size)
+    return np.asarray(rows, np.int64).reshape(-1, 2), np.asarray(dist)
+
+
+def _partial_markers(V_p, F_p, V_w, F_w, sim):
+    """Marker pairs (part vertex, whole vertex) of a part aligned onto a whole, with confidences, and
+    the landmarks of each (:class:`SurfaceLandmarks`).
+
+    The part's :func:`surface_landmarks` (away from its rim) are paired with the whole's vertex
+    nearest to where the alignment maps them; a pair's confidence is
+    ``exp(−(d/0.05)² − (δ_h/0.1)² − (δ_n/0.5)²)``, d its distance ÷ the part's size, δ_h the RMS
+    difference of the two vertices' heights at the three radii (the whole's scaled by the alignment),
+    δ_n = 1 − cos of the angle between their normals. Each hole's two ends (:func:`_hole_ends`) are
+    paired too, with ``exp(−(d/0.05)²)``.
+    """
+    from .alignment import _RIM, _boundary_pieces
+
+    ext = _extent(V_p, F_p)
+    size = sim.s * ext
+    radii = ext * np.asarray(_HEIGHT_RADII)
+    pieces = _boundary_pieces(V_p, F_p)
+    exclude = None
+    if pieces:  # keep a scale's radius (and the rim's margin) away from the rim: heights are one-sided there
+        d, _ = cKDTree(V_p[pieces[0]]).query(V_p)
+        exclude = d < _RIM * ext + radii[1]
+    lm_p = surface_landmarks(V_p, F_p, radii[1], exclude=exclude)
+    X = sim.apply(V_p[lm_p.vertices])
+    d, j = cKDTree(V_w).query(X)
+    H_w = surface_heights(V_w, F_w, sim.s * radii, j)
+    dh = np.sqrt(np.mean((lm_p.heights - H_w) ** 2, axis=1))
+    n_disc = 1.0 - np.sum(
+        (_vertex_normals(V_p, F_p)[lm_p.vertices] @ sim.R.T) * _vertex_normals(V_w, F_w)[j], 1
+    )
+    conf = np.exp(
+        -((d / size / _SIGMA_PART_DIST) ** 2) - (dh / _SIGMA_HEIGHT) ** 2 - (n_disc / _SIGMA_NORMAL) ** 2
+    )
+    M_h, d_h = _hole_ends(V_p, F_p, V_w, F_w, sim, size)
+    M = np.r_[np.c_[lm_p.vertices, j], M_h].astype(np.int64)
+    conf = np.r_[conf, np.exp(-((d_h / _SIGMA_PART_DIST) ** 2))]
+    nan = np.full((len(M_h), len(radii)), np.nan)
+    lm_p = SurfaceLandmarks(np.r_[lm_p.vertices, M_h[:, 0]], np.r_[lm_p.heights, nan])
+    lm_w = SurfaceLandmarks(M[:, 1].copy(), np.r_[H_w, nan])
+    return M, conf, lm_p, lm_w
