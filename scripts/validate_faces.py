@@ -1,17 +1,20 @@
 """Facial expression transfer on the paper's data: a scanned face mask onto a full head.
 
-    python scripts/validate_faces.py DATA_DIR [--out DIR] [--markers FILE] [--no-robust]
+    python scripts/validate_faces.py DATA_DIR [--out DIR] [--markers FILE | --auto] [--no-robust]
                                               [--unmatched auto|fill|identity] [--no-hold-regions]
 
 DATA_DIR holds ``sumner-face-poses-rescaled/`` (face-reference.obj and face-01-anger, -03-fury,
 -04-grin, -05-laugh: the captured source expressions), ``sumner-head-poses/`` (head-reference.obj and
 the paper's own transfers head-NN-*.obj: the ground truth) and ``markers/guyafeng/face_head_40.txt``.
-The markers give the correspondence (default settings), the four expressions are transferred (default
+The markers give the correspondence (default settings); with ``--auto`` no marker file is read and
+the markers are proposed from the two meshes (:func:`deftransfer.landmarks.correspond_auto`: the face
+is found to be a part of the head). The four expressions are transferred (default
 settings unless told otherwise) and compared with the paper's heads: RMS and max vertex distance after
 removing the best translation ÷ the head's bounding-box diagonal (:func:`geometry.pose_errors`), and the
 moving-part error (:func:`geometry.moving_part_error`: 0 perfect, 1 no better than the rest pose), each
 with the do-nothing baseline (the head at rest). Writes ``validate_faces.md`` and ``validate_faces.json``
-(atomically) and, with ``--save-poses``, the transferred heads as ``.npy`` for ``scripts/fig_faces.py``.
+(atomically; ``validate_faces_auto.*`` with ``--auto``) and, with ``--save-poses``, the transferred heads
+as ``.npy``.
 
 Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 2004 (research use).
 """
@@ -30,21 +33,33 @@ from deftransfer import geometry as geo
 from deftransfer._checks import DeftransferError
 from deftransfer.correspondence import compute_correspondence
 from deftransfer.io import read_mesh, read_poses
+from deftransfer.landmarks import correspond_auto
 from deftransfer.markers import read_markers
 from deftransfer.transfer import UNMATCHED, DeformationTransfer
 
 EXPRESSIONS = ("01-anger", "03-fury", "04-grin", "05-laugh")
 
 
-def load(d: Path, markers: Path | None):
-    """Face and head rest meshes, the source expressions, the paper's heads and the markers."""
+def load(d: Path, markers: Path | None, auto: bool = False):
+    """Face and head rest meshes, the source expressions, the paper's heads and the markers (None
+    with ``auto``)."""
     V_s, F_s = read_mesh(d / "sumner-face-poses-rescaled" / "face-reference.obj")
     V_t, F_t = read_mesh(d / "sumner-head-poses" / "head-reference.obj")
     X = read_poses([d / "sumner-face-poses-rescaled" / f"face-{e}.obj" for e in EXPRESSIONS], V_s, F_s)
     G = read_poses([d / "sumner-head-poses" / f"head-{e}.obj" for e in EXPRESSIONS], V_t, F_t)
+    if auto:
+        return V_s, F_s, V_t, F_t, X, G, None, None
     mpath = markers or d / "markers" / "guyafeng" / "face_head_40.txt"
     M = read_markers(mpath, n_source=V_s.shape[0], n_target=V_t.shape[0])
     return V_s, F_s, V_t, F_t, X, G, M, mpath
+
+
+def correspondence(V_s, F_s, V_t, F_t, M):
+    """The correspondence from the markers M, or from proposed ones (M None): (result, proposal)."""
+    if M is None:
+        auto = correspond_auto(V_s, F_s, V_t, F_t)
+        return auto.result, auto.proposal
+    return compute_correspondence(V_s, F_s, V_t, F_t, M), None
 
 
 def scores(Y, G, V_t):
@@ -83,18 +98,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("data_dir", type=Path)
     ap.add_argument("--out", type=Path, default=Path("out"))
-    ap.add_argument("--markers", type=Path, help="default: DATA_DIR/markers/guyafeng/face_head_40.txt")
+    group = ap.add_mutually_exclusive_group()
+    group.add_argument("--markers", type=Path, help="default: DATA_DIR/markers/guyafeng/face_head_40.txt")
+    group.add_argument("--auto", action="store_true", help="no marker file: proposed markers")
     ap.add_argument("--unmatched", choices=UNMATCHED, default="auto")
     ap.add_argument("--no-robust", action="store_true")
     ap.add_argument("--no-hold-regions", action="store_true")
     ap.add_argument("--save-poses", action="store_true", help="also write the transferred heads (.npy)")
     args = ap.parse_args(argv)
     try:
-        V_s, F_s, V_t, F_t, X, G, M, mpath = load(args.data_dir, args.markers)
+        V_s, F_s, V_t, F_t, X, G, M, mpath = load(args.data_dir, args.markers, args.auto)
+        res_c, prop = correspondence(V_s, F_s, V_t, F_t, M)
     except DeftransferError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    res_c = compute_correspondence(V_s, F_s, V_t, F_t, M)
     t = time.perf_counter()
     dt = DeformationTransfer(
         V_s,
@@ -112,7 +129,10 @@ def main(argv=None) -> int:
     base = scores(np.broadcast_to(V_t, G.shape), G, V_t)
     opts = f"unmatched {args.unmatched}, robust {'off' if args.no_robust else 'on'}"
     opts += ", regions not held" if args.no_hold_regions else ""
-    label = f"{M.shape[0]} markers ({mpath.name}), {opts}"
+    if prop is None:
+        label = f"{M.shape[0]} markers ({mpath.name}), {opts}"
+    else:
+        label = f"{len(prop.markers)} proposed markers (the {prop.part} taken as the part), no marker file, {opts}"
     lines = table(label, dt.report, res, base, dt.last_replaced)
     lines.append(
         f"correspondence {res_c.time_s:.1f} s ({res_c.pairs.shape[0]} pairs; coverage "
@@ -121,13 +141,22 @@ def main(argv=None) -> int:
     )
     text = "\n".join(lines) + "\n"
     print(text)
+    if prop is not None:
+        lines = text.rstrip("\n").split("\n")
+        lines.append(
+            f"proposal {prop.time_s:.1f} s: alignment residual {prop.alignment.residual:.4f} of the part's size, "
+            f"ambiguity {prop.alignment.ambiguity:.2f}, confidence median {np.median(prop.confidence):.2f}"
+        )
+        text = "\n".join(lines) + "\n"
+        print(lines[-1])
+    name = "validate_faces_auto" if args.auto else "validate_faces"
     args.out.mkdir(parents=True, exist_ok=True)
     if args.save_poses:
-        np.save(args.out / "validate_faces_heads.npy", Y)
+        np.save(args.out / f"{name}_heads.npy", Y)
     names = ("rms", "max", "moving")
     write_report(
         args.out,
-        "validate_faces",
+        name,
         text,
         {
             "label": label,
@@ -140,6 +169,7 @@ def main(argv=None) -> int:
             "n_pairs": int(res_c.pairs.shape[0]),
             "correspondence_s": res_c.time_s,
             "transfer_s": transfer_s,
+            "proposal": None if prop is None else {**prop.stats(), "markers": prop.markers.tolist()},
         },
     )
     return 0
