@@ -551,13 +551,13 @@ def _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confiden
 def _part_proposal(V_src, F_src, V_tgt, F_tgt, pa: PartialAlignment, min_pair_confidence) -> MarkerProposal:
     """Surface landmarks and hole ends of the part paired with the whole (:func:`_partial_markers`)."""
     if pa.part == "source":
-        M, conf, lm_s, lm_t = _partial_markers(V_src, F_src, V_tgt, F_tgt, pa.similarity)
+        M, conf, lm_s, lm_t, facing = _partial_markers(V_src, F_src, V_tgt, F_tgt, pa.similarity)
     else:
-        M, conf, lm_t, lm_s = _partial_markers(V_tgt, F_tgt, V_src, F_src, _inverse(pa.similarity))
+        M, conf, lm_t, lm_s, facing = _partial_markers(V_tgt, F_tgt, V_src, F_src, _inverse(pa.similarity))
         M = M[:, ::-1]
     keep = conf >= min_pair_confidence
     M, conf = _dedupe(M[keep], conf[keep])
-    reason = _part_verdict(pa, conf)
+    reason = _part_verdict(pa, conf, facing)
     return MarkerProposal(
         markers=np.ascontiguousarray(M),
         confidence=conf,
@@ -570,8 +570,15 @@ def _part_proposal(V_src, F_src, V_tgt, F_tgt, pa: PartialAlignment, min_pair_co
     )
 
 
-def _part_verdict(pa: PartialAlignment, conf: np.ndarray) -> str:
-    """Why a part's proposal is unreliable (one line), or '' if it passes every check."""
+def _part_verdict(pa: PartialAlignment, conf: np.ndarray, facing: float = 1.0) -> str:
+    """Why a part's proposal is unreliable (one line), or '' if it passes every check. ``facing``: the
+    median cosine between the paired landmarks' normals."""
+    if facing < 0:
+        return (
+            f"the part fits, but its triangles face the other way from the whole's (median angle between "
+            f"paired normals {np.degrees(np.arccos(np.clip(facing, -1, 1))):.0f}°): reverse the orientation "
+            f"of the {pa.part}'s triangles"
+        )
     if pa.ambiguity > MAX_AMBIGUITY:
         return (
             f"the {pa.part} fits onto the other mesh in several places nearly as well (residual ratio "
@@ -745,8 +752,8 @@ def _hole_ends(V_p: np.ndarray, F_p: np.ndarray, V_w: np.ndarray, F_w: np.ndarra
 
 
 def _partial_markers(V_p, F_p, V_w, F_w, sim):
-    """Marker pairs (part vertex, whole vertex) of a part aligned onto a whole, with confidences, and
-    the landmarks of each (:class:`SurfaceLandmarks`).
+    """Marker pairs (part vertex, whole vertex) of a part aligned onto a whole, with confidences, the
+    landmarks of each (:class:`SurfaceLandmarks`) and the median cosine between the paired normals.
 
     The part's :func:`surface_landmarks` (away from its rim) are paired with the whole's vertex
     nearest to where the alignment maps them; a pair's confidence is
@@ -780,6 +787,7 @@ def _partial_markers(V_p, F_p, V_w, F_w, sim):
     M = np.r_[np.c_[lm_p.vertices, j], M_h].astype(np.int64)
     conf = np.r_[conf, np.exp(-((d_h / _SIGMA_PART_DIST) ** 2))]
     nan = np.full((len(M_h), len(radii)), np.nan)
+    facing = float(np.median(1.0 - n_disc)) if n_disc.size else 1.0
     lm_p = SurfaceLandmarks(np.r_[lm_p.vertices, M_h[:, 0]], np.r_[lm_p.heights, nan])
     lm_w = SurfaceLandmarks(M[:, 1].copy(), np.r_[H_w, nan])
-    return M, conf, lm_p, lm_w
+    return M, conf, lm_p, lm_w, facing
