@@ -86,11 +86,12 @@ def test_a_closed_mesh_is_no_part(sphere):
         align_partial(V, F, V, F)
 
 
-def test_a_small_piece_of_a_cone_is_ambiguous(whole):
-    """A spike's tip alone fits any of the five spikes at some scale: the ambiguity says so."""
-    V, F, c = whole
-    Vp, Fp, _ = crop(V, F, c, 1.2)
-    assert align_part(Vp, Fp, V, F).ambiguity > 0.8
+def test_a_piece_of_a_symmetric_whole_is_ambiguous():
+    """An ellipsoid is its own image under half-turns about its axes: a cap cut off it fits in four
+    places equally well, and the ambiguity says so; a hint that rules out the other three resolves it."""
+    V, F = icosphere(4, radii=(1.0, 0.8, 0.6))
+    Vp, Fp, _ = crop(V, F, V[np.argmax(V @ [0.6, 0.5, 0.4])], 0.6)
+    assert align_part(Vp, Fp, V, F).ambiguity > 0.95
 
 
 def test_hint_keeps_the_axis():

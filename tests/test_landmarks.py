@@ -234,7 +234,7 @@ def _strip():
 def test_too_few_extremities_is_unreliable_and_cannot_be_forced():
     V, F = _strip()
     p = propose_markers(V, F, V, F)
-    assert not p.reliable and p.reason == "only 2 extremities matched (at least 3 needed)"
+    assert not p.reliable and p.reason.startswith("only 2 extremities matched (at least 3 needed)")
     assert len(p.markers) == 2
     with pytest.raises(InputError, match="only 2 pairs, the correspondence needs 3"):
         correspond_auto(V, F, V, F, force=True)

@@ -272,6 +272,8 @@ _HOLE_TOL, _HOLE_WEIGHT = 0.05, 0.3
 _RANK_KEEP = 3000
 #: Anchors on the whole where the part's centre is placed, and turns of the part about the normal there.
 _ANCHORS, _TURNS = 200, 24
+#: Normals are smoothed over this share of the part's size, at its centre and at the whole's anchors.
+_NORMAL_RADIUS = 0.2
 #: Scales tried: the part's size as this share of the size the areas would give (``√(A_whole/A_part)``,
 #: which is right for a whole); 1 down to 0.18 covers parts from all of the whole's area to 3 % of it.
 _SCALE_SHARES = (1.0, 0.75, 0.56, 0.42, 0.32, 0.24, 0.18)
@@ -280,6 +282,9 @@ _COARSE_KEEP, _FINE_KEEP = 30, 6
 #: Two placements differ if their rotations are this far apart (degrees) or their part centres are this
 #: share of the part's size apart, or their scales differ by this factor (log).
 _DIFFERENT_DEG, _DIFFERENT_SHIFT, _DIFFERENT_LOG_SCALE = 30.0, 0.2, 0.25
+#: Residuals are compared with this added (÷ the part's size): two exact fits (a piece of a symmetric
+#: whole) are equally good, not in the ratio of their round-off.
+_RESIDUAL_FLOOR = 1e-4
 #: Distance (÷ the part's size) within which a point counts as covered by the other surface.
 _COVER_TOL = 0.03
 
@@ -299,9 +304,9 @@ class PartialAlignment:
         them) ÷ the part's extent mapped into the whole (the part's own size: shrinking the part does
         not make it smaller).
     ambiguity : float
-        ``residual`` ÷ the residual of the best *different* placement (rotation 30° or more apart, or
-        the part's centre 20 % of its size away, or the scale 25 % off); near 1: another placement fits
-        about as well. 0 if there is none.
+        ``(residual + 10⁻⁴) / (r₁ + 10⁻⁴)`` with r₁ the residual of the best *different* placement
+        (rotation 30° or more apart, or the part's centre 20 % of its size away, or the scale 25 % off),
+        both before the last refinement; near 1: another placement fits about as well. 0 if there is none.
     coverage_part, coverage_whole : float
         Area shares of the part within 3 % of the part's size of the whole, and of the whole within that
         distance of the part, under the alignment.
@@ -346,6 +351,7 @@ class _DistanceField:
         ijk = np.rint((Y - self.lo) / self.h).astype(np.int64)
         occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = False
         self.D = distance_transform_edt(occupied, sampling=self.h)
+        self.G = np.gradient(self.D, self.h)  # in the principal frame
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         """Distances (...) of points (..., 3)."""
@@ -354,6 +360,18 @@ class _DistanceField:
         out = np.linalg.norm(Y - Yc, axis=-1)
         idx = ((Yc - self.lo) / self.h).reshape(-1, 3).T
         return out + map_coordinates(self.D, idx, order=1, mode="nearest").reshape(Y.shape[:-1])
+
+    def nearest(self, X: np.ndarray) -> np.ndarray:
+        """Approximate nearest points of the set to points X (..., 3): each moved by its distance down
+        the field's gradient (points beyond the grid first to the grid)."""
+        Y = (X - self.mu) @ self.E
+        Yc = np.clip(Y, self.lo, self.hi)
+        idx = ((Yc - self.lo) / self.h).reshape(-1, 3).T
+        d = map_coordinates(self.D, idx, order=1, mode="nearest")
+        g = np.stack([map_coordinates(G, idx, order=1, mode="nearest") for G in self.G], axis=-1)
+        g /= np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
+        Q = Yc.reshape(-1, 3) - d[:, None] * g
+        return (Q @ self.E.T + self.mu).reshape(X.shape)
 
 
 def _tangent_frames(n: np.ndarray, ref: np.ndarray, alt: np.ndarray) -> np.ndarray:
@@ -395,13 +413,12 @@ def _part(V: np.ndarray, F: np.ndarray) -> _Part:
     """The part's samples (away from its rim, :data:`_RIM`), centre, size and frames."""
     w = _vertex_areas(V, F)
     mu, E = _principal_frame(V, w)
-    c = V[int(np.argmin(np.linalg.norm(V - mu, axis=1)))]
+    i_c = int(np.argmin(np.linalg.norm(V - mu, axis=1)))
+    c = V[i_c]
     N = _vertex_normals(V, F)
-    n = w @ N
-    # A closed part has no mean normal: then its least principal axis stands in.
-    n = n / np.linalg.norm(n) if np.linalg.norm(n) > 0.1 * w.sum() else E[:, 2]
-    frame = _tangent_frames(n[None], E[:, 0], E[:, 1])[0]
     ext = _extent(V, F)
+    n = _smoothed_normals(V, N, w, np.array([i_c]), [_NORMAL_RADIUS * ext])[0][0]
+    frame = _tangent_frames(n[None], E[:, 0], E[:, 1])[0]
     inner = _interior(V, F, _RIM * ext)
     if inner.size < 0.25 * len(V):  # a narrow part: keep its rim rather than lose most of it
         inner = np.arange(len(V))
@@ -463,7 +480,7 @@ def _placements(part: _Part, V, F, hints) -> tuple[np.ndarray, np.ndarray, np.nd
     principal = np.stack(_rotations(part.axes, E_w))
     s_area = np.sqrt(w.sum() / part.area)
     scales = [s_area * f for f in _SCALE_SHARES]
-    normals = _smoothed_normals(V, N, w, A, [0.5 * s * part.extent for s in scales])
+    normals = _smoothed_normals(V, N, w, A, [_NORMAL_RADIUS * s * part.extent for s in scales])
     Rs, ss, Ts = [], [], []
     for s, n_w in zip(scales, normals):
         for sign in (1.0, -1.0):
@@ -496,6 +513,35 @@ def _rank(field: _DistanceField, part: _Part, R, s, T, points: int, chunk: int =
         d = field(X) / (s[a:b, None] * part.extent)
         out[a:b] = np.sqrt(np.mean(np.partition(d**2, n - 1, axis=1)[:, :n], axis=1))
     return out
+
+
+def _settle(field: _DistanceField, part: _Part, R, s, T, points: int, iters: int = 5):
+    """A few point-to-point similarity ICP steps of many placements at once, on the field's nearest
+    points (:meth:`_DistanceField.nearest`): the placements (R, s, T) moved into their basins, so that
+    ranking them compares fits rather than starting points. Each step fits, per placement, the
+    similarity that best maps the closest :data:`KEEP` of its mapped samples onto their nearest points
+    (Umeyama's, batched; the scale change clamped to [0.8, 1.25])."""
+    P = part.P[:points]
+    n = max(int(KEEP * len(P)), 3)
+    R, s, T = R.copy(), s.copy(), T.copy()
+    for _ in range(iters):
+        X = s[:, None, None] * (P @ R.transpose(0, 2, 1)) + T[:, None, :]
+        Q = field.nearest(X)
+        d = np.linalg.norm(Q - X, axis=-1)
+        w = (d <= np.partition(d, n - 1, axis=1)[:, n - 1 : n]).astype(float)
+        w /= w.sum(axis=1, keepdims=True)
+        mx, mq = np.einsum("kp,kpi->ki", w, X), np.einsum("kp,kpi->ki", w, Q)
+        Xc, Qc = X - mx[:, None], Q - mq[:, None]
+        U, S, Wt = np.linalg.svd(np.einsum("kp,kpi,kpj->kij", w, Qc, Xc))
+        D = np.ones((len(R), 3))
+        D[:, 2] = np.sign(np.linalg.det(U @ Wt))
+        dR = U @ (D[:, :, None] * Wt)
+        var = np.einsum("kp,kp->k", w, np.sum(Xc**2, axis=-1))
+        f = np.clip(np.sum(S * D, axis=1) / np.maximum(var, 1e-300), 0.8, 1.25)
+        R = dR @ R
+        T = f[:, None] * np.einsum("kij,kj->ki", dR, T - mx) + mq
+        s = f * s
+    return R, s, T
 
 
 def _different(sims: list, sim: Similarity, part: _Part) -> bool:
@@ -704,11 +750,12 @@ def align_part(V_part, F_part, V_whole, F_whole, *, up=None, forward=None) -> Pa
     whole = _whole(V_w, F_w)
     R, s, T = _placements(part, V_w, F_w, hints)
     field = _DistanceField(V_w, _vertex_areas(V_w, F_w))
-    # Ranked on a few samples first; the best share again on more.
+    # Ranked on a few samples first; the best share settled into their basins and ranked again on more.
     best = np.argsort(_rank(field, part, R, s, T, _RANK_POINTS[0]), kind="stable")[:_RANK_KEEP]
-    score = _rank(field, part, R[best], s[best], T[best], _RANK_POINTS[1])
+    R, s, T = _settle(field, part, R[best], s[best], T[best], _RANK_POINTS[0])
+    score = _rank(field, part, R, s, T, _RANK_POINTS[1])
     starts: list = []
-    for i in best[np.argsort(score, kind="stable")]:
+    for i in np.argsort(score, kind="stable"):
         sim = Similarity(R=R[i], s=float(s[i]), t=T[i] - s[i] * R[i] @ part.centre)
         if _different(starts, sim, part):
             starts.append(sim)
@@ -719,16 +766,18 @@ def align_part(V_part, F_part, V_whole, F_whole, *, up=None, forward=None) -> Pa
     fine = [o for o in fine if _hint_ok(o[1].R, hints)]
     if not fine:
         raise InputError("no placement of the part keeps the given up/forward axes within 45°")
-    # The best placement, refined on more samples with the holes' pairs.
-    sim = _icp_part(part.dense, whole, fine[0][1], 30, holes=part.holes, extent=part.extent)
-    fine[0] = (_trimmed_residual(part, whole, sim), sim)
     res = np.array([o[0] for o in fine])
+    amb = float((res[0] + _RESIDUAL_FLOOR) / (res[1] + _RESIDUAL_FLOOR)) if len(res) > 1 else 0.0
+    # The best placement, refined on more samples with the holes' pairs (the ambiguity compares the
+    # placements before this step, all refined alike).
+    sim = _icp_part(part.dense, whole, fine[0][1], 30, holes=part.holes, extent=part.extent)
+    res[0] = _trimmed_residual(part, whole, sim)
     c_p, c_w = _coverages(V_p, F_p, whole, sim, part)
     return PartialAlignment(
         similarity=sim,
         part="source",
         residual=float(res[0]),
-        ambiguity=float(res[0] / res[1]) if len(res) > 1 and res[1] > 0 else 0.0,
+        ambiguity=amb,
         coverage_part=c_p,
         coverage_whole=c_w,
         residuals=res,

@@ -98,6 +98,13 @@ MIN_MARKERS = 5
 #: the same kind of surface lies within 1 % of it; :class:`~deftransfer.alignment.PartialAlignment`).
 MAX_PART_RESIDUAL = 0.01
 
+#: A mesh is taken as a part of the other only if it covers less than this share of the other's area
+#: (else the two are whole shapes, whatever their fit).
+MAX_PART_COVERAGE = 0.9
+#: ... and if at least this share of the part's landmarks find a partner on the whole: a part that lies on
+#: the whole has most of its distinctive places there too.
+MIN_LANDMARK_SHARE = 0.5
+
 #: Pairs below this confidence are not proposed.
 MIN_PAIR_CONFIDENCE = 0.3
 #: Largest distance (÷ the target's extent) of two matched extremities under the alignment.
@@ -507,16 +514,13 @@ def propose_markers(
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     al = align_meshes(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
     prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence)
-    if al.residual > MAX_RESIDUAL and (_has_boundary(F_src) or _has_boundary(F_tgt)):
+    if not prop.reliable and (_has_boundary(F_src) or _has_boundary(F_tgt)):
         pa = align_partial(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
-        if pa.residual <= MAX_PART_RESIDUAL:
+        why = _why_not_part(pa)
+        if not why:
             prop = _part_proposal(V_src, F_src, V_tgt, F_tgt, pa, min_pair_confidence)
         else:
-            prop = replace(
-                prop,
-                reason=f"{prop.reason}; nor does either fit onto the other as a part (residual "
-                f"{pa.residual:.3f} of the part's size, at most {MAX_PART_RESIDUAL})",
-            )
+            prop = replace(prop, reason=f"{prop.reason}; {why}")
     return replace(prop, time_s=time.perf_counter() - t0)
 
 
@@ -548,6 +552,25 @@ def _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confiden
     )
 
 
+def _why_not_part(pa: PartialAlignment) -> str:
+    """Why neither mesh counts as a part of the other (one clause), or '' if one does: it fits
+    (:data:`MAX_PART_RESIDUAL`) in one place (:data:`MAX_AMBIGUITY`) and covers less than
+    :data:`MAX_PART_COVERAGE` of the other."""
+    if pa.residual > MAX_PART_RESIDUAL:
+        return (
+            f"nor does either fit onto the other as a part (residual {pa.residual:.3f} of the part's size, "
+            f"at most {MAX_PART_RESIDUAL})"
+        )
+    if pa.coverage_whole >= MAX_PART_COVERAGE:
+        return f"the {pa.part} covers {pa.coverage_whole:.0%} of the other: two whole shapes"
+    if pa.ambiguity > MAX_AMBIGUITY:
+        return (
+            f"as a part, the {pa.part} fits in several places nearly as well (residual ratio "
+            f"{pa.ambiguity:.2f}, at most {MAX_AMBIGUITY}); give an up or forward axis"
+        )
+    return ""
+
+
 def _part_proposal(V_src, F_src, V_tgt, F_tgt, pa: PartialAlignment, min_pair_confidence) -> MarkerProposal:
     """Surface landmarks and hole ends of the part paired with the whole (:func:`_partial_markers`)."""
     if pa.part == "source":
@@ -556,8 +579,9 @@ def _part_proposal(V_src, F_src, V_tgt, F_tgt, pa: PartialAlignment, min_pair_co
         M, conf, lm_t, lm_s, facing = _partial_markers(V_tgt, F_tgt, V_src, F_src, _inverse(pa.similarity))
         M = M[:, ::-1]
     keep = conf >= min_pair_confidence
+    found = (int(keep.sum()), int(keep.size))
     M, conf = _dedupe(M[keep], conf[keep])
-    reason = _part_verdict(pa, conf, facing)
+    reason = _part_verdict(pa, conf, facing, found)
     return MarkerProposal(
         markers=np.ascontiguousarray(M),
         confidence=conf,
@@ -570,19 +594,20 @@ def _part_proposal(V_src, F_src, V_tgt, F_tgt, pa: PartialAlignment, min_pair_co
     )
 
 
-def _part_verdict(pa: PartialAlignment, conf: np.ndarray, facing: float = 1.0) -> str:
+def _part_verdict(pa: PartialAlignment, conf: np.ndarray, facing: float = 1.0, found=(1, 1)) -> str:
     """Why a part's proposal is unreliable (one line), or '' if it passes every check. ``facing``: the
-    median cosine between the paired landmarks' normals."""
+    median cosine between the paired landmarks' normals; ``found``: how many of the part's landmarks
+    found a partner of at least the pair confidence, out of how many."""
     if facing < 0:
         return (
             f"the part fits, but its triangles face the other way from the whole's (median angle between "
             f"paired normals {np.degrees(np.arccos(np.clip(facing, -1, 1))):.0f}°): reverse the orientation "
             f"of the {pa.part}'s triangles"
         )
-    if pa.ambiguity > MAX_AMBIGUITY:
+    if found[0] < MIN_LANDMARK_SHARE * found[1]:
         return (
-            f"the {pa.part} fits onto the other mesh in several places nearly as well (residual ratio "
-            f"{pa.ambiguity:.2f}, at most {MAX_AMBIGUITY}); give an up or forward axis"
+            f"only {found[0]} of the {pa.part}'s {found[1]} landmarks have a counterpart on the other mesh "
+            f"(at least {MIN_LANDMARK_SHARE:.0%} expected): the shapes do not share a layout"
         )
     if conf.size < MIN_MARKERS:
         return f"only {conf.size} marker pairs passed the checks (at least {MIN_MARKERS} needed)"
