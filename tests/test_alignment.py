@@ -82,7 +82,7 @@ def test_either_mesh_can_be_the_part(whole):
 
 def test_a_closed_mesh_is_no_part(sphere):
     V, F = sphere
-    with pytest.raises(InputError, match="neither mesh has a boundary"):
+    with pytest.raises(InputError, match="neither mesh has a boundary of 0.25 of its extent"):
         align_partial(V, F, V, F)
 
 

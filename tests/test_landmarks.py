@@ -26,10 +26,12 @@ from deftransfer.landmarks import (
     feature_points,
     match_features,
     propose_markers,
+    surface_heights,
+    surface_landmarks,
 )
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
-DATA = Path("/work/shared/data")
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 #: Spike directions and lengths of the test shape: different lengths, so that no symmetry remains.
 _DIRS = np.array([[1.0, 0, 0], [-0.3, 1, 0.1], [0.2, -0.5, 1], [-0.6, -0.7, -0.4], [0.4, 0.3, -1]])
@@ -264,13 +266,120 @@ def test_validate_auto_bad_data_dir(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(not DATA.is_dir(), reason="needs /work/shared/data")
-def test_face_head_is_flagged_unreliable():
-    """The held-out partial face against a full head: the checks must say so, not propose silently."""
-    from deftransfer.io import read_mesh
+# ----------------------------------------------------------------------------------------------------
+# A part onto a whole
+# ----------------------------------------------------------------------------------------------------
 
-    Vs, Fs = read_mesh(DATA / "sumner-face-poses-rescaled" / "face-reference.obj")
-    Vt, Ft = read_mesh(DATA / "sumner-head-poses" / "head-reference.obj")
-    p = propose_markers(Vs, Fs, Vt, Ft)
-    assert not p.reliable and p.reason
+
+@pytest.mark.parametrize("r", [0.5, 1.0])
+def test_surface_height_of_a_sphere(r):
+    """On a sphere of radius ρ the surroundings within r are a cap whose area is spread evenly over its
+    depth r²/(2ρ) (Archimedes), so h = r/(4ρ); with the triangles turned over, h = −r/(4ρ)."""
+    V, F = icosphere(4, radii=(2.0, 2.0, 2.0))
+    h = surface_heights(V, F, [r])[:, 0]
+    assert np.allclose(h, r / 8.0, rtol=0.1)
+    assert np.allclose(surface_heights(V, F[:, ::-1], [r])[:, 0], -h)
+
+
+def test_surface_heights_ignore_motion_and_scale(rng):
+    V, F, _ = spiky(3)
+    h = surface_heights(V, F, [0.2, 0.4])
+    assert np.allclose(surface_heights(_moved(V, rng, 2.5), F, [0.5, 1.0]), h, atol=1e-9)
+
+
+def test_surface_landmarks_move_with_the_mesh(rng):
+    """The landmarks are where the spikes are (bumps) and do not change under a rigid motion and a
+    uniform scale with the radius scaled alike."""
+    V, F, tips = spiky(4)
+    lm = surface_landmarks(V, F, 0.3)
+    lm2 = surface_landmarks(_moved(V, rng, 0.4), F, 0.12)
+    assert np.array_equal(lm.vertices, lm2.vertices) and np.allclose(lm.heights, lm2.heights, atol=1e-9)
+    bumps = lm.vertices[lm.heights[:, 1] > 0]
+    assert np.all(np.min(np.linalg.norm(V[tips][:, None] - V[bumps][None], axis=2), axis=1) < 0.3)
+
+
+def _crop(V, F, centre, radius):
+    keep = np.linalg.norm(V - centre, axis=1) <= radius
+    Fk = F[np.all(keep[F], axis=1)]
+    used = np.unique(Fk)
+    new = np.full(len(V), -1, np.int64)
+    new[used] = np.arange(len(used))
+    return V[used], new[Fk], used
+
+
+@pytest.fixture(scope="module")
+def horse_head():
+    """The bundled horse's head cut off it (a part with a rim), and the vertices it came from."""
+    h = datasets.load_horse()
+    tip = feature_points(h.V, h.F).vertices[0]
+    Vp, Fp, used = _crop(h.V, h.F, h.V[tip], 0.25 * geo.bounding_box_diagonal(h.V))
+    return h, Vp, Fp, used
+
+
+@pytest.fixture(scope="module")
+def head_proposal(horse_head):
+    h, Vp, Fp, _ = horse_head
+    return propose_markers(Vp, Fp, h.V, h.F)
+
+
+@pytest.mark.slow
+def test_a_cut_off_head_is_matched_to_itself(horse_head, rng):
+    """The head onto the whole horse, moved by a similarity: taken as the part, and every proposed pair
+    joins a vertex to the one it was cut from; either way round."""
+    h, Vp, Fp, used = horse_head
+    p = propose_markers(_moved(Vp, rng, 3.0), Fp, h.V, h.F)
+    assert p.reliable and p.part == "source", p.reason
+    assert len(p.markers) >= 10 and np.array_equal(used[p.markers[:, 0]], p.markers[:, 1])
+    assert p.describe() and "source was taken as a part of the target" in p.describe()[0]
+    q = propose_markers(h.V, h.F, Vp, Fp)
+    assert q.reliable and q.part == "target" and np.array_equal(q.markers[:, 0], used[q.markers[:, 1]])
+
+
+def test_a_part_of_nothing_alike_is_refused(horse_head, sphere):
+    """The horse's head onto an ellipsoid, and onto the spiky shape: refused in one line."""
+    _, Vp, Fp, _ = horse_head
+    p = propose_markers(Vp, Fp, *sphere)
+    assert not p.reliable and p.part is None and "\n" not in p.reason
+    with pytest.raises(InputError, match="automatic markers are unreliable"):
+        correspond_auto(Vp, Fp, *spiky(3)[:2])
+
+
+def test_a_reversed_part_is_refused_with_a_reason(horse_head):
+    h, Vp, Fp, _ = horse_head
+    p = propose_markers(Vp, Fp[:, ::-1], h.V, h.F)
+    assert not p.reliable and "face the other way" in p.reason
+
+
+def test_part_stats_name_the_part(head_proposal):
+    s = head_proposal.stats()
+    assert json.loads(json.dumps(s)) == s and s["part"] == "source" and 0 < s["part_covers"] < 0.5
+
+
+_FACE = DATA / "sumner-face-poses-rescaled"
+_HEAD = DATA / "sumner-head-poses"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _HEAD.is_dir(), reason="needs the shared face and head data (../shared/data)")
+def test_face_onto_head_without_markers_meets_the_paper():
+    """The paper's face mask onto its head with no marker file: the face is taken as the part, and its
+    four expressions transferred through the proposed correspondence meet the bounds set for the
+    automatic case against the paper's own heads (mean RMS ≤ 0.0085, max ≤ 0.028, moving-part error
+    ≤ 0.30; 0.0031 / 0.0163 / 0.214 measured, docs/landmarks.md). A face onto the camel is refused."""
+    from deftransfer.io import read_mesh, read_poses
+    from deftransfer.transfer import DeformationTransfer
+
+    names = ("01-anger", "03-fury", "04-grin", "05-laugh")
+    Vs, Fs = read_mesh(_FACE / "face-reference.obj")
+    Vt, Ft = read_mesh(_HEAD / "head-reference.obj")
+    auto = correspond_auto(Vs, Fs, Vt, Ft)
+    assert auto.proposal.part == "source"
+    X = read_poses([_FACE / f"face-{n}.obj" for n in names], Vs, Fs)
+    G = read_poses([_HEAD / f"head-{n}.obj" for n in names], Vt, Ft)
+    Y = DeformationTransfer(Vs, Fs, Vt, Ft, auto.pairs).transfer(X)
+    rms, mx = geo.pose_errors(Y, G)
+    assert rms.mean() <= 0.0085 and mx.mean() <= 0.028
+    assert np.mean(geo.moving_part_error(Y, G, Vt)) <= 0.30
+    c = datasets.load_camel()
+    p = propose_markers(Vs, Fs, c.V, c.F)
+    assert not p.reliable and p.part is None

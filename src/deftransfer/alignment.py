@@ -44,6 +44,8 @@ __all__ = [
     "align_meshes",
     "align_part",
     "align_partial",
+    "could_be_part",
+    "MIN_RIM",
 ]
 
 #: Points sampled on each surface for the alignment's ICP.
@@ -255,6 +257,9 @@ def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
 # A part onto a whole
 # ----------------------------------------------------------------------------------------------------
 
+#: A mesh may be a part of another only if its boundary is at least this share of its extent long (a cut
+#: has a rim; a mesh with a few small holes, as the paper's horse, is a whole).
+MIN_RIM = 0.25
 #: Share of the part's samples that enter each trimmed fit and residual (the rest may lie beyond the
 #: whole).
 KEEP = 0.9
@@ -627,13 +632,16 @@ def _icp_part(
     Each step pairs every mapped sample with its closest vertex of the whole, keeps the closest
     :data:`KEEP` of the pairs and solves the linearised ``min Σ (n_j · (x_i' − q_j))²`` for a small
     rotation ω, translation δ and scale change σ about the samples' mean c:
-    ``x' = (1 + σ)(I + [ω]×)(x − c) + c + δ`` (the scale change clamped to [0.8, 1.25] per step).
+    ``x' = (1 + σ)(I + [ω]×)(x − c) + c + δ`` (the scale change clamped to [0.8, 1.25] per step, and
+    the scale to within a factor 2 of the start's: the starts' scales are 1.33 apart, and a part that
+    keeps shrinking or growing has found no place).
     With ``holes`` (the part's hole vertices), each one within :data:`_HOLE_TOL` of the part's
     ``extent`` (in its own units) of a boundary of the whole also adds the point-to-point term
     ``|x' − b|²`` to that boundary vertex b, all of them together weighing :data:`_HOLE_WEIGHT` times
     the surface's terms.
     """
     n = max(int(KEEP * len(P)), 7)
+    s0 = sim.s
     for _ in range(iters):
         X = sim.apply(P)
         d, j = whole.tree.query(X)
@@ -649,6 +657,7 @@ def _icp_part(
             A, b = np.r_[A, w * rows[0]], np.r_[b, w * rows[1]]
         x = np.linalg.lstsq(A, b, rcond=None)[0]
         f = float(np.clip(1.0 + x[6], 0.8, 1.25))
+        f = float(np.clip(f * sim.s, 0.5 * s0, 2.0 * s0) / sim.s)  # within a factor 2 of the start
         dR = _rodrigues(x[:3])
         sim = Similarity(R=dR @ sim.R, s=f * sim.s, t=f * dR @ (sim.t - c) + c + x[3:6])
         if np.linalg.norm(x[:3]) < 1e-6 and abs(x[6]) < 1e-6 and np.linalg.norm(x[3:6]) < 1e-6 * whole.extent:
@@ -787,7 +796,7 @@ def align_part(V_part, F_part, V_whole, F_whole, *, up=None, forward=None) -> Pa
 def align_partial(V_src, F_src, V_tgt, F_tgt, *, up=None, forward=None) -> PartialAlignment:
     """:func:`align_part` with either mesh as the part; the one whose part fits best.
 
-    Only a mesh with a boundary is tried as the part (a closed surface is no part of another surface).
+    Only a mesh that :func:`could_be_part` is tried as the part (a closed surface is no part of another).
 
     Parameters
     ----------
@@ -804,14 +813,14 @@ def align_partial(V_src, F_src, V_tgt, F_tgt, *, up=None, forward=None) -> Parti
     Raises
     ------
     InputError
-        When neither mesh has a boundary.
+        When neither mesh could be a part.
     """
     V_src, F_src = as_mesh(V_src, F_src, "source")
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     out = []
-    if _has_boundary(F_src):
+    if could_be_part(V_src, F_src):
         out.append(align_part(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward))
-    if _has_boundary(F_tgt):
+    if could_be_part(V_tgt, F_tgt):
         a = align_part(V_tgt, F_tgt, V_src, F_src, up=up, forward=forward)
         out.append(
             PartialAlignment(
@@ -825,7 +834,9 @@ def align_partial(V_src, F_src, V_tgt, F_tgt, *, up=None, forward=None) -> Parti
             )
         )
     if not out:
-        raise InputError("neither mesh has a boundary, so neither can be a part of the other")
+        raise InputError(
+            f"neither mesh has a boundary of {MIN_RIM} of its extent or more, so neither can be a part of the other"
+        )
     return min(out, key=lambda a: a.residual)
 
 
@@ -867,6 +878,17 @@ def _holes(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.concatenate(pieces[1:]) if len(pieces) > 1 else np.zeros(0, np.int64)
 
 
-def _has_boundary(F: np.ndarray) -> bool:
-    """Whether some edge of F belongs to one triangle only."""
-    return bool(_boundary_vertices(F).size)
+def could_be_part(V: np.ndarray, F: np.ndarray) -> bool:
+    """Whether a mesh may be a part cut from a larger surface: its boundary is at least
+    :data:`MIN_RIM` of its extent long (a closed mesh, or one with a few small holes, is not).
+
+    Examples
+    --------
+    >>> from deftransfer import datasets
+    >>> h = datasets.load_horse()
+    >>> could_be_part(h.V, h.F), could_be_part(h.V, h.F[h.V[h.F[:, 0], 2] > 0])
+    (False, True)
+    """
+    E = _boundary_edges(F)
+    length = float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).sum()) if len(E) else 0.0
+    return length >= MIN_RIM * _extent(V, F)

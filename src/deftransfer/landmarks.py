@@ -53,12 +53,12 @@ from .alignment import (
     Alignment,
     PartialAlignment,
     _extent,
-    _has_boundary,
     _inverse,
     _vertex_areas,
     _vertex_normals,
     align_meshes,
     align_partial,
+    could_be_part,
 )
 from .correspondence import (
     CorrespondenceParams,
@@ -514,7 +514,7 @@ def propose_markers(
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     al = align_meshes(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
     prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence)
-    if not prop.reliable and (_has_boundary(F_src) or _has_boundary(F_tgt)):
+    if not prop.reliable and (could_be_part(V_src, F_src) or could_be_part(V_tgt, F_tgt)):
         pa = align_partial(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
         why = _why_not_part(pa)
         if not why:
