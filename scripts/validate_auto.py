@@ -1,4 +1,4 @@
-"""Automatic markers on the paper's data: horse → camel against the paper's camels, face → head held out.
+"""Automatic markers on the paper's data: horse → camel against the paper's camels, and face → head.
 
     python scripts/validate_auto.py DATA_DIR [--out DIR] [--variants] [--repeats N]
 
@@ -12,10 +12,11 @@ correspond; the hand-placed ones only judge the result:
   correspondence from the 107 hand markers (Golevka/horse_camel.cons) puts its source vertex,
   ÷ the camel's diagonal, set against the pair's confidence;
 * horse rest pose → each camel-NN: the proposal when the target is in another pose;
-* face → head (a partial mask onto a full head): the same proposal, untuned, with and without the
-  axis hints up = +y, forward = +z (both meshes are Y-up and face +z); the alignment against the
-  similarity of the 40 hand markers (guyafeng/face_head_40.txt), and each proposed pair's distance to
-  the hand marker nearest its source vertex, ÷ the head's diagonal.
+* face → head (a partial mask onto a full head: the face is taken as a part of the head), with and
+  without the axis hints up = +y, forward = +z (both meshes are Y-up and face +z); the alignment
+  against the similarity of the 40 hand markers (guyafeng/face_head_40.txt), and each proposed pair's
+  distance to the hand marker nearest its source vertex, ÷ the head's diagonal (the transfer itself:
+  ``scripts/validate_faces.py --auto``).
 
 Writes ``validate_auto.md`` and ``validate_auto.json``.
 Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 2004 (research use).
@@ -45,16 +46,18 @@ def _angle_deg(R1, R2) -> float:
     return float(np.degrees(np.arccos(np.clip(0.5 * (np.trace(R1.T @ R2) - 1.0), -1.0, 1.0))))
 
 
-#: Variants of the path points measured with ``--variants`` (the default is (1/2,)).
+#: Variants of the path points measured with ``--variants``: :func:`propose_markers`' ``fractions`` and
+#: ``neighbours`` (the default: 1/4, 1/2, 3/4 between each extremity's 2 nearest).
 VARIANTS = {
-    "extremities only": (),
-    "1/2": (0.5,),
-    "1/3, 2/3": (1 / 3, 2 / 3),
-    "1/4, 1/2, 3/4": (0.25, 0.5, 0.75),
+    "extremities only": {"fractions": ()},
+    "1/2, every two extremities": {"fractions": (0.5,), "neighbours": None},
+    "1/4, 1/2, 3/4, every two": {"fractions": (0.25, 0.5, 0.75), "neighbours": None},
+    "1/2, 2 nearest": {"fractions": (0.5,), "neighbours": 2},
+    "1/4, 1/2, 3/4, 3 nearest": {"fractions": (0.25, 0.5, 0.75), "neighbours": 3},
 }
 
 
-def horse_camel(d: Path, fractions=None, repeats: int = 1) -> dict:
+def horse_camel(d: Path, variant: dict | None = None, repeats: int = 1) -> dict:
     """The acceptance run: no marker file, transfer horse-01..10, compare with the paper's camels.
     The proposal + correspondence is timed ``repeats`` times (the median is reported)."""
     Vs, Fs = read_mesh(d / "sumner-horse-poses" / "horse-reference.obj")
@@ -62,7 +65,7 @@ def horse_camel(d: Path, fractions=None, repeats: int = 1) -> dict:
     names = [f"{i:02d}" for i in range(1, 11)]
     X = read_poses([d / "sumner-horse-poses" / f"horse-{n}.obj" for n in names], Vs, Fs)
     G = read_poses([d / "sumner-camel-poses" / f"camel-{n}.obj" for n in names], Vt, Ft)
-    kw = {} if fractions is None else {"fractions": fractions}
+    kw = variant or {}
     times = []
     for _ in range(max(repeats, 1)):
         t = time.perf_counter()
@@ -76,7 +79,7 @@ def horse_camel(d: Path, fractions=None, repeats: int = 1) -> dict:
     err = np.linalg.norm(ref.V_src_deformed[p.markers[:, 0]] - Vt[p.markers[:, 1]], axis=1)
     err /= geo.bounding_box_diagonal(Vt)
     hi = p.confidence >= np.median(p.confidence)
-    posed = _posed_targets(Vs, Fs, G, Ft, ref.V_src_deformed, Vt) if fractions is None else []
+    posed = _posed_targets(Vs, Fs, G, Ft, ref.V_src_deformed, Vt) if variant is None else []
     return {
         "posed_targets": posed,
         "n_markers": int(len(p.markers)),
@@ -137,6 +140,7 @@ def face_head(d: Path) -> list[dict]:
         row = {
             "hints": label,
             "reliable": p.reliable,
+            "part": p.part,
             "reason": p.reason,
             "residual": p.alignment.residual,
             "ambiguity": p.alignment.ambiguity,
@@ -172,16 +176,18 @@ def _report(hc: dict, fh: list[dict], variants: dict) -> str:
         f"half, {hc['pair_error_median_low_conf']:.4f} for the rest; Spearman(confidence, error) "
         f"{hc['spearman_confidence_error']:.2f}",
         "",
-        "## face → head (held out, untuned)",
+        "## face → head (a part onto a whole: the face mask taken as a part of the head)",
         "",
-        "| hints | reliable | residual | ambiguity | rotation vs hand | scale vs hand | hand-marker RMS | pairs | reason |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| hints | reliable | part | residual | ambiguity | rotation vs hand | scale vs hand | hand-marker RMS | pairs "
+        "| pair to hand marker | reason |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in fh:
         lines.append(
-            f"| {r['hints']} | {r['reliable']} | {r['residual']:.4f} | {r['ambiguity']:.2f} | "
+            f"| {r['hints']} | {r['reliable']} | {r['part']} | {r['residual']:.4f} | {r['ambiguity']:.2f} | "
             f"{r['rotation_vs_hand_deg']:.1f}° | {r['scale_vs_hand']:.3f} | "
-            f"{r['hand_markers_rms_under_alignment']:.4f} | {r['n_markers']} | {r['reason']} |"
+            f"{r['hand_markers_rms_under_alignment']:.4f} | {r['n_markers']} | "
+            f"{r.get('distance_to_hand_median', float('nan')):.4f} | {r['reason']} |"
         )
     lines += [
         "",
@@ -198,7 +204,7 @@ def _report(hc: dict, fh: list[dict], variants: dict) -> str:
     if variants:
         lines += [
             "",
-            "## horse → camel: path-point fractions (`--variants`)",
+            "## horse → camel: path points (`--variants`)",
             "",
             "| path points at | pairs | mean RMS | mean max | pair error median | proposal + correspondence |",
             "|---|---|---|---|---|---|",
@@ -215,7 +221,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("data_dir", type=Path)
     ap.add_argument("--out", type=Path, default=Path("out"))
-    ap.add_argument("--variants", action="store_true", help="also the other path-point fractions")
+    ap.add_argument("--variants", action="store_true", help="also other path points")
     ap.add_argument("--repeats", type=int, default=1, help="time the main run this many times (median)")
     args = ap.parse_args(argv)
     try:

@@ -407,14 +407,30 @@ def match_features(fs: FeaturePoints, ft: FeaturePoints, X: np.ndarray, Y: np.nd
     return i.astype(np.int64), j.astype(np.int64), _confidence(D[i, j], geo_disc, agd_disc)
 
 
-def _path_markers(V_src, F_src, V_tgt, F_tgt, tips: np.ndarray, tip_agd: np.ndarray, fractions, diag):
+def _nearest_tips(D: np.ndarray, k: int | None) -> np.ndarray:
+    """(K, K) bool: whether tip b is among the k geodesically nearest other tips of a, or a of b
+    (``D`` the distances between the tips); every pair when k is None."""
+    K = len(D)
+    if k is None or k >= K - 1:
+        return ~np.eye(K, dtype=bool)
+    order = np.argsort(D + np.diag(np.full(K, np.inf)), axis=1, kind="stable")[:, :k]
+    near = np.zeros((K, K), bool)
+    near[np.repeat(np.arange(K), k), order.ravel()] = True
+    return near | near.T
+
+
+def _path_markers(
+    V_src, F_src, V_tgt, F_tgt, tips: np.ndarray, tip_agd: np.ndarray, fractions, diag, neighbours=None
+):
     """Marker candidates along the shortest paths between matched extremities, with confidences.
 
-    For every two tip pairs (a, b) and fraction f, the vertex at arc length f of the path a → b on
-    each mesh. Each candidate (and each tip pair, against the others) is scored by its distance under
-    the similarity fitted to the tips and by :func:`_geodesic_discrepancy`; a tip pair's confidence
-    also carries its AGD factor ``tip_agd``; a path point's the angle between its two normals (the
-    source's turned by the similarity) and the geometric mean of its two tips' confidences.
+    For every two tip pairs (a, b) that are among each other's ``neighbours`` geodesically nearest
+    matched extremities on both meshes (all pairs if None), and fraction f, the vertex at arc length
+    f of the path a → b on each mesh. Each tip pair is scored, against the others, by its distance under
+    the similarity fitted to all tips, by :func:`_geodesic_discrepancy` and by its AGD factor
+    ``tip_agd``; a path point by :func:`_path_confidence` against the tips around its path (a and b
+    and their nearest; all tips when ``neighbours`` is None) and the geometric mean of its two tips'
+    confidences.
     """
     Ds, ps = _tip_distances(_edge_graph(V_src, F_src), tips[:, 0])
     Dt, pt = _tip_distances(_edge_graph(V_tgt, F_tgt), tips[:, 1])
@@ -425,25 +441,45 @@ def _path_markers(V_src, F_src, V_tgt, F_tgt, tips: np.ndarray, tip_agd: np.ndar
     sim = fit_similarity(V_src[tips[:, 0]], V_tgt[tips[:, 1]])
     tip_dist = np.linalg.norm(sim.apply(V_src[tips[:, 0]]) - V_tgt[tips[:, 1]], axis=1) / diag
     tip_c = tip_agd * _confidence(tip_dist, _geodesic_discrepancy(Ds, Dt, tips[:, 0], tips[:, 1]))
-    rows, base = [tips], [np.ones(K)]
+    rows, base, local = [tips], [np.ones(K)], [np.arange(K)] * K
+    near = _nearest_tips(Ds[:, tips[:, 0]], neighbours) & _nearest_tips(Dt[:, tips[:, 1]], neighbours)
     for a, b in itertools.combinations(range(K), 2):
+        if not near[a, b]:
+            continue
+        # Scored against the tips around the path only: far parts may be scaled differently.
+        around = np.flatnonzero(near[a] | near[b]) if neighbours is not None else np.arange(K)
+        around = np.union1d(around, [a, b])
         for f in fractions:
             u = _path_point(V_src, ps[a], tips[a, 0], tips[b, 0], f)
             v = _path_point(V_tgt, pt[a], tips[a, 1], tips[b, 1], f)
             rows.append(np.array([[u, v]]))
             base.append(np.array([np.sqrt(tip_c[a] * tip_c[b])]))
+            local.append(around)
     M, c0 = np.concatenate(rows).astype(np.int64), np.concatenate(base)
-    dist = np.linalg.norm(sim.apply(V_src[M[:, 0]]) - V_tgt[M[:, 1]], axis=1) / diag
-    n_disc = 1.0 - np.sum(
-        (_vertex_normals(V_src, F_src)[M[:, 0]] @ sim.R.T) * _vertex_normals(V_tgt, F_tgt)[M[:, 1]], 1
-    )
-    # No normal check at the tips themselves: there the normal is the direction a protrusion points
-    # in (an ear turned forward or back), not a property of the place.
-    n_disc[:K] = 0.0
-    conf = _confidence(dist, _geodesic_discrepancy(Ds, Dt, M[:, 0], M[:, 1]), normal_disc=n_disc)
-    conf[K:] *= c0[K:]
+    conf = np.empty(len(M))
     conf[:K] = tip_c
+    N_s, N_t = _vertex_normals(V_src, F_src), _vertex_normals(V_tgt, F_tgt)
+    for r in range(K, len(M)):
+        conf[r] = c0[r] * _path_confidence(V_src, V_tgt, Ds, Dt, N_s, N_t, tips, local[r], M[r], diag)
     return M, conf
+
+
+def _path_confidence(V_src, V_tgt, Ds, Dt, N_s, N_t, tips, around, pair, diag) -> float:
+    """Confidence of one path point (u, v) against the tips ``around`` it: its distance under the
+    similarity fitted to them (the global one if fewer than 3), the agreement of its geodesic distances
+    to them (each mesh's ÷ their mean distance between those tips) and of the two normals."""
+    if len(around) < 3:
+        around = np.arange(len(tips))
+    sim = fit_similarity(V_src[tips[around, 0]], V_tgt[tips[around, 1]])
+    u, v = int(pair[0]), int(pair[1])
+    dist = np.linalg.norm(sim.apply(V_src[u][None])[0] - V_tgt[v]) / diag
+    off = ~np.eye(len(around), dtype=bool)
+    ds, dt = Ds[around], Dt[around]
+    ds = ds / ds[:, tips[around, 0]][off].mean()
+    dt = dt / dt[:, tips[around, 1]][off].mean()
+    g = _geodesic_discrepancy(ds, dt, np.array([u]), np.array([v]))[0]
+    n_disc = 1.0 - float((N_s[u] @ sim.R.T) @ N_t[v])
+    return float(_confidence(dist, g, normal_disc=n_disc))
 
 
 def _verdict(al: Alignment, n_tips: int, conf: np.ndarray) -> str:
@@ -476,7 +512,8 @@ def propose_markers(
     *,
     up=None,
     forward=None,
-    fractions: tuple = (0.5,),
+    fractions: tuple = (0.25, 0.5, 0.75),
+    neighbours: int | None = 2,
     min_pair_confidence: float = MIN_PAIR_CONFIDENCE,
 ) -> MarkerProposal:
     """Propose marker pairs between two meshes without any hand-placed marker.
@@ -491,6 +528,9 @@ def propose_markers(
         Axis hints for :func:`align_meshes`.
     fractions : tuple of float
         Where along the shortest path between two matched extremities further pairs are placed.
+    neighbours : int, optional
+        Only between extremities that are among each other's this many geodesically nearest matched
+        ones on both meshes (None: between every two).
     min_pair_confidence : float
         Pairs below this confidence are dropped.
 
@@ -513,7 +553,7 @@ def propose_markers(
     V_src, F_src = as_mesh(V_src, F_src, "source")
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     al = align_meshes(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
-    prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence)
+    prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours)
     if not prop.reliable and (could_be_part(V_src, F_src) or could_be_part(V_tgt, F_tgt)):
         pa = align_partial(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
         why = _why_not_part(pa)
@@ -524,7 +564,9 @@ def propose_markers(
     return replace(prop, time_s=time.perf_counter() - t0)
 
 
-def _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence) -> MarkerProposal:
+def _whole_proposal(
+    V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours
+) -> MarkerProposal:
     """Extremities and path points matched under the alignment of two whole shapes."""
     fs, ft = feature_points(V_src, F_src), feature_points(V_tgt, F_tgt)
     diag = _extent(V_tgt, F_tgt)
@@ -535,7 +577,7 @@ def _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confiden
     if len(tips) >= 3:
         a_s, a_t = fs.agd[i], ft.agd[j]
         agd_c = _confidence(0.0, 0.0, np.abs(a_s - a_t) / (0.5 * (a_s + a_t)))
-        M, conf = _path_markers(V_src, F_src, V_tgt, F_tgt, tips, agd_c, fractions, diag)
+        M, conf = _path_markers(V_src, F_src, V_tgt, F_tgt, tips, agd_c, fractions, diag, neighbours)
         keep = conf >= min_pair_confidence
         M, conf = _dedupe(M[keep], conf[keep])
     else:
