@@ -184,6 +184,48 @@ def test_show_matches_registers_colours_and_counts(ps):
     assert np.allclose(mc.target[-10:], viz.UNMATCHED_COLOR)
 
 
+def _cap_and_sphere():
+    """A unit sphere and its cap facing +z, the cap moved by a similarity: (V_cap, F_cap, V, F, the
+    cap's vertices in the sphere)."""
+    V, F = icosphere(3, radii=(1.0, 1.0, 1.0))
+    keep = V[:, 2] > 0.5
+    Fc = F[np.all(keep[F], axis=1)]
+    used = np.unique(Fc)
+    new = np.full(len(V), -1)
+    new[used] = np.arange(len(used))
+    a = np.radians(30.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return 0.2 * V[used] @ R.T + [5.0, -1.0, 2.0], new[Fc], V, F, used
+
+
+def test_part_frame_brings_a_part_to_the_wholes_scale_and_faces_it():
+    Vc, Fc, V, F, used = _cap_and_sphere()
+    pf = viz.part_frame(Vc, Fc, V, F, Vc, V[used])
+    assert pf.part == "source" and np.allclose(pf.apply(Vc), V[used], atol=1e-9)
+    assert np.array_equal(pf.view_dir, [0.0, 0.0, -1.0]) and pf.layout_axis == 0  # seen from the front
+    pt = viz.part_frame(V, F, Vc, Fc, V[used], Vc)  # the other way round: the target is the part
+    assert pt.part == "target" and np.allclose(pt.apply(Vc), V[used], atol=1e-9)
+    assert np.array_equal(pt.view_dir, [0.0, 0.0, -1.0])
+    V2, F2, Vt, Ft, _ = _pair()  # two whole shapes: nothing to frame
+    assert viz.part_frame(V2, F2, Vt, Ft, V2, Vt) is None
+
+
+def test_show_meshes_frames_a_part_from_the_front(ps):
+    """The sphere and its cap (the cap as the target): the cap is drawn at the sphere's scale beside it,
+    moved along the layout axis only, and the camera looks at it; the next scene is seen from the side."""
+    Vc, Fc, V, F, used = _cap_and_sphere()
+    M = np.c_[used[::7], np.arange(0, len(used), 7)]
+    offs = viz.show_meshes(V, F, Vc, Fc, markers=M)
+    assert np.allclose(offs[viz.NAME_TARGET][1:], 0.0) and offs[viz.NAME_TARGET][0] != 0
+    viz.show(frames=1)
+    assert np.allclose(ps.get_view_camera_parameters().get_look_dir(), [0, 0, -1], atol=1e-6)
+    viz.clear()
+    viz.show_transforms(V, F, bend(V))
+    viz.show(frames=1)
+    lo, hi = (np.asarray(b) for b in ps.get_bounding_box())
+    assert np.allclose(ps.get_view_camera_parameters().get_look_dir(), viz._side_view_dir(lo, hi), atol=1e-6)
+
+
 def test_show_transforms_with_and_without_a_target(ps):
     V, F, Vt, Ft, P = _pair()
     X = bend(V)

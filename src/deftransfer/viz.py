@@ -471,11 +471,97 @@ def _side_axes(V: np.ndarray, up: int = 1) -> tuple[int, int]:
     return (a, b) if hi[a] - lo[a] <= hi[b] - lo[b] else (b, a)
 
 
+#: A mesh is shown as a part of the other when, aligned onto it, its bounding-box diagonal is below this
+#: share of the other's (a face mask beside a full head).
+PART_SIZE = 0.8
+
+
+@dataclass(frozen=True)
+class PartFrame:
+    """How a view shows one mesh as a part of the other (:func:`part_frame`).
+
+    Attributes
+    ----------
+    part : {"source", "target"}
+        The smaller mesh, shown aligned into the other's coordinates.
+    R, s, t : (3, 3), float, (3,)
+        The similarity ``x ↦ s R x + t`` applied to the part before it is laid out.
+    view_dir : (3,) float64 or None
+        A horizontal axis direction facing the part (the camera looks against the part's mean normal),
+        or None where that normal is nearly vertical (then the usual side view).
+    layout_axis : int
+        The axis along which the part and the whole are laid out: across the view.
+    """
+
+    part: str
+    R: np.ndarray
+    s: float
+    t: np.ndarray
+    view_dir: np.ndarray | None
+    layout_axis: int
+
+    def apply(self, V: np.ndarray) -> np.ndarray:
+        return self.s * V @ self.R.T + self.t
+
+
+def part_frame(V_src, F_src, V_tgt, F_tgt, P_src: np.ndarray, P_tgt: np.ndarray, up: int = 1):
+    """Whether one mesh is a part of the other, judged on corresponding points, and how to show it.
+
+    Parameters
+    ----------
+    V_src, F_src, V_tgt, F_tgt
+        The two meshes.
+    P_src, P_tgt : (k, 3) float64, k ≥ 3
+        Corresponding points (marker vertices, or the centroids of matched triangles).
+    up : int
+        The up axis.
+
+    Returns
+    -------
+    PartFrame or None
+        None when, aligned by the similarity that best maps ``P_src`` onto ``P_tgt``
+        (:func:`deftransfer.correspondence.fit_similarity`), neither mesh's bounding-box diagonal is
+        below :data:`PART_SIZE` of the other's: two whole shapes, shown as they are.
+
+    Notes
+    -----
+    The part is mapped into the whole's coordinates (by the similarity, or its inverse when the part
+    is the target), so both are seen at one scale and in one orientation; the view looks along
+    ``−n̄``, n̄ the part's area-weighted mean normal in those coordinates, snapped to the nearest
+    horizontal axis, so that a mask is seen from the front rather than edge-on.
+    """
+    from .correspondence import fit_similarity
+
+    S = fit_similarity(np.asarray(P_src, float), np.asarray(P_tgt, float))
+    d_src = geo.bounding_box_diagonal(S.apply(V_src))
+    d_tgt = geo.bounding_box_diagonal(V_tgt)
+    if d_src < PART_SIZE * d_tgt:
+        part, R, s, t, V, F = "source", S.R, S.s, S.t, S.apply(V_src), F_src
+    elif d_tgt < PART_SIZE * d_src:
+        R, s = S.R.T, 1.0 / S.s
+        part, t, V, F = "target", -(R @ S.t) * s, s * V_tgt @ R.T - (R @ S.t) * s, F_tgt
+    else:
+        return None
+    n = np.sum(geo.cross_rows(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=0)
+    h = n.copy()
+    h[up] = 0.0
+    view = None
+    if np.linalg.norm(h) > 0.3 * np.linalg.norm(n) > 0:
+        k = int(np.argmax(np.abs(h)))
+        view = np.zeros(3)
+        view[k] = -np.sign(h[k])
+    right = np.cross(view if view is not None else _side_view_dir(*_box(V)), np.eye(3)[up])
+    return PartFrame(part, R, float(s), t, view, int(np.argmax(np.abs(right))))
+
+
 # ==================================================================================================
 # Polyscope layer
 # ==================================================================================================
 
 _callbacks: list[Callable[[], None]] = []
+#: The viewing direction the current scene asks for (a part seen from the front), used by
+#: :func:`show`, :func:`screenshot` and :func:`render` when they are given none.
+_scene: dict = {"view_dir": None}
 
 
 def _ps():
@@ -549,6 +635,7 @@ def clear() -> None:
     """Remove every structure and every view callback (start a new view in the same window)."""
     ps = _ps()
     _callbacks.clear()
+    _scene["view_dir"] = None
     if ps.is_initialized():
         ps.remove_all_structures()
         ps.set_build_default_gui_panels(True)
@@ -599,7 +686,7 @@ def _set_camera(size, view_dir, ssaa, bbox, margin) -> None:
         ps.set_ground_plane_height_mode("manual")
         ps.set_ground_plane_height(float(lo[1]))
     if view_dir is None:
-        view_dir = _side_view_dir(lo, hi)
+        view_dir = _scene["view_dir"] if _scene["view_dir"] is not None else _side_view_dir(lo, hi)
     ps.set_vertical_fov_degrees(45.0)
     eye, target = fit_camera(lo, hi, view_dir, (0.0, 1.0, 0.0), 45.0, w / h, margin)
     ps.look_at(tuple(eye), tuple(target))
@@ -740,6 +827,32 @@ class _LabelOverlay:
                     dl.AddText((float(x) + 4.0, float(y) - 6.0), col, text)
 
 
+def _shown(pf: PartFrame | None, name: str, V: np.ndarray) -> np.ndarray:
+    """The positions a view draws mesh ``name`` at: the part mapped into the whole's coordinates (the
+    deformed source lies on the target, so it goes with the target)."""
+    if pf is None:
+        return V
+    return pf.apply(V) if name in _part_names(pf) else V
+
+
+def _part_offsets(pf: PartFrame | None, boxes, axis: int, names) -> np.ndarray:
+    """:func:`layout_offsets`; a part (:class:`PartFrame`) then only moves along the layout axis, so
+    that it stays at the height and depth it has on the whole (a mask beside the head's face)."""
+    offs = layout_offsets(boxes, axis)
+    if pf is not None:
+        for i, name in enumerate(names):
+            if name in _part_names(pf):
+                keep = offs[i, axis]
+                offs[i] = 0.0
+                offs[i, axis] = keep
+    return offs
+
+
+def _part_names(pf: PartFrame) -> tuple:
+    """The structures drawn as the part."""
+    return (NAME_SOURCE,) if pf.part == "source" else (NAME_TARGET, NAME_DEFORMED)
+
+
 def show_meshes(
     V_src: np.ndarray,
     F_src: np.ndarray,
@@ -750,6 +863,10 @@ def show_meshes(
     labels: bool = True,
 ) -> dict:
     """Source and target side by side (and the deformed source of the correspondence), with markers.
+
+    When the markers show one mesh to be a part of the other (:func:`part_frame`: a face mask and a
+    full head), the part is drawn aligned into the whole's coordinates, at its scale, and the camera of
+    :func:`show` / :func:`screenshot` faces it.
 
     Parameters
     ----------
@@ -768,16 +885,28 @@ def show_meshes(
     Returns
     -------
     dict
-        Structure name → the offset (3,) it was translated by.
+        Structure name → the offset (3,) it was translated by (after the part's alignment, if any).
     """
     init()
     V_src, F_src = as_mesh(V_src, F_src, "source")
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
+    M = None
+    if markers is not None:
+        from .markers import validate_markers
+
+        M = validate_markers(markers, V_src.shape[0], V_tgt.shape[0])
+    pf = (
+        part_frame(V_src, F_src, V_tgt, F_tgt, V_src[M[:, 0]], V_tgt[M[:, 1]])
+        if M is not None and len(M) >= 3
+        else None
+    )
     meshes = [(NAME_SOURCE, V_src, F_src), (NAME_TARGET, V_tgt, F_tgt)]
     if V_src_deformed is not None:
         meshes.append((NAME_DEFORMED, as_vertices(V_src_deformed, "V_src_deformed", n=V_src.shape[0]), F_src))
-    _, lay = _side_axes(V_tgt)
-    offs = layout_offsets([_box(V) for _, V, _ in meshes], lay)
+    meshes = [(name, _shown(pf, name, V), F) for name, V, F in meshes]
+    lay = _side_axes(V_tgt)[1] if pf is None else pf.layout_axis
+    _scene["view_dir"] = None if pf is None else pf.view_dir
+    offs = _part_offsets(pf, [_box(V) for _, V, _ in meshes], lay, [name for name, _, _ in meshes])
     colors = {
         NAME_SOURCE: SOURCE_COLOR,
         NAME_TARGET: TARGET_COLOR,
@@ -793,10 +922,7 @@ def show_meshes(
         )
         ov.set_transparency(0.5)
         ov.set_enabled(False)
-    if markers is not None:
-        from .markers import validate_markers
-
-        M = validate_markers(markers, V_src.shape[0], V_tgt.shape[0])
+    if M is not None:
         r = 0.004
         overlay = _LabelOverlay()
         text = [str(i) for i in range(len(M))]
@@ -824,7 +950,9 @@ def show_matches(
 
     Registers the source and the target side by side, each with a face colour quantity
     ``"matched colour"`` (unmatched triangles in :data:`UNMATCHED_COLOR`) and a face scalar
-    ``"match count"`` (pairs per triangle).
+    ``"match count"`` (pairs per triangle). When the matched triangles show one mesh to be a part of
+    the other (:func:`part_frame` on their centroids), the part is drawn aligned into the whole's
+    coordinates and the camera faces it.
 
     Returns
     -------
@@ -834,12 +962,19 @@ def show_matches(
     V_src, F_src = as_mesh(V_src, F_src, "source")
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     mc = match_colors(V_src, F_src, F_tgt, pairs, V_tgt.shape[0])
-    _, lay = _side_axes(V_tgt)
-    offs = layout_offsets([_box(V_src), _box(V_tgt)], lay)
+    P = np.asarray(pairs, np.int64).reshape(-1, 2)[:: max(1, len(pairs) // 20000)]
+    pf = None
+    if len(P) >= 3:
+        c_s, c_t = V_src[F_src[P[:, 0]]].mean(axis=1), V_tgt[F_tgt[P[:, 1]]].mean(axis=1)
+        pf = part_frame(V_src, F_src, V_tgt, F_tgt, c_s, c_t)
+    Vs, Vt = _shown(pf, NAME_SOURCE, V_src), _shown(pf, NAME_TARGET, V_tgt)
+    lay = _side_axes(V_tgt)[1] if pf is None else pf.layout_axis
+    _scene["view_dir"] = None if pf is None else pf.view_dir
+    offs = _part_offsets(pf, [_box(Vs), _box(Vt)], lay, [NAME_SOURCE, NAME_TARGET])
     for (name, V, F, col, cnt), o in zip(
         (
-            (NAME_SOURCE, V_src, F_src, mc.source, mc.count_source),
-            (NAME_TARGET, V_tgt, F_tgt, mc.target, mc.count_target),
+            (NAME_SOURCE, Vs, F_src, mc.source, mc.count_source),
+            (NAME_TARGET, Vt, F_tgt, mc.target, mc.count_target),
         ),
         offs,
     ):
