@@ -2,11 +2,13 @@
 
     python scripts/fig_faces.py --data DIR --out DIR [--view X,Y,Z] [--head-view X,Y,Z]
 
-The 40 markers ``guyafeng/face_head_40.txt`` give the correspondence (default parameters); the four
-expressions (anger, fury, grin, laugh) are transferred with default settings. Per row: the source
-expression, the paper's own head (ground truth) and ours, coloured by the per-vertex distance to the
-paper's head after the best translation ÷ its bounding-box diagonal (one colour scale for all, with a
-colour bar). Rendered headless (polyscope, EGL), composed with matplotlib. Writes ``fig_faces.png``.
+Two correspondences (default parameters): from the 40 markers ``guyafeng/face_head_40.txt``, and
+from no marker file at all (:func:`deftransfer.landmarks.correspond_auto`, the face found to be a part
+of the head); the four expressions (anger, fury, grin, laugh) are transferred through each with
+default settings. Per row: the source expression, the paper's own head (ground truth) and ours with
+each correspondence, coloured by the per-vertex distance to the paper's head after the best
+translation ÷ its bounding-box diagonal (one colour scale for all, with a colour bar). Rendered
+headless (polyscope, EGL), composed with matplotlib. Writes ``fig_faces.png``.
 
 Data (``DIR``: ``sumner-face-poses-rescaled/``, ``sumner-head-poses/``, ``markers/``): Sumner & Popović,
 "Deformation Transfer for Triangle Meshes", SIGGRAPH 2004 (research use; cite the paper).
@@ -49,49 +51,58 @@ def main(argv=None) -> int:
 
     from deftransfer import geometry as geo
     from deftransfer.correspondence import compute_correspondence
+    from deftransfer.landmarks import correspond_auto
     from deftransfer.transfer import DeformationTransfer
 
     args.out.mkdir(parents=True, exist_ok=True)
     V_s, F_s, V_t, F_t, X, G, M, _ = load(args.data, None)
-    pairs = compute_correspondence(V_s, F_s, V_t, F_t, M).pairs
-    dt = DeformationTransfer(V_s, F_s, V_t, F_t, pairs)
-    Y = dt.transfer(X)
-    E = geo.pose_vertex_errors(Y, G)
-    rms, mx = geo.pose_errors(Y, G)
-    mov = geo.moving_part_error(Y, G, V_t)
-    fig.say("rms " + ", ".join(f"{r:.4f}" for r in rms) + "; moving " + ", ".join(f"{m:.3f}" for m in mov))
-    norm, cmap = Normalize(0.0, float(np.percentile(E, 99.5)), clip=True), plt.get_cmap("magma_r")
+    runs = []  # (label, aligned heads, per-vertex errors, rms, moving)
+    for label, pairs in (
+        ("40 markers", compute_correspondence(V_s, F_s, V_t, F_t, M).pairs),
+        ("no markers", correspond_auto(V_s, F_s, V_t, F_t).pairs),
+    ):
+        Y = DeformationTransfer(V_s, F_s, V_t, F_t, pairs).transfer(X)
+        rms, mov = geo.pose_errors(Y, G)[0], geo.moving_part_error(Y, G, V_t)
+        fig.say(
+            f"{label}: rms "
+            + ", ".join(f"{r:.4f}" for r in rms)
+            + "; moving "
+            + ", ".join(f"{m:.3f}" for m in mov)
+        )
+        runs.append((label, Y - (Y - G).mean(axis=1, keepdims=True), geo.pose_vertex_errors(Y, G), rms, mov))
+    E_all = np.concatenate([r[2] for r in runs])
+    norm, cmap = Normalize(0.0, float(np.percentile(E_all, 99.5)), clip=True), plt.get_cmap("magma_r")
 
     fig.start_renderer()
-    Y_al = Y - (Y - G).mean(axis=1, keepdims=True)
     size = (args.tile, args.tile)
-    box_s, box_t = fig.union_box(X), fig.union_box(G, Y_al)
+    box_s, box_t = fig.union_box(X), fig.union_box(G, *[r[1] for r in runs])
     rows = []
     for k in range(len(EXPRESSIONS)):
-        rows.append(
-            [
-                fig.render_mesh("face", X[k], F_s, size, box_s, args.view, color=fig.HORSE_COLOR),
-                fig.render_mesh("head", G[k], F_t, size, box_t, args.head_view, color=fig.CAMEL_COLOR),
-                fig.render_mesh(
-                    "ours", Y_al[k], F_t, size, box_t, args.head_view, vertex_colors=cmap(norm(E[k]))[:, :3]
-                ),
-            ]
-        )
+        row = [
+            fig.render_mesh("face", X[k], F_s, size, box_s, args.view, color=fig.HORSE_COLOR),
+            fig.render_mesh("head", G[k], F_t, size, box_t, args.head_view, color=fig.CAMEL_COLOR),
+        ]
+        for _, Y_al, E, _, _ in runs:
+            colors = cmap(norm(E[k]))[:, :3]
+            row.append(
+                fig.render_mesh("ours", Y_al[k], F_t, size, box_t, args.head_view, vertex_colors=colors)
+            )
+        rows.append(row)
+    ncol = len(rows[0])
     tiles = fig.crop_common([t for r in rows for t in r])
     h, w = tiles[0].shape[:2]
     dpi = 100
-    f = plt.figure(figsize=(3 * w / dpi + 0.9, 4 * (h + 26) / dpi), dpi=dpi)
-    gs = f.add_gridspec(4, 4, width_ratios=[1, 1, 1, 0.06], wspace=0.02, hspace=0.14)
-    titles = ("source: {}", "the paper's head", "ours: RMS {:.4f}, moving {:.2f}")
+    f = plt.figure(figsize=(ncol * w / dpi + 0.9, 4 * (h + 40) / dpi), dpi=dpi)
+    gs = f.add_gridspec(4, ncol + 1, width_ratios=[1] * ncol + [0.06], wspace=0.02, hspace=0.22)
     for k, e in enumerate(EXPRESSIONS):
-        for j in range(3):
+        titles = [f"source: {e}", "the paper's head\n(ground truth)"]
+        titles += [f"ours, {lab}\nRMS {rms[k]:.4f}, moving {mov[k]:.2f}" for lab, _, _, rms, mov in runs]
+        for j in range(ncol):
             ax = f.add_subplot(gs[k, j])
-            ax.imshow(tiles[3 * k + j], interpolation="lanczos")
+            ax.imshow(tiles[ncol * k + j], interpolation="lanczos")
             ax.set_axis_off()
-            ax.set_title(
-                titles[j].format(*((e,) if j == 0 else (rms[k], mov[k]) if j == 2 else ())), fontsize=9
-            )
-    cax = f.add_subplot(gs[:, 3])
+            ax.set_title(titles[j], fontsize=9)
+    cax = f.add_subplot(gs[:, ncol])
     cb = f.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), cax=cax, extend="max")
     cb.set_label("distance to the paper's head ÷ bounding-box diagonal", fontsize=9)
     cb.ax.tick_params(labelsize=8)

@@ -212,7 +212,8 @@ def test_part_frame_brings_a_part_to_the_wholes_scale_and_faces_it():
 
 def test_show_meshes_frames_a_part_from_the_front(ps):
     """The sphere and its cap (the cap as the target): the cap is drawn at the sphere's scale beside it,
-    moved along the layout axis only, and the camera looks at it; the next scene is seen from the side."""
+    both moved along the layout axis only (the cap at its height on the sphere), and the camera looks
+    at it; the next scene is seen from the side."""
     Vc, Fc, V, F, used = _cap_and_sphere()
     M = np.c_[used[::7], np.arange(0, len(used), 7)]
     offs = viz.show_meshes(V, F, Vc, Fc, markers=M)

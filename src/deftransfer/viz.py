@@ -835,16 +835,15 @@ def _shown(pf: PartFrame | None, name: str, V: np.ndarray) -> np.ndarray:
     return pf.apply(V) if name in _part_names(pf) else V
 
 
-def _part_offsets(pf: PartFrame | None, boxes, axis: int, names) -> np.ndarray:
-    """:func:`layout_offsets`; a part (:class:`PartFrame`) then only moves along the layout axis, so
-    that it stays at the height and depth it has on the whole (a mask beside the head's face)."""
+def _part_offsets(pf: PartFrame | None, boxes, axis: int) -> np.ndarray:
+    """:func:`layout_offsets`; with a part (:class:`PartFrame`) every mesh then moves along the layout
+    axis only, so that the part stays at the height and depth it has on the whole (a mask beside the
+    head's face), and the whole too."""
     offs = layout_offsets(boxes, axis)
     if pf is not None:
-        for i, name in enumerate(names):
-            if name in _part_names(pf):
-                keep = offs[i, axis]
-                offs[i] = 0.0
-                offs[i, axis] = keep
+        keep = offs[:, axis].copy()
+        offs[:] = 0.0
+        offs[:, axis] = keep
     return offs
 
 
@@ -906,7 +905,7 @@ def show_meshes(
     meshes = [(name, _shown(pf, name, V), F) for name, V, F in meshes]
     lay = _side_axes(V_tgt)[1] if pf is None else pf.layout_axis
     _scene["view_dir"] = None if pf is None else pf.view_dir
-    offs = _part_offsets(pf, [_box(V) for _, V, _ in meshes], lay, [name for name, _, _ in meshes])
+    offs = _part_offsets(pf, [_box(V) for _, V, _ in meshes], lay)
     colors = {
         NAME_SOURCE: SOURCE_COLOR,
         NAME_TARGET: TARGET_COLOR,
@@ -970,7 +969,7 @@ def show_matches(
     Vs, Vt = _shown(pf, NAME_SOURCE, V_src), _shown(pf, NAME_TARGET, V_tgt)
     lay = _side_axes(V_tgt)[1] if pf is None else pf.layout_axis
     _scene["view_dir"] = None if pf is None else pf.view_dir
-    offs = _part_offsets(pf, [_box(Vs), _box(Vt)], lay, [NAME_SOURCE, NAME_TARGET])
+    offs = _part_offsets(pf, [_box(Vs), _box(Vt)], lay)
     for (name, V, F, col, cnt), o in zip(
         (
             (NAME_SOURCE, Vs, F_src, mc.source, mc.count_source),
