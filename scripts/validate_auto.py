@@ -12,6 +12,8 @@ correspond; the hand-placed ones only judge the result:
   correspondence from the 107 hand markers (Golevka/horse_camel.cons) puts its source vertex,
   ÷ the camel's diagonal, set against the pair's confidence;
 * horse rest pose → each camel-NN: the proposal when the target is in another pose;
+* shapes that share no layout (the face and the camel, the horse and the head, each way round): the
+  proposal must refuse them;
 * face → head (a partial mask onto a full head: the face is taken as a part of the head), with and
   without the axis hints up = +y, forward = +z (both meshes are Y-up and face +z); the alignment
   against the similarity of the 40 hand markers (guyafeng/face_head_40.txt), and each proposed pair's
@@ -160,7 +162,27 @@ def face_head(d: Path) -> list[dict]:
     return rows
 
 
-def _report(hc: dict, fh: list[dict], variants: dict) -> str:
+def unrelated(d: Path) -> list[dict]:
+    """Shapes that share no layout, each way round: the proposal must refuse them."""
+    from deftransfer import datasets
+
+    face = read_mesh(d / "sumner-face-poses-rescaled" / "face-reference.obj")
+    head = read_mesh(d / "sumner-head-poses" / "head-reference.obj")
+    h, c = datasets.load_horse(), datasets.load_camel()
+    horse, camel = (h.V, h.F), (c.V, c.F)
+    rows = []
+    for label, a, b in (
+        ("face → camel", face, camel),
+        ("camel → face", camel, face),
+        ("horse → head", horse, head),
+        ("head → horse", head, horse),
+    ):
+        p = propose_markers(*a, *b)
+        rows.append({"pair": label, "reliable": p.reliable, "part": p.part, "reason": p.reason})
+    return rows
+
+
+def _report(hc: dict, fh: list[dict], variants: dict, un: list[dict]) -> str:
     lines = [
         "# Automatic markers on the paper's data (scripts/validate_auto.py)",
         "",
@@ -189,6 +211,14 @@ def _report(hc: dict, fh: list[dict], variants: dict) -> str:
             f"{r['hand_markers_rms_under_alignment']:.4f} | {r['n_markers']} | "
             f"{r.get('distance_to_hand_median', float('nan')):.4f} | {r['reason']} |"
         )
+    lines += [
+        "",
+        "## shapes that share no layout (must be refused)",
+        "",
+        "| pair | reliable | reason |",
+        "|---|---|---|",
+    ]
+    lines += [f"| {r['pair']} | {r['reliable']} | {r['reason']} |" for r in un]
     lines += [
         "",
         "## horse rest pose → camel-NN (the target in another pose)",
@@ -226,13 +256,15 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         hc, fh = horse_camel(args.data_dir, repeats=args.repeats), face_head(args.data_dir)
+        un = unrelated(args.data_dir)
         variants = {k: horse_camel(args.data_dir, f) for k, f in VARIANTS.items()} if args.variants else {}
     except DeftransferError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    text = _report(hc, fh, variants)
+    text = _report(hc, fh, variants, un)
     print(text)
-    write_report(args.out, "validate_auto", text, {"horse_camel": hc, "face_head": fh, "variants": variants})
+    doc = {"horse_camel": hc, "face_head": fh, "unrelated": un, "variants": variants}
+    write_report(args.out, "validate_auto", text, doc)
     return 0
 
 

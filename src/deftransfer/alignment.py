@@ -424,9 +424,10 @@ def _part(V: np.ndarray, F: np.ndarray) -> _Part:
     ext = _extent(V, F)
     n = _smoothed_normals(V, N, w, np.array([i_c]), [_NORMAL_RADIUS * ext])[0][0]
     frame = _tangent_frames(n[None], E[:, 0], E[:, 1])[0]
-    inner = _interior(V, F, _RIM * ext)
-    if inner.size < 0.25 * len(V):  # a narrow part: keep its rim rather than lose most of it
-        inner = np.arange(len(V))
+    used = np.unique(F)
+    inner = np.intersect1d(_interior(V, F, _RIM * ext), used)
+    if inner.size < 0.25 * used.size:  # a narrow part: keep its rim rather than lose most of it
+        inner = used
     P = V[inner[_farthest_points(V[inner], _FINE_POINTS)]] - c
     dense = V[inner[_farthest_points(V[inner], _DENSE_POINTS)]]
     return _Part(
