@@ -12,6 +12,11 @@ moving-part error as in ``validate_faces.py``):
 * ``moved``: rotated (a fixed random rotation), scaled by 3.7 and translated; the triangle pairs refer
   to the same triangles, so the face's own expressions are transferred through them;
 * ``reversed``: every triangle's orientation reversed (normals pointing the other way);
+* ``laughing``: the proposal and the correspondence on the face's own laugh (face-05, mouth wide
+  open) instead of its rest shape; the triangle pairs refer to the same triangles, so the four
+  expressions are transferred from the rest shape through them (no hand-marker baseline here: the
+  correspondence from the 40 markers on the laughing face ran out of memory, above 18 GB, in its
+  triangle matching);
 * ``decimated``: quadric edge collapse to about half the triangles
   (:func:`deftransfer.preprocess.remesh`, ``method="decimate"``), and ``remeshed``: isotropic
   remeshing at 0.8 % of the diagonal (a new, coarser triangulation); the expressions are carried onto
@@ -45,7 +50,16 @@ from deftransfer.landmarks import correspond_auto
 from deftransfer.transfer import DeformationTransfer
 from validate_faces import load
 
-VARIANTS = ("as given", "moved", "reversed", "decimated", "remeshed", "cropped tight", "cropped on one side")
+VARIANTS = (
+    "as given",
+    "moved",
+    "reversed",
+    "laughing",
+    "decimated",
+    "remeshed",
+    "cropped tight",
+    "cropped on one side",
+)
 
 
 def _rotation(seed: int) -> np.ndarray:
@@ -88,6 +102,8 @@ def variant(name: str, V, F, X):
     if name == "reversed":
         Fr = F[:, [0, 2, 1]]
         return V, Fr, V, X
+    if name == "laughing":  # another shape of the face: its laugh (mouth open), same triangles
+        return X[-1], F, V, X
     if name in ("decimated", "remeshed"):
         from deftransfer.preprocess import remesh
 
@@ -135,8 +151,8 @@ def run(d: Path, names) -> list[dict]:
         Vc, Fc, Vx, Xx = variant(name, V_s, F_s, X)
         t = time.perf_counter()
         row = {"variant": name, "vertices": int(len(Vc)), "triangles": int(len(Fc))}
-        hand = _hand_baseline(V_s, Vc, Fc, Vx, Xx, V_t, F_t, M, G, name)
-        row.update(hand)
+        if name != "laughing":  # see the module's docstring
+            row.update(_hand_baseline(V_s, Vc, Fc, Vx, Xx, V_t, F_t, M, G, name))
         try:
             auto = correspond_auto(Vc, Fc, V_t, F_t)
         except DeftransferError as exc:
@@ -171,7 +187,9 @@ def run(d: Path, names) -> list[dict]:
 
 
 def _row(r: dict) -> str:
-    hand = f"{r['hand_mean_rms']:.4f} / {r['hand_mean_max']:.4f} / {r['hand_mean_moving']:.3f}"
+    hand = "not run"
+    if "hand_mean_rms" in r:
+        hand = f"{r['hand_mean_rms']:.4f} / {r['hand_mean_max']:.4f} / {r['hand_mean_moving']:.3f}"
     if "mean_rms" not in r:
         return f"| {r['variant']} | {r['vertices']} / {r['triangles']} | refused: {r['reason']} | | | | | | | {hand} |"
     return (
