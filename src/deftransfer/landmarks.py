@@ -1,19 +1,22 @@
 """Markers without a marker file: a global alignment, feature points, and their matching.
 
-Three steps, each a function of its own:
+Two whole shapes, in three steps, each a function of its own:
 
-1. :func:`align_meshes` finds the similarity that maps the source onto the target from the meshes
-   alone: the principal axes of both surfaces give 24 candidate rotations (every proper signed
-   permutation of the axes), each is refined by a symmetric similarity ICP, and the best fit wins.
-   How much better it is than the best *different* rotation is the alignment's ambiguity.
+1. :func:`~deftransfer.alignment.align_meshes` finds the similarity that maps the source onto the
+   target from the meshes alone (principal axes, symmetric similarity ICP; :mod:`deftransfer.alignment`).
 2. :func:`feature_points` finds the extremities of one mesh (tips of limbs, ears, nose, tail): the
    local maxima of the average geodesic distance.
 3. :func:`propose_markers` matches the two meshes' extremities under the alignment
    (:func:`match_features`: mutual nearest, agreement of the average geodesic distance, consistency
-   of the geodesic distances between the matched pairs), adds the midpoints of the shortest paths
-   between matched extremities (checked the same way, and by their normals), and gives each pair a
-   confidence in [0, 1] and the proposal a verdict; :func:`correspond_auto` runs the paper's
-   correspondence with the proposals as soft markers.
+   of the geodesic distances between the matched pairs), adds points along the shortest paths
+   between neighbouring matched extremities (checked the same way against the extremities around
+   them, and by their normals), and gives each pair a confidence in [0, 1] and the proposal a verdict.
+
+When that fails and one mesh has a rim, it may be a part of the other (a face mask on a full head):
+:func:`~deftransfer.alignment.align_partial` places it, :func:`surface_landmarks` finds where it is
+distinctive (bumps and pits of its surface at a scale, :func:`surface_heights`), and those places
+and the ends of its holes are paired with the whole; the proposal names the part.
+:func:`correspond_auto` runs the paper's correspondence with the proposals as soft markers.
 
 Measurements and failure modes: ``docs/landmarks.md``.
 
@@ -72,14 +75,21 @@ __all__ = [
     "MAX_AMBIGUITY",
     "MIN_MARKERS",
     "MAX_RESIDUAL",
+    "MAX_PART_RESIDUAL",
+    "MAX_PART_COVERAGE",
+    "MIN_LANDMARK_SHARE",
     "MIN_PAIR_CONFIDENCE",
     "Alignment",
+    "PartialAlignment",
     "FeaturePoints",
+    "SurfaceLandmarks",
     "MarkerProposal",
     "AutoCorrespondence",
     "align_meshes",
     "feature_points",
     "match_features",
+    "surface_heights",
+    "surface_landmarks",
     "propose_markers",
     "correspond_auto",
 ]
@@ -525,7 +535,7 @@ def propose_markers(
     V_tgt, F_tgt : (n_t, 3) float64, (m_t, 3) int64
         Target rest mesh.
     up, forward : (3,) array_like, optional
-        Axis hints for :func:`align_meshes`.
+        Axis hints for :func:`align_meshes` and :func:`~deftransfer.alignment.align_part`.
     fractions : tuple of float
         Where along the shortest path between two matched extremities further pairs are placed.
     neighbours : int, optional
@@ -539,15 +549,24 @@ def propose_markers(
     MarkerProposal
         ``reliable`` is False, with a one-line ``reason``, when the alignment residual exceeds
         :data:`MAX_RESIDUAL`, its ambiguity exceeds :data:`MAX_AMBIGUITY`, fewer than 3 extremities or
-        :data:`MIN_MARKERS` pairs are matched, or the median confidence is below :data:`MIN_CONFIDENCE`.
+        :data:`MIN_MARKERS` pairs are matched, or the median confidence is below
+        :data:`MIN_CONFIDENCE`, and no mesh is a part of the other. ``part`` names the mesh taken as
+        a part of the other, if one was.
 
     Notes
     -----
     :func:`align_meshes` aligns the meshes, :func:`feature_points` finds each one's extremities and
-    :func:`match_features` pairs them. Between every two matched extremities the vertices at the
+    :func:`match_features` pairs them. Between neighbouring matched extremities the vertices at the
     given fractions of the shortest path on each mesh make further candidates (a knee between hoof
-    and hoof, the chest between the front legs), scored by their distance under the similarity of
-    the matched extremities and by the agreement of their geodesic distances to them.
+    and hoof, the chest between the front legs), scored against the extremities around the path by
+    their distance under the similarity fitted to those and by the agreement of their geodesic
+    distances to them. If that proposal is unreliable and either mesh
+    :func:`~deftransfer.alignment.could_be_part`, :func:`~deftransfer.alignment.align_partial`
+    places one on the other; when a part fits (residual at most :data:`MAX_PART_RESIDUAL` of its size,
+    unambiguous, covering less than :data:`MAX_PART_COVERAGE` of the whole), its
+    :func:`surface_landmarks` and the ends of its holes are paired with the whole instead
+    (:func:`_partial_markers`), and refused if fewer than :data:`MIN_LANDMARK_SHARE` of its landmarks
+    find a partner.
     """
     t0 = time.perf_counter()
     V_src, F_src = as_mesh(V_src, F_src, "source")
