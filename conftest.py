@@ -24,4 +24,5 @@ try:
 except ImportError as exc:
     BPY_ERROR = f"bpy (Blender as a Python module) cannot be imported: {exc}; pip install -e '.[blender]'"
 
-collect_ignore = [*BPY_MODULES, "tests/_blender.py"] if BPY_ERROR else []
+# tests/_blender_install.py is a script that tests/test_blender_package.py runs in a Blender of its own.
+collect_ignore = ["tests/_blender_install.py", *([*BPY_MODULES, "tests/_blender.py"] if BPY_ERROR else [])]

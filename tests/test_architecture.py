@@ -1,4 +1,4 @@
-"""The package's rooms and the one-way flow between them (docs/architecture.md), checked on the source.
+"""The package's rooms and the one-way flow between them (maintainers/architecture.md), checked on the source.
 
 The stages work on arrays and import neither the files layer nor the workflows; only the workflow
 layer (``workflows``, ``batch``) and the command line join them; no room reaches into another's

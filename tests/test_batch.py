@@ -19,9 +19,9 @@ import pytest
 from _batchjobs import clear_worker_cache, wait_for_group_exit, write_jobs
 from _meshes import bend, icosphere
 from deftransfer import batch as db
+from deftransfer.batch import cluster as dbc
 from deftransfer.batch import jobs as dbj
 from deftransfer.batch import plan as dbp
-from deftransfer.batch import run as dbr
 from deftransfer.batch import work as dbw
 from deftransfer.cli import main
 from deftransfer.geometry import bounding_box_diagonal
@@ -391,11 +391,11 @@ def test_the_cost_model_runs_a_small_library_serially_and_a_large_one_on_a_clust
     bad = write_jobs(jobs, [GOOD])
     planned = db.read_jobs(bad, tmp_path / "out")
     chunks, _ = db.plan_chunks(planned, 64)
-    n, why = dbr.choose_workers(chunks, cpus=2)
+    n, why = dbc.choose_workers(chunks, cpus=2)
     assert n == 0 and "serially" in why
-    assert dbr.choose_workers(chunks, cpus=1)[0] == 0
-    monkeypatch.setattr(dbr, "POSE_BYTE_S", 1.0)  # as if every byte took a second: the cluster pays off
-    n, why = dbr.choose_workers(chunks, cpus=2)
+    assert dbc.choose_workers(chunks, cpus=1)[0] == 0
+    monkeypatch.setattr(dbc, "POSE_BYTE_S", 1.0)  # as if every byte took a second: the cluster pays off
+    n, why = dbc.choose_workers(chunks, cpus=2)
     assert n == 2 and "cluster of 2" in why
 
 
@@ -458,7 +458,7 @@ def test_a_peer_that_is_no_scheduler_is_refused_within_the_timeout(
     tmp_path, capsys, monkeypatch, behaviour, match
 ):
     pytest.importorskip("distributed")
-    monkeypatch.setattr(dbr, "CONNECT_TIMEOUT_S", 2.0)
+    monkeypatch.setattr(dbc, "CONNECT_TIMEOUT_S", 2.0)
     address, stop = _peer(behaviour)
     jobs = make_library(tmp_path, n_clips=1, n_frames=1)
     t = time.monotonic()

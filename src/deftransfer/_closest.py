@@ -237,7 +237,7 @@ class HintedTree:
         self._shared(
             k,
             lambda *blocks: self._k.closest_valid(
-                self._tree, fn, ptr, ind, hint, P, N, k0, k1, _RING_CAP, I, C, face, valid, *blocks
+                self._tree, (fn, ptr, ind), (P, N, hint), (k0, k1, _RING_CAP), (I, C, face, valid), *blocks
             ),
         )
         return C, face, valid, I

@@ -542,16 +542,17 @@ def _bvh_closest(lib, tree: ClosestPointTree, P, hint, d2, face, C, first=0, ste
 
 
 def _closest_valid(
-    lib, tree: ClosestPointTree, fn, inc_ptr, inc_idx, hint, P, N, k0, k1, cap, I, C, face, valid,
-    first=0, step=1, block=256,
-) -> None:  # fmt: skip
-    """:func:`correspondence.closest_valid_points` for the points P (k, 3) with unit normals N of the
-    blocks ``first, first + step, …``: the closest face I and point C of the tree's mesh (the search
-    started from ``hint`` (k,) int64 if given, −1: none); where the face's unit normal ``fn`` (m, 3)
-    fails ``fn · n > 0``, the closest passing face among the ``cap`` faces around each corner of the
-    closest one (the vertex-face incidence ``inc_ptr``, ``inc_idx``, int64 CSR) and the ``k0``
-    nearest by centroid, then among the ``k1`` nearest (none if ``k1 ≤ k0``). face (k,) int64: the
-    valid face or −1; valid (k,) bool; C the valid point where there is one."""
+    lib, tree: ClosestPointTree, target, query, stages, out, first=0, step=1, block=256
+) -> None:
+    """:func:`correspondence.closest_valid_points` for the points of ``query = (P, N, hint)``, P (k, 3)
+    with unit normals N, of the blocks ``first, first + step, …``: the closest face I and point C of
+    the tree's mesh (the search started from ``hint`` (k,) int64 if given, −1: none); where the face's
+    unit normal fails ``fn · n > 0`` (``target = (fn, inc_ptr, inc_idx)``: the face normals (m, 3) and
+    the vertex-face incidence, int64 CSR), the closest passing face among the ``cap`` faces around each
+    corner of the closest one and the ``k0`` nearest by centroid, then among the ``k1`` nearest (none
+    if ``k1 ≤ k0``; ``stages = (k0, k1, cap)``). ``out = (I, C, face, valid)``: face (k,) int64 the valid
+    face or −1, valid (k,) bool, C the valid point where there is one."""
+    (fn, inc_ptr, inc_idx), (P, N, hint), (k0, k1, cap), (I, C, face, valid) = target, query, stages, out
     k, m = P.shape[0], tree.F.shape[0]
     if P.shape != (k, 3) or N.shape != (k, 3) or C.shape != (k, 3):
         raise ValueError("closest_valid: shapes do not agree")

@@ -1,19 +1,22 @@
 """Markers without a marker file: a global alignment, feature points, and their matching.
 
-Three steps, each a function of its own:
+Two whole shapes, in three steps, each a function of its own:
 
-1. :func:`align_meshes` finds the similarity that maps the source onto the target from the meshes
-   alone: the principal axes of both surfaces give 24 candidate rotations (every proper signed
-   permutation of the axes), each is refined by a symmetric similarity ICP, and the best fit wins.
-   How much better it is than the best *different* rotation is the alignment's ambiguity.
+1. :func:`~deftransfer.alignment.align_meshes` finds the similarity that maps the source onto the
+   target from the meshes alone (principal axes, symmetric similarity ICP; :mod:`deftransfer.alignment`).
 2. :func:`feature_points` finds the extremities of one mesh (tips of limbs, ears, nose, tail): the
    local maxima of the average geodesic distance.
 3. :func:`propose_markers` matches the two meshes' extremities under the alignment
    (:func:`match_features`: mutual nearest, agreement of the average geodesic distance, consistency
-   of the geodesic distances between the matched pairs), adds the midpoints of the shortest paths
-   between matched extremities (checked the same way, and by their normals), and gives each pair a
-   confidence in [0, 1] and the proposal a verdict; :func:`correspond_auto` runs the paper's
-   correspondence with the proposals as soft markers.
+   of the geodesic distances between the matched pairs), adds points along the shortest paths
+   between neighbouring matched extremities (checked the same way against the extremities around
+   them, and by their normals), and gives each pair a confidence in [0, 1] and the proposal a verdict.
+
+When that fails and one mesh has a rim, it may be a part of the other (a face mask on a full head):
+:func:`~deftransfer.alignment.align_partial` places it, :func:`surface_landmarks` finds where it is
+distinctive (bumps and pits of its surface at a scale, :func:`surface_heights`), and those places
+and the ends of its holes are paired with the whole; the proposal names the part.
+:func:`correspond_auto` runs the paper's correspondence with the proposals as soft markers.
 
 Measurements and failure modes: ``docs/landmarks.md``.
 
@@ -40,7 +43,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -49,10 +52,20 @@ from scipy.spatial import cKDTree
 
 from . import geometry as geo
 from ._checks import InputError, as_mesh
+from .alignment import (
+    Alignment,
+    PartialAlignment,
+    align_meshes,
+    align_partial,
+    could_be_part,
+    extent,
+    inverse,
+    vertex_areas,
+    vertex_normals,
+)
 from .correspondence import (
     CorrespondenceParams,
     CorrespondenceResult,
-    Similarity,
     compute_correspondence,
     fit_similarity,
 )
@@ -62,14 +75,21 @@ __all__ = [
     "MAX_AMBIGUITY",
     "MIN_MARKERS",
     "MAX_RESIDUAL",
+    "MAX_PART_RESIDUAL",
+    "MAX_PART_COVERAGE",
+    "MIN_LANDMARK_SHARE",
     "MIN_PAIR_CONFIDENCE",
     "Alignment",
+    "PartialAlignment",
     "FeaturePoints",
+    "SurfaceLandmarks",
     "MarkerProposal",
     "AutoCorrespondence",
     "align_meshes",
     "feature_points",
     "match_features",
+    "surface_heights",
+    "surface_landmarks",
     "propose_markers",
     "correspond_auto",
 ]
@@ -84,6 +104,17 @@ MAX_RESIDUAL = 0.05
 #: ... and if at least this many pairs were proposed (a similarity needs 3 points; a few more to spare).
 MIN_MARKERS = 5
 
+#: A part fits a whole only if its trimmed residual is at most this share of its own size (a scan of
+#: the same kind of surface lies within 1 % of it; :class:`~deftransfer.alignment.PartialAlignment`).
+MAX_PART_RESIDUAL = 0.01
+
+#: A mesh is taken as a part of the other only if it covers less than this share of the other's area
+#: (else the two are whole shapes, whatever their fit).
+MAX_PART_COVERAGE = 0.9
+#: ... and if at least this share of the part's landmarks find a partner on the whole: a part that lies on
+#: the whole has most of its distinctive places there too.
+MIN_LANDMARK_SHARE = 0.5
+
 #: Pairs below this confidence are not proposed.
 MIN_PAIR_CONFIDENCE = 0.3
 #: Largest distance (÷ the target's extent) of two matched extremities under the alignment.
@@ -92,35 +123,11 @@ _TIP_MAX_DIST = 0.15
 _SIGMA_DIST, _SIGMA_GEO, _SIGMA_AGD = 0.1, 0.25, 0.25
 #: ... and of the normals' disagreement ``1 − cos`` (0.5: normals 60° apart).
 _SIGMA_NORMAL = 0.5
-#: Points sampled on each surface for the alignment's ICP.
-_ICP_SAMPLES = 800
-#: Two candidate rotations differing by less than this angle (degrees) count as the same alignment.
-_SAME_ROTATION_DEG = 30.0
-
-
-@dataclass(frozen=True)
-class Alignment:
-    """A similarity mapping the source onto the target, found without markers.
-
-    Attributes
-    ----------
-    similarity : Similarity
-        ``x ↦ s R x + t`` from source coordinates into the target's.
-    residual : float
-        Symmetric RMS closest-point distance of the aligned samples ÷ the target's extent (the diagonal
-        of its bounding box in its principal frame, which does not depend on its orientation).
-    ambiguity : float
-        ``residual`` ÷ the residual of the best candidate whose rotation differs by more than 30°
-        (in (0, 1]; near 1 means another orientation fits about as well). 0 if there is none.
-    residuals : (c,) float64
-        The residuals of the distinct candidates refined (at most 4, rotations more than 30° apart),
-        best first; ``residuals[0] == residual``.
-    """
-
-    similarity: Similarity
-    residual: float
-    ambiguity: float
-    residuals: np.ndarray
+#: Radii of the surface heights (÷ the part's extent); the middle one is the landmarks' scale.
+_HEIGHT_RADII = (0.03, 0.05, 0.08)
+#: Scales of a surface landmark's confidence: its distance to its partner (÷ the part's size) and the
+#: RMS difference of the two heights.
+_SIGMA_PART_DIST, _SIGMA_HEIGHT = 0.05, 0.1
 
 
 @dataclass(frozen=True)
@@ -143,6 +150,22 @@ class FeaturePoints:
 
 
 @dataclass(frozen=True)
+class SurfaceLandmarks:
+    """Distinctive places of a surface: the strongest bumps and pits at a scale.
+
+    Attributes
+    ----------
+    vertices : (k,) int64
+        By decreasing ``|heights[:, 1]|`` (surface landmarks), then the holes' ends.
+    heights : (k, r) float64
+        :func:`surface_heights` at the radii of :data:`_HEIGHT_RADII` (NaN at a hole's end).
+    """
+
+    vertices: np.ndarray
+    heights: np.ndarray
+
+
+@dataclass(frozen=True)
 class MarkerProposal:
     """Proposed marker pairs between a source and a target mesh.
 
@@ -159,19 +182,35 @@ class MarkerProposal:
         :data:`MAX_AMBIGUITY`).
     reason : str
         One line saying why not when ``reliable`` is False; empty otherwise.
-    source_features, target_features : FeaturePoints
-        The candidates on each mesh.
+    source_features, target_features : FeaturePoints or SurfaceLandmarks
+        The candidates on each mesh: extremities of whole shapes, or the landmarks of a part and their
+        partners on the whole.
     time_s : float
+    part : {None, "source", "target"}
+        Which mesh was taken as a part of the other (then ``alignment`` is a
+        :class:`~deftransfer.alignment.PartialAlignment`); None for two whole shapes.
     """
 
     markers: np.ndarray
     confidence: np.ndarray
-    alignment: Alignment
+    alignment: Alignment | PartialAlignment
     reliable: bool
     reason: str
-    source_features: FeaturePoints
-    target_features: FeaturePoints
+    source_features: FeaturePoints | SurfaceLandmarks
+    target_features: FeaturePoints | SurfaceLandmarks
     time_s: float = 0.0
+    part: str | None = None
+
+    def describe(self) -> list[str]:
+        """Lines for a log: which mesh was taken as a part of the other and how much of it it covers."""
+        if self.part is None:
+            return []
+        other = "target" if self.part == "source" else "source"
+        return [
+            f"the {self.part} was taken as a part of the {other}: it covers "
+            f"{100 * self.alignment.coverage_whole:.0f}% of the {other}'s area, fits it with a residual "
+            f"of {self.alignment.residual:.4f} of its size"
+        ]
 
     def stats(self) -> dict:
         """A JSON-ready summary (no per-vertex arrays)."""
@@ -189,6 +228,8 @@ class MarkerProposal:
                 int(len(self.source_features.vertices)),
                 int(len(self.target_features.vertices)),
             ],
+            "part": self.part,
+            "part_covers": None if self.part is None else self.alignment.coverage_whole,
             "time_s": self.time_s,
         }
 
@@ -204,170 +245,6 @@ class AutoCorrespondence:
     def pairs(self) -> np.ndarray:
         """(k, 2) int64 triangle pairs (source face, target face)."""
         return self.result.pairs
-
-
-def _vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Lumped (barycentric) vertex areas (n,): a third of the incident triangles' areas."""
-    a = 0.5 * geo.double_areas(V, F)
-    return np.bincount(F.ravel(), weights=np.repeat(a / 3.0, 3), minlength=V.shape[0])
-
-
-def _principal_frame(V: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Area-weighted centroid (3,) and principal axes (3, 3), columns by decreasing variance."""
-    mu = w @ V / w.sum()
-    X = V - mu
-    C = (X * w[:, None]).T @ X / w.sum()
-    evals, E = np.linalg.eigh(C)
-    return mu, E[:, ::-1]
-
-
-def _extent(V: np.ndarray, F: np.ndarray) -> float:
-    """Diagonal of the mesh's bounding box in its principal frame: the usual bounding-box diagonal,
-    but independent of the mesh's orientation (the unit of every distance in this module)."""
-    mu, E = _principal_frame(V, _vertex_areas(V, F))
-    X = (V - mu) @ E
-    return float(np.linalg.norm(X.max(axis=0) - X.min(axis=0)))
-
-
-def _signed_permutations() -> list[np.ndarray]:
-    """All 48 signed permutation matrices of 3 axes."""
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            P = np.zeros((3, 3))
-            P[np.arange(3), perm] = signs
-            out.append(P)
-    return out
-
-
-def _farthest_points(V: np.ndarray, k: int, pool: int = 4000) -> np.ndarray:
-    """k vertex indices by Euclidean farthest-point sampling, from the vertex nearest the centroid.
-
-    The sampling runs over at most ``pool`` vertices picked by index stride, so it depends on the
-    vertex order and the shape only (not on a rotation, translation, scale or the face order).
-    """
-    cand = np.unique(np.linspace(0, V.shape[0] - 1, min(pool, V.shape[0])).astype(np.int64))
-    X = V[cand]
-    k = min(k, X.shape[0])
-    idx = np.empty(k, np.int64)
-    idx[0] = int(np.argmin(np.einsum("ij,ij->i", X - X.mean(axis=0), X - X.mean(axis=0))))
-    d = np.einsum("ij,ij->i", X - X[idx[0]], X - X[idx[0]])
-    for i in range(1, k):
-        idx[i] = int(np.argmax(d))
-        D = X - X[idx[i]]
-        np.minimum(d, np.einsum("ij,ij->i", D, D), out=d)
-    return cand[idx]
-
-
-def _icp(
-    P: np.ndarray, Q: np.ndarray, tree_P, tree_Q, sim: Similarity, iters: int
-) -> tuple[Similarity, float]:
-    """Symmetric point-to-point similarity ICP of samples P (source) onto Q (target).
-
-    Returns the refined similarity and the RMS of both closest-point distance sets (target units).
-    """
-    for _ in range(iters):
-        _, j = tree_Q.query(sim.apply(P))
-        _, i = tree_P.query((Q - sim.t) @ sim.R / sim.s)
-        sim = fit_similarity(np.r_[P, P[i]], np.r_[Q[j], Q])
-    d1, _ = tree_Q.query(sim.apply(P))
-    d2, _ = tree_P.query((Q - sim.t) @ sim.R / sim.s)
-    return sim, float(np.sqrt(0.5 * (np.mean(d1**2) + np.mean(sim.s**2 * d2**2))))
-
-
-def _rotations(E_s: np.ndarray, E_t: np.ndarray) -> list[np.ndarray]:
-    """The 24 proper rotations ``E_t P E_sᵀ`` mapping the source's principal axes onto the target's."""
-    Rs = [E_t @ P @ E_s.T for P in _signed_permutations()]
-    return [R for R in Rs if np.linalg.det(R) > 0]
-
-
-def _candidates(P, Q, starts: list[Similarity], iters: int, coarse: int = 300, keep: int = 4):
-    """ICP from every start on the first ``coarse`` samples (10 iterations); then the ``keep`` best
-    distinct results (rotations more than 30° apart) again on all samples (``iters`` iterations).
-
-    Returns the refined similarities and their residuals (target units), best first.
-    """
-    Pc, Qc = P[:coarse], Q[:coarse]
-    tPc, tQc = cKDTree(Pc), cKDTree(Qc)
-    out = sorted((_icp(Pc, Qc, tPc, tQc, s, 10) for s in starts), key=lambda o: o[1])
-    reps: list[Similarity] = []
-    for sim, _ in out:
-        if all(_rotation_angle_deg(sim.R, r.R) > _SAME_ROTATION_DEG for r in reps):
-            reps.append(sim)
-    tP, tQ = cKDTree(P), cKDTree(Q)
-    fine = sorted((_icp(P, Q, tP, tQ, s, iters) for s in reps[:keep]), key=lambda o: o[1])
-    return [o[0] for o in fine], np.array([o[1] for o in fine])
-
-
-def _rotation_angle_deg(R1: np.ndarray, R2: np.ndarray) -> float:
-    """Angle of the rotation ``R1ᵀ R2`` in degrees."""
-    c = np.clip(0.5 * (np.trace(R1.T @ R2) - 1.0), -1.0, 1.0)
-    return float(np.degrees(np.arccos(c)))
-
-
-def _hint_ok(R: np.ndarray, hints: list[np.ndarray]) -> bool:
-    """Whether R keeps each hinted axis within 45° of itself (the axis shared by both meshes)."""
-    return all(float(h @ R @ h) > np.cos(np.pi / 4) for h in hints)
-
-
-def _unit_hint(h, name: str) -> np.ndarray:
-    """A hint axis as a unit (3,) vector, or raise InputError naming it."""
-    a = np.asarray(h, dtype=np.float64).reshape(-1)
-    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) == 0:
-        raise InputError(f"{name} should be a non-zero 3-vector, got {h!r}")
-    return a / np.linalg.norm(a)
-
-
-def align_meshes(
-    V_src, F_src, V_tgt, F_tgt, *, up=None, forward=None, samples: int = _ICP_SAMPLES, iters: int = 30
-) -> Alignment:
-    """Similarity mapping the source onto the target from the two meshes alone.
-
-    Parameters
-    ----------
-    V_src, F_src : (n_s, 3) float64, (m_s, 3) int64
-    V_tgt, F_tgt : (n_t, 3) float64, (m_t, 3) int64
-    up, forward : (3,) array_like, optional
-        An axis that points the same way in both meshes' coordinates (e.g. ``(0, 1, 0)`` for two Y-up
-        characters). Candidates that turn it by more than 45° are discarded; use it where a symmetry
-        of the shapes leaves the orientation ambiguous.
-    samples : int
-        Points sampled on each surface (Euclidean farthest-point sampling) for the ICP.
-    iters : int
-        ICP iterations per candidate.
-
-    Returns
-    -------
-    Alignment
-
-    Notes
-    -----
-    With area-weighted centroids ``μ``, principal axes ``E`` (columns by decreasing variance) and
-    areas ``A``, each candidate starts from ``R₀ = E_t P E_sᵀ``, ``s₀ = √(A_t / A_s)``,
-    ``t₀ = μ_t − s₀ R₀ μ_s`` for the 24 signed permutations ``P`` with ``det R₀ = +1``. Each is refined
-    by ICP whose every step fits ``fit_similarity`` to the closest points both ways, and scored by
-    the symmetric RMS closest-point distance of the samples.
-    """
-    V_src, F_src = as_mesh(V_src, F_src, "source")
-    V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
-    hints = [_unit_hint(h, n) for h, n in ((up, "up"), (forward, "forward")) if h is not None]
-    w_s, w_t = _vertex_areas(V_src, F_src), _vertex_areas(V_tgt, F_tgt)
-    mu_s, E_s = _principal_frame(V_src, w_s)
-    mu_t, E_t = _principal_frame(V_tgt, w_t)
-    s0 = float(np.sqrt(w_t.sum() / w_s.sum()))
-    P = V_src[_farthest_points(V_src, samples)]
-    Q = V_tgt[_farthest_points(V_tgt, samples)]
-    starts = [Similarity(R=R, s=s0, t=mu_t - s0 * R @ mu_s) for R in _rotations(E_s, E_t)]
-    if hints:  # the axes the meshes share: their own frames, unrotated, are one more start
-        starts = [s for s in starts if _hint_ok(s.R, hints)]
-        starts.append(Similarity(R=np.eye(3), s=s0, t=mu_t - s0 * mu_s))
-    sims, res = _candidates(P, Q, starts, iters)
-    ok = [i for i, s in enumerate(sims) if _hint_ok(s.R, hints)]
-    if not ok:
-        raise InputError("no candidate alignment keeps the given up/forward axes within 45°")
-    sims, res = [sims[i] for i in ok], res[ok] / _extent(V_tgt, F_tgt)
-    amb = float(res[0] / res[1]) if len(res) > 1 and res[1] > 0 else 0.0
-    return Alignment(similarity=sims[0], residual=float(res[0]), ambiguity=amb, residuals=res)
 
 
 def _edge_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
@@ -420,7 +297,7 @@ def feature_points(V, F, *, samples: int = 24, radius: float = 0.1, min_agd: flo
     V, F = as_mesh(V, F, "mesh")
     G = _edge_graph(V, F)
     unit = float(np.sqrt(0.5 * geo.double_areas(V, F).sum()))
-    w = _vertex_areas(V, F)
+    w = vertex_areas(V, F)
     start = int(np.argmin(np.linalg.norm(V - w @ V / w.sum(), axis=1)))
     _, D = _geodesic_samples(G, start, samples)
     finite = np.all(np.isfinite(D), axis=0)
@@ -493,16 +370,6 @@ def _confidence(dist, geo_disc, agd_disc=0.0, normal_disc=0.0) -> np.ndarray:
     return np.exp(-(z + (np.asarray(agd_disc) / _SIGMA_AGD) ** 2))
 
 
-def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (n, 3); zero where undefined."""
-    N = geo.cross_rows(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    out = np.stack(
-        [np.bincount(F.ravel(), weights=np.repeat(N[:, k], 3), minlength=len(V)) for k in range(3)], 1
-    )
-    norm = np.linalg.norm(out, axis=1, keepdims=True)
-    return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
-
-
 def match_features(fs: FeaturePoints, ft: FeaturePoints, X: np.ndarray, Y: np.ndarray, diag: float):
     """Match two meshes' extremities: mutual nearest under an alignment, scored by three checks.
 
@@ -550,14 +417,30 @@ def match_features(fs: FeaturePoints, ft: FeaturePoints, X: np.ndarray, Y: np.nd
     return i.astype(np.int64), j.astype(np.int64), _confidence(D[i, j], geo_disc, agd_disc)
 
 
-def _path_markers(V_src, F_src, V_tgt, F_tgt, tips: np.ndarray, tip_agd: np.ndarray, fractions, diag):
+def _nearest_tips(D: np.ndarray, k: int | None) -> np.ndarray:
+    """(K, K) bool: whether tip b is among the k geodesically nearest other tips of a, or a of b
+    (``D`` the distances between the tips); every pair when k is None."""
+    K = len(D)
+    if k is None or k >= K - 1:
+        return ~np.eye(K, dtype=bool)
+    order = np.argsort(D + np.diag(np.full(K, np.inf)), axis=1, kind="stable")[:, :k]
+    near = np.zeros((K, K), bool)
+    near[np.repeat(np.arange(K), k), order.ravel()] = True
+    return near | near.T
+
+
+def _path_markers(
+    V_src, F_src, V_tgt, F_tgt, tips: np.ndarray, tip_agd: np.ndarray, fractions, diag, neighbours=None
+):
     """Marker candidates along the shortest paths between matched extremities, with confidences.
 
-    For every two tip pairs (a, b) and fraction f, the vertex at arc length f of the path a → b on
-    each mesh. Each candidate (and each tip pair, against the others) is scored by its distance under
-    the similarity fitted to the tips and by :func:`_geodesic_discrepancy`; a tip pair's confidence
-    also carries its AGD factor ``tip_agd``; a path point's the angle between its two normals (the
-    source's turned by the similarity) and the geometric mean of its two tips' confidences.
+    For every two tip pairs (a, b) that are among each other's ``neighbours`` geodesically nearest
+    matched extremities on both meshes (all pairs if None), and fraction f, the vertex at arc length
+    f of the path a → b on each mesh. Each tip pair is scored, against the others, by its distance under
+    the similarity fitted to all tips, by :func:`_geodesic_discrepancy` and by its AGD factor
+    ``tip_agd``; a path point by :func:`_path_confidence` against the tips around its path (a and b
+    and their nearest; all tips when ``neighbours`` is None) and the geometric mean of its two tips'
+    confidences.
     """
     Ds, ps = _tip_distances(_edge_graph(V_src, F_src), tips[:, 0])
     Dt, pt = _tip_distances(_edge_graph(V_tgt, F_tgt), tips[:, 1])
@@ -568,25 +451,45 @@ def _path_markers(V_src, F_src, V_tgt, F_tgt, tips: np.ndarray, tip_agd: np.ndar
     sim = fit_similarity(V_src[tips[:, 0]], V_tgt[tips[:, 1]])
     tip_dist = np.linalg.norm(sim.apply(V_src[tips[:, 0]]) - V_tgt[tips[:, 1]], axis=1) / diag
     tip_c = tip_agd * _confidence(tip_dist, _geodesic_discrepancy(Ds, Dt, tips[:, 0], tips[:, 1]))
-    rows, base = [tips], [np.ones(K)]
+    rows, base, local = [tips], [np.ones(K)], [np.arange(K)] * K
+    near = _nearest_tips(Ds[:, tips[:, 0]], neighbours) & _nearest_tips(Dt[:, tips[:, 1]], neighbours)
     for a, b in itertools.combinations(range(K), 2):
+        if not near[a, b]:
+            continue
+        # Scored against the tips around the path only: far parts may be scaled differently.
+        around = np.flatnonzero(near[a] | near[b]) if neighbours is not None else np.arange(K)
+        around = np.union1d(around, [a, b])
         for f in fractions:
             u = _path_point(V_src, ps[a], tips[a, 0], tips[b, 0], f)
             v = _path_point(V_tgt, pt[a], tips[a, 1], tips[b, 1], f)
             rows.append(np.array([[u, v]]))
             base.append(np.array([np.sqrt(tip_c[a] * tip_c[b])]))
+            local.append(around)
     M, c0 = np.concatenate(rows).astype(np.int64), np.concatenate(base)
-    dist = np.linalg.norm(sim.apply(V_src[M[:, 0]]) - V_tgt[M[:, 1]], axis=1) / diag
-    n_disc = 1.0 - np.sum(
-        (_vertex_normals(V_src, F_src)[M[:, 0]] @ sim.R.T) * _vertex_normals(V_tgt, F_tgt)[M[:, 1]], 1
-    )
-    # No normal check at the tips themselves: there the normal is the direction a protrusion points
-    # in (an ear turned forward or back), not a property of the place.
-    n_disc[:K] = 0.0
-    conf = _confidence(dist, _geodesic_discrepancy(Ds, Dt, M[:, 0], M[:, 1]), normal_disc=n_disc)
-    conf[K:] *= c0[K:]
+    conf = np.empty(len(M))
     conf[:K] = tip_c
+    N_s, N_t = vertex_normals(V_src, F_src), vertex_normals(V_tgt, F_tgt)
+    for r in range(K, len(M)):
+        conf[r] = c0[r] * _path_confidence(V_src, V_tgt, Ds, Dt, N_s, N_t, tips, local[r], M[r], diag)
     return M, conf
+
+
+def _path_confidence(V_src, V_tgt, Ds, Dt, N_s, N_t, tips, around, pair, diag) -> float:
+    """Confidence of one path point (u, v) against the tips ``around`` it: its distance under the
+    similarity fitted to them (the global one if fewer than 3), the agreement of its geodesic distances
+    to them (each mesh's ÷ their mean distance between those tips) and of the two normals."""
+    if len(around) < 3:
+        around = np.arange(len(tips))
+    sim = fit_similarity(V_src[tips[around, 0]], V_tgt[tips[around, 1]])
+    u, v = int(pair[0]), int(pair[1])
+    dist = np.linalg.norm(sim.apply(V_src[u][None])[0] - V_tgt[v]) / diag
+    off = ~np.eye(len(around), dtype=bool)
+    ds, dt = Ds[around], Dt[around]
+    ds = ds / ds[:, tips[around, 0]][off].mean()
+    dt = dt / dt[:, tips[around, 1]][off].mean()
+    g = _geodesic_discrepancy(ds, dt, np.array([u]), np.array([v]))[0]
+    n_disc = 1.0 - float((N_s[u] @ sim.R.T) @ N_t[v])
+    return float(_confidence(dist, g, normal_disc=n_disc))
 
 
 def _verdict(al: Alignment, n_tips: int, conf: np.ndarray) -> str:
@@ -619,7 +522,8 @@ def propose_markers(
     *,
     up=None,
     forward=None,
-    fractions: tuple = (0.5,),
+    fractions: tuple = (0.25, 0.5, 0.75),
+    neighbours: int | None = 2,
     min_pair_confidence: float = MIN_PAIR_CONFIDENCE,
 ) -> MarkerProposal:
     """Propose marker pairs between two meshes without any hand-placed marker.
@@ -631,9 +535,12 @@ def propose_markers(
     V_tgt, F_tgt : (n_t, 3) float64, (m_t, 3) int64
         Target rest mesh.
     up, forward : (3,) array_like, optional
-        Axis hints for :func:`align_meshes`.
+        Axis hints for :func:`align_meshes` and :func:`~deftransfer.alignment.align_part`.
     fractions : tuple of float
         Where along the shortest path between two matched extremities further pairs are placed.
+    neighbours : int, optional
+        Only between extremities that are among each other's this many geodesically nearest matched
+        ones on both meshes (None: between every two).
     min_pair_confidence : float
         Pairs below this confidence are dropped.
 
@@ -642,22 +549,46 @@ def propose_markers(
     MarkerProposal
         ``reliable`` is False, with a one-line ``reason``, when the alignment residual exceeds
         :data:`MAX_RESIDUAL`, its ambiguity exceeds :data:`MAX_AMBIGUITY`, fewer than 3 extremities or
-        :data:`MIN_MARKERS` pairs are matched, or the median confidence is below :data:`MIN_CONFIDENCE`.
+        :data:`MIN_MARKERS` pairs are matched, or the median confidence is below
+        :data:`MIN_CONFIDENCE`, and no mesh is a part of the other. ``part`` names the mesh taken as
+        a part of the other, if one was.
 
     Notes
     -----
     :func:`align_meshes` aligns the meshes, :func:`feature_points` finds each one's extremities and
-    :func:`match_features` pairs them. Between every two matched extremities the vertices at the
+    :func:`match_features` pairs them. Between neighbouring matched extremities the vertices at the
     given fractions of the shortest path on each mesh make further candidates (a knee between hoof
-    and hoof, the chest between the front legs), scored by their distance under the similarity of
-    the matched extremities and by the agreement of their geodesic distances to them.
+    and hoof, the chest between the front legs), scored against the extremities around the path by
+    their distance under the similarity fitted to those and by the agreement of their geodesic
+    distances to them. If that proposal is unreliable and either mesh
+    :func:`~deftransfer.alignment.could_be_part`, :func:`~deftransfer.alignment.align_partial`
+    places one on the other; when a part fits (residual at most :data:`MAX_PART_RESIDUAL` of its size,
+    unambiguous, covering less than :data:`MAX_PART_COVERAGE` of the whole), its
+    :func:`surface_landmarks` and the ends of its holes are paired with the whole instead
+    (:func:`_partial_markers`), and refused if fewer than :data:`MIN_LANDMARK_SHARE` of its landmarks
+    find a partner.
     """
     t0 = time.perf_counter()
     V_src, F_src = as_mesh(V_src, F_src, "source")
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     al = align_meshes(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
+    prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours)
+    if not prop.reliable and (could_be_part(V_src, F_src) or could_be_part(V_tgt, F_tgt)):
+        pa = align_partial(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
+        why = _why_not_part(pa)
+        if not why:
+            prop = _part_proposal(V_src, F_src, V_tgt, F_tgt, pa, min_pair_confidence)
+        else:
+            prop = replace(prop, reason=f"{prop.reason}; {why}")
+    return replace(prop, time_s=time.perf_counter() - t0)
+
+
+def _whole_proposal(
+    V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours
+) -> MarkerProposal:
+    """Extremities and path points matched under the alignment of two whole shapes."""
     fs, ft = feature_points(V_src, F_src), feature_points(V_tgt, F_tgt)
-    diag = _extent(V_tgt, F_tgt)
+    diag = extent(V_tgt, F_tgt)
     i, j, c = match_features(fs, ft, al.similarity.apply(V_src[fs.vertices]), V_tgt[ft.vertices], diag)
     ok = c >= min_pair_confidence
     i, j, tip_conf = i[ok], j[ok], c[ok]
@@ -665,7 +596,7 @@ def propose_markers(
     if len(tips) >= 3:
         a_s, a_t = fs.agd[i], ft.agd[j]
         agd_c = _confidence(0.0, 0.0, np.abs(a_s - a_t) / (0.5 * (a_s + a_t)))
-        M, conf = _path_markers(V_src, F_src, V_tgt, F_tgt, tips, agd_c, fractions, diag)
+        M, conf = _path_markers(V_src, F_src, V_tgt, F_tgt, tips, agd_c, fractions, diag, neighbours)
         keep = conf >= min_pair_confidence
         M, conf = _dedupe(M[keep], conf[keep])
     else:
@@ -679,8 +610,72 @@ def propose_markers(
         reason=reason,
         source_features=fs,
         target_features=ft,
-        time_s=time.perf_counter() - t0,
     )
+
+
+def _why_not_part(pa: PartialAlignment) -> str:
+    """Why neither mesh counts as a part of the other (one clause), or '' if one does: it fits
+    (:data:`MAX_PART_RESIDUAL`) in one place (:data:`MAX_AMBIGUITY`) and covers less than
+    :data:`MAX_PART_COVERAGE` of the other."""
+    if pa.residual > MAX_PART_RESIDUAL:
+        return (
+            f"nor does either fit onto the other as a part (residual {pa.residual:.3f} of the part's size, "
+            f"at most {MAX_PART_RESIDUAL})"
+        )
+    if pa.coverage_whole >= MAX_PART_COVERAGE:
+        return f"the {pa.part} covers {pa.coverage_whole:.0%} of the other: two whole shapes"
+    if pa.ambiguity > MAX_AMBIGUITY:
+        return (
+            f"as a part, the {pa.part} fits in several places nearly as well (residual ratio "
+            f"{pa.ambiguity:.2f}, at most {MAX_AMBIGUITY}); give an up or forward axis"
+        )
+    return ""
+
+
+def _part_proposal(V_src, F_src, V_tgt, F_tgt, pa: PartialAlignment, min_pair_confidence) -> MarkerProposal:
+    """Surface landmarks and hole ends of the part paired with the whole (:func:`_partial_markers`)."""
+    if pa.part == "source":
+        M, conf, lm_s, lm_t, facing = _partial_markers(V_src, F_src, V_tgt, F_tgt, pa.similarity)
+    else:
+        M, conf, lm_t, lm_s, facing = _partial_markers(V_tgt, F_tgt, V_src, F_src, inverse(pa.similarity))
+        M = M[:, ::-1]
+    keep = conf >= min_pair_confidence
+    found = (int(keep.sum()), int(keep.size))
+    M, conf = _dedupe(M[keep], conf[keep])
+    reason = _part_verdict(pa, conf, facing, found)
+    return MarkerProposal(
+        markers=np.ascontiguousarray(M),
+        confidence=conf,
+        alignment=pa,
+        reliable=not reason,
+        reason=reason,
+        source_features=lm_s,
+        target_features=lm_t,
+        part=pa.part,
+    )
+
+
+def _part_verdict(pa: PartialAlignment, conf: np.ndarray, facing: float = 1.0, found=(1, 1)) -> str:
+    """Why a part's proposal is unreliable (one line), or '' if it passes every check. ``facing``: the
+    median cosine between the paired landmarks' normals; ``found``: how many of the part's landmarks
+    found a partner of at least the pair confidence, out of how many."""
+    if facing < 0:
+        return (
+            f"the part fits, but its triangles face the other way from the whole's (median angle between "
+            f"paired normals {np.degrees(np.arccos(np.clip(facing, -1, 1))):.0f}°): reverse the orientation "
+            f"of the {pa.part}'s triangles"
+        )
+    if found[0] < MIN_LANDMARK_SHARE * found[1]:
+        return (
+            f"only {found[0]} of the {pa.part}'s {found[1]} landmarks have a counterpart on the other mesh "
+            f"(at least {MIN_LANDMARK_SHARE:.0%} expected): the shapes do not share a layout"
+        )
+    if conf.size < MIN_MARKERS:
+        return f"only {conf.size} marker pairs passed the checks (at least {MIN_MARKERS} needed)"
+    med = float(np.median(conf))
+    if med < MIN_CONFIDENCE:
+        return f"median pair confidence {med:.2f} is below {MIN_CONFIDENCE}"
+    return ""
 
 
 def correspond_auto(
@@ -717,3 +712,168 @@ def correspond_auto(
         V_src, F_src, V_tgt, F_tgt, prop.markers, params, names=("source", "target", "proposed markers")
     )
     return AutoCorrespondence(proposal=prop, result=res)
+
+
+# ----------------------------------------------------------------------------------------------------
+# A part onto a whole: landmarks where both surfaces are distinctive
+# ----------------------------------------------------------------------------------------------------
+
+
+def _cluster_sums(V: np.ndarray, F: np.ndarray, clusters: int = 6000):
+    """Vertices gathered about ``clusters`` stride-picked centres: per cluster the area, the area-weighted
+    position sum and normal sum, and the clusters' centroids."""
+    w, N = vertex_areas(V, F), vertex_normals(V, F)
+    C = np.unique(np.linspace(0, len(V) - 1, min(clusters, len(V))).astype(np.int64))
+    _, lab = cKDTree(V[C]).query(V)
+    a = np.bincount(lab, weights=w, minlength=len(C))
+    ax = np.stack([np.bincount(lab, weights=w * V[:, k], minlength=len(C)) for k in range(3)], axis=1)
+    an = np.stack([np.bincount(lab, weights=w * N[:, k], minlength=len(C)) for k in range(3)], axis=1)
+    return a, ax, an, ax / np.maximum(a, 1e-300)[:, None]
+
+
+def surface_heights(V, F, radii, vertices=None) -> np.ndarray:
+    """Signed height of vertices above the mean plane of their surroundings, ÷ the radius.
+
+    Parameters
+    ----------
+    V, F : (n, 3) float64, (m, 3) int64
+    radii : sequence of float
+        Radii of the surroundings, in the mesh's units.
+    vertices : (k,) int64, optional
+        Where (default: every vertex).
+
+    Returns
+    -------
+    (k, len(radii)) float64
+        ``h = n̄ · (v − m̄) / r``: positive on a bump (a nose tip, a chin), negative in a pit (an eye's
+        corner, a nostril), near 0 on a flat or saddle-free smooth patch.
+
+    Notes
+    -----
+    ``m̄`` and ``n̄`` are the area-weighted mean position and unit mean normal of the surface within
+    distance r of v (the vertices gathered into 6000 clusters first). On a sphere of radius ρ ≫ r,
+    ``h ≈ r / (4ρ)``: a curvature measured at the scale r, unchanged by a rigid motion or a uniform
+    scale of the mesh and its radii.
+    """
+    V, F = as_mesh(V, F, "mesh")
+    q = np.arange(len(V)) if vertices is None else np.asarray(vertices, np.int64)
+    a, ax, an, cen = _cluster_sums(V, F)
+    tq, tc = cKDTree(V[q]), cKDTree(cen)
+    out = np.empty((len(q), len(radii)))
+    for k, r in enumerate(radii):
+        S = tq.sparse_distance_matrix(tc, r, output_type="coo_matrix")
+        S = sp.csr_matrix((np.ones_like(S.data), (S.row, S.col)), shape=(len(q), len(cen)))
+        m = (S @ ax) / np.maximum(S @ a, 1e-300)[:, None]
+        n = S @ an
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+        out[:, k] = np.einsum("ij,ij->i", n, V[q] - m) / r
+    return out
+
+
+def surface_landmarks(V, F, radius: float, *, level: float = 0.1, exclude=None, samples: int = 5000):
+    """The strongest bumps and pits of a surface at a scale: local extrema of :func:`surface_heights`.
+
+    Parameters
+    ----------
+    V, F : (n, 3) float64, (m, 3) int64
+    radius : float
+        The scale, in the mesh's units: heights at ``radius × (0.6, 1, 1.6)`` are returned, extrema
+        are those of the middle one and no two of one sign lie within ``radius``.
+    level : float
+        Smallest ``|h|`` kept.
+    exclude : (n,) bool, optional
+        Vertices that may not be landmarks (a scan's rim).
+    samples : int
+        Heights are computed at this many vertices picked by index stride.
+
+    Returns
+    -------
+    SurfaceLandmarks
+    """
+    V, F = as_mesh(V, F, "mesh")
+    q = np.unique(np.linspace(0, len(V) - 1, min(samples, len(V))).astype(np.int64))
+    if exclude is not None:
+        q = q[~np.asarray(exclude, bool)[q]]
+    radii = radius * np.asarray(_HEIGHT_RADII) / _HEIGHT_RADII[1]
+    H = surface_heights(V, F, radii, q)
+    h = H[:, 1]
+    tree = cKDTree(V[q])
+    taken = np.zeros(len(q), bool)
+    keep = []
+    for i in np.argsort(-np.abs(h), kind="stable"):
+        if abs(h[i]) < level:
+            break
+        if taken[i]:
+            continue
+        nb = np.asarray(tree.query_ball_point(V[q[i]], radius), np.int64)
+        taken[nb[np.sign(h[nb]) == np.sign(h[i])]] = True
+        keep.append(i)
+    keep = np.asarray(keep, np.int64)
+    return SurfaceLandmarks(vertices=q[keep], heights=H[keep])
+
+
+def _hole_ends(V_p: np.ndarray, F_p: np.ndarray, V_w: np.ndarray, F_w: np.ndarray, sim, size: float):
+    """Marker pairs at the two ends of each of the part's holes (a mouth slit's corners) and of the
+    whole's boundary near the mapped hole, along the mapped hole's principal axis: (l, 2) int64 (part,
+    whole) and their distances ÷ the part's size. Holes with fewer than 2 whole boundary vertices
+    within :data:`~deftransfer.alignment.HOLE_TOL` of the size are skipped."""
+    from .alignment import HOLE_TOL, boundary_pieces, boundary_vertices
+
+    B = boundary_vertices(F_w)
+    rows, dist = [], []
+    if not len(B):
+        return np.zeros((0, 2), np.int64), np.zeros(0)
+    tree = cKDTree(V_w[B])
+    for hole in boundary_pieces(V_p, F_p)[1:]:
+        X = sim.apply(V_p[hole])
+        near = np.unique(np.concatenate(tree.query_ball_point(X, HOLE_TOL * size)).astype(np.int64))
+        if len(hole) < 3 or len(near) < 2:
+            continue
+        axis = np.linalg.svd(X - X.mean(axis=0), full_matrices=False)[2][0]
+        a, b = X @ axis, V_w[B[near]] @ axis
+        for i, j in ((np.argmin(a), np.argmin(b)), (np.argmax(a), np.argmax(b))):
+            rows.append((hole[i], B[near[j]]))
+            dist.append(np.linalg.norm(X[i] - V_w[B[near[j]]]) / size)
+    return np.asarray(rows, np.int64).reshape(-1, 2), np.asarray(dist)
+
+
+def _partial_markers(V_p, F_p, V_w, F_w, sim):
+    """Marker pairs (part vertex, whole vertex) of a part aligned onto a whole, with confidences, the
+    landmarks of each (:class:`SurfaceLandmarks`) and the median cosine between the paired normals.
+
+    The part's :func:`surface_landmarks` (away from its rim) are paired with the whole's vertex
+    nearest to where the alignment maps them; a pair's confidence is
+    ``exp(−(d/0.05)² − (δ_h/0.1)² − (δ_n/0.5)²)``, d its distance ÷ the part's size, δ_h the RMS
+    difference of the two vertices' heights at the three radii (the whole's scaled by the alignment),
+    δ_n = 1 − cos of the angle between their normals. Each hole's two ends (:func:`_hole_ends`) are
+    paired too, with ``exp(−(d/0.05)²)``.
+    """
+    from .alignment import RIM, boundary_pieces
+
+    ext = extent(V_p, F_p)
+    size = sim.s * ext
+    radii = ext * np.asarray(_HEIGHT_RADII)
+    pieces = boundary_pieces(V_p, F_p)
+    exclude = None
+    if pieces:  # keep a scale's radius (and the rim's margin) away from the rim: heights are one-sided there
+        d, _ = cKDTree(V_p[pieces[0]]).query(V_p)
+        exclude = d < RIM * ext + radii[1]
+    lm_p = surface_landmarks(V_p, F_p, radii[1], exclude=exclude)
+    X = sim.apply(V_p[lm_p.vertices])
+    d, j = cKDTree(V_w).query(X)
+    H_w = surface_heights(V_w, F_w, sim.s * radii, j)
+    dh = np.sqrt(np.mean((lm_p.heights - H_w) ** 2, axis=1))
+    n_disc = 1.0 - np.sum(
+        (vertex_normals(V_p, F_p)[lm_p.vertices] @ sim.R.T) * vertex_normals(V_w, F_w)[j], 1
+    )
+    conf = np.exp(
+        -((d / size / _SIGMA_PART_DIST) ** 2) - (dh / _SIGMA_HEIGHT) ** 2 - (n_disc / _SIGMA_NORMAL) ** 2
+    )
+    M_h, d_h = _hole_ends(V_p, F_p, V_w, F_w, sim, size)
+    M = np.r_[np.c_[lm_p.vertices, j], M_h].astype(np.int64)
+    conf = np.r_[conf, np.exp(-((d_h / _SIGMA_PART_DIST) ** 2))]
+    nan = np.full((len(M_h), len(radii)), np.nan)
+    facing = float(np.median(1.0 - n_disc)) if n_disc.size else 1.0
+    lm_p = SurfaceLandmarks(np.r_[lm_p.vertices, M_h[:, 0]], np.r_[lm_p.heights, nan])
+    lm_w = SurfaceLandmarks(M[:, 1].copy(), np.r_[H_w, nan])
+    return M, conf, lm_p, lm_w, facing
