@@ -9,6 +9,7 @@ core-only installation runs.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -105,7 +106,8 @@ def test_core_corresponds_and_transfers_without_any_extra(small):
     Y, F = read_mesh(d / "out" / "pose.obj")
     corr = load_correspondence(d / "c.npz")
     assert F.shape == corr.F_tgt.shape and np.all(np.isfinite(Y))
-    assert '"backend": "cholespy"' in (d / "s.json").read_text()  # CHOLMOD of cvxopt absent: cholespy
+    # Without cvxopt the default backend is still CHOLMOD's supernodal factorization, the copy cholespy links.
+    assert json.loads((d / "s.json").read_text())["backend"] == "cholmod"
 
 
 @pytest.mark.parametrize(
@@ -129,7 +131,6 @@ def test_core_corresponds_and_transfers_without_any_extra(small):
         ("usd", ["transfer", "{d}/c.npz", "{d}/pose.obj", "-o", "{d}/seq.usdc"], "seq.usdc"),
         ("gltf", ["blendshapes", "{d}/c.npz", "{d}/set", "-o", "{d}/set.glb"], "set.glb"),
         ("view", ["view", "matches", "{d}/c.npz", "--screenshot", "{d}/m.png"], "m.png"),
-        ("cholmod", ["transfer", "{d}/c.npz", "{d}/pose.obj", "-o", "{d}/o2", "--backend", "cholmod"], "o2"),
     ],
 )
 def test_a_missing_extra_is_named_in_one_line(small, extra, argv, written):

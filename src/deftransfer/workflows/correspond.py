@@ -67,6 +67,8 @@ def _propose(V_src, F_src, V_tgt, F_tgt, options: dict, log: Log):
         f"{float(np.median(c)) if c.size else 0.0:.2f}, min {float(c.min()) if c.size else 0.0:.2f}; alignment "
         f"residual {prop.alignment.residual:.3g}, ambiguity {prop.alignment.ambiguity:.2f})"
     )
+    for line in prop.describe():
+        log(line)
     if not prop.reliable:
         if not force:
             raise InputError(
@@ -389,7 +391,10 @@ def propose_marker_files(
     V_tgt, F_tgt = read_mesh(target)
     prop = _propose(V_src, F_src, V_tgt, F_tgt, {"up": up, "forward": forward, "force": force}, log)
     verdict = "reliable" if prop.reliable else f"UNRELIABLE ({prop.reason})"
-    comment = f"proposed by deftransfer propose-markers from {source} and {target}: {verdict}"
+    part = "; ".join(prop.describe())
+    comment = f"proposed by deftransfer propose-markers from {source} and {target}: {verdict}" + (
+        f"; {part}" if part else ""
+    )
     write_markers(output, prop.markers, confidences=prop.confidence, comment=comment)
     log(f"wrote {len(prop.markers)} marker pairs to {output} (review them with 'deftransfer pick --markers')")
     stats = prop.stats()
