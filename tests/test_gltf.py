@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import base64
 import json
-import struct
 
 import numpy as np
 import pytest
 
 pytest.importorskip("pygltflib")
 
+from _hostile import _doc, _glb  # noqa: E402
 from _meshes import bend, icosphere  # noqa: E402
 from _validators import gltf_reports  # noqa: E402
 from deftransfer.errors import InputError  # noqa: E402
@@ -44,105 +44,6 @@ def test_round_trip_and_khronos_validator(tmp_path, rng, ext):
 # ----------------------------------------------------------------------------------------------------
 # hand-built files: what other exporters write
 # ----------------------------------------------------------------------------------------------------
-
-
-def _doc(V, F, D, names, *, index_type="<u4", stride=False, sparse=False, indices=True, external=None):
-    """A glTF document (dict) and its buffer, built without the library's writer."""
-    blob, views, accessors = bytearray(), [], []
-
-    def view(data: bytes, target=None, byte_stride=None):
-        while len(blob) % 4:
-            blob.append(0)
-        v = {"buffer": 0, "byteOffset": len(blob), "byteLength": len(data)}
-        if target:
-            v["target"] = target
-        if byte_stride:
-            v["byteStride"] = byte_stride
-        blob.extend(data)
-        views.append(v)
-        return len(views) - 1
-
-    def vec3(A, **extra):
-        A = np.asarray(A, np.float32)
-        acc = {
-            "componentType": 5126,
-            "count": len(A),
-            "type": "VEC3",
-            "min": A.min(0).tolist(),
-            "max": A.max(0).tolist(),
-        }
-        acc.update(extra)
-        accessors.append(acc)
-        return len(accessors) - 1
-
-    if stride:  # positions interleaved with a second (unused) VEC3, stride 24
-        inter = np.hstack([V, -V]).astype("<f4")
-        pos = vec3(V, bufferView=view(inter.tobytes(), 34962, 24))
-    else:
-        pos = vec3(V, bufferView=view(V.astype("<f4").tobytes(), 34962))
-    targets = []
-    for d in D:
-        if sparse:
-            idx = np.flatnonzero(np.abs(d).max(axis=1) > 0).astype("<u4")
-            d32 = d.astype(np.float32)
-            acc = {
-                "componentType": 5126,
-                "count": len(V),
-                "type": "VEC3",
-                "min": d32.min(0).tolist(),
-                "max": d32.max(0).tolist(),
-            }
-            if idx.size:  # an all-zero target is an accessor without data
-                acc["sparse"] = {
-                    "count": int(idx.size),
-                    "indices": {"bufferView": view(idx.tobytes()), "componentType": 5125},
-                    "values": {"bufferView": view(d32[idx].tobytes())},
-                }
-            accessors.append(acc)
-            targets.append({"POSITION": len(accessors) - 1})
-        else:
-            targets.append({"POSITION": vec3(d, bufferView=view(d.astype("<f4").tobytes(), 34962))})
-    prim = {"attributes": {"POSITION": pos}, "mode": 4, "targets": targets}
-    if indices:
-        ctype = {"<u2": 5123, "<u4": 5125}[index_type]
-        accessors.append(
-            {
-                "bufferView": view(F.astype(index_type).tobytes(), 34963),
-                "componentType": ctype,
-                "count": F.size,
-                "type": "SCALAR",
-            }
-        )
-        prim["indices"] = len(accessors) - 1
-    while len(blob) % 4:
-        blob.append(0)
-    buf = {"byteLength": len(blob)}
-    if external:
-        buf["uri"] = external
-    doc = {
-        "asset": {"version": "2.0"},
-        "scene": 0,
-        "scenes": [{"nodes": [0]}],
-        "nodes": [{"mesh": 0}],
-        "meshes": [{"primitives": [prim], "weights": [0.0] * len(D), "extras": {"targetNames": names}}],
-        "buffers": [buf],
-        "bufferViews": views,
-        "accessors": accessors,
-    }
-    return doc, bytes(blob)
-
-
-def _glb(doc, blob) -> bytes:
-    js = json.dumps(doc).encode()
-    js += b" " * (-len(js) % 4)
-    total = 12 + 8 + len(js) + 8 + len(blob)
-    return (
-        struct.pack("<4sII", b"glTF", 2, total)
-        + struct.pack("<II", len(js), 0x4E4F534A)
-        + js
-        + struct.pack("<II", len(blob), 0x004E4942)
-        + blob
-    )
 
 
 @pytest.mark.parametrize(

@@ -5,15 +5,11 @@ inputs that would take all memory or never end (zip bombs, YAML aliases, negativ
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
-import resource
 import shutil
 import stat
 import struct
-import subprocess
-import sys
 import tempfile
 import zipfile
 import zlib
@@ -24,6 +20,7 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
+from _hostile import _bomb_member, _stored, _zip, one_error, run_limited, tree
 from deftransfer._checks import InputError
 from deftransfer.cli import main
 from deftransfer.io import (
@@ -48,30 +45,6 @@ def run(capsys, *argv):
     return code, err
 
 
-def one_error(err: str) -> str:
-    """The single error line, which must come last (after any progress lines); no traceback."""
-    lines = err.strip().splitlines()
-    errors = [line for line in lines if line.startswith("error:")]
-    assert len(errors) == 1 and lines[-1] == errors[0] and "Traceback" not in err, err
-    return errors[0]
-
-
-def tree(root: Path) -> dict[str, tuple]:
-    """Every entry under ``root`` (not following links): kind and content hash / link target."""
-    out = {}
-    for dirpath, dirnames, filenames in os.walk(root):
-        for name in dirnames + filenames:
-            p = Path(dirpath) / name
-            st_ = os.lstat(p)
-            if stat.S_ISLNK(st_.st_mode):
-                out[str(p)] = ("link", os.readlink(p))
-            elif stat.S_ISREG(st_.st_mode):
-                out[str(p)] = ("file", hashlib.sha256(p.read_bytes()).hexdigest())
-            else:
-                out[str(p)] = (stat.S_IFMT(st_.st_mode),)
-    return out
-
-
 @pytest.fixture
 def d(tmp_path):
     for name in ("src.obj", "tgt.obj", "pose.obj", "markers.txt", "pairs.txt", "corr.npz"):
@@ -81,22 +54,6 @@ def d(tmp_path):
 
 def correspond(d: Path, *extra):
     return ("correspond", d / "src.obj", d / "tgt.obj", "--triangle-pairs", d / "pairs.txt", *extra)
-
-
-def run_limited(argv: list[str], *, address_space: int = 4 * GiB, timeout: float = 60):
-    """``python -m deftransfer.cli ARGV`` under an address-space limit; (exit code, stderr)."""
-
-    def limit():
-        resource.setrlimit(resource.RLIMIT_AS, (address_space, address_space))
-
-    r = subprocess.run(
-        [sys.executable, "-m", "deftransfer.cli", *map(str, argv)],
-        preexec_fn=limit,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
-    return r.returncode, r.stderr
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -227,49 +184,6 @@ def test_every_output_is_checked_against_the_others(d, capsys):
 # ----------------------------------------------------------------------------------------------------
 # 4. small files that would take all memory or never end
 # ----------------------------------------------------------------------------------------------------
-
-
-def _zip(path: Path, members: list[tuple[str, bytes, int, int, int]]) -> None:
-    """A zip archive of (name, stored bytes, method, crc, uncompressed size), written by hand so that a
-    member can be a deflate stream far larger once inflated than what is written."""
-    local, central = bytearray(), bytearray()
-    for name, data, method, crc, size in members:
-        n = name.encode()
-        off = len(local)
-        local += struct.pack(
-            "<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0x21, crc, len(data), size, len(n), 0
-        )
-        local += n + data
-        central += struct.pack(
-            "<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0x21, crc, len(data), size, len(n),
-            0, 0, 0, 0, 0, off,
-        )  # fmt: skip
-        central += n
-    eocd = struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(members), len(members), len(central), len(local), 0)
-    path.write_bytes(bytes(local + central + eocd))
-
-
-def _stored(name: str, data: bytes) -> tuple[str, bytes, int, int, int]:
-    return (name, data, 0, zlib.crc32(data), len(data))
-
-
-def _bomb_member(name: str, n_rows: int) -> tuple[str, bytes, int, int, int]:
-    """``name`` as an honest (n_rows, 3) float64 .npy of zeros, deflated: ~1000 times smaller."""
-    hdr = np.lib.format.header_data_from_array_1_0(np.zeros((0, 3)))
-    hdr["shape"] = (n_rows, 3)
-    buf = __import__("io").BytesIO()
-    np.lib.format.write_array_header_1_0(buf, hdr)
-    head, size = buf.getvalue(), len(buf.getvalue()) + 24 * n_rows
-    chunk = bytes(1 << 24)
-    c = zlib.compressobj(9, zlib.DEFLATED, -15)
-    parts = [c.compress(head) + c.flush(zlib.Z_FULL_FLUSH)]
-    block = c.compress(chunk) + c.flush(zlib.Z_FULL_FLUSH)  # the same bytes for every further chunk
-    n_full, rest = divmod(24 * n_rows - len(chunk), len(chunk))
-    parts += [block] * (n_full + 1) + [c.compress(bytes(rest)) + c.flush()]
-    crc = zlib.crc32(head)
-    for _ in range(n_full + 1):
-        crc = zlib.crc32(chunk, crc)
-    return (name, b"".join(parts), 8, zlib.crc32(bytes(rest), crc), size)
 
 
 def _corr_members(d: Path, **replace) -> list:

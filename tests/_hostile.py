@@ -1,0 +1,204 @@
+"""Builders of hostile files and the checks every hostile case shares: one ``error:`` line, nothing
+changed on disk, a run under an address-space limit. Zip archives and glTF documents are written by
+hand here so that any field can lie (a member inflating far beyond its size, an accessor reading
+outside its view)."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import resource
+import stat
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+GiB = 2**30
+
+
+def one_error(err: str) -> str:
+    """The single error line, which must come last (after any progress lines); no traceback."""
+    lines = err.strip().splitlines()
+    errors = [line for line in lines if line.startswith("error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0] and "Traceback" not in err, err
+    return errors[0]
+
+
+def tree(root: Path) -> dict[str, tuple]:
+    """Every entry under ``root`` (not following links): kind and content hash / link target."""
+    out = {}
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames + filenames:
+            p = Path(dirpath) / name
+            st_ = os.lstat(p)
+            if stat.S_ISLNK(st_.st_mode):
+                out[str(p)] = ("link", os.readlink(p))
+            elif stat.S_ISREG(st_.st_mode):
+                out[str(p)] = ("file", hashlib.sha256(p.read_bytes()).hexdigest())
+            else:
+                out[str(p)] = (stat.S_IFMT(st_.st_mode),)
+    return out
+
+
+def run_limited(argv: list[str], *, address_space: int = 4 * GiB, timeout: float = 60):
+    """``python -m deftransfer.cli ARGV`` under an address-space limit; (exit code, stderr)."""
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (address_space, address_space))
+
+    r = subprocess.run(
+        [sys.executable, "-m", "deftransfer.cli", *map(str, argv)],
+        preexec_fn=limit,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    return r.returncode, r.stderr
+
+
+def _zip(path: Path, members: list[tuple[str, bytes, int, int, int]]) -> None:
+    """A zip archive of (name, stored bytes, method, crc, uncompressed size), written by hand so that a
+    member can be a deflate stream far larger once inflated than what is written."""
+    local, central = bytearray(), bytearray()
+    for name, data, method, crc, size in members:
+        n = name.encode()
+        off = len(local)
+        local += struct.pack(
+            "<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0x21, crc, len(data), size, len(n), 0
+        )
+        local += n + data
+        central += struct.pack(
+            "<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0x21, crc, len(data), size, len(n),
+            0, 0, 0, 0, 0, off,
+        )  # fmt: skip
+        central += n
+    eocd = struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(members), len(members), len(central), len(local), 0)
+    path.write_bytes(bytes(local + central + eocd))
+
+
+def _stored(name: str, data: bytes) -> tuple[str, bytes, int, int, int]:
+    return (name, data, 0, zlib.crc32(data), len(data))
+
+
+def _bomb_member(name: str, n_rows: int) -> tuple[str, bytes, int, int, int]:
+    """``name`` as an honest (n_rows, 3) float64 .npy of zeros, deflated: ~1000 times smaller."""
+    hdr = np.lib.format.header_data_from_array_1_0(np.zeros((0, 3)))
+    hdr["shape"] = (n_rows, 3)
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, hdr)
+    head, size = buf.getvalue(), len(buf.getvalue()) + 24 * n_rows
+    chunk = bytes(1 << 24)
+    c = zlib.compressobj(9, zlib.DEFLATED, -15)
+    parts = [c.compress(head) + c.flush(zlib.Z_FULL_FLUSH)]
+    block = c.compress(chunk) + c.flush(zlib.Z_FULL_FLUSH)  # the same bytes for every further chunk
+    n_full, rest = divmod(24 * n_rows - len(chunk), len(chunk))
+    parts += [block] * (n_full + 1) + [c.compress(bytes(rest)) + c.flush()]
+    crc = zlib.crc32(head)
+    for _ in range(n_full + 1):
+        crc = zlib.crc32(chunk, crc)
+    return (name, b"".join(parts), 8, zlib.crc32(bytes(rest), crc), size)
+
+
+def _doc(V, F, D, names, *, index_type="<u4", stride=False, sparse=False, indices=True, external=None):
+    """A glTF document (dict) and its buffer, built without the library's writer."""
+    blob, views, accessors = bytearray(), [], []
+
+    def view(data: bytes, target=None, byte_stride=None):
+        while len(blob) % 4:
+            blob.append(0)
+        v = {"buffer": 0, "byteOffset": len(blob), "byteLength": len(data)}
+        if target:
+            v["target"] = target
+        if byte_stride:
+            v["byteStride"] = byte_stride
+        blob.extend(data)
+        views.append(v)
+        return len(views) - 1
+
+    def vec3(A, **extra):
+        A = np.asarray(A, np.float32)
+        acc = {
+            "componentType": 5126,
+            "count": len(A),
+            "type": "VEC3",
+            "min": A.min(0).tolist(),
+            "max": A.max(0).tolist(),
+        }
+        acc.update(extra)
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    if stride:  # positions interleaved with a second (unused) VEC3, stride 24
+        inter = np.hstack([V, -V]).astype("<f4")
+        pos = vec3(V, bufferView=view(inter.tobytes(), 34962, 24))
+    else:
+        pos = vec3(V, bufferView=view(V.astype("<f4").tobytes(), 34962))
+    targets = []
+    for d in D:
+        if sparse:
+            idx = np.flatnonzero(np.abs(d).max(axis=1) > 0).astype("<u4")
+            d32 = d.astype(np.float32)
+            acc = {
+                "componentType": 5126,
+                "count": len(V),
+                "type": "VEC3",
+                "min": d32.min(0).tolist(),
+                "max": d32.max(0).tolist(),
+            }
+            if idx.size:  # an all-zero target is an accessor without data
+                acc["sparse"] = {
+                    "count": int(idx.size),
+                    "indices": {"bufferView": view(idx.tobytes()), "componentType": 5125},
+                    "values": {"bufferView": view(d32[idx].tobytes())},
+                }
+            accessors.append(acc)
+            targets.append({"POSITION": len(accessors) - 1})
+        else:
+            targets.append({"POSITION": vec3(d, bufferView=view(d.astype("<f4").tobytes(), 34962))})
+    prim = {"attributes": {"POSITION": pos}, "mode": 4, "targets": targets}
+    if indices:
+        ctype = {"<u2": 5123, "<u4": 5125}[index_type]
+        accessors.append(
+            {
+                "bufferView": view(F.astype(index_type).tobytes(), 34963),
+                "componentType": ctype,
+                "count": F.size,
+                "type": "SCALAR",
+            }
+        )
+        prim["indices"] = len(accessors) - 1
+    while len(blob) % 4:
+        blob.append(0)
+    buf = {"byteLength": len(blob)}
+    if external:
+        buf["uri"] = external
+    doc = {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0}],
+        "meshes": [{"primitives": [prim], "weights": [0.0] * len(D), "extras": {"targetNames": names}}],
+        "buffers": [buf],
+        "bufferViews": views,
+        "accessors": accessors,
+    }
+    return doc, bytes(blob)
+
+
+def _glb(doc, blob) -> bytes:
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    return (
+        struct.pack("<4sII", b"glTF", 2, total)
+        + struct.pack("<II", len(js), 0x4E4F534A)
+        + js
+        + struct.pack("<II", len(blob), 0x004E4942)
+        + blob
+    )
