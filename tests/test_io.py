@@ -433,10 +433,10 @@ def test_atomic_write_failure_leaves_no_file_and_keeps_the_old_one(tmp_path, mon
     for ext in (".obj", ".ply"):
         old = tmp_path / f"old{ext}"
         old.write_text("old content")
-        with pytest.raises(OSError, match="disk on fire"):
+        with pytest.raises(InputError, match=rf"^cannot write {old}: disk on fire$"):
             write_mesh(old, V, F)
         assert old.read_text() == "old content"
-    with pytest.raises(OSError, match="disk on fire"):
+    with pytest.raises(InputError, match=rf"^cannot write {target}: disk on fire$"):
         with atomic_write(target) as f:
             f.write("new content")
     assert target.read_text() == "old content"

@@ -177,7 +177,7 @@ def test_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, rng, monkey
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", boom)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(InputError, match=rf"^cannot write {p}: disk full$"):
         write_usd_sequence(p, 2 * X, F)
     assert p.read_bytes() == before
     assert sorted(os.listdir(tmp_path)) == ["s.usdc"]

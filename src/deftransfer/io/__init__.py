@@ -80,8 +80,8 @@ from .corrfile import (
 )
 from .jsonfile import write_json
 from .pairs import read_triangle_pairs
-from .regions import read_index_file, read_scalar_file
 from .poses import expand_pose_args, read_poses
+from .regions import read_index_file, read_scalar_file
 from .sequences import (
     SEQUENCE_EXTENSIONS,
     SET_EXTENSIONS,

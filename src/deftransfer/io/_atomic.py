@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import os
+import re
 import stat
 import tempfile
 import zipfile
@@ -50,7 +51,35 @@ def name_max(folder: PathLike) -> int:
     return n if n > 0 else 255
 
 
+#: Characters no output name may hold: the C0 and C1 controls and DEL (a NUL cannot be in a path at
+#: all; the others make names that terminals, shells and other tools show or split wrongly).
+_CONTROL_CHARACTERS = re.compile("[\x00-\x1f\x7f-\x9f]")
+
+
+def check_name_characters(name: str, shown: str) -> None:
+    """Refuse an output file name (one path component) with a control character.
+
+    Raises
+    ------
+    InputError
+        ``"cannot write 'a\\x00b.obj': its name holds the control character U+0000"``.
+    """
+    bad = _CONTROL_CHARACTERS.search(name)
+    if bad is not None:
+        raise InputError(
+            f"cannot write {shown!r}: its name holds the control character U+{ord(bad.group()):04X}"
+        )
+
+
+def _check_path_text(shown: str) -> None:
+    """Refuse an output path with a NUL anywhere or a control character in its file name."""
+    if "\x00" in shown:
+        raise InputError(f"cannot write {shown!r}: a path cannot hold a NUL character")
+    check_name_characters(os.path.basename(shown), shown)
+
+
 def _check_output_folder(shown: str, target: Path) -> None:
+    _check_path_text(shown)
     folder = target.parent
     name = os.fspath(folder) or "."
     if not folder.exists():
@@ -136,6 +165,7 @@ def check_destination(path: PathLike, *, kind: str | None = None, overwrite: boo
         replace it"``, ``"…: it exists and is not a JSON file; refusing to replace it …"``.
     """
     shown = os.fspath(path)
+    _check_path_text(shown)
     try:
         st = os.lstat(shown)
     except (FileNotFoundError, NotADirectoryError):
@@ -209,6 +239,7 @@ def check_output_path(
         :func:`check_destination` refuses it.
     """
     shown = os.fspath(path)
+    _check_path_text(shown)
     real = os.path.realpath(shown)
     for p in inputs:
         if p is not None and os.path.realpath(os.fspath(p)) in (real, _same_entry(shown)):
@@ -300,8 +331,10 @@ def atomic_write(
     ------
     InputError
         If the target's folder does not exist, is not a folder or is not writable, the target's name
-        is longer than NAME_MAX, or the target is a folder, a symbolic link, a device, a FIFO or a
-        socket (then nothing is written and the entry is left as it is).
+        is longer than NAME_MAX, holds a control character, or the target is a folder, a symbolic
+        link, a device, a FIFO or a socket (then nothing is written and the entry is left as it is);
+        or writing fails: an ``OSError`` raised by the body or by the flush, fsync or rename (a full
+        disk, a quota) becomes ``"cannot write P: No space left on device"``, the temporary file removed.
     """
     if mode not in ("w", "wb"):
         raise InputError(f"atomic_write: mode should be 'w' or 'wb', got {mode!r}")
@@ -322,13 +355,20 @@ def atomic_write(
             f.flush()
             os.fsync(f.fileno())
         _replace(shown, tmp, target)
-    except BaseException:
+    except BaseException as exc:
         if not owned and fd >= 0:
             with contextlib.suppress(OSError):
                 os.close(fd)
         _remove_temporary(target.parent, tmp, prefix)
+        if isinstance(exc, OSError):
+            raise _write_error(shown, exc) from None
         raise
     _sync_folder(target.parent)
+
+
+def _write_error(shown: str, exc: OSError) -> InputError:
+    """What a failed write (a full disk, a quota, an I/O error) says: the file and the reason."""
+    return InputError(f"cannot write {shown}: {exc.strerror or exc}")
 
 
 #: Bytes left free in a temporary name handed to a writer: room for the writer's own temporary name
@@ -384,8 +424,10 @@ def atomic_path(path: PathLike, suffix: str = "") -> Iterator[str]:
         with contextlib.suppress(OSError):
             os.chmod(tmp, _file_mode(target))
         _replace(shown, tmp, target)
-    except BaseException:
+    except BaseException as exc:
         _remove_temporary(target.parent, tmp, prefix)
+        if isinstance(exc, OSError):
+            raise _write_error(shown, exc) from None
         raise
     _sync_folder(target.parent)
 

@@ -29,6 +29,7 @@ when a stage is needed.
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from collections import OrderedDict
 from pathlib import Path
@@ -127,6 +128,7 @@ def _export_atomic(layer, path: str | os.PathLike) -> None:
     of :func:`~deftransfer.io._atomic.atomic_path` (named with the destination's extension, which
     chooses USD's format), which is then fsync'ed and renamed onto ``path``.
     """
+    _, Tf, _ = _sdf()
     shown = os.fspath(path)
     check_output_path(shown)
     ext = Path(shown).suffix.lower()
@@ -136,8 +138,26 @@ def _export_atomic(layer, path: str | os.PathLike) -> None:
             f.write(data)
         return
     with atomic_path(shown, suffix=ext) as tmp:
-        if not layer.Export(tmp):
+        try:
+            done = layer.Export(tmp)
+        except Tf.ErrorException as exc:
+            raise InputError(f"cannot write {shown}: {_export_reason(exc)}") from None
+        if not done:
             raise InputError(f"cannot write {shown}: USD could not export the layer")
+
+
+#: The reason in USD's message when writing a file fails: the system's words (``strerror``).
+_WRITE_REASON = re.compile(r"Error occurred writing file: ([^'\n]+)")
+
+
+def _export_reason(exc: Exception) -> str:
+    """The system's reason a crate export failed ("No space left on device"), else USD's first message."""
+    text = str(exc)
+    found = _WRITE_REASON.search(text)
+    if found:
+        return found.group(1).strip()
+    first = re.search(r": '([^']+)'", text)
+    return f"USD could not export the layer ({first.group(1) if first else ' '.join(text.split())[:200]})"
 
 
 def _new_layer(root_type: str, meta: dict | None):

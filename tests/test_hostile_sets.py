@@ -1,0 +1,178 @@
+"""Hostile sets, sequences and region files: the readers and writers of glTF, USD, ``.npz`` sequences and
+per-vertex region files under attack. Every case ends with one ``error:`` line naming the file (exit 2
+from the command line), quickly and within a 4 GB address space where memory is the target, and nothing
+outside the named output is created or changed. The builders live in ``_hostile.py``."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from _hostile import one_error
+from _meshes import bend, icosphere
+from deftransfer.cli import main
+from deftransfer.errors import InputError
+from deftransfer.io import atomic_write, write_json, write_mesh
+
+VALID = Path(__file__).resolve().parent / "data" / "valid"
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    _, err = capsys.readouterr()
+    return code, err
+
+
+def _set(S=3):
+    V, F = icosphere(1)
+    D = np.stack([bend(V, 0.1 * (k + 1)) - V for k in range(S)])
+    return V, F, D
+
+
+# ----------------------------------------------------------------------------------------------------
+# 16. a full disk: every writer names the file
+# ----------------------------------------------------------------------------------------------------
+
+#: Writes one file of each output format under an RLIMIT_FSIZE limit (the kernel then fails the write
+#: that crosses it with EFBIG, as a full disk fails it with ENOSPC) and prints what each writer raised.
+_FSIZE_SCRIPT = """
+import resource, signal, sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+from _meshes import bend, icosphere
+from deftransfer.io import write_json, write_mesh
+from deftransfer.io.sequences import BlendshapeSet, write_blendshapes, write_sequence
+import deftransfer.io.usd, deftransfer.io.gltf, pxr.Usd, pygltflib  # imported before the limit
+out = sys.argv[1]
+V, F = icosphere(2)
+X = np.stack([bend(V, a) for a in np.linspace(0, 1, 8)])
+bset = BlendshapeSet(V, F, X[1:4] - V, ["a", "b", "c"])
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
+for name, write in [
+    ("m.obj", lambda p: write_mesh(p, V, F)),
+    ("m.ply", lambda p: write_mesh(p, V, F)),
+    ("m.off", lambda p: write_mesh(p, V, F)),
+    ("s.npz", lambda p: write_sequence(p, X, F)),
+    ("s.usda", lambda p: write_sequence(p, X, F)),
+    ("s.usdc", lambda p: write_sequence(p, X, F)),
+    ("b.usd", lambda p: write_blendshapes(p, bset)),
+    ("b.glb", lambda p: write_blendshapes(p, bset)),
+    ("b.gltf", lambda p: write_blendshapes(p, bset)),
+    ("j.json", lambda p: write_json(p, {{"x": list(range(5000))}})),
+]:
+    try:
+        write(f"{{out}}/{{name}}")
+        print(name, "written")
+    except Exception as exc:
+        print(name, type(exc).__name__, str(exc).replace(chr(10), " "))
+"""
+
+
+def test_every_writer_names_the_file_when_the_disk_refuses_a_write(tmp_path):
+    code = _FSIZE_SCRIPT.format(tests=str(Path(__file__).parent))
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120
+    )
+    lines = r.stdout.strip().splitlines()
+    assert r.returncode == 0 and len(lines) == 10, r.stdout + r.stderr
+    for line in lines:
+        name = line.split()[0]
+        assert line == f"{name} InputError cannot write {tmp_path}/{name}: File too large", line
+    assert os.listdir(tmp_path) == []  # no temporary left, nothing under the final names
+
+
+def _fail_fsync(monkeypatch, errno_=28):
+    def fsync(fd):
+        raise OSError(errno_, os.strerror(errno_))
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+def test_a_failing_flush_or_rename_names_the_file_and_leaves_the_old_one(tmp_path, monkeypatch):
+    (tmp_path / "keep.json").write_text('{"old": 1}\n')
+    _fail_fsync(monkeypatch)
+    with pytest.raises(InputError, match=r"cannot write .*keep\.json: No space left on device$"):
+        write_json(tmp_path / "keep.json", {"new": 2})
+    monkeypatch.undo()
+    assert (tmp_path / "keep.json").read_text() == '{"old": 1}\n' and os.listdir(tmp_path) == ["keep.json"]
+
+    def replace(a, b):
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(InputError, match=r"cannot write .*m\.obj: Input/output error$"):
+        write_mesh(tmp_path / "m.obj", *icosphere(0))
+    assert os.listdir(tmp_path) == ["keep.json"]
+
+
+def _tiny_tmpfs(path: Path) -> bool:
+    path.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(path)], capture_output=True)
+    return r.returncode == 0
+
+
+def test_usdc_output_on_a_full_file_system(tmp_path, capsys):
+    """The real thing where a tiny tmpfs can be mounted (as root); the RLIMIT_FSIZE test above covers
+    every writer everywhere."""
+    full = tmp_path / "full"
+    if not _tiny_tmpfs(full):
+        pytest.skip("cannot mount a tmpfs here (not root): the RLIMIT_FSIZE test covers the writers")
+    try:
+        V, F = icosphere(3)
+        X = np.random.default_rng(0).normal(size=(20, *V.shape))
+        np.savez(tmp_path / "poses.npz", points=X, faces=F)
+        from deftransfer.io.sequences import write_sequence
+
+        for ext in ("usdc", "usda", "npz"):
+            with pytest.raises(InputError, match=rf"^cannot write {full}/s\.{ext}: No space left on device$"):
+                write_sequence(full / f"s.{ext}", X, F)
+            assert os.listdir(full) == []
+    finally:
+        subprocess.run(["umount", str(full)], check=True)
+
+
+# ----------------------------------------------------------------------------------------------------
+# 4. control characters in output names
+# ----------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["a\x00b.obj", "a\nb.obj", "a\x1b[2Jb.obj", "tab\there.obj", "del\x7f.obj"])
+def test_output_names_with_control_characters_are_refused(tmp_path, name):
+    V, F = icosphere(0)
+    with pytest.raises(
+        InputError, match=r"cannot write '.*': (a path cannot hold a NUL|its name holds the control)"
+    ):
+        write_mesh(tmp_path / name, V, F)
+    with pytest.raises(InputError, match="cannot write"), atomic_write(tmp_path / name) as f:
+        f.write("x")
+    assert os.listdir(tmp_path) == []
+
+
+_CLI_FSIZE_SCRIPT = """
+import resource, signal, sys
+from deftransfer.cli import main
+valid, out = sys.argv[1:3]
+assert main(["transfer", f"{valid}/corr.npz", f"{valid}/pose.obj", "-o", f"{out}/warm.usdc", "-q"]) == 0
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (256, 256))
+sys.exit(main(["transfer", f"{valid}/corr.npz", f"{valid}/pose.obj", "-o", f"{out}/s.usdc", "-q"]))
+"""
+
+
+def test_usdc_output_of_transfer_on_a_refusing_disk_is_one_line(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-c", _CLI_FSIZE_SCRIPT, str(VALID), str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert (
+        r.returncode == 2 and one_error(r.stderr) == f"error: cannot write {tmp_path}/s.usdc: File too large"
+    )
+    assert sorted(os.listdir(tmp_path)) == ["warm.usdc"]
