@@ -202,3 +202,36 @@ def _glb(doc, blob) -> bytes:
         + struct.pack("<II", len(blob), 0x004E4942)
         + blob
     )
+
+
+def correspondence_dir(d: Path):
+    """A sphere → ellipsoid correspondence ``d/c.npz`` (identity pairs) and three source poses
+    ``d/pose-{1,2,3}.obj``; returns (Vs, Fs, Vt, Ft, poses)."""
+    from _meshes import bend, icosphere
+    from deftransfer.io import save_correspondence, write_mesh
+
+    Vs, Fs = icosphere(1, (1.0, 0.8, 0.6))
+    Vt, Ft = icosphere(1, (1.1, 0.75, 0.6))
+    P = np.c_[np.arange(len(Fs)), np.arange(len(Fs))]
+    save_correspondence(d / "c.npz", Vs, Fs, Vt, Ft, P, {"method": "test"})
+    X = np.stack([bend(Vs, a) for a in (0.2, -0.3, 0.5)])
+    for i, Xi in enumerate(X, start=1):
+        write_mesh(d / f"pose-{i}.obj", Xi, Fs)
+    return Vs, Fs, Vt, Ft, X
+
+
+def glb_set(path: Path, V, F, D, names, edit=None) -> Path:
+    """A .glb blendshape set built by hand (no checks of the project's writer); ``edit(doc, blob)``
+    may change the document (a dict) in place or return a new (doc, blob)."""
+    doc, blob = _doc(V, F, D, names)
+    if edit is not None:
+        doc, blob = edit(doc, blob) or (doc, blob)
+    path.write_bytes(_glb(doc, blob))
+    return path
+
+
+def npz_sequence(path: Path, X, F, **arrays) -> Path:
+    """An ``.npz`` sequence written with plain numpy, any entry replaced or added by ``arrays``."""
+    entries = {"format": np.array("deftransfer-sequence"), "points": X, "faces": F, **arrays}
+    np.savez(path, **{k: v for k, v in entries.items() if v is not None})
+    return path

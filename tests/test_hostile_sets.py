@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _hostile import one_error
+from _hostile import correspondence_dir, glb_set, npz_sequence, one_error, tree
 from _meshes import bend, icosphere
 from deftransfer.cli import main
 from deftransfer.errors import InputError
 from deftransfer.io import atomic_write, write_json, write_mesh
+from deftransfer.io.sequences import BlendshapeSet, write_blendshapes, write_sequence
 
 VALID = Path(__file__).resolve().parent / "data" / "valid"
 
@@ -127,8 +128,6 @@ def test_usdc_output_on_a_full_file_system(tmp_path, capsys):
         V, F = icosphere(3)
         X = np.random.default_rng(0).normal(size=(20, *V.shape))
         np.savez(tmp_path / "poses.npz", points=X, faces=F)
-        from deftransfer.io.sequences import write_sequence
-
         for ext in ("usdc", "usda", "npz"):
             with pytest.raises(InputError, match=rf"^cannot write {full}/s\.{ext}: No space left on device$"):
                 write_sequence(full / f"s.{ext}", X, F)
@@ -176,3 +175,84 @@ def test_usdc_output_of_transfer_on_a_refusing_disk_is_one_line(tmp_path):
         r.returncode == 2 and one_error(r.stderr) == f"error: cannot write {tmp_path}/s.usdc: File too large"
     )
     assert sorted(os.listdir(tmp_path)) == ["warm.usdc"]
+
+
+# ----------------------------------------------------------------------------------------------------
+# 4, 5. control characters in shape and frame names; folder sets checked whole before writing
+# ----------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def cd(tmp_path):
+    """A folder with a correspondence ``c.npz`` and three poses of its source (see ``_hostile``)."""
+    return tmp_path, correspondence_dir(tmp_path)
+
+
+@pytest.mark.parametrize("bad", ["a\x00b", "jaw\x00", "x\x1by", "line\u2028sep", "c1\x85"])
+def test_names_with_control_characters_are_refused_by_every_writer(tmp_path, bad):
+    V, F, D = _set()
+    names = [bad, "a\x00c" if "\x00" in bad else "other", "third"]
+    for ext in ("usda", "usdc", "glb", "gltf", "npz"):
+        p = tmp_path / f"s.{ext}"
+        with pytest.raises(InputError, match=r"(shape|frame) name .* holds the control character U\+"):
+            if ext == "npz":
+                from deftransfer.io.sequences import write_sequence
+
+                write_sequence(p, V + D, F, names)
+            else:
+                from deftransfer.io.gltf import write_gltf_blendshapes
+                from deftransfer.io.usd import write_usd_blendshapes
+
+                w = write_usd_blendshapes if ext.startswith("usd") else write_gltf_blendshapes
+                w(p, V, F, D, names)
+    with pytest.raises(InputError, match="holds the control character"):
+        BlendshapeSet(V, F, D, names)
+    assert os.listdir(tmp_path) == []
+
+
+def test_a_set_whose_names_hold_control_characters_is_refused_on_reading(cd, capsys):
+    d, (Vs, Fs, *_) = cd
+    D = np.stack([bend(Vs, 0.2) - Vs, bend(Vs, -0.2) - Vs])
+    glb_set(d / "src.glb", Vs, Fs, D, ["jaw\x00open", "jaw\x00close"])
+    npz_sequence(d / "seq.npz", Vs + D, Fs, names=np.array(["f\x001", "f\x002"]))
+    before = tree(d)
+    for argv, shown in (
+        (("blendshapes", d / "c.npz", d / "src.glb", "-o", d / "out.usda"), "src.glb"),
+        (("blendshapes", d / "c.npz", d / "src.glb", "-o", d / "outdir"), "src.glb"),
+        (("transfer", d / "c.npz", d / "seq.npz", "-o", d / "poses"), "seq.npz"),
+        (("transfer", d / "c.npz", d / "seq.npz", "-o", d / "out.usdc"), "seq.npz"),
+    ):
+        code, err = run(capsys, *argv)
+        line = one_error(err)
+        assert code == 2 and shown in line and "holds the control character U+0000" in line, err
+    assert tree(d) == before
+
+
+def test_a_folder_set_is_checked_whole_before_the_first_file(tmp_path):
+    V, F, D = _set()
+    limit = 255
+    for names, match in (
+        (["ok", "x" * 300, "z"], rf"its name is 304 bytes, more than the {limit}"),
+        (["ok", "y" * 252, "z"], rf"its name is 256 bytes, more than the {limit}"),  # fits only without .obj
+        (["ok", "é" * 130, "z"], r"its name is 264 bytes"),  # 130 characters, 260 bytes
+    ):
+        bset = BlendshapeSet(V, F, D, names)
+        for out in (tmp_path / "new", tmp_path / "deeper" / "new"):
+            with pytest.raises(InputError, match=match):
+                write_blendshapes(out, bset)
+        assert os.listdir(tmp_path) == []
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "b.obj").symlink_to(tmp_path / "elsewhere.obj")
+    with pytest.raises(InputError, match=r"old/b\.obj: it is a symbolic link"):
+        write_blendshapes(tmp_path / "old", BlendshapeSet(V, F, D, ["a", "b", "c"]))
+    assert sorted(os.listdir(tmp_path / "old")) == ["b.obj"]
+
+
+def test_a_folder_set_from_the_command_line_is_all_or_nothing(cd, capsys):
+    d, (Vs, Fs, *_) = cd
+    D = np.stack([bend(Vs, a) - Vs for a in (0.2, -0.2, 0.4)])
+    glb_set(d / "src.glb", Vs, Fs, D, ["first", "s" * 300, "last"])
+    before = tree(d)
+    code, err = run(capsys, "blendshapes", d / "c.npz", d / "src.glb", "-o", d / "out")
+    assert code == 2 and "its name is 304 bytes" in one_error(err)
+    assert tree(d) == before and not (d / "out").exists()

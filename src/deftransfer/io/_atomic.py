@@ -250,6 +250,56 @@ def check_output_path(
     check_destination(shown, kind=kind, overwrite=overwrite)
 
 
+def check_folder_outputs(folder: PathLike, file_names: Sequence[str]) -> list[Path]:
+    """Refuse, before the first of them is written, files a writer would put into ``folder``.
+
+    For a writer that fills a folder with many files (a blendshape set as mesh files, one mesh per
+    frame): every name is checked before any file is written, so that a bad name late in the list
+    cannot leave the folder half written.
+
+    Parameters
+    ----------
+    folder : str or os.PathLike
+        The folder (it need not exist yet; an existing entry there must be a folder).
+    file_names : sequence of str
+        The files' names (one path component each, extension included).
+
+    Returns
+    -------
+    list of Path
+        ``folder / name`` for each name, in order.
+
+    Raises
+    ------
+    InputError
+        ``folder`` exists and is not a folder; a name holds a path separator or a control character,
+        is longer (in bytes) than the file system's NAME_MAX, or comes twice; an existing file at a
+        name is a link, a folder, a device, a FIFO or a socket (:func:`check_destination`).
+    """
+    folder = Path(os.fspath(folder))
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"cannot write into {folder}: it exists and is not a folder")
+    limit = name_max(next((a for a in (folder, *folder.parents) if a.is_dir()), Path(".")))
+    outputs, seen = [], set()
+    for name in file_names:
+        out = folder / name
+        shown = os.fspath(out)
+        if not name or "/" in name or os.sep in name or name in (".", ".."):
+            raise InputError(f"cannot write {shown!r}: {name!r} is not a file name")
+        _check_path_text(shown)
+        size = len(os.fsencode(name))
+        if size > limit:
+            raise InputError(
+                f"cannot write {shown}: its name is {size} bytes, more than the {limit} the file system allows"
+            )
+        if name in seen:
+            raise InputError(f"cannot write {shown}: two outputs have this name")
+        seen.add(name)
+        check_destination(out)
+        outputs.append(out)
+    return outputs
+
+
 def check_outputs(
     outputs: Sequence[tuple[PathLike, str | None]],
     *,

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import zipfile
 from dataclasses import dataclass
 from typing import Any
@@ -71,13 +72,29 @@ def default_names(T: int) -> list[str]:
     return [f"frame-{i:04d}" for i in range(1, T + 1)]
 
 
+#: What a frame or shape name may not hold: control characters (C0, DEL, C1), line and paragraph
+#: separators and lone surrogates. Names become USD tokens, glTF strings and file names: a NUL would
+#: end a token early (two names becoming one), the others make names that break lines and files.
+_BAD_NAME_CHARACTER = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029\ud800-\udfff]")
+
+
 def check_names(names: Any, T: int, shown: str, what: str = "frame") -> list[str]:
-    """``names`` as a list of ``T`` distinct, non-empty strings, or an InputError naming ``shown``."""
+    """``names`` as a list of ``T`` distinct, non-empty strings, or an InputError naming ``shown``.
+
+    A name may not be empty, have surrounding white space, hold a path separator (``/``, ``\\``) or a
+    control character (:data:`_BAD_NAME_CHARACTER`).
+    """
     names = [str(s) for s in names]
     if len(names) != T:
         raise InputError(f"{shown}: {len(names)} {what} names for {T} {what}s")
-    if any(not s or s != s.strip() or "/" in s or "\\" in s or "\n" in s for s in names):
-        bad = next(s for s in names if not s or s != s.strip() or "/" in s or "\\" in s or "\n" in s)
+    for s in names:
+        bad = _BAD_NAME_CHARACTER.search(s)
+        if bad is not None:
+            raise InputError(
+                f"{shown}: {what} name {s!r} holds the control character U+{ord(bad.group()):04X}"
+            )
+    if any(not s or s != s.strip() or "/" in s or "\\" in s for s in names):
+        bad = next(s for s in names if not s or s != s.strip() or "/" in s or "\\" in s)
         raise InputError(f"{shown}: {what} name {bad!r} is empty, has surrounding spaces or a path separator")
     if len(set(names)) != len(names):
         dup = next(s for s in names if names.count(s) > 1)

@@ -26,6 +26,7 @@ import numpy as np
 from .._checks import as_mesh
 from ..errors import InputError
 from . import gltf, npzseq, usd
+from ._atomic import check_folder_outputs
 from ._dispatch import MESH_EXTENSIONS, read_mesh, write_mesh
 from .gltf import GLTF_EXTENSIONS, read_gltf_blendshapes, write_gltf_blendshapes
 from .npzseq import SequenceHeader, check_names, read_npz_sequence, write_npz_sequence
@@ -334,12 +335,17 @@ def _write_folder_set(folder: Path, bset: BlendshapeSet, ext: str, overwrite: bo
     names = ["neutral", *bset.names]
     if "neutral" in bset.names:
         raise InputError(f"cannot write blendshape set {folder}: a shape is called 'neutral'")
+    if f".{ext.lower()}" not in MESH_EXTENSIONS:
+        raise InputError(f"cannot write blendshape set {folder}: unknown mesh format {ext!r}")
     if folder.exists() and not folder.is_dir():
         raise InputError(f"cannot write blendshape set {folder}: it exists and is not a folder")
-    folder.mkdir(parents=True, exist_ok=True)
+    outputs = check_folder_outputs(folder, [f"{name}.{ext}" for name in names])  # all, before any
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create folder {folder}: {exc.strerror or exc}") from None
     written = skipped = 0
-    for name, V in zip(names, [bset.neutral, *bset.shapes]):
-        out = folder / f"{name}.{ext}"
+    for out, V in zip(outputs, [bset.neutral, *bset.shapes]):
         if out.exists() and not overwrite:
             skipped += 1
             continue
