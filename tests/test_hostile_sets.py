@@ -6,6 +6,7 @@ outside the named output is created or changed. The builders live in ``_hostile.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +19,13 @@ from _meshes import bend, icosphere
 from deftransfer.cli import main
 from deftransfer.errors import InputError
 from deftransfer.io import atomic_write, write_json, write_mesh
-from deftransfer.io.sequences import BlendshapeSet, write_blendshapes, write_sequence
+from deftransfer.io.sequences import (
+    BlendshapeSet,
+    load_sequence,
+    read_sequence_header,
+    write_blendshapes,
+    write_sequence,
+)
 
 VALID = Path(__file__).resolve().parent / "data" / "valid"
 
@@ -47,7 +54,13 @@ import numpy as np
 sys.path.insert(0, {tests!r})
 from _meshes import bend, icosphere
 from deftransfer.io import write_json, write_mesh
-from deftransfer.io.sequences import BlendshapeSet, write_blendshapes, write_sequence
+from deftransfer.io.sequences import (
+    BlendshapeSet,
+    load_sequence,
+    read_sequence_header,
+    write_blendshapes,
+    write_sequence,
+)
 import deftransfer.io.usd, deftransfer.io.gltf, pxr.Usd, pygltflib  # imported before the limit
 out = sys.argv[1]
 V, F = icosphere(2)
@@ -256,3 +269,95 @@ def test_a_folder_set_from_the_command_line_is_all_or_nothing(cd, capsys):
     code, err = run(capsys, "blendshapes", d / "c.npz", d / "src.glb", "-o", d / "out")
     assert code == 2 and "its name is 304 bytes" in one_error(err)
     assert tree(d) == before and not (d / "out").exists()
+
+
+# ----------------------------------------------------------------------------------------------------
+# 2. timing: frame rates and frame numbers
+# ----------------------------------------------------------------------------------------------------
+
+_BAD_TIMING = [
+    ({"start_frame": 1e17}, r"start frame 1e\+17 is too large: frames 0 and 1 would share the time code"),
+    ({"start_frame": -3e16}, r"start frame -3e\+16 is too large: frames 0 and 1"),
+    ({"start_frame": float("nan")}, "start frame should be a finite number, got nan"),
+    ({"start_frame": float("inf")}, "start frame should be a finite number, got inf"),
+    ({"fps": float("nan")}, "fps should be a positive number of frames per second, got nan"),
+    ({"fps": -3}, "fps should be a positive number .* got -3"),
+    ({"fps": 0.0}, "fps should be a positive number .* got 0"),
+    ({"fps": -0.0}, "fps should be a positive number .* got -0"),
+    ({"fps": float("inf")}, "fps should be a positive number .* got inf"),
+]
+
+
+@pytest.mark.parametrize("ext", ["npz", "usda", "usdc"])
+@pytest.mark.parametrize("timing, match", _BAD_TIMING)
+def test_every_sequence_writer_checks_the_timing_first(tmp_path, ext, timing, match):
+    V, F, D = _set(2)
+    p = tmp_path / f"s.{ext}"
+    with pytest.raises(InputError, match=rf"^cannot write {p}: {match}"):
+        write_sequence(p, V + D, F, **timing)
+    assert os.listdir(tmp_path) == []
+
+
+def test_timing_at_the_edge_of_exact_frame_numbers_is_kept(tmp_path):
+    V, F, D = _set(3)
+    start = 2.0**53 - 3  # the last frames whose numbers are still exact and distinct
+    for ext in ("npz", "usdc"):
+        write_sequence(tmp_path / f"s.{ext}", V + D, F, fps=1e-3, start_frame=start)
+        X, _, _, info = load_sequence(tmp_path / f"s.{ext}")
+        assert info["start_frame"] == start and info["fps"] == 1e-3
+    assert load_sequence(tmp_path / "s.usdc")[3]["times"] == [start, start + 1, start + 2]
+
+
+@pytest.mark.parametrize(
+    "flag, match",
+    [
+        (("--start-frame", "1e17"), "start frame 1e.17 is too large"),
+        (("--fps", "nan"), "fps should be a positive number of frames per second, got nan"),
+        (("--fps", "-3"), "fps .* got -3"),
+        (("--fps", "0"), "fps .* got 0"),
+    ],
+)
+@pytest.mark.parametrize("ext", ["usdc", "npz"])
+def test_transfer_refuses_bad_timing_and_writes_nothing(cd, capsys, flag, match, ext):
+    d, _ = cd
+    before = tree(d)
+    code, err = run(
+        capsys, "transfer", d / "c.npz", d / "pose-1.obj", d / "pose-2.obj", "-o", d / f"o.{ext}", *flag
+    )
+    assert code == 2 and re.search(rf"o\.{ext}: {match}", one_error(err)), err
+    assert tree(d) == before
+
+
+def _usda_with_rate(path: Path, rate: str) -> Path:
+    V, F, D = _set(2)
+    write_sequence(path, V + D, F, fps=24)
+    text = path.read_text()
+    assert text.count("timeCodesPerSecond = 24") == 1
+    path.write_text(text.replace("timeCodesPerSecond = 24", f"timeCodesPerSecond = {rate}"))
+    return path
+
+
+@pytest.mark.parametrize("rate", ["-5", "0", "nan", "-inf"])
+def test_sequence_files_with_bad_timing_are_refused_on_reading(cd, capsys, rate):
+    d, (Vs, Fs, *_) = cd
+    X = np.stack([bend(Vs, a) for a in (0.1, 0.2)])
+    seqs = [
+        npz_sequence(d / "fps.npz", X, Fs, fps=np.array(float(rate))),
+        npz_sequence(d / "start.npz", X, Fs, start=np.array(1e17)),
+    ]
+    if rate != "nan":  # USD's text format has no NaN literal
+        V, F, D = _set(2)
+        write_sequence(d / "u.usda", Vs[None] + 0 * X, Fs, fps=24)
+        text = (d / "u.usda").read_text().replace("timeCodesPerSecond = 24", f"timeCodesPerSecond = {rate}")
+        (d / "u.usda").write_text(text)
+        seqs.append(d / "u.usda")
+    before = tree(d)
+    for p in seqs:
+        for read in (load_sequence, read_sequence_header):
+            with pytest.raises(
+                InputError, match=rf"cannot read (sequence )?{p}: .*(should be a positive|too large)"
+            ):
+                read(p)
+        code, err = run(capsys, "transfer", d / "c.npz", p, "-o", d / "out.usdc")
+        assert code == 2 and str(p) in one_error(err), err
+    assert tree(d) == before

@@ -102,6 +102,69 @@ def check_names(names: Any, T: int, shown: str, what: str = "frame") -> list[str
     return names
 
 
+def check_timing(
+    fps: Any, start_frame: Any, n_frames: int, prefix: str, *, names: tuple[str, str] = ("fps", "start frame")
+) -> tuple[float, np.ndarray]:
+    """The frame rate and the ``n_frames`` frame numbers ``start_frame + t`` of a sequence, or an
+    InputError starting with ``prefix``.
+
+    Every sequence writer calls this before writing anything, and every reader on what it read.
+
+    Parameters
+    ----------
+    fps : float
+        Frames per second: finite and > 0.
+    start_frame : float
+        The first frame's number: finite, and small enough that the frames get distinct numbers.
+    n_frames : int
+        How many frames follow it.
+    prefix : str
+        Start of the message (the file, e.g. ``"cannot write s.usdc"``).
+    names : (str, str)
+        What the message calls the two values (``("--fps", "--start-frame")`` on the command line,
+        ``("timeCodesPerSecond", "the first time code")`` for a USD layer).
+
+    Returns
+    -------
+    fps : float
+    codes : (n_frames,) float64
+        ``start_frame + arange(n_frames)``: the time codes a timed format stores, strictly increasing.
+
+    Raises
+    ------
+    InputError
+        ``"s.usdc: fps should be a positive number of frames per second, got nan"``;
+        ``"…: start frame 1e+17 is too large: frames 0 and 1 would share the time code 1e+17
+        (frame numbers are exact up to 2**53)"``.
+
+    Notes
+    -----
+    float64 holds every integer of magnitude up to 2⁵³ ≈ 9.0e15 exactly; beyond, ``start + 1`` rounds
+    back to ``start`` and two poses would collapse into one time sample.
+    """
+    try:
+        rate, start = float(fps), float(start_frame)
+    except (TypeError, ValueError):
+        raise InputError(
+            f"{prefix}: {names[0]} and {names[1]} should be numbers, got {fps!r}, {start_frame!r}"
+        ) from None
+    if not (np.isfinite(rate) and rate > 0):
+        raise InputError(
+            f"{prefix}: {names[0]} should be a positive number of frames per second, got {rate:g}"
+        )
+    if not np.isfinite(start):
+        raise InputError(f"{prefix}: {names[1]} should be a finite number, got {start:g}")
+    codes = start + np.arange(n_frames, dtype=np.float64)
+    same = np.flatnonzero(np.diff(codes) <= 0)
+    if same.size:
+        t = int(same[0])
+        raise InputError(
+            f"{prefix}: {names[1]} {start:g} is too large: frames {t} and {t + 1} would share the time "
+            f"code {codes[t]:g} (frame numbers are exact up to 2**53 ≈ 9.0e15)"
+        )
+    return rate, codes
+
+
 def write_npz_sequence(
     path: str | os.PathLike,
     X: Any,
@@ -145,13 +208,14 @@ def write_npz_sequence(
         raise InputError(f"{shown}: frames should have shape (T, n, 3) with T ≥ 1, got {X.shape}")
     _, F = as_mesh(X[0], F, shown)
     names = check_names(default_names(X.shape[0]) if names is None else names, X.shape[0], shown)
+    fps, codes = check_timing(fps, start_frame, X.shape[0], f"cannot write {shown}")
     arrays = {
         "format": np.array(SEQUENCE_FORMAT),
         "points": X,
         "faces": F,
         "names": np.array(names, dtype=str),
-        "fps": np.array(float(fps)),
-        "start": np.array(float(start_frame)),
+        "fps": np.array(fps),
+        "start": np.array(codes[0]),
         "meta": np.array(json.dumps(meta or {}, default=str)),
     }
     with atomic_write(shown, "wb") as f:
@@ -219,6 +283,7 @@ def read_npz_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, 
             if z[key].size != 1 or z[key].dtype.kind not in "fiu":
                 raise InputError(f"cannot read sequence {shown}: '{key}' should be one number")
             info[name] = float(z[key].reshape(-1)[0])
+    check_timing(info["fps"], info["start_frame"], X.shape[0], f"cannot read sequence {shown}")
     if "meta" in z:
         try:
             info["meta"] = json.loads(str(z["meta"].reshape(-1)[0]))
@@ -294,7 +359,11 @@ def _npz_header(zf, z, shown: str) -> SequenceHeader:
     fps = z["fps"] if "fps" in z.files else np.array(24.0)
     if fps.size != 1 or fps.dtype.kind not in "fiu":
         raise InputError(f"cannot read sequence {shown}: 'fps' should be one number")
-    return SequenceHeader(T, shape[1], F.astype(np.int64), names, float(fps.reshape(-1)[0]))
+    start = z["start"] if "start" in z.files else np.array(1.0)
+    if start.size != 1 or start.dtype.kind not in "fiu":
+        raise InputError(f"cannot read sequence {shown}: 'start' should be one number")
+    rate, _ = check_timing(fps.reshape(-1)[0], start.reshape(-1)[0], T, f"cannot read sequence {shown}")
+    return SequenceHeader(T, shape[1], F.astype(np.int64), names, rate)
 
 
 def _stored_member(zf: zipfile.ZipFile, name: str):

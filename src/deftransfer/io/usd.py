@@ -40,7 +40,7 @@ import numpy as np
 from .._checks import as_mesh
 from ..errors import InputError, MissingDependencyError
 from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
-from .npzseq import SequenceHeader, check_names, default_names
+from .npzseq import SequenceHeader, check_names, check_timing, default_names
 
 __all__ = [
     "USD_EXTENSIONS",
@@ -261,19 +261,23 @@ def write_usd_sequence(
     if V0.shape != X.shape[1:]:
         raise InputError(f"{shown}: the rest pose has {V0.shape[0]} vertices, the frames {X.shape[1]}")
     names = check_names(default_names(X.shape[0]) if names is None else names, X.shape[0], shown)
+    fps, codes = check_timing(fps, start_frame, X.shape[0], f"cannot write {shown}")
     layer, root = _new_layer("Xform", {**(meta or {}), "frameNames": names})
     _, pts, ext = _define_mesh(root, mesh_name, V0, F)
     X32 = X.astype(np.float32)
     box = _extents(X32)
-    for t in range(X.shape[0]):
-        code = float(start_frame) + t
+    for t, code in enumerate(codes.tolist()):
         layer.SetTimeSample(pts.path, code, Vt.Vec3fArray.FromNumpy(X32[t]))
         layer.SetTimeSample(ext.path, code, _vec3f(Vt, box[t]))
-    layer.startTimeCode = float(start_frame)
-    layer.endTimeCode = float(start_frame) + X.shape[0] - 1
-    layer.timeCodesPerSecond = float(fps)
-    layer.framesPerSecond = float(fps)
+    layer.startTimeCode = float(codes[0])
+    layer.endTimeCode = float(codes[-1])
+    layer.timeCodesPerSecond = fps
+    layer.framesPerSecond = fps
     _export_atomic(layer, shown)
+
+
+#: What a USD layer calls the frame rate and the first frame, for messages.
+_USD_TIMING = ("timeCodesPerSecond", "the first time code")
 
 
 def _guard(read, shown: str):
@@ -403,6 +407,7 @@ def _read_sequence(shown: str):
     names = [str(s) for s in meta.pop("frameNames", [])]
     T = X.shape[0]
     names = check_names(names if len(names) == T else default_names(T), T, shown)
+    check_timing(fps, samples[0] if samples else 1.0, 1, f"cannot read {shown}", names=_USD_TIMING)
     info = {
         "fps": float(fps),
         "start_frame": float(samples[0]) if samples else 1.0,
@@ -678,7 +683,8 @@ def _usd_header(shown: str) -> SequenceHeader:
     T = len(times) or 1
     names = [str(s) for s in meta.get("frameNames", [])]
     names = check_names(names if len(names) == T else default_names(T), T, shown)
-    return SequenceHeader(T, first.shape[0], F, names, float(stage.GetTimeCodesPerSecond()))
+    fps, _ = check_timing(stage.GetTimeCodesPerSecond(), 1.0, 1, f"cannot read {shown}", names=_USD_TIMING)
+    return SequenceHeader(T, first.shape[0], F, names, fps)
 
 
 #: USD stages this process opened for tasks: (path, size, mtime) → (stage, mesh, time codes). A text
