@@ -22,6 +22,7 @@ from deftransfer.io import atomic_write, write_json, write_mesh
 from deftransfer.io.sequences import (
     BlendshapeSet,
     load_sequence,
+    read_blendshapes,
     read_sequence_header,
     write_blendshapes,
     write_sequence,
@@ -57,6 +58,7 @@ from deftransfer.io import write_json, write_mesh
 from deftransfer.io.sequences import (
     BlendshapeSet,
     load_sequence,
+    read_blendshapes,
     read_sequence_header,
     write_blendshapes,
     write_sequence,
@@ -360,4 +362,67 @@ def test_sequence_files_with_bad_timing_are_refused_on_reading(cd, capsys, rate)
                 read(p)
         code, err = run(capsys, "transfer", d / "c.npz", p, "-o", d / "out.usdc")
         assert code == 2 and str(p) in one_error(err), err
+    assert tree(d) == before
+
+
+# ----------------------------------------------------------------------------------------------------
+# 3. coordinates beyond float32 in the float32 formats
+# ----------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("big", [1e50, -4e38, 3.5e38])
+def test_float32_writers_refuse_what_float32_cannot_hold(tmp_path, big):
+    V, F, D = _set(3)
+    X = V + D
+    X[1, 3, 2] = big
+    for ext in ("usda", "usdc"):
+        p = tmp_path / f"s.{ext}"
+        msg = f"cannot write {p}: frame 1, vertex 3 has a coordinate of {big:.3g}, beyond the float32"
+        with pytest.raises(InputError, match=f"^{re.escape(msg)}"):
+            write_sequence(p, X, F)
+    for ext in ("usdc", "glb", "gltf"):
+        p = tmp_path / f"b.{ext}"
+        Db = D.copy()
+        Db[2, 5, 0] = big
+        with pytest.raises(
+            InputError, match=rf"^cannot write {p}: the offsets: shape 2, vertex 5 has a coordinate"
+        ):
+            write_blendshapes(p, BlendshapeSet(V, F, Db, ["a", "b", "c"]))
+        Vb = V.copy()
+        Vb[7, 1] = big
+        with pytest.raises(InputError, match=rf"^cannot write {p}: the neutral: vertex 7 has a coordinate"):
+            write_blendshapes(p, BlendshapeSet(Vb, F, D, ["a", "b", "c"]))
+    assert os.listdir(tmp_path) == []
+
+
+def test_shapes_whose_sum_overflows_float32_are_refused(tmp_path):
+    V, F, D = _set(2)
+    V, D = V * 3e38, D.copy()
+    D[1, 0] = 2e38 * np.sign(V[0])  # each within float32, their sum beyond
+    with pytest.raises(InputError, match=r"the shapes: shape 1, vertex 0 has a coordinate of -?[\d.]+e\+38"):
+        write_blendshapes(tmp_path / "b.glb", BlendshapeSet(V, F, D, ["a", "b"]))
+
+
+def test_coordinates_at_the_float32_limit_are_written_and_read_back(tmp_path):
+    V, F, D = _set(2)
+    s = 3.0e38 / np.abs(V + D).max()
+    for ext in ("usdc", "glb"):
+        write_blendshapes(tmp_path / f"b.{ext}", BlendshapeSet(V * s, F, D * s, ["a", "b"]))
+        got = read_blendshapes(tmp_path / f"b.{ext}")
+        assert np.isfinite(got.shapes).all() and np.abs(got.shapes - (V + D) * s).max() <= 2**-23 * 3e38
+
+
+@pytest.mark.parametrize("out", ["o.usdc", "o.usda", "o.glb", "o.gltf"])
+def test_commands_refuse_poses_beyond_float32_for_float32_outputs(cd, capsys, out):
+    d, (Vs, Fs, Vt, Ft, X) = cd
+    write_mesh(d / "huge.obj", X[0] * 1e45, Fs)  # OBJ holds any float64
+    write_blendshapes(
+        d / "huge-set", BlendshapeSet(Vs, Fs, np.stack([X[0] * 1e45 - Vs, X[1] - Vs]), ["a", "b"])
+    )
+    before = tree(d)
+    if out.startswith("o.usd"):
+        code, err = run(capsys, "transfer", d / "c.npz", d / "huge.obj", "-o", d / out)
+    else:
+        code, err = run(capsys, "blendshapes", d / "c.npz", d / "huge-set", "-o", d / out)
+    assert code == 2 and re.search(rf"cannot write .*{out}: .*beyond the float32 range", one_error(err)), err
     assert tree(d) == before

@@ -27,6 +27,9 @@ __all__ = [
     "check_coordinate_range",
     "MIN_POSE_SCALE",
     "check_pose_scale",
+    "MAX_FLOAT32",
+    "check_float32_range",
+    "check_set_float32_range",
 ]
 
 
@@ -259,6 +262,57 @@ def check_coordinate_range(V, name: str = "V") -> None:
             f"with coordinates up to {MAX_COORDINATE:g} in magnitude (beyond, its products overflow): "
             "rescale the mesh"
         )
+
+
+#: Largest magnitude a float32 holds (about 3.4e38): the limit of the formats that store float32
+#: coordinates (USD ``point3f``, glTF accessors); beyond, a value is stored as infinity.
+MAX_FLOAT32 = float(np.finfo(np.float32).max)
+
+
+def check_float32_range(A, prefix: str, what: str = "vertex", outer: str = "frame") -> None:
+    """Raise :class:`InputError` if a value of ``A`` is beyond what float32 holds.
+
+    Parameters
+    ----------
+    A : array_like (n, 3) or (T, n, 3)
+        Finite coordinates a float32 format is about to store.
+    prefix : str
+        Start of the message, e.g. ``"cannot write s.usdc"``.
+    what, outer : str
+        What the rows and, for a stack, the leading index are called ("vertex", "frame").
+
+    Raises
+    ------
+    InputError
+        ``"cannot write s.usdc: frame 1, vertex 3 has a coordinate of 1e+50, beyond the float32 range
+        of the format (±3.4e+38)"``.
+
+    Notes
+    -----
+    A value is refused when ``|a| > MAX_FLOAT32``; the few values within half a float32 ulp above it
+    (which round to ``MAX_FLOAT32``) are refused with them.
+    """
+    A = np.asarray(A, dtype=np.float64)
+    if A.size == 0 or max(float(A.max()), -float(A.min())) <= MAX_FLOAT32:
+        return
+    big = np.abs(A) > MAX_FLOAT32
+    where = [int(x) for x in np.argwhere(big.any(axis=-1) if A.ndim > 1 else big)[0]]
+    at = f"{outer} {where[0]}, {what} {where[1]}" if len(where) == 2 else f"{what} {where[0]}"
+    value = (
+        float(A[tuple(where)][np.abs(A[tuple(where)]) > MAX_FLOAT32][0]) if A.ndim > 1 else float(A[where[0]])
+    )
+    raise InputError(
+        f"{prefix}: {at} has a coordinate of {value:.3g}, beyond the float32 range of the format "
+        f"(±{MAX_FLOAT32:.2g})"
+    )
+
+
+def check_set_float32_range(V, D, prefix: str) -> None:
+    """:func:`check_float32_range` for a blendshape set: its neutral ``V`` (n, 3), its offsets ``D``
+    (S, n, 3) and its shapes ``V + D``, each of which a float32 format stores or a reader rebuilds."""
+    check_float32_range(V, f"{prefix}: the neutral")
+    check_float32_range(D, f"{prefix}: the offsets", outer="shape")
+    check_float32_range(np.asarray(V) + np.asarray(D), f"{prefix}: the shapes", outer="shape")
 
 
 #: A pose whose extent is below this fraction of its rest pose's extent gets a warning: no real pose

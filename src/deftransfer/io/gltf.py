@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from .._checks import as_mesh
+from .._checks import as_mesh, check_set_float32_range
 from ..errors import InputError, MissingDependencyError
 from ._atomic import add_output_kind, atomic_write
 from .npzseq import check_names
@@ -155,6 +155,7 @@ def write_gltf_blendshapes(
     if D.ndim != 3 or D.shape[1:] != V.shape or D.shape[0] == 0:
         raise InputError(f"{shown}: deltas should have shape (S, {V.shape[0]}, 3) with S ≥ 1, got {D.shape}")
     names = check_names(names, D.shape[0], shown, "shape")
+    check_set_float32_range(V, D, f"cannot write {shown}")
     meta = json.loads(json.dumps(meta or {}, default=str))
     g, blob = _build(V, F, D, names, meta)
     gl = _pygltflib()

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from .._checks import as_mesh
+from .._checks import as_mesh, check_float32_range, check_set_float32_range
 from ..errors import InputError, MissingDependencyError
 from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
 from .npzseq import SequenceHeader, check_names, check_timing, default_names
@@ -262,6 +262,8 @@ def write_usd_sequence(
         raise InputError(f"{shown}: the rest pose has {V0.shape[0]} vertices, the frames {X.shape[1]}")
     names = check_names(default_names(X.shape[0]) if names is None else names, X.shape[0], shown)
     fps, codes = check_timing(fps, start_frame, X.shape[0], f"cannot write {shown}")
+    check_float32_range(V0, f"cannot write {shown}: the rest pose")
+    check_float32_range(X, f"cannot write {shown}")
     layer, root = _new_layer("Xform", {**(meta or {}), "frameNames": names})
     _, pts, ext = _define_mesh(root, mesh_name, V0, F)
     X32 = X.astype(np.float32)
@@ -563,6 +565,7 @@ def write_usd_blendshapes(
     names = check_names(names, D.shape[0], shown, "shape")
     if not sparse_tol >= 0:
         raise InputError(f"sparse_tol should be ≥ 0, got {sparse_tol}")
+    check_set_float32_range(V, D, f"cannot write {shown}")
     tol = sparse_tol * float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
     layer, root = _new_layer("SkelRoot", meta)
     mesh, _, _ = _define_mesh(root, mesh_name, V, F)
