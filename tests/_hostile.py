@@ -62,19 +62,19 @@ def run_limited(argv: list[str], *, address_space: int = 4 * GiB, timeout: float
     return r.returncode, r.stderr
 
 
-def _zip(path: Path, members: list[tuple[str, bytes, int, int, int]]) -> None:
-    """A zip archive of (name, stored bytes, method, crc, uncompressed size), written by hand so that a
-    member can be a deflate stream far larger once inflated than what is written."""
+def _zip(path: Path, members: list[tuple]) -> None:
+    """A zip archive of (name, stored bytes, method, crc, uncompressed size[, compressed size]),
+    written by hand so that a member can be a deflate stream far larger once inflated than what is
+    written, or claim more stored bytes than it has."""
     local, central = bytearray(), bytearray()
-    for name, data, method, crc, size in members:
+    for name, data, method, crc, size, *claimed in members:
         n = name.encode()
         off = len(local)
-        local += struct.pack(
-            "<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0x21, crc, len(data), size, len(n), 0
-        )
+        csize = claimed[0] if claimed else len(data)
+        local += struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, method, 0, 0x21, crc, csize, size, len(n), 0)
         local += n + data
         central += struct.pack(
-            "<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0x21, crc, len(data), size, len(n),
+            "<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, method, 0, 0x21, crc, csize, size, len(n),
             0, 0, 0, 0, 0, off,
         )  # fmt: skip
         central += n
@@ -86,10 +86,11 @@ def _stored(name: str, data: bytes) -> tuple[str, bytes, int, int, int]:
     return (name, data, 0, zlib.crc32(data), len(data))
 
 
-def _bomb_member(name: str, n_rows: int) -> tuple[str, bytes, int, int, int]:
-    """``name`` as an honest (n_rows, 3) float64 .npy of zeros, deflated: ~1000 times smaller."""
+def _bomb_member(name: str, n_rows: int, shape: tuple | None = None) -> tuple[str, bytes, int, int, int]:
+    """``name`` as an honest (n_rows, 3) float64 .npy of zeros (its header saying ``shape`` instead,
+    of as many items), deflated: ~1000 times smaller."""
     hdr = np.lib.format.header_data_from_array_1_0(np.zeros((0, 3)))
-    hdr["shape"] = (n_rows, 3)
+    hdr["shape"] = (n_rows, 3) if shape is None else shape
     buf = io.BytesIO()
     np.lib.format.write_array_header_1_0(buf, hdr)
     head, size = buf.getvalue(), len(buf.getvalue()) + 24 * n_rows
@@ -235,3 +236,28 @@ def npz_sequence(path: Path, X, F, **arrays) -> Path:
     entries = {"format": np.array("deftransfer-sequence"), "points": X, "faces": F, **arrays}
     np.savez(path, **{k: v for k, v in entries.items() if v is not None})
     return path
+
+
+def npy_bytes(A, shape: tuple | None = None) -> bytes:
+    """The ``.npy`` bytes of ``A``, its header saying ``shape`` instead if given (a header that lies)."""
+    A = np.ascontiguousarray(A)
+    hdr = np.lib.format.header_data_from_array_1_0(A)
+    if shape is not None:
+        hdr["shape"] = shape
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, hdr)
+    return buf.getvalue() + A.tobytes()
+
+
+def npz_members(path: Path) -> dict[str, bytes]:
+    """The members of a zip archive, by name."""
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        return {i.filename: z.read(i) for i in z.infolist()}
+
+
+def short_stored_member(name: str, data: bytes, claimed: int) -> tuple[str, bytes, int, int, int]:
+    """A stored member of ``data`` whose zip directory entry claims ``claimed`` bytes (compressed and
+    uncompressed alike): a reader taking it by offset runs past it into what follows."""
+    return (name, data, 0, zlib.crc32(data), claimed, claimed)

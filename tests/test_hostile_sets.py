@@ -14,7 +14,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _hostile import correspondence_dir, glb_set, npz_sequence, one_error, tree
+from _batchjobs import write_jobs
+from _hostile import (
+    _bomb_member,
+    _stored,
+    _zip,
+    correspondence_dir,
+    glb_set,
+    npy_bytes,
+    npz_members,
+    npz_sequence,
+    one_error,
+    run_limited,
+    short_stored_member,
+    tree,
+)
 from _meshes import bend, icosphere
 from deftransfer.cli import main
 from deftransfer.errors import InputError
@@ -23,6 +37,7 @@ from deftransfer.io.sequences import (
     BlendshapeSet,
     load_sequence,
     read_blendshapes,
+    read_sequence_frames,
     read_sequence_header,
     write_blendshapes,
     write_sequence,
@@ -59,6 +74,7 @@ from deftransfer.io.sequences import (
     BlendshapeSet,
     load_sequence,
     read_blendshapes,
+    read_sequence_frames,
     read_sequence_header,
     write_blendshapes,
     write_sequence,
@@ -426,3 +442,107 @@ def test_commands_refuse_poses_beyond_float32_for_float32_outputs(cd, capsys, ou
         code, err = run(capsys, "blendshapes", d / "c.npz", d / "huge-set", "-o", d / out)
     assert code == 2 and re.search(rf"cannot write .*{out}: .*beyond the float32 range", one_error(err)), err
     assert tree(d) == before
+
+
+# ----------------------------------------------------------------------------------------------------
+# 6, 10, 11, 15. .npz sequences through the input policy
+# ----------------------------------------------------------------------------------------------------
+
+
+def _seq_members(d: Path, Vs, Fs, T=4):
+    X = np.stack([bend(Vs, 0.1 * t) for t in range(T)])
+    npz_sequence(d / "honest.npz", X, Fs)
+    return X, npz_members(d / "honest.npz")
+
+
+def _read_every_way(p: Path):
+    """The whole reader, and the header and frame-range readers batch uses."""
+    yield lambda: load_sequence(p)
+    yield lambda: read_sequence_header(p)
+    yield lambda: read_sequence_frames(p, 0, 2)
+
+
+@pytest.mark.parametrize("claim", ["honest directory", "lying directory"])
+def test_a_points_header_promising_more_frames_than_stored(cd, capsys, claim):
+    d, (Vs, Fs, *_) = cd
+    X, members = _seq_members(d, Vs, Fs)
+    lying = npy_bytes(X[:2], shape=(40, len(Vs), 3))  # 2 frames stored, 40 promised
+    promised = len(npy_bytes(np.zeros((40, len(Vs), 3))))
+    points = (
+        _stored("points.npy", lying)
+        if claim == "honest directory"
+        else short_stored_member("points.npy", lying, promised)
+    )
+    _zip(d / "lie.npz", [points] + [_stored(k, v) for k, v in members.items() if k != "points.npy"])
+    match = (
+        "header promises"
+        if claim == "honest directory"
+        else "runs .* bytes past its data, into the zip directory"
+    )
+    for read in _read_every_way(d / "lie.npz"):
+        with pytest.raises(
+            InputError, match=rf"cannot read sequence .*lie\.npz: the entry 'points' .*{match}"
+        ):
+            read()
+    write_jobs(d / "jobs.json", [{"correspondence": "c.npz", "poses": "lie.npz", "output": "o.npz"}])
+    before = tree(d)
+    for argv in (
+        ("batch", d / "jobs.json", "-o", d / "out", "--workers", "0"),
+        ("transfer", d / "c.npz", d / "lie.npz", "-o", d / "o.usdc"),
+    ):
+        code, err = run(capsys, *argv)
+        assert code == 2 and re.search(rf"lie\.npz: the entry 'points' .*{match}", one_error(err)), err
+    assert tree(d) == before
+
+
+def test_npz_sequences_that_are_fifos_or_devices(cd, capsys):
+    d, _ = cd
+    os.mkfifo(d / "fifo.npz")
+    os.symlink("/dev/zero", d / "zero.npz")
+    for name, kind in (("fifo.npz", r"a FIFO \(named pipe\)"), ("zero.npz", "a character device")):
+        for read in _read_every_way(d / name):
+            with pytest.raises(
+                InputError, match=rf"cannot read sequence .*{name}: it is {kind}, not a regular file"
+            ):
+                read()
+    code, err = run_limited(["transfer", d / "c.npz", d / "zero.npz", "-o", d / "o.usdc"], timeout=30)
+    assert code == 2 and "zero.npz: it is a character device" in one_error(err)
+    code, err = run_limited(["transfer", d / "c.npz", d / "fifo.npz", "-o", d / "o.usdc"], timeout=30)
+    assert code == 2 and "fifo.npz: it is a FIFO" in one_error(err)
+
+
+def test_a_deflate_bomb_sequence_is_refused_before_inflating(cd):
+    d, (Vs, Fs, *_) = cd
+    _, members = _seq_members(d, Vs, Fs)
+    n = len(Vs)
+    T = 20_000_000 // n  # 480 MB of zeros in about half a megabyte
+    bomb = _bomb_member("points.npy", T * n, shape=(T, n, 3))
+    _zip(d / "bomb.npz", [bomb] + [_stored(k, v) for k, v in members.items() if k != "points.npy"])
+    assert (d / "bomb.npz").stat().st_size < 1e6 and bomb[4] > 4e8
+    code, err = run_limited(["transfer", d / "c.npz", d / "bomb.npz", "-o", d / "o.usdc"], timeout=30)
+    assert code == 2 and re.search(
+        r"bomb\.npz: the entry 'points' inflates \d+ times .*refusing a zip bomb", one_error(err)
+    )
+    write_jobs(d / "jobs.json", [{"correspondence": "c.npz", "poses": "bomb.npz", "output": "o.npz"}])
+    code, err = run_limited(["batch", d / "jobs.json", "-o", d / "out", "--workers", "0"], timeout=30)
+    assert code == 2 and "refusing a zip bomb" in one_error(err)
+    assert not (d / "o.usdc").exists() and not (d / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "meta, match",
+    [
+        ("[" * 200_000 + "]" * 200_000, r"'meta': not valid JSON: nested 200000 deep, more than the 64"),
+        ('{"a": ' * 65 + "1" + "}" * 65, r"'meta': not valid JSON: nested 65 deep"),
+        ('["a list"]', "'meta' should be a JSON object, got list"),
+        ("{not json", "'meta' is not a JSON string"),
+    ],
+)
+def test_npz_sequence_meta_is_bounded_json_object(cd, capsys, meta, match):
+    d, (Vs, Fs, *_) = cd
+    X = np.stack([bend(Vs, 0.1), bend(Vs, 0.2)])
+    npz_sequence(d / "m.npz", X, Fs, meta=np.array(meta))
+    with pytest.raises(InputError, match=rf"cannot read sequence .*m\.npz: {match}"):
+        load_sequence(d / "m.npz")
+    code, err = run(capsys, "transfer", d / "c.npz", d / "m.npz", "-o", d / "o.usdc")
+    assert code == 2 and re.search(match, one_error(err)) and len(one_error(err)) < 400

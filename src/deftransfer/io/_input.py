@@ -18,6 +18,7 @@ list counts that must not be negative) on top of these.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
@@ -42,6 +43,12 @@ MAX_NPZ_TOTAL_BYTES = 2**31
 #: (zeros deflate 1000:1; mesh coordinates and face indices a few to one).
 MAX_NPZ_RATIO = 200
 NPZ_RATIO_FROM = 2**26
+#: Largest array a reader allocates for counts a file declares without the bytes to back them (an
+#: accessor without data, a stack of morph targets): 2 GiB.
+MAX_ARRAY_BYTES = 2**31
+#: Largest ``.npz`` sequence read by frame ranges (its ``points`` stored uncompressed, read by offset,
+#: never whole): 1 TiB.
+MAX_RANGE_READ_BYTES = 2**40
 #: Deepest nesting of ``[`` / ``{`` accepted in JSON text.
 MAX_JSON_DEPTH = 64
 
@@ -144,16 +151,44 @@ def _npy_promise(zf: zipfile.ZipFile, info: zipfile.ZipInfo, prefix: str) -> int
     return header + int(np.prod(shape, dtype=object)) * dtype.itemsize
 
 
+def _check_member_extent(zf: zipfile.ZipFile, info: zipfile.ZipInfo, prefix: str, name: str) -> None:
+    """Refuse a member whose stored bytes, as the zip directory states them, would run into the zip
+    directory itself (or whose local header is not where the directory says): a reader taking the
+    member by its offset would read the directory's bytes as data."""
+    fp = zf.fp
+    start_dir = getattr(zf, "start_dir", None)
+    if fp is None or start_dir is None:  # pragma: no cover - zipfile always sets both when reading
+        return
+    fp.seek(info.header_offset)  # ZipFile seeks its shared file before every read of its own
+    local = fp.read(30)
+    if len(local) != 30 or local[:4] != b"PK\x03\x04":
+        raise InputError(f"{prefix}: the entry '{name}' has no local header where the zip directory says")
+    end = info.header_offset + 30 + int.from_bytes(local[26:28], "little")
+    end += int.from_bytes(local[28:30], "little") + info.compress_size
+    if end > start_dir:
+        raise InputError(
+            f"{prefix}: the entry '{name}' runs {end - start_dir} bytes past its data, into the zip "
+            "directory: the file is corrupt"
+        )
+    if info.compress_type == zipfile.ZIP_STORED and info.compress_size != info.file_size:
+        raise InputError(
+            f"{prefix}: the stored entry '{name}' is {info.compress_size} bytes but the zip directory "
+            f"says {info.file_size}: the file is corrupt"
+        )
+
+
 def check_npz_members(
     zf: zipfile.ZipFile,
     prefix: str,
     *,
     max_entry_bytes: int = MAX_NPZ_ENTRY_BYTES,
     max_total_bytes: int = MAX_NPZ_TOTAL_BYTES,
+    max_stored_bytes: int | None = None,
 ) -> None:
     """Refuse an ``.npz`` archive whose members would inflate beyond what they promise or the ceilings.
 
-    Only the zip directory and the first bytes of each member (its ``.npy`` header) are decompressed.
+    Only the zip directory, each member's local header and the first bytes of each member (its
+    ``.npy`` header) are read.
 
     Parameters
     ----------
@@ -163,24 +198,38 @@ def check_npz_members(
         Start of every message.
     max_entry_bytes, max_total_bytes : int
         Ceilings on one member's and on all members' uncompressed size.
+    max_stored_bytes : int, optional
+        A higher ceiling for members stored uncompressed (which cannot inflate beyond the file, and
+        which a range reader takes by offset without loading them); they then do not count towards
+        ``max_total_bytes``. Default: ``max_entry_bytes``, like the others.
 
     Raises
     ------
     InputError
-        If a member's uncompressed size exceeds ``max_entry_bytes``, the sum exceeds
-        ``max_total_bytes``, a member over :data:`NPZ_RATIO_FROM` bytes is compressed more than
-        :data:`MAX_NPZ_RATIO` to one, or a member's size in the zip directory differs from what its ``.npy``
-        header promises.
+        If a member's uncompressed size exceeds its ceiling, the sum exceeds ``max_total_bytes``, a
+        member over :data:`NPZ_RATIO_FROM` bytes is compressed more than :data:`MAX_NPZ_RATIO` to one,
+        a member's size in the zip directory differs from what its ``.npy`` header promises, or a
+        member's bytes would run into the zip directory.
 
     Notes
     -----
     An ``.npy`` member of shape ``s`` and dtype ``d`` holds ``h + prod(s) * d.itemsize`` bytes, ``h``
-    its header; the zip directory states the size the member inflates to, and zlib stops there.
+    its header; the zip directory states the size the member inflates to, and zlib stops there. The
+    members' data precede the zip directory: a member of ``c`` stored bytes whose local header
+    (30 bytes, its name and extra field) starts at ``o`` must end by the directory's offset.
     """
     total = 0
     for info in zf.infolist():
         name = info.filename.removesuffix(".npy")
-        if info.file_size > max_entry_bytes:
+        stored = info.compress_type == zipfile.ZIP_STORED and max_stored_bytes is not None
+        _check_member_extent(zf, info, prefix, name)
+        if stored:
+            if info.file_size > max_stored_bytes:
+                raise InputError(
+                    f"{prefix}: the entry '{name}' is {info.file_size} bytes, more than the "
+                    f"{max_stored_bytes} bytes deftransfer reads per entry"
+                )
+        elif info.file_size > max_entry_bytes:
             raise InputError(
                 f"{prefix}: the entry '{name}' inflates to {info.file_size} bytes, more than the "
                 f"{max_entry_bytes} bytes deftransfer loads per entry"
@@ -191,7 +240,7 @@ def check_npz_members(
                 f"times (to {info.file_size} bytes): more than the {MAX_NPZ_RATIO} times a real array "
                 "compresses; refusing a zip bomb"
             )
-        total += info.file_size
+        total += 0 if stored else info.file_size
         if total > max_total_bytes:
             raise InputError(
                 f"{prefix}: its entries inflate to more than the {max_total_bytes} bytes deftransfer loads"
@@ -202,6 +251,70 @@ def check_npz_members(
                 f"{prefix}: the entry '{name}' is {info.file_size} bytes in the zip directory but its "
                 f"header promises {promised}: the file is corrupt"
             )
+
+
+def check_allocation(
+    shape: tuple, itemsize: int, prefix: str, what: str, *, max_bytes: int = MAX_ARRAY_BYTES
+) -> None:
+    """Refuse to allocate an array of ``shape`` whose size comes from counts a file declares, when it
+    would exceed ``max_bytes``: the check a reader makes before ``np.empty`` / ``np.zeros``.
+
+    Raises
+    ------
+    InputError
+        ``"{prefix}: {what} would take 240000000000 bytes (10000000000 × 3 × 8), more than the
+        2147483648 bytes deftransfer allocates for one array"``.
+    """
+    count = 1
+    for k in shape:
+        count *= int(k)
+    if count * itemsize > max_bytes:
+        dims = " × ".join(str(int(k)) for k in (*shape, itemsize))
+        raise InputError(
+            f"{prefix}: {what} would take {count * itemsize} bytes ({dims}), more than the {max_bytes} "
+            "bytes deftransfer allocates for one array"
+        )
+
+
+def load_npy(data: bytes, prefix: str) -> np.ndarray:
+    """The array in the bytes of an ``.npy`` file, once its header has been checked against them.
+
+    Parameters
+    ----------
+    data : bytes
+        The whole file (read with :func:`read_regular`).
+    prefix : str
+        Start of every message.
+
+    Raises
+    ------
+    InputError
+        Not an ``.npy`` file, an object (pickled) dtype, or a header whose shape and dtype promise
+        another number of bytes than follow it (``"… header promises 800000000000 bytes of data,
+        the file holds 24"``).
+    """
+    fh = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+        else:
+            raise ValueError(f"format version {version}")
+    except ValueError as exc:
+        raise InputError(f"{prefix}: not an .npy file ({' '.join(str(exc).split())[:120]})") from None
+    if dtype.hasobject:
+        raise InputError(f"{prefix}: it holds pickled objects, which are never loaded")
+    promised = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    held = len(data) - fh.tell()
+    if promised != held:
+        raise InputError(
+            f"{prefix}: its header promises {promised} bytes of data (shape {shape}, {dtype}), the file "
+            f"holds {held}: truncated or corrupt"
+        )
+    A = np.frombuffer(data, dtype=dtype, count=int(np.prod(shape, dtype=object)), offset=fh.tell())
+    return A.reshape(shape, order="F" if fortran else "C")
 
 
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.S)

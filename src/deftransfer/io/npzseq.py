@@ -25,13 +25,21 @@ import os
 import re
 import zipfile
 from dataclasses import dataclass
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
-from .._checks import as_mesh
+from .._checks import as_faces, as_mesh
 from ..errors import InputError
 from ._atomic import add_output_kind, atomic_write
+from ._input import (
+    MAX_INPUT_BYTES,
+    MAX_RANGE_READ_BYTES,
+    check_allocation,
+    check_npz_members,
+    json_loads_bounded,
+    open_regular,
+)
 
 __all__ = [
     "SEQUENCE_FORMAT",
@@ -222,20 +230,60 @@ def write_npz_sequence(
         np.savez(f, **arrays)
 
 
+def _open_archive(shown: str, *, by_range: bool = False) -> tuple[IO[bytes], zipfile.ZipFile]:
+    """The archive opened through the input policy: a regular file, its zip directory and members
+    checked (:func:`~._input.check_npz_members`) before anything is inflated. ``by_range``: the caller
+    reads ``points`` by frame ranges, so a member stored uncompressed may be as large as
+    :data:`~._input.MAX_RANGE_READ_BYTES`; a whole read keeps every member within
+    :data:`~._input.MAX_INPUT_BYTES`."""
+    prefix = f"cannot read sequence {shown}"
+    limit = MAX_RANGE_READ_BYTES if by_range else MAX_INPUT_BYTES
+    try:
+        fh = open_regular(shown, prefix, max_bytes=limit)
+    except FileNotFoundError:
+        raise InputError(f"{prefix}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{prefix}: it is a folder") from None
+    except OSError as exc:
+        raise InputError(f"{prefix}: {exc.strerror or exc}") from None
+    try:
+        zf = zipfile.ZipFile(fh)
+        check_npz_members(
+            zf,
+            prefix,
+            max_entry_bytes=MAX_INPUT_BYTES,
+            max_total_bytes=MAX_INPUT_BYTES,
+            max_stored_bytes=limit if by_range else None,
+        )
+    except InputError:
+        fh.close()
+        raise
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
+        fh.close()
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"{prefix}: not a numpy .npz archive ({msg})") from None
+    return fh, zf
+
+
+def _load_failure(shown: str, exc: Exception) -> InputError:
+    msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if "pickle" in msg.lower():
+        msg = "it holds pickled objects, which are never loaded"
+    return InputError(f"cannot read sequence {shown}: not a numpy .npz archive ({msg})")
+
+
 def _entries(shown: str) -> dict[str, np.ndarray]:
     """Every array of the archive (no pickles), or an InputError saying why it is not readable."""
-    try:
-        with np.load(shown, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise InputError(f"cannot read sequence {shown}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"cannot read sequence {shown}: it is a folder") from None
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        if "pickle" in msg.lower():
-            msg = "it holds pickled objects, which are never loaded"
-        raise InputError(f"cannot read sequence {shown}: not a numpy .npz archive ({msg})") from None
+    fh, zf = _open_archive(shown)
+    with fh, zf:
+        try:
+            fh.seek(0)
+            with np.load(fh, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except MemoryError:
+            raise InputError(f"cannot read sequence {shown}: not enough memory to load it") from None
+        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+            raise _load_failure(shown, exc) from None
 
 
 def read_npz_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, list[str], dict]:
@@ -285,11 +333,24 @@ def read_npz_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, 
             info[name] = float(z[key].reshape(-1)[0])
     check_timing(info["fps"], info["start_frame"], X.shape[0], f"cannot read sequence {shown}")
     if "meta" in z:
-        try:
-            info["meta"] = json.loads(str(z["meta"].reshape(-1)[0]))
-        except (ValueError, IndexError):
-            raise InputError(f"cannot read sequence {shown}: 'meta' is not a JSON string") from None
+        info["meta"] = _meta(z["meta"], shown)
     return X, F, names, info
+
+
+def _meta(a: np.ndarray, shown: str) -> dict:
+    """The ``meta`` entry: a JSON object (nesting bounded, :func:`~._input.json_loads_bounded`)."""
+    prefix = f"cannot read sequence {shown}"
+    if a.size != 1 or a.dtype.kind not in "US":
+        raise InputError(f"{prefix}: 'meta' should be one string, got {a.dtype} {a.shape}")
+    try:
+        meta = json_loads_bounded(str(a.reshape(-1)[0]), f"{prefix}: 'meta'")
+    except InputError:
+        raise
+    except (ValueError, RecursionError):
+        raise InputError(f"{prefix}: 'meta' is not a JSON string") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{prefix}: 'meta' should be a JSON object, got {type(meta).__name__}")
+    return meta
 
 
 @dataclass(frozen=True)
@@ -326,24 +387,24 @@ def _npy_header(f, shown: str) -> tuple[tuple, bool, np.dtype]:
 
 
 def _npz_open(shown: str, read):
-    """``read(zipfile, npz)`` on the archive, its failures as one-line InputErrors naming it."""
+    """``read(fh, zipfile, npz)`` on the archive opened for range reading (:func:`_open_archive`),
+    its failures as one-line InputErrors naming it."""
+    fh, zf = _open_archive(shown, by_range=True)
     try:
-        with zipfile.ZipFile(shown) as zf, np.load(shown, allow_pickle=False) as z:
+        fh.seek(0)
+        with fh, zf, np.load(fh, allow_pickle=False) as z:
             for key in ("points", "faces"):
                 if key not in z.files:
                     raise InputError(
                         f"cannot read sequence {shown}: no '{key}' array (it has {sorted(z.files)})"
                     )
-            return read(zf, z)
+            return read(fh, zf, z)
     except InputError:
         raise
-    except FileNotFoundError:
-        raise InputError(f"cannot read sequence {shown}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"cannot read sequence {shown}: it is a folder") from None
+    except MemoryError:
+        raise InputError(f"cannot read sequence {shown}: not enough memory to read it") from None
     except (ValueError, OSError, KeyError, zipfile.BadZipFile, EOFError) as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise InputError(f"cannot read sequence {shown}: not a numpy .npz archive ({msg})") from None
+        raise _load_failure(shown, exc) from None
 
 
 def _npz_header(zf, z, shown: str) -> SequenceHeader:
@@ -354,6 +415,7 @@ def _npz_header(zf, z, shown: str) -> SequenceHeader:
         raise InputError(
             f"cannot read sequence {shown}: 'faces' should be (m, 3) integers, got {F.dtype} {F.shape}"
         )
+    F = as_faces(F, shape[1], f"{shown} faces")
     T = shape[0]
     names = check_names(z["names"].reshape(-1).tolist() if "names" in z.files else default_names(T), T, shown)
     fps = z["fps"] if "fps" in z.files else np.array(24.0)
@@ -363,41 +425,47 @@ def _npz_header(zf, z, shown: str) -> SequenceHeader:
     if start.size != 1 or start.dtype.kind not in "fiu":
         raise InputError(f"cannot read sequence {shown}: 'start' should be one number")
     rate, _ = check_timing(fps.reshape(-1)[0], start.reshape(-1)[0], T, f"cannot read sequence {shown}")
-    return SequenceHeader(T, shape[1], F.astype(np.int64), names, rate)
+    return SequenceHeader(T, shape[1], F, names, rate)
 
 
-def _stored_member(zf: zipfile.ZipFile, name: str):
-    """A raw file object at the start of an uncompressed, unencrypted member's data (so that a seek
-    within it costs nothing), or None for a compressed one."""
-    info = zf.getinfo(name)
-    if info.compress_type != zipfile.ZIP_STORED or info.flag_bits & 0x1:
-        return None
-    raw = open(zf.filename, "rb")  # noqa: SIM115 (closed by the caller)
-    raw.seek(info.header_offset)
-    local = raw.read(30)  # the local file header: its name and extra field lengths at bytes 26-29
+def _stored_offset(fh: IO[bytes], info: zipfile.ZipInfo, shown: str) -> int:
+    """Where an uncompressed, unencrypted member's data start in the file (its extent was checked by
+    :func:`~._input.check_npz_members`)."""
+    local = os.pread(fh.fileno(), 30, info.header_offset)
     if len(local) != 30 or local[:4] != b"PK\x03\x04":
-        raw.close()
-        raise InputError(f"cannot read sequence {zf.filename}: a damaged zip entry '{name}'")
-    raw.seek(int.from_bytes(local[26:28], "little") + int.from_bytes(local[28:30], "little"), os.SEEK_CUR)
-    return raw
+        raise InputError(f"cannot read sequence {shown}: a damaged zip entry '{info.filename}'")
+    return (
+        info.header_offset
+        + 30
+        + int.from_bytes(local[26:28], "little")
+        + int.from_bytes(local[28:30], "little")
+    )
 
 
-def _npz_frames(zf, z, shown: str, start: int, stop: int) -> np.ndarray:
+def _npz_frames(fh, zf, z, shown: str, start: int, stop: int) -> np.ndarray:
     """Frames ``start:stop`` of the archive's ``points``: only their bytes are read (an uncompressed
-    member from its offset in the file; a compressed one decompressed up to there, in bounded steps)."""
-    f = _stored_member(zf, "points.npy") or zf.open("points.npy")
-    with f:
+    member at its offset in the file; a compressed one decompressed up to there, in bounded steps)."""
+    info = zf.getinfo("points.npy")
+    with zf.open(info) as f:
         shape, fortran, dtype = _npy_header(f, shown)
-        if stop > shape[0]:
+        if not 0 <= start <= stop <= shape[0]:
             raise InputError(
-                f"cannot read sequence {shown}: it has {shape[0]} frames, frame {stop - 1} asked"
+                f"cannot read sequence {shown}: it has {shape[0]} frames, frames {start}..{stop - 1} asked"
             )
         if fortran:  # a Fortran-ordered stack has no contiguous frames: read it whole
+            check_allocation(shape, dtype.itemsize, f"cannot read sequence {shown}", "'points'")
             return np.array(z["points"][start:stop], dtype=np.float64)
         frame = shape[1] * 3 * dtype.itemsize
-        f.seek(start * frame, os.SEEK_CUR)
-        data = f.read((stop - start) * frame)
-    if len(data) != (stop - start) * frame:
+        size = (stop - start) * frame
+        check_allocation(
+            (stop - start, shape[1], 3), dtype.itemsize, f"cannot read sequence {shown}", "the frames"
+        )
+        if info.compress_type == zipfile.ZIP_STORED and not info.flag_bits & 0x1:
+            data = os.pread(fh.fileno(), size, _stored_offset(fh, info, shown) + f.tell() + start * frame)
+        else:
+            f.seek(start * frame, os.SEEK_CUR)
+            data = f.read(size)
+    if len(data) != size:
         raise InputError(f"cannot read sequence {shown}: 'points' is truncated")
     return np.frombuffer(data, dtype).reshape(stop - start, shape[1], 3).astype(np.float64)
 
@@ -406,11 +474,11 @@ def read_npz_header(path: str | os.PathLike) -> SequenceHeader:
     """The :class:`SequenceHeader` of a ``.npz`` sequence: its ``points`` array is not read (only its
     ``.npy`` header), its ``faces``, ``names`` and ``fps`` are."""
     shown = os.fspath(path)
-    return _npz_open(shown, lambda zf, z: _npz_header(zf, z, shown))
+    return _npz_open(shown, lambda fh, zf, z: _npz_header(zf, z, shown))
 
 
 def read_npz_frames(path: str | os.PathLike, start: int, stop: int) -> np.ndarray:
     """Frames ``start:stop`` (k, n, 3) float64 of a ``.npz`` sequence, reading only their bytes where
     the archive stores ``points`` uncompressed (as :func:`write_npz_sequence` does)."""
     shown = os.fspath(path)
-    return _npz_open(shown, lambda zf, z: _npz_frames(zf, z, shown, start, stop))
+    return _npz_open(shown, lambda fh, zf, z: _npz_frames(fh, zf, z, shown, start, stop))
