@@ -33,6 +33,8 @@ from _meshes import bend, icosphere
 from deftransfer.cli import main
 from deftransfer.errors import InputError
 from deftransfer.io import atomic_write, write_json, write_mesh
+from deftransfer.io.gltf import write_gltf_blendshapes
+from deftransfer.io.regions import read_index_file, read_scalar_file
 from deftransfer.io.sequences import (
     BlendshapeSet,
     load_sequence,
@@ -42,6 +44,7 @@ from deftransfer.io.sequences import (
     write_blendshapes,
     write_sequence,
 )
+from deftransfer.io.usd import write_usd_blendshapes
 
 VALID = Path(__file__).resolve().parent / "data" / "valid"
 
@@ -227,13 +230,8 @@ def test_names_with_control_characters_are_refused_by_every_writer(tmp_path, bad
         p = tmp_path / f"s.{ext}"
         with pytest.raises(InputError, match=r"(shape|frame) name .* holds the control character U\+"):
             if ext == "npz":
-                from deftransfer.io.sequences import write_sequence
-
                 write_sequence(p, V + D, F, names)
             else:
-                from deftransfer.io.gltf import write_gltf_blendshapes
-                from deftransfer.io.usd import write_usd_blendshapes
-
                 w = write_usd_blendshapes if ext.startswith("usd") else write_gltf_blendshapes
                 w(p, V, F, D, names)
     with pytest.raises(InputError, match="holds the control character"):
@@ -546,3 +544,87 @@ def test_npz_sequence_meta_is_bounded_json_object(cd, capsys, meta, match):
         load_sequence(d / "m.npz")
     code, err = run(capsys, "transfer", d / "c.npz", d / "m.npz", "-o", d / "o.usdc")
     assert code == 2 and re.search(match, one_error(err)) and len(one_error(err)) < 400
+
+
+# ----------------------------------------------------------------------------------------------------
+# 10, 11, 19. region files (--weights, --rest-mask, --pin)
+# ----------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("ext", ["txt", "npy"])
+def test_region_files_that_are_fifos_or_devices(tmp_path, ext):
+    os.mkfifo(tmp_path / f"fifo.{ext}")
+    os.symlink("/dev/zero", tmp_path / f"zero.{ext}")
+    for name, kind in ((f"fifo.{ext}", r"a FIFO \(named pipe\)"), (f"zero.{ext}", "a character device")):
+        for read, what in ((read_index_file, "rest mask"), (read_scalar_file, "weight")):
+            with pytest.raises(
+                InputError, match=rf"cannot read {what} file .*{name}: it is {kind}, not a regular"
+            ):
+                read(tmp_path / name, 10, what)
+
+
+@pytest.mark.parametrize("flag", ["--weights", "--rest-mask", "--pin"])
+def test_region_flags_on_dev_zero_and_fifos_answer_at_once(cd, flag):
+    d, _ = cd
+    os.symlink("/dev/zero", d / "zero.npy")
+    os.mkfifo(d / "fifo.txt")
+    for name, kind in (("zero.npy", "a character device"), ("fifo.txt", "a FIFO")):
+        code, err = run_limited(
+            ["transfer", d / "c.npz", d / "pose-1.obj", "-o", d / "out", flag, d / name], timeout=30
+        )
+        assert code == 2 and f"{name}: it is {kind}" in one_error(err), err
+    assert not (d / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "shape, dtype, stored",
+    [((10**11,), "<i8", 3), ((10**11,), "<f8", 3), ((5,), "<i4", 4), ((2**40, 2**30), "<u1", 1)],
+)
+def test_npy_region_files_whose_header_promises_more_than_they_hold(cd, shape, dtype, stored):
+    d, _ = cd
+    (d / "big.npy").write_bytes(npy_bytes(np.zeros(stored, dtype), shape=shape))
+    for read in (read_index_file, read_scalar_file):
+        with pytest.raises(
+            InputError, match=r"big\.npy: .*its header promises \d+ bytes of data .* the file holds \d+"
+        ):
+            read(d / "big.npy", 162)
+    code, err = run_limited(
+        ["transfer", d / "c.npz", d / "pose-1.obj", "-o", d / "out", "--rest-mask", d / "big.npy"]
+    )
+    assert code == 2 and "its header promises" in one_error(err)
+
+
+@pytest.mark.parametrize(
+    "content, shown",
+    [
+        ("1 2 99999999999999999999999", "99999999999999999999999"),
+        ("-99999999999999999999999", "-99999999999999999999999"),
+        ("3\n" + str(2**63 + 5), str(2**63 + 5)),
+        ("0 162", "162"),
+    ],
+)
+def test_text_indices_out_of_range_are_shown_as_written(tmp_path, content, shown):
+    (tmp_path / "m.txt").write_text(content)
+    line = content.count("\n") + 1
+    with pytest.raises(
+        InputError, match=rf"m\.txt, line {line}: vertex index {shown} out of range: the target has 162"
+    ):
+        read_index_file(tmp_path / "m.txt", 162)
+
+
+@pytest.mark.parametrize(
+    "values, dtype, shown",
+    [
+        ([1, 2**63 + 5], np.uint64, 2**63 + 5),
+        ([2**64 - 1], np.uint64, 2**64 - 1),
+        ([0, -1], np.int8, -1),
+        ([200], np.uint8, 200),
+    ],
+)
+def test_npy_indices_out_of_range_are_shown_unwrapped(cd, capsys, values, dtype, shown):
+    d, _ = cd
+    np.save(d / "m.npy", np.array(values, dtype=dtype))
+    with pytest.raises(InputError, match=rf"m\.npy: vertex index {shown} out of range: the target has 162"):
+        read_index_file(d / "m.npy", 162)
+    code, err = run(capsys, "transfer", d / "c.npz", d / "pose-1.obj", "-o", d / "out", "--pin", d / "m.npy")
+    assert code == 2 and f"vertex index {shown} out of range" in one_error(err)

@@ -1,5 +1,11 @@
 """Per-vertex region files of a transfer: index lists (rest masks, rigid parts, pins, stabilisation
-sets) and per-vertex scalars (weights), as text (whitespace separated, ``#`` comments) or ``.npy``."""
+sets) and per-vertex scalars (weights), as text (whitespace separated, ``#`` comments) or ``.npy``.
+
+Both are read through the package's input policy (:mod:`._input`): regular files only, at most
+:data:`~._input.MAX_INPUT_BYTES`, an ``.npy`` header checked against the bytes that follow it before
+anything is allocated; indices are range-checked as the numbers they are in the file (never after a
+cast that could wrap them).
+"""
 
 from __future__ import annotations
 
@@ -8,16 +14,28 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ._input import load_npy, read_regular
 
 __all__ = ["read_index_file", "read_scalar_file"]
 
 
-def _read_number_lines(path: Path, what: str) -> np.ndarray:
-    """The whitespace-separated numbers of a text file (``#`` starts a comment), as strings."""
+def _read(path: Path, what: str) -> bytes:
+    """The file's bytes through :func:`~._input.read_regular`, failures worded with the file."""
+    prefix = f"cannot read {what} file {path}"
     try:
-        text = path.read_text(encoding="utf-8")
+        return read_regular(path, prefix)
+    except FileNotFoundError:
+        raise InputError(f"{prefix}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{prefix}: it is a folder, not a file") from None
     except OSError as exc:
-        raise InputError(f"cannot read {what} file {path}: {exc.strerror or exc}") from None
+        raise InputError(f"{prefix}: {exc.strerror or exc}") from None
+
+
+def _read_number_lines(path: Path, what: str) -> list[tuple[int, str]]:
+    """The whitespace-separated words of a text file (``#`` starts a comment) with their line numbers."""
+    try:
+        text = _read(path, what).decode("utf-8")
     except UnicodeDecodeError:
         raise InputError(f"{path}: {what} file is not text (expected numbers, one or more a line)") from None
     words = []
@@ -29,15 +47,14 @@ def _read_number_lines(path: Path, what: str) -> np.ndarray:
 
 
 def _load_npy(path: Path, what: str) -> np.ndarray:
-    try:
-        a = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot read {what} file as .npy ({exc})") from None
-    if not isinstance(a, np.ndarray) or a.ndim != 1 or a.size == 0:
-        raise InputError(
-            f"{path}: {what} should be a non-empty 1-D array, got shape {getattr(a, 'shape', '?')}"
-        )
+    a = load_npy(_read(path, what), f"{path}: cannot read {what} file as .npy")
+    if a.ndim != 1 or a.size == 0:
+        raise InputError(f"{path}: {what} should be a non-empty 1-D array, got shape {a.shape}")
     return a
+
+
+def _out_of_range(where: str, value: int, n: int) -> InputError:
+    return InputError(f"{where}: vertex index {value} out of range: the target has {n} vertices (0..{n - 1})")
 
 
 def read_index_file(path, n: int, what: str = "index") -> np.ndarray:
@@ -47,25 +64,29 @@ def read_index_file(path, n: int, what: str = "index") -> np.ndarray:
     Raises
     ------
     InputError
-        Unreadable file, a word that is not an integer (with its line), an index out of range.
+        Unreadable file (a FIFO, a device, a folder: not a regular file), an ``.npy`` whose header
+        promises other bytes than it holds, a word that is not an integer (with its line), an index
+        out of range (shown as written: ``99999999999999999999999``, ``9223372036854775813``).
     """
     path = Path(path)
     if path.suffix.lower() == ".npy":
         a = _load_npy(path, what)
         if not np.issubdtype(a.dtype, np.integer):
             raise InputError(f"{path}: {what} file should hold integers, got dtype {a.dtype}")
-        idx = a.astype(np.int64)
-    else:
-        words = _read_number_lines(path, what)
-        idx = np.empty(len(words), np.int64)
-        for k, (line_no, w) in enumerate(words):
-            try:
-                idx[k] = int(w)
-            except ValueError:
-                raise InputError(f"{path}, line {line_no}: {w!r} is not a vertex index") from None
-    out = (idx < 0) | (idx >= n)
-    if out.any():
-        raise InputError(f"{path}: vertex index {int(idx[out][0])} out of range: the target has {n} vertices")
+        out = (a >= n) if a.dtype.kind == "u" else (a < 0) | (a >= n)  # compared in the file's own type
+        if out.any():
+            raise _out_of_range(str(path), int(a[np.argmax(out)]), n)
+        return np.unique(a.astype(np.int64))
+    words = _read_number_lines(path, what)
+    idx = np.empty(len(words), np.int64)
+    for k, (line_no, w) in enumerate(words):
+        try:
+            v = int(w)
+        except ValueError:
+            raise InputError(f"{path}, line {line_no}: {w!r} is not a vertex index") from None
+        if not 0 <= v < n:
+            raise _out_of_range(f"{path}, line {line_no}", v, n)
+        idx[k] = v
     return np.unique(idx)
 
 
