@@ -261,3 +261,120 @@ def short_stored_member(name: str, data: bytes, claimed: int) -> tuple[str, byte
     """A stored member of ``data`` whose zip directory entry claims ``claimed`` bytes (compressed and
     uncompressed alike): a reader taking it by offset runs past it into what follows."""
     return (name, data, 0, zlib.crc32(data), claimed, claimed)
+
+
+def _position_view(doc) -> dict:
+    return doc["bufferViews"][
+        doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]["bufferView"]
+    ]
+
+
+def _position_accessor(doc) -> dict:
+    return doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]
+
+
+def _set_uri(doc, blob, uri):
+    doc["buffers"][0]["uri"] = uri
+    return doc, blob
+
+
+def _many_targets(doc, blob, S):
+    prim = doc["meshes"][0]["primitives"][0]
+    prim["targets"] = [prim["targets"][0]] * S
+    doc["meshes"][0]["weights"] = [0.0] * S
+    del doc["meshes"][0]["extras"]
+    return doc, blob
+
+
+def _phantom_position(doc, blob, count):
+    acc = _position_accessor(doc)
+    del acc["bufferView"]
+    acc["count"] = count
+    return doc, blob
+
+
+def _deep(doc, blob, depth):
+    doc["asset"]["extras"] = {"deep": None}
+    text = json.dumps(doc).replace('{"deep": null}', '{"deep": ' + "[" * depth + "]" * depth + "}")
+    return json.loads(text) if depth < 500 else ("raw", text, blob)
+
+
+#: Ways to break a glTF set built by :func:`_doc`: name → edit(doc, blob) (see :func:`glb_set`).
+GLTF_ATTACKS = {
+    # accessors and views that point outside their bytes
+    "negative accessor offset": lambda doc, b: _position_accessor(doc).update(byteOffset=-12),
+    "negative view offset": lambda doc, b: _position_view(doc).update(byteOffset=-24),
+    "negative stride": lambda doc, b: _position_view(doc).update(byteStride=-12),
+    "stride below the element": lambda doc, b: _position_view(doc).update(byteStride=4),
+    "stride above 252": lambda doc, b: _position_view(doc).update(byteStride=256),
+    "stride not an integer": lambda doc, b: _position_view(doc).update(byteStride=12.5),
+    "offset past the view": lambda doc, b: _position_accessor(doc).update(
+        byteOffset=_position_view(doc)["byteLength"]
+    ),
+    "view past the buffer": lambda doc, b: _position_view(doc).update(byteLength=len(b) + 4),
+    "count past the view": lambda doc, b: _position_accessor(doc).update(
+        count=_position_accessor(doc)["count"] + 1
+    ),
+    "boolean offset": lambda doc, b: _position_accessor(doc).update(byteOffset=True),
+    # buffer URIs that lead elsewhere
+    "uri ../": lambda doc, b: _set_uri(doc, b, "../outside/blob.bin"),
+    "uri %2e%2e": lambda doc, b: _set_uri(doc, b, "%2e%2e/outside/blob.bin"),
+    "uri absolute": lambda doc, b: _set_uri(doc, b, "/etc/passwd"),
+    "uri file:": lambda doc, b: _set_uri(doc, b, "file:///etc/passwd"),
+    "uri http:": lambda doc, b: _set_uri(doc, b, "http://127.0.0.1:1/blob.bin"),
+    "uri drive": lambda doc, b: _set_uri(doc, b, "C:/blob.bin"),
+    "uri link out": lambda doc, b: _set_uri(doc, b, "link.bin"),
+    "uri fifo": lambda doc, b: _set_uri(doc, b, "fifo.bin"),
+    "uri dev zero": lambda doc, b: _set_uri(doc, b, "zero.bin"),
+    "uri data not base64": lambda doc, b: _set_uri(doc, b, "data:application/octet-stream,abc"),
+    # counts that would allocate what the file does not hold
+    "phantom positions": lambda doc, b: _phantom_position(doc, b, 10**10),
+    "a million targets": lambda doc, b: _many_targets(doc, b, 10**6),
+    # JSON nested deep; provenance of the wrong type
+    "deep JSON": lambda doc, b: _deep(doc, b, 200_000),
+    "meta a list": lambda doc, b: doc["asset"].update(extras={"deftransfer": [1, 2]}),
+    "meta a string": lambda doc, b: doc["asset"].update(extras={"deftransfer": "made by hand"}),
+}
+
+
+def gltf_attack(d: Path, how: str, V, F, D, names, ext: str = "glb") -> Path:
+    """``d/attack.<ext>``: a set broken the way ``how`` (a key of :data:`GLTF_ATTACKS`) says, with what
+    it points to made beside it (a file outside the folder, a FIFO, a link to /dev/zero)."""
+    sub = d / "set"
+    sub.mkdir(exist_ok=True)
+    (d / "outside").mkdir(exist_ok=True)
+    doc, blob = _doc(V, F, D, names)
+    (d / "outside" / "blob.bin").write_bytes(blob)
+    if how == "uri link out":
+        (sub / "link.bin").symlink_to(d / "outside" / "blob.bin")
+    if how == "uri fifo":
+        os.mkfifo(sub / "fifo.bin")
+    if how == "uri dev zero":
+        (sub / "zero.bin").symlink_to("/dev/zero")
+    got = GLTF_ATTACKS[how](doc, blob)
+    if isinstance(got, tuple) and got[0] == "raw":
+        text = got[1].encode()
+    else:
+        doc = got[0] if isinstance(got, tuple) else got if isinstance(got, dict) else doc
+        text = None
+    p = sub / f"attack.{ext}"
+    if ext == "glb" and doc["buffers"][0].get("uri") is None:
+        js = text if text is not None else json.dumps(doc).encode()
+        js += b" " * (-len(js) % 4)
+        p.write_bytes(
+            struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(js) + 8 + len(blob))
+            + struct.pack("<II", len(js), 0x4E4F534A)
+            + js
+            + struct.pack("<II", len(blob), 0x004E4942)
+            + blob
+        )
+    else:
+        if doc["buffers"][0].get("uri") is None:
+            import base64
+
+            doc["buffers"][0]["uri"] = (
+                "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+            )
+        p = p.with_suffix(".gltf")
+        p.write_bytes(text if text is not None else json.dumps(doc).encode())
+    return p

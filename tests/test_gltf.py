@@ -131,7 +131,7 @@ def _broken(tmp_path, rng, how):
         ("two-primitives", "1 meshes with 2 primitives"),
         ("lines", "mode 1, not triangles"),
         ("truncated", "truncated"),
-        ("structure", "malformed glTF structure"),
+        ("structure", "POSITION has no count"),
     ],
 )
 def test_malformed_gltf_refused(tmp_path, rng, how, match):

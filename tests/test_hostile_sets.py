@@ -5,6 +5,7 @@ outside the named output is created or changed. The builders live in ``_hostile.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -16,11 +17,14 @@ import pytest
 
 from _batchjobs import write_jobs
 from _hostile import (
+    GLTF_ATTACKS,
     _bomb_member,
+    _doc,
     _stored,
     _zip,
     correspondence_dir,
     glb_set,
+    gltf_attack,
     npy_bytes,
     npz_members,
     npz_sequence,
@@ -33,7 +37,7 @@ from _meshes import bend, icosphere
 from deftransfer.cli import main
 from deftransfer.errors import InputError
 from deftransfer.io import atomic_write, write_json, write_mesh
-from deftransfer.io.gltf import write_gltf_blendshapes
+from deftransfer.io.gltf import read_gltf_blendshapes, write_gltf_blendshapes
 from deftransfer.io.regions import read_index_file, read_scalar_file
 from deftransfer.io.sequences import (
     BlendshapeSet,
@@ -628,3 +632,110 @@ def test_npy_indices_out_of_range_are_shown_unwrapped(cd, capsys, values, dtype,
         read_index_file(d / "m.npy", 162)
     code, err = run(capsys, "transfer", d / "c.npz", d / "pose-1.obj", "-o", d / "out", "--pin", d / "m.npy")
     assert code == 2 and f"vertex index {shown} out of range" in one_error(err)
+
+
+# ----------------------------------------------------------------------------------------------------
+# 7, 8, 10, 11, 15, 20. glTF sets
+# ----------------------------------------------------------------------------------------------------
+
+_GLTF_MATCH = {
+    "negative accessor offset": r"POSITION has byteOffset -12; it should be an integer ≥ 0",
+    "negative view offset": r"bufferView \d+ has byteOffset -24; it should be an integer ≥ 0",
+    "negative stride": r"bufferView \d+ has byteStride -12; POSITION needs 12\.\.252 bytes",
+    "stride below the element": r"has byteStride 4; POSITION needs 12\.\.252 bytes",
+    "stride above 252": r"has byteStride 256",
+    "stride not an integer": r"has byteStride 12\.5",
+    "offset past the view": r"POSITION reads bytes \d+\.\.\d+ but its bufferView \d+ holds bytes \d+\.\.\d+",
+    "view past the buffer": r"bufferView \d+ holds bytes 0\.\.\d+ of a buffer of \d+ bytes",
+    "count past the view": r"POSITION reads bytes .* runs past the end of its buffer view",
+    "boolean offset": r"POSITION has byteOffset True",
+    "uri ../": r"buffer 0 has the URI '\.\./outside/blob\.bin', which resolves outside the glTF file's folder",
+    "uri %2e%2e": r"buffer 0 has the URI '%2e%2e/outside/blob\.bin', which resolves outside",
+    "uri absolute": r"buffer 0 has the URI '/etc/passwd': an absolute path",
+    "uri file:": r"buffer 0 has the URI 'file:///etc/passwd': deftransfer reads only data: URIs and files",
+    "uri http:": r"the URI 'http://127\.0\.0\.1:1/blob\.bin': deftransfer reads only data: URIs",
+    "uri drive": r"the URI 'C:/blob\.bin': deftransfer reads only",
+    "uri link out": r"the URI 'link\.bin', which resolves outside the glTF file's folder",
+    "uri fifo": r"buffer 0 \(fifo\.bin\): it is a FIFO \(named pipe\), not a regular file",
+    "uri dev zero": r"the URI 'zero\.bin', which resolves outside",
+    "uri data not base64": r"buffer 0 has a data URI that is not base64",
+    "phantom positions": r"POSITION would take 240000000000 bytes \(10000000000 × 3 × 8\), more than the",
+    "a million targets": r"it has 1000000 morph targets, more than the 65536 deftransfer reads from one set",
+    "deep JSON": r"not valid JSON: nested 200003 deep, more than the 64 levels",
+    "meta a list": r"asset\.extras\.deftransfer should be a JSON object, got list",
+    "meta a string": r"asset\.extras\.deftransfer should be a JSON object, got str",
+}
+
+
+@pytest.mark.parametrize("how", sorted(GLTF_ATTACKS))
+def test_hostile_gltf_sets_are_refused_naming_file_and_field(cd, capsys, how):
+    d, (Vs, Fs, *_) = cd
+    D = np.stack([bend(Vs, 0.2) - Vs, bend(Vs, -0.2) - Vs])
+    p = gltf_attack(d, how, Vs, Fs, D, ["a", "b"])
+    with pytest.raises(InputError, match=rf"^cannot read {re.escape(str(p))}: .*{_GLTF_MATCH[how]}") as e:
+        read_gltf_blendshapes(p)
+    assert "\n" not in str(e.value) and len(str(e.value)) < 400
+    before = tree(d)
+    code, err = run(capsys, "blendshapes", d / "c.npz", p, "-o", d / "out.usda")
+    assert code == 2 and re.search(_GLTF_MATCH[how], one_error(err)) and str(p) in one_error(err), err
+    assert tree(d) == before
+
+
+@pytest.mark.parametrize(
+    "how", ["phantom positions", "a million targets", "uri dev zero", "uri fifo", "deep JSON"]
+)
+def test_hostile_gltf_sets_answer_quickly_in_little_memory(cd, how):
+    d, (Vs, Fs, *_) = cd
+    D = np.stack([bend(Vs, 0.2) - Vs])
+    p = gltf_attack(d, how, Vs, Fs, D, ["a"])
+    code, err = run_limited(["blendshapes", d / "c.npz", p, "-o", d / "out.glb"], timeout=30)
+    assert code == 2 and re.search(_GLTF_MATCH[how], one_error(err)), err
+    assert not (d / "out.glb").exists()
+
+
+def test_gltf_buffer_files_inside_the_folder_are_read(tmp_path):
+    V, F, D = _set(2)
+    doc, blob = _doc(V, F, D, ["a", "b"])
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "set file.bin").write_bytes(blob)
+    (tmp_path / "same.bin").symlink_to(tmp_path / "sub" / "set file.bin")  # a link that stays inside
+    for uri in ("sub/set%20file.bin", "sub/../sub/set%20file.bin", "./same.bin"):
+        doc["buffers"][0]["uri"] = uri
+        (tmp_path / "s.gltf").write_text(json.dumps(doc))
+        got = read_gltf_blendshapes(tmp_path / "s.gltf")
+        assert np.abs(got[2] - D).max() <= 2 * 2.0**-24 * np.abs(D).max()
+
+
+def test_a_gltf_file_that_is_a_fifo_or_a_device(tmp_path):
+    os.mkfifo(tmp_path / "f.glb")
+    os.symlink("/dev/zero", tmp_path / "z.gltf")
+    for name, kind in (("f.glb", r"a FIFO \(named pipe\)"), ("z.gltf", "a character device")):
+        with pytest.raises(InputError, match=rf"cannot read .*{name}: it is {kind}, not a regular file"):
+            read_gltf_blendshapes(tmp_path / name)
+
+
+def test_asset_extras_of_another_kind_is_no_provenance_and_is_read(tmp_path):
+    V, F, D = _set(2)
+    glb_set(tmp_path / "s.glb", V, F, D, ["a", "b"], edit=lambda doc, b: doc["asset"].update(extras="a note"))
+    assert read_gltf_blendshapes(tmp_path / "s.glb")[4]["meta"] == {}
+
+
+def test_morph_targets_within_the_ceilings_but_too_large_together(tmp_path):
+    """Few targets of many phantom vertices: the stack is checked before it is allocated."""
+    V, F, D = _set(1)
+
+    def edit(doc, blob):
+        _phantom = doc["accessors"][doc["meshes"][0]["primitives"][0]["targets"][0]["POSITION"]]
+        del _phantom["bufferView"]
+        pos = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]
+        del pos["bufferView"]
+        pos["count"] = _phantom["count"] = 60_000_000  # 1.4 GB per array, under the ceiling alone
+        del doc["meshes"][0]["primitives"][0]["indices"]
+        doc["meshes"][0]["primitives"][0]["targets"] *= 3
+        doc["meshes"][0]["extras"]["targetNames"] = ["a", "b", "c"]
+
+    p = glb_set(tmp_path / "s.glb", V, F, D, ["a"], edit=edit)
+    code, err = run_limited(["blendshapes", VALID / "corr.npz", p, "-o", tmp_path / "o.glb"], timeout=60)
+    assert code == 2 and "3 morph targets of 60000000 vertices would take 4320000000 bytes" in one_error(
+        err
+    ), err

@@ -46,6 +46,9 @@ NPZ_RATIO_FROM = 2**26
 #: Largest array a reader allocates for counts a file declares without the bytes to back them (an
 #: accessor without data, a stack of morph targets): 2 GiB.
 MAX_ARRAY_BYTES = 2**31
+#: Most shapes (morph targets, blend shapes) read from one set: far more than any rig has (hundreds),
+#: few enough that reading them one by one takes seconds, not hours, when a file lists millions.
+MAX_SHAPES = 2**16
 #: Largest ``.npz`` sequence read by frame ranges (its ``points`` stored uncompressed, read by offset,
 #: never whole): 1 TiB.
 MAX_RANGE_READ_BYTES = 2**40

@@ -26,6 +26,7 @@ import json
 import os
 import re
 import struct
+import urllib.parse
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +35,16 @@ import numpy as np
 from .._checks import as_mesh, check_set_float32_range
 from ..errors import InputError, MissingDependencyError
 from ._atomic import add_output_kind, atomic_write
+from ._input import MAX_SHAPES, check_allocation, json_loads_bounded, read_regular
 from .npzseq import check_names
 
-__all__ = ["GLTF_EXTENSIONS", "OUTPUT_KIND", "write_gltf_blendshapes", "read_gltf_blendshapes"]
+__all__ = [
+    "GLTF_EXTENSIONS",
+    "OUTPUT_KIND",
+    "write_gltf_blendshapes",
+    "read_gltf_blendshapes",
+    "read_gltf_mesh",
+]
 
 #: File extensions of glTF 2.0 files (binary, JSON).
 GLTF_EXTENSIONS = (".glb", ".gltf")
@@ -198,155 +206,309 @@ def _split_glb(data: bytes, shown: str) -> tuple[bytes, bytes | None]:
     return chunks[_JSON_CHUNK], chunks.get(_BIN_CHUNK)
 
 
-def _document(shown: str):
-    """The parsed glTF document and its binary chunk (``.glb``) or ``None``."""
-    gl = _pygltflib()
+class _Reader:
+    """One glTF document being read: its JSON (plain dicts and lists), its buffers, and field access
+    that checks every value it hands out (type, range) so that a malformed document is refused with
+    the field named rather than failing somewhere inside."""
+
+    def __init__(self, shown: str, doc: dict, blob: bytes | None):
+        self.shown, self.doc, self.blob = shown, doc, blob
+        self.prefix = f"cannot read {shown}"
+        self.buffers: dict[int, bytes] = {}
+
+    def fail(self, msg: str) -> InputError:
+        return InputError(f"{self.prefix}: {msg}")
+
+    def items(self, key: str) -> list:
+        """The top-level array ``key`` (absent: empty), each item an object."""
+        got = self.doc.get(key, [])
+        if not isinstance(got, list) or not all(isinstance(x, dict) for x in got):
+            raise self.fail(f"'{key}' should be an array of objects")
+        return got
+
+    def item(self, key: str, i: Any, what: str) -> dict:
+        """``doc[key][i]``, ``i`` checked to be an index of that array."""
+        got = self.items(key)
+        if not _is_int(i) or not 0 <= i < len(got):
+            raise self.fail(f"{what} refers to {key[:-1]} {i!r}, which does not exist")
+        return got[i]
+
+    def uint(self, obj: dict, key: str, where: str, default: int | None = None, minimum: int = 0) -> int:
+        """``obj[key]`` as an integer ≥ ``minimum`` (``default`` when absent; required without one)."""
+        v = obj.get(key, default)
+        if v is None:
+            raise self.fail(f"{where} has no {key}")
+        if not _is_int(v) or v < minimum:
+            raise self.fail(f"{where} has {key} {v!r}; it should be an integer ≥ {minimum}")
+        return int(v)
+
+    def buffer(self, i: Any, what: str) -> bytes:
+        """The bytes of buffer ``i``: the .glb binary chunk, a ``data:`` URI or a file beside the glTF."""
+        if i in self.buffers:
+            return self.buffers[i]
+        b = self.item("buffers", i, what)
+        length = self.uint(b, "byteLength", f"buffer {i}", minimum=1)
+        uri = b.get("uri")
+        if uri is None:
+            if i != 0 or self.blob is None:
+                raise self.fail(f"buffer {i} has no data (no uri and no binary chunk)")
+            data = self.blob
+        elif not isinstance(uri, str):
+            raise self.fail(f"buffer {i} has a uri that is not a string")
+        elif uri.startswith("data:"):
+            data = self._data_uri(i, uri)
+        else:
+            data = self._beside(i, uri)
+        if len(data) < length:
+            raise self.fail(f"buffer {i} has {len(data)} bytes, not {length}")
+        self.buffers[i] = data
+        return data
+
+    def _data_uri(self, i: int, uri: str) -> bytes:
+        head, comma, body = uri.partition(",")
+        if not comma or not head.endswith(";base64"):
+            raise self.fail(f"buffer {i} has a data URI that is not base64 (data:...;base64,...)")
+        try:
+            return base64.b64decode(body, validate=True)
+        except ValueError:
+            raise self.fail(f"buffer {i} has a malformed data URI") from None
+
+    def _beside(self, i: int, uri: str) -> bytes:
+        """A buffer file named by a relative URI: it must resolve inside the glTF's own folder (no
+        scheme, no absolute path, no ``..`` or link leading out) and be a regular file."""
+        shown_uri = uri if len(uri) <= 80 else uri[:77] + "..."
+        if _URI_SCHEME.match(uri):
+            raise self.fail(
+                f"buffer {i} has the URI {shown_uri!r}: deftransfer reads only data: URIs and files "
+                "beside the glTF file"
+            )
+        path = urllib.parse.unquote(uri)
+        if "\x00" in path or "\\" in path or path.startswith("/") or os.path.isabs(path):
+            raise self.fail(
+                f"buffer {i} has the URI {shown_uri!r}: an absolute path (a buffer file is named "
+                "relative to the glTF file)"
+            )
+        folder = os.path.realpath(os.path.dirname(self.shown) or ".")
+        target = os.path.realpath(os.path.join(folder, path))
+        if os.path.commonpath([folder, target]) != folder:
+            raise self.fail(
+                f"buffer {i} has the URI {shown_uri!r}, which resolves outside the glTF file's folder"
+            )
+        prefix = f"{self.prefix}: buffer {i} ({shown_uri})"
+        try:
+            return read_regular(target, prefix)
+        except FileNotFoundError:
+            raise InputError(f"{prefix}: no such file") from None
+        except OSError as exc:
+            raise InputError(f"{prefix}: {exc.strerror or exc}") from None
+
+    def view_array(
+        self, view_i: Any, offset: int, count: int, dtype: str, width: int, what: str
+    ) -> np.ndarray:
+        """``count`` elements of ``width`` components from a buffer view, every byte bounds-checked:
+        offsets and stride non-negative, the view inside its buffer, the elements inside the view."""
+        view = self.item("bufferViews", view_i, what)
+        where = f"bufferView {view_i}"
+        item = np.dtype(dtype).itemsize
+        elem = item * width
+        v_off = self.uint(view, "byteOffset", where, default=0)
+        v_len = self.uint(view, "byteLength", where, minimum=1)
+        stride = view.get("byteStride")
+        if stride is None:
+            stride = elem
+        elif not _is_int(stride) or not elem <= stride <= 252:
+            raise self.fail(f"{where} has byteStride {stride!r}; {what} needs {elem}..252 bytes")
+        data = self.buffer(view.get("buffer"), where)
+        if v_off + v_len > len(data):
+            raise self.fail(
+                f"{where} holds bytes {v_off}..{v_off + v_len} of a buffer of {len(data)} bytes: it runs past "
+                "the end of its buffer"
+            )
+        start = v_off + offset
+        end = start + stride * (count - 1) + elem
+        if end > v_off + v_len:
+            raise self.fail(
+                f"{what} reads bytes {start}..{end} but its {where} holds bytes {v_off}..{v_off + v_len}: "
+                "it runs past the end of its buffer view"
+            )
+        A = np.ndarray((count, width), dtype=dtype, buffer=data, offset=start, strides=(stride, item))
+        return A.astype(np.float64 if dtype == "<f4" else np.int64)
+
+    def accessor(self, i: Any, what: str, kind: str, count: int | None = None) -> np.ndarray:
+        """Accessor ``i`` as (count, width) float64 (``kind="float"``, VEC3) or int64 (``"index"``,
+        unsigned scalars), sparse substitution applied; ``count``: the count it must have."""
+        a = self.item("accessors", i, what)
+        dtype, width = _COMPONENTS.get(a.get("componentType")), _WIDTH.get(a.get("type"))
+        if dtype is None or width is None:
+            raise self.fail(f"{what} has component type {a.get('componentType')!r} / type {a.get('type')!r}")
+        if kind == "float" and (dtype != "<f4" or width != 3 or a.get("normalized", False) is not False):
+            raise self.fail(
+                f"{what} should be float VEC3, got {a.get('type')} of type {a.get('componentType')}"
+            )
+        if kind == "index" and (dtype not in ("u1", "<u2", "<u4") or width != 1):
+            raise self.fail(f"{what} should be unsigned integer scalars")
+        n = self.uint(a, "count", what, minimum=1)
+        if count is not None and n != count:
+            raise self.fail(f"{what} has {n} vertices but the mesh has {count}")
+        check_allocation((n, width), 8, self.prefix, what)
+        if a.get("bufferView") is None:
+            if "byteOffset" in a:
+                raise self.fail(f"{what} has a byteOffset but no bufferView")
+            A = np.zeros((n, width), dtype=np.float64 if kind == "float" else np.int64)
+        else:
+            offset = self.uint(a, "byteOffset", what, default=0)
+            A = self.view_array(a["bufferView"], offset, n, dtype, width, what)
+        sp = a.get("sparse")
+        if sp is not None:
+            A = self._sparse(sp, A, dtype, width, what)
+        if kind == "float" and not np.isfinite(A).all():
+            raise self.fail(f"{what} has non-finite values")
+        return A
+
+    def _sparse(self, sp: Any, A: np.ndarray, dtype: str, width: int, what: str) -> np.ndarray:
+        """``A`` with a sparse accessor's values substituted at its indices."""
+        where = f"{what} (sparse)"
+        if (
+            not isinstance(sp, dict)
+            or not isinstance(sp.get("indices"), dict)
+            or not isinstance(sp.get("values"), dict)
+        ):
+            raise self.fail(f"{where} should have 'indices' and 'values' objects")
+        count = self.uint(sp, "count", where, minimum=1)
+        if count > A.shape[0]:
+            raise self.fail(f"{where} substitutes {count} values in an accessor of {A.shape[0]}")
+        ind, vals = sp["indices"], sp["values"]
+        idt = _COMPONENTS.get(ind.get("componentType"))
+        if idt not in ("u1", "<u2", "<u4"):
+            raise self.fail(f"{where} has sparse indices that are not unsigned integers")
+        idx = self.view_array(
+            ind.get("bufferView"), self.uint(ind, "byteOffset", where, 0), count, idt, 1, where
+        )
+        val = self.view_array(
+            vals.get("bufferView"), self.uint(vals, "byteOffset", where, 0), count, dtype, width, where
+        )
+        if idx.max() >= A.shape[0]:
+            raise self.fail(f"{where} has a sparse index outside 0..{A.shape[0] - 1}")
+        out = A.copy()
+        out[idx[:, 0]] = val
+        return out
+
+
+def _is_int(v: Any) -> bool:
+    """Whether a JSON value is an integer (not a boolean, not a float)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+#: A URI with a scheme (``http:``, ``file:``, also a drive letter ``C:``): RFC 3986, section 3.1.
+_URI_SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*:")
+
+
+def _document(shown: str) -> _Reader:
+    """The file read through the input policy (a regular file, at most ``MAX_INPUT_BYTES``), its
+    JSON parsed with bounded nesting."""
+    prefix = f"cannot read {shown}"
     try:
-        data = Path(shown).read_bytes()
+        data = read_regular(shown, prefix)
     except FileNotFoundError:
-        raise InputError(f"cannot read {shown}: no such file") from None
+        raise InputError(f"{prefix}: no such file") from None
     except IsADirectoryError:
-        raise InputError(f"cannot read {shown}: it is a folder") from None
+        raise InputError(f"{prefix}: it is a folder") from None
+    except OSError as exc:
+        raise InputError(f"{prefix}: {exc.strerror or exc}") from None
     text, blob = _split_glb(data, shown) if data[:4] == _GLB_MAGIC else (data, None)
     try:
-        obj = json.loads(text.decode("utf-8"))
-        if not isinstance(obj, dict) or not isinstance(obj.get("asset"), dict):
+        doc = json_loads_bounded(text.decode("utf-8"), prefix)
+        if not isinstance(doc, dict) or not isinstance(doc.get("asset"), dict):
             raise ValueError("no 'asset' object")
-        if not str(obj["asset"].get("version", "")).startswith("2."):
-            raise ValueError(f"version {obj['asset'].get('version')!r}, 2.x expected")
-        g = gl.GLTF2.from_json(json.dumps(obj), infer_missing=True)
-    except (ValueError, TypeError, KeyError, AttributeError) as exc:
+        if not str(doc["asset"].get("version", "")).startswith("2."):
+            raise ValueError(f"version {doc['asset'].get('version')!r}, 2.x expected")
+    except InputError:
+        raise
+    except (ValueError, RecursionError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise InputError(f"cannot read {shown}: not a glTF 2.0 file ({msg})") from None
-    return g, blob
+        raise InputError(f"{prefix}: not a glTF 2.0 file ({msg})") from None
+    return _Reader(shown, doc, blob)
 
 
-def _buffer(g, i: int, blob: bytes | None, shown: str, cache: dict) -> bytes:
-    """The bytes of buffer ``i``: the .glb binary chunk, a ``data:`` URI or a file next to ``shown``."""
-    if i in cache:
-        return cache[i]
-    if not 0 <= i < len(g.buffers):
-        raise InputError(f"cannot read {shown}: buffer {i} does not exist")
-    uri = g.buffers[i].uri
-    if uri is None:
-        if blob is None:
-            raise InputError(f"cannot read {shown}: buffer {i} has no data (no uri and no binary chunk)")
-        data = blob
-    elif uri.startswith("data:"):
-        try:
-            data = base64.b64decode(uri.split(",", 1)[1], validate=True)
-        except (IndexError, ValueError):
-            raise InputError(f"cannot read {shown}: buffer {i} has a malformed data URI") from None
-    else:
-        ref = Path(shown).parent / uri
-        try:
-            data = ref.read_bytes()
-        except OSError as exc:
-            raise InputError(f"cannot read {shown}: buffer {i} ({uri}): {exc.strerror or exc}") from None
-    if len(data) < (g.buffers[i].byteLength or 0):
-        raise InputError(
-            f"cannot read {shown}: buffer {i} has {len(data)} bytes, not {g.buffers[i].byteLength}"
-        )
-    cache[i] = data
-    return data
-
-
-def _view_array(g, view_i, offset, count, dtype, width, blob, shown, cache, what) -> np.ndarray:
-    """``count`` elements of ``width`` components from a buffer view, bounds-checked."""
-    if view_i is None or not 0 <= view_i < len(g.bufferViews):
-        raise InputError(f"cannot read {shown}: {what} refers to bufferView {view_i}, which does not exist")
-    view = g.bufferViews[view_i]
-    data = _buffer(g, view.buffer, blob, shown, cache)
-    item = np.dtype(dtype).itemsize
-    stride = view.byteStride or item * width
-    start = (view.byteOffset or 0) + (offset or 0)
-    end = start + stride * (count - 1) + item * width if count else start
-    if end > (view.byteOffset or 0) + view.byteLength or (view.byteOffset or 0) + view.byteLength > len(data):
-        raise InputError(f"cannot read {shown}: {what} runs past the end of its buffer view")
-    A = np.ndarray((count, width), dtype=dtype, buffer=data, offset=start, strides=(stride, item))
-    return A.astype(np.float64 if dtype == "<f4" else np.int64)
-
-
-def _accessor(g, i, blob, shown: str, cache: dict, what: str, kind: str) -> np.ndarray:
-    """Accessor ``i`` as (count, width) float64 (``kind="float"``) or int64 (``"index"``), sparse applied."""
-    if i is None or not 0 <= i < len(g.accessors):
-        raise InputError(f"cannot read {shown}: {what} refers to accessor {i}, which does not exist")
-    a = g.accessors[i]
-    dtype, width = _COMPONENTS.get(a.componentType), _WIDTH.get(a.type)
-    if dtype is None or width is None:
-        raise InputError(f"cannot read {shown}: {what} has component type {a.componentType} / type {a.type}")
-    if kind == "float" and (dtype != "<f4" or width != 3 or a.normalized):
-        raise InputError(
-            f"cannot read {shown}: {what} should be float VEC3, got {a.type} of type {a.componentType}"
-        )
-    if kind == "index" and (dtype not in ("u1", "<u2", "<u4") or width != 1):
-        raise InputError(f"cannot read {shown}: {what} should be unsigned integer scalars")
-    if a.bufferView is None:
-        A = np.zeros((a.count, width), dtype=np.float64 if kind == "float" else np.int64)
-    else:
-        A = _view_array(g, a.bufferView, a.byteOffset, a.count, dtype, width, blob, shown, cache, what)
-    sp = a.sparse
-    if sp is not None and _field(sp, "count"):
-        A = _apply_sparse(g, sp, A, dtype, width, blob, shown, cache, what)
-    if kind == "float" and not np.isfinite(A).all():
-        raise InputError(f"cannot read {shown}: {what} has non-finite values")
-    return A
-
-
-def _apply_sparse(
-    g, sp, A: np.ndarray, dtype, width: int, blob, shown: str, cache: dict, what: str
-) -> np.ndarray:
-    """``A`` with a sparse accessor's values substituted at its indices."""
-    ind, vals, count = _field(sp, "indices"), _field(sp, "values"), int(_field(sp, "count"))
-    idt = _COMPONENTS.get(_field(ind, "componentType"))
-    if idt not in ("u1", "<u2", "<u4"):
-        raise InputError(f"cannot read {shown}: {what} has sparse indices that are not unsigned integers")
-    args = (blob, shown, cache, what)
-    idx = _view_array(g, _field(ind, "bufferView"), _field(ind, "byteOffset"), count, idt, 1, *args)
-    val = _view_array(g, _field(vals, "bufferView"), _field(vals, "byteOffset"), count, dtype, width, *args)
-    if idx.max() >= A.shape[0]:
-        raise InputError(f"cannot read {shown}: {what} has a sparse index outside 0..{A.shape[0] - 1}")
-    out = A.copy()
-    out[idx[:, 0]] = val
-    return out
-
-
-def _field(obj, key: str):
-    """``obj.key`` of a parsed glTF object, which the parser leaves as a dict in some cases."""
-    if isinstance(obj, dict):
-        return obj.get(key)
-    return getattr(obj, key, None)
-
-
-def _primitive(g, shown: str):
+def _primitive(r: _Reader) -> tuple[dict, dict]:
     """The file's one mesh and its one triangle primitive."""
-    if not g.meshes:
-        raise InputError(f"cannot read {shown}: it has no mesh")
-    if len(g.meshes) > 1 or len(g.meshes[0].primitives) != 1:
-        k = sum(len(m.primitives) for m in g.meshes)
-        raise InputError(
-            f"cannot read {shown}: it has {len(g.meshes)} meshes with {k} primitives; a blendshape set "
-            "is read from one mesh with one primitive (join them first)"
+    meshes = r.items("meshes")
+    if not meshes:
+        raise r.fail("it has no mesh")
+    prims = [m.get("primitives") for m in meshes]
+    if not all(isinstance(p, list) and p and all(isinstance(x, dict) for x in p) for p in prims):
+        raise r.fail("a mesh should have an array of primitive objects")
+    if len(meshes) > 1 or len(prims[0]) != 1:
+        k = sum(len(p) for p in prims)
+        raise r.fail(
+            f"it has {len(meshes)} meshes with {k} primitives; a blendshape set is read from one mesh "
+            "with one primitive (join them first)"
         )
-    prim = g.meshes[0].primitives[0]
-    if prim.mode not in (None, 4):
-        raise InputError(f"cannot read {shown}: the primitive has mode {prim.mode}, not triangles (4)")
-    if _field(prim.attributes, "POSITION") is None:
-        raise InputError(f"cannot read {shown}: the primitive has no POSITION attribute")
-    return g.meshes[0], prim
+    prim = prims[0][0]
+    if prim.get("mode", 4) != 4:
+        raise r.fail(f"the primitive has mode {prim.get('mode')!r}, not triangles (4)")
+    if not isinstance(prim.get("attributes"), dict) or prim["attributes"].get("POSITION") is None:
+        raise r.fail("the primitive has no POSITION attribute")
+    return meshes[0], prim
 
 
-def _target_names(mesh, S: int, shown: str) -> list[str]:
-    extras = mesh.extras if isinstance(mesh.extras, dict) else {}
+def _mesh(r: _Reader, prim: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The primitive's positions and triangles."""
+    V = r.accessor(prim["attributes"]["POSITION"], "POSITION", "float")
+    n = V.shape[0]
+    if prim.get("indices") is None:
+        if n % 3:
+            raise r.fail(f"{n} vertices without indices is not a list of triangles")
+        F = np.arange(n, dtype=np.int64).reshape(-1, 3)
+    else:
+        idx = r.accessor(prim["indices"], "indices", "index").ravel()
+        if idx.size % 3:
+            raise r.fail(f"{idx.size} indices is not a list of triangles")
+        F = idx.reshape(-1, 3)
+    return as_mesh(V, F, r.shown)
+
+
+def _target_names(r: _Reader, mesh: dict, S: int) -> list[str]:
+    extras = mesh.get("extras") if isinstance(mesh.get("extras"), dict) else {}
     names = extras.get("targetNames")
     if names is None:
         return [f"target-{k:02d}" for k in range(S)]
-    if not isinstance(names, list) or len(names) != S:
+    if not isinstance(names, list) or len(names) != S or not all(isinstance(x, str) for x in names):
         got = len(names) if isinstance(names, list) else type(names).__name__
-        raise InputError(
-            f"cannot read {shown}: mesh.extras.targetNames has {got} names for {S} morph targets"
-        )
-    return check_names(names, S, shown, "shape")
+        raise r.fail(f"mesh.extras.targetNames has {got} names for {S} morph targets")
+    return check_names(names, S, r.shown, "shape")
+
+
+def _meta(r: _Reader) -> dict:
+    """``asset.extras.deftransfer``: the provenance this package writes (a JSON object), or {}."""
+    extras = r.doc["asset"].get("extras")
+    meta = extras.get("deftransfer", {}) if isinstance(extras, dict) else {}
+    if not isinstance(meta, dict):
+        raise r.fail(f"asset.extras.deftransfer should be a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def read_gltf_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The triangle mesh of a glTF file's one mesh primitive, its morph targets (if any) unread.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        ``.glb`` or ``.gltf``.
+
+    Returns
+    -------
+    V : (n, 3) float64
+        The primitive's ``POSITION`` (for a blendshape set, its neutral).
+    F : (m, 3) int64
+
+    Raises
+    ------
+    InputError
+        As :func:`read_gltf_blendshapes`, but a file without morph targets is fine.
+    """
+    shown = os.fspath(path)
+    return _guarded(shown, lambda r: _mesh(r, _primitive(r)[1]))
 
 
 def read_gltf_blendshapes(
@@ -370,54 +532,66 @@ def read_gltf_blendshapes(
     names : list of str
         ``mesh.extras.targetNames``, or ``target-00``, ... without them.
     info : dict
-        ``meta`` (``asset.extras.deftransfer``, if any).
+        ``meta`` (``asset.extras.deftransfer``, if any); ``normals`` (n, 3), the primitive's
+        ``NORMAL`` or None; ``normal_deltas`` (S, n, 3), the targets' ``NORMAL`` displacements, or
+        None unless every target has one.
 
     Raises
     ------
     InputError
-        See the module docstring.
+        See the module docstring; also every field that is not what glTF 2.0 says it is (a negative
+        or out-of-view offset or stride, a buffer URI that is not ``data:`` or a file beside the glTF,
+        a buffer file that is not a regular file, counts that would allocate more than
+        :data:`~._input.MAX_ARRAY_BYTES` per array, JSON nested deeper than
+        :data:`~._input.MAX_JSON_DEPTH`, ``asset.extras.deftransfer`` that is not an object).
     """
-    shown = os.fspath(path)
+    return _guarded(os.fspath(path), _read)
+
+
+def _guarded(shown: str, read):
+    """``read(reader)`` on the file, with what a structure of unexpected types makes Python raise
+    as a one-line InputError."""
+    r = _document(shown)
     try:
-        return _read(shown)
+        return read(r)
+    except InputError:
+        raise
     except (AttributeError, TypeError, KeyError, IndexError, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
         msg = " ".join(str(exc).split()) or type(exc).__name__
-        raise InputError(
-            f"cannot read {shown}: malformed glTF structure ({type(exc).__name__}: {msg})"
-        ) from None
+        raise r.fail(f"malformed glTF structure ({type(exc).__name__}: {msg[:200]})") from None
 
 
-def _read(shown: str):
-    """:func:`read_gltf_blendshapes` on a path, letting malformed structures raise what they raise."""
-    g, blob = _document(shown)
-    mesh, prim = _primitive(g, shown)
-    cache: dict = {}
-    V = _accessor(g, _field(prim.attributes, "POSITION"), blob, shown, cache, "POSITION", "float")
+def _read(r: _Reader):
+    """:func:`read_gltf_blendshapes` on a document."""
+    mesh, prim = _primitive(r)
+    V, F = _mesh(r, prim)
     n = V.shape[0]
-    if prim.indices is None:
-        if n % 3:
-            raise InputError(f"cannot read {shown}: {n} vertices without indices is not a list of triangles")
-        F = np.arange(n, dtype=np.int64).reshape(-1, 3)
-    else:
-        idx = _accessor(g, prim.indices, blob, shown, cache, "indices", "index").ravel()
-        if idx.size % 3:
-            raise InputError(f"cannot read {shown}: {idx.size} indices is not a list of triangles")
-        F = idx.reshape(-1, 3)
-    V, F = as_mesh(V, F, shown)
-    if not prim.targets:
-        raise InputError(f"cannot read {shown}: the mesh has no morph targets (an empty set)")
-    names = _target_names(mesh, len(prim.targets), shown)
-    D = np.empty((len(prim.targets), n, 3))
-    for k, t in enumerate(prim.targets):
+    targets = prim.get("targets")
+    if not targets:
+        raise r.fail("the mesh has no morph targets (an empty set)")
+    if not isinstance(targets, list) or not all(isinstance(t, dict) for t in targets):
+        raise r.fail("the primitive's 'targets' should be an array of objects")
+    S = len(targets)
+    if S > MAX_SHAPES:
+        raise r.fail(f"it has {S} morph targets, more than the {MAX_SHAPES} deftransfer reads from one set")
+    check_allocation((S, n, 3), 8, r.prefix, f"{S} morph targets of {n} vertices")
+    names = _target_names(r, mesh, S)
+    D = np.empty((S, n, 3))
+    for k, t in enumerate(targets):
         what = f"morph target {k} ({names[k]!r})"
-        pos = _field(t, "POSITION")
-        if pos is None:
-            raise InputError(f"cannot read {shown}: {what} has no POSITION")
-        Dk = _accessor(g, pos, blob, shown, cache, f"{what} POSITION", "float")
-        if Dk.shape[0] != n:
-            raise InputError(f"cannot read {shown}: {what} has {Dk.shape[0]} vertices but the mesh has {n}")
-        D[k] = Dk
-    extras = g.asset.extras if isinstance(g.asset.extras, dict) else {}
-    return V, F, D, names, {"meta": extras.get("deftransfer", {})}
+        if t.get("POSITION") is None:
+            raise r.fail(f"{what} has no POSITION")
+        n_k = r.uint(r.item("accessors", t["POSITION"], what), "count", f"{what} POSITION", minimum=1)
+        if n_k != n:
+            raise r.fail(f"{what} has {n_k} vertices but the mesh has {n}")
+        D[k] = r.accessor(t["POSITION"], f"{what} POSITION", "float", count=n)
+    normals = normal_deltas = None
+    if prim["attributes"].get("NORMAL") is not None:
+        normals = r.accessor(prim["attributes"]["NORMAL"], "NORMAL", "float", count=n)
+    if all(t.get("NORMAL") is not None for t in targets):
+        normal_deltas = np.empty((S, n, 3))
+        for k, t in enumerate(targets):
+            normal_deltas[k] = r.accessor(
+                t["NORMAL"], f"morph target {k} ({names[k]!r}) NORMAL", "float", count=n
+            )
+    return V, F, D, names, {"meta": _meta(r), "normals": normals, "normal_deltas": normal_deltas}
