@@ -378,3 +378,29 @@ def gltf_attack(d: Path, how: str, V, F, D, names, ext: str = "glb") -> Path:
         p = p.with_suffix(".gltf")
         p.write_bytes(text if text is not None else json.dumps(doc).encode())
     return p
+
+
+def usd_naming(path: Path, arc: str, asset: str, inner: Path) -> Path:
+    """A text USD layer that brings in ``inner`` (a valid sequence) as a sublayer and names ``asset``
+    through ``arc``: "sublayer", "reference", "payload", "variant reference" or "value clip"."""
+    head = f"@{inner.name}@"
+    subs = [head, f"@{asset}@"] if arc == "sublayer" else [head]
+    body = ""
+    if arc == "reference":
+        body = f'def Xform "Other" (\n    references = @{asset}@\n)\n{{\n}}\n'
+    elif arc == "payload":
+        body = f'def Xform "Other" (\n    payload = @{asset}@\n)\n{{\n}}\n'
+    elif arc == "variant reference":
+        body = (
+            'def Xform "Other" (\n    variants = {\n        string look = "a"\n    }\n'
+            '    prepend variantSets = "look"\n)\n{\n    variantSet "look" = {\n'
+            f'        "a" (\n            references = @{asset}@\n        ) {{\n        }}\n    }}\n}}\n'
+        )
+    elif arc == "value clip":
+        body = (
+            'def Xform "Other" (\n    clips = {\n        dictionary default = {\n'
+            f'            asset[] assetPaths = [@{asset}@]\n            string primPath = "/Other"\n'
+            "            double2[] active = [(0, 0)]\n        }\n    }\n)\n{\n}\n"
+        )
+    path.write_text(f"#usda 1.0\n(\n    subLayers = [{', '.join(subs)}]\n)\n\n{body}")
+    return path

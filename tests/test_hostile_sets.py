@@ -32,6 +32,7 @@ from _hostile import (
     run_limited,
     short_stored_member,
     tree,
+    usd_naming,
 )
 from _meshes import bend, icosphere
 from deftransfer.cli import main
@@ -48,7 +49,7 @@ from deftransfer.io.sequences import (
     write_blendshapes,
     write_sequence,
 )
-from deftransfer.io.usd import write_usd_blendshapes
+from deftransfer.io.usd import read_usd_blendshapes, read_usd_sequence, write_usd_blendshapes
 
 VALID = Path(__file__).resolve().parent / "data" / "valid"
 
@@ -739,3 +740,73 @@ def test_morph_targets_within_the_ceilings_but_too_large_together(tmp_path):
     assert code == 2 and "3 morph targets of 60000000 vertices would take 4320000000 bytes" in one_error(
         err
     ), err
+
+
+# ----------------------------------------------------------------------------------------------------
+# 10. USD layers naming FIFOs and devices
+# ----------------------------------------------------------------------------------------------------
+
+_ARCS = ["sublayer", "reference", "payload", "variant reference", "value clip"]
+
+
+@pytest.mark.parametrize("arc", _ARCS)
+@pytest.mark.parametrize("target", ["fifo", "dev zero", "missing"])
+def test_usd_layers_naming_fifos_devices_or_nothing_are_refused_before_usd_opens_them(
+    cd, capsys, arc, target
+):
+    d, (Vs, Fs, *_) = cd
+    write_sequence(d / "inner.usda", np.stack([bend(Vs, 0.1), bend(Vs, 0.2)]), Fs)
+    if target == "fifo":
+        os.mkfifo(d / "named.usda")
+        asset, match = "./named.usda", r"it is a FIFO \(named pipe\), not a regular file"
+    elif target == "dev zero":
+        asset, match = "/dev/zero", "it is a character device, not a regular file"
+    else:
+        asset, match = "./gone.usda", "no such file"
+    p = usd_naming(d / "outer.usda", arc, asset, d / "inner.usda")
+    kind = "value clip" if arc == "value clip" else arc.split()[-1]
+    full = rf"cannot read {re.escape(str(p))}: its {kind} \S+: {match}"
+    for read in (read_usd_sequence, read_sequence_header, lambda q: read_sequence_frames(q, 0, 1)):
+        with pytest.raises(InputError, match=f"^{full}$"):
+            read(p)
+    before = tree(d)
+    code, err = run(capsys, "transfer", d / "c.npz", p, "-o", d / "out.npz")
+    assert code == 2 and re.fullmatch(f"error: {full}", one_error(err)), err
+    assert tree(d) == before
+
+
+def test_a_usd_file_that_is_a_fifo_or_a_device(tmp_path):
+    os.mkfifo(tmp_path / "f.usda")
+    os.symlink("/dev/zero", tmp_path / "z.usdc")
+    for name, kind in (("f.usda", r"a FIFO \(named pipe\)"), ("z.usdc", "a character device")):
+        for read in (read_usd_sequence, read_usd_blendshapes, read_sequence_header):
+            with pytest.raises(InputError, match=rf"cannot read .*{name}: it is {kind}, not a regular file"):
+                read(tmp_path / name)
+
+
+def test_usd_blendshape_sets_naming_a_fifo_are_refused(cd, capsys):
+    d, (Vs, Fs, *_) = cd
+    write_blendshapes(d / "set.usda", BlendshapeSet(Vs, Fs, np.stack([bend(Vs, 0.2) - Vs]), ["a"]))
+    os.mkfifo(d / "named.usda")
+    text = (
+        (d / "set.usda")
+        .read_text()
+        .replace("#usda 1.0\n(\n", "#usda 1.0\n(\n    subLayers = [@./named.usda@]\n", 1)
+    )
+    (d / "set.usda").write_text(text)
+    code, err = run_limited(["blendshapes", d / "c.npz", d / "set.usda", "-o", d / "out.glb"], timeout=30)
+    assert code == 2 and "its sublayer" in one_error(err) and "it is a FIFO" in one_error(err), err
+
+
+def test_a_chain_of_too_many_layers_and_a_cycle(tmp_path):
+    V, F, D = _set(2)
+    write_sequence(tmp_path / "inner.usda", V + D, F)
+    (tmp_path / "l0.usda").write_text(
+        "#usda 1.0\n(\n    subLayers = [@inner.usda@, @l0.usda@]\n)\n"
+    )  # names itself
+    assert read_usd_sequence(tmp_path / "l0.usda")[0].shape == (2, len(V), 3)
+    for k in range(300):
+        (tmp_path / f"c{k}.usda").write_text(f"#usda 1.0\n(\n    subLayers = [@c{k + 1}.usda@]\n)\n")
+    (tmp_path / "c300.usda").write_text("#usda 1.0\n")
+    with pytest.raises(InputError, match=r"c0\.usda: it brings in more than 256 layers"):
+        read_usd_sequence(tmp_path / "c0.usda")

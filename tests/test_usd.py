@@ -224,7 +224,8 @@ def _both_readers(p):
     """(layer reading, stage reading) of a sequence file, each as (X, F, samples, fps, meta)."""
     from deftransfer.io import usd
 
-    fast, slow = usd._layer_sequence(str(p)), usd._stage_sequence(str(p))
+    layers = usd._open_layers(str(p))
+    fast, slow = usd._layer_sequence(layers[0]), usd._stage_sequence(str(p), layers)
     return fast, slow
 
 

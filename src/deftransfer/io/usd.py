@@ -40,6 +40,7 @@ import numpy as np
 from .._checks import as_mesh, check_float32_range, check_set_float32_range
 from ..errors import InputError, MissingDependencyError
 from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
+from ._input import MAX_INPUT_BYTES, open_regular
 from .npzseq import SequenceHeader, check_names, check_timing, default_names
 
 __all__ = [
@@ -296,13 +297,126 @@ def _guard(read, shown: str):
         ) from None
 
 
-def _open_stage(shown: str):
-    """The stage of a USD file, or an InputError saying why it cannot be opened."""
-    _, Tf, Usd, _, _, _ = _pxr()
-    if not os.path.isfile(shown):
-        raise InputError(f"cannot read {shown}: no such file")
+#: Most layers one USD file may bring in: itself, its sublayers, references, payloads and clips.
+MAX_USD_LAYERS = 256
+
+
+def _open_layers(shown: str) -> list:
+    """Every layer a stage of ``shown`` would open, each one checked by the input policy before USD
+    opens it: the file and, recursively, every sublayer, reference, payload and value clip its layers
+    name. Returns the opened layers (the root first); while they are held, a stage opened on the root
+    finds them in USD's layer registry and opens no file itself.
+
+    The policy (:func:`~._input.open_regular`): a regular file (never a FIFO, which would hang USD's
+    open, or a device), at most :data:`~._input.MAX_INPUT_BYTES` in all, at most
+    :data:`MAX_USD_LAYERS` layers. A layer named but missing is refused (USD would go on without it).
+    A file swapped for a FIFO between the check and USD's open is not caught: USD opens files by
+    path.
+    """
+    Sdf, Tf, _ = _sdf()
+    todo: list[tuple[str, str | None]] = [(os.path.abspath(shown), None)]
+    seen: set[str] = set()
+    layers, total = [], 0
+    while todo:
+        path, kind = todo.pop()
+        key = os.path.realpath(path)
+        if key in seen:
+            continue
+        seen.add(key)
+        where = f"cannot read {shown}" if kind is None else f"cannot read {shown}: its {kind} {path}"
+        if len(seen) > MAX_USD_LAYERS:
+            raise InputError(f"cannot read {shown}: it brings in more than {MAX_USD_LAYERS} layers")
+        total += _policy_size(path, where)
+        if total > MAX_INPUT_BYTES:
+            raise InputError(
+                f"cannot read {shown}: its layers hold more than the {MAX_INPUT_BYTES} bytes deftransfer reads"
+            )
+        try:
+            layer = Sdf.Layer.FindOrOpen(path)
+        except Tf.ErrorException as exc:
+            first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unreadable"
+            raise InputError(f"{where}: not a USD layer ({' '.join(first.split())[:200]})") from None
+        if layer is None:
+            raise InputError(f"{where}: not a USD layer")
+        layers.append(layer)
+        for what, asset in _layer_assets(layer, where):
+            todo.append((layer.ComputeAbsolutePath(asset), what))
+    return layers
+
+
+def _policy_size(path: str, where: str) -> int:
+    """The size of the regular file ``path``, checked by :func:`~._input.open_regular` (then closed)."""
     try:
-        stage = Usd.Stage.Open(shown, Usd.Stage.LoadAll)
+        with open_regular(path, where) as fh:
+            return os.fstat(fh.fileno()).st_size
+    except FileNotFoundError:
+        raise InputError(f"{where}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{where}: it is a folder") from None
+    except OSError as exc:
+        raise InputError(f"{where}: {exc.strerror or exc}") from None
+
+
+def _list_items(list_op) -> list:
+    """Every item a list op names (explicit, added, prepended, appended, ordered; not deleted)."""
+    return [
+        *list_op.explicitItems,
+        *list_op.addedItems,
+        *list_op.prependedItems,
+        *list_op.appendedItems,
+        *list_op.orderedItems,
+    ]
+
+
+def _layer_assets(layer, where: str) -> list[tuple[str, str]]:
+    """(kind, asset path) of every other layer that composing ``layer`` opens: its sublayers, and
+    the references, payloads and value clips of its prims (inside variants too)."""
+    Sdf, _, _ = _sdf()
+    found = [("sublayer", str(p)) for p in layer.subLayerPaths]
+    specs = []
+    layer.Traverse(
+        Sdf.Path.absoluteRootPath,
+        lambda path: specs.append(path) if path.IsPrimPath() or path.IsPrimVariantSelectionPath() else None,
+    )
+    for path in specs:
+        spec = layer.GetPrimAtPath(path)
+        if spec is None:
+            continue
+        for kind, list_op in (("reference", spec.referenceList), ("payload", spec.payloadList)):
+            found += [(kind, item.assetPath) for item in _list_items(list_op) if item.assetPath]
+        found += [("value clip", a) for a in _clip_assets(spec, where)]
+    return found
+
+
+def _clip_assets(spec, where: str) -> list[str]:
+    """The asset paths of a prim's value clips (``clips``, and the older ``clip*`` metadata where this
+    USD still knows it); clips named by a template are refused (the files a template names are known
+    only when USD resolves values)."""
+    keys = set(spec.ListInfoKeys())
+    groups = []
+    if "clips" in keys and isinstance(spec.GetInfo("clips"), dict):
+        groups += [dict(g) for g in spec.GetInfo("clips").values() if isinstance(g, dict)]
+    old = {"clipAssetPaths": "assetPaths", "clipManifestAssetPath": "manifestAssetPath"}
+    old["clipTemplateAssetPath"] = "templateAssetPath"
+    if keys & set(old):
+        groups.append({new: spec.GetInfo(k) for k, new in old.items() if k in keys})
+    out = []
+    for g in groups:
+        if g.get("templateAssetPath"):
+            raise InputError(f"{where}: it names value clips by a template, which deftransfer does not read")
+        out += [a.path for a in g.get("assetPaths") or []]
+        if g.get("manifestAssetPath"):
+            out.append(g["manifestAssetPath"].path)
+    return [a for a in out if a]
+
+
+def _open_stage(shown: str, layers: list | None = None):
+    """The stage of a USD file, its layers opened through :func:`_open_layers` first, or an
+    InputError saying why it cannot be opened."""
+    _, Tf, Usd, _, _, _ = _pxr()
+    layers = _open_layers(shown) if layers is None else layers
+    try:
+        stage = Usd.Stage.Open(layers[0], Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
         first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unreadable"
         raise InputError(f"cannot read {shown}: not a USD layer ({first.strip()})") from None
@@ -401,9 +515,8 @@ def read_usd_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, 
 def _read_sequence(shown: str):
     """:func:`read_usd_sequence` on a path: a plain layer through :func:`_layer_sequence`, anything
     else (or anything that layer reading does not accept) through the stage."""
-    if not os.path.isfile(shown):
-        raise InputError(f"cannot read {shown}: no such file")
-    X, F, samples, fps, custom = _layer_sequence(shown) or _stage_sequence(shown)
+    layers = _open_layers(shown)
+    X, F, samples, fps, custom = _layer_sequence(layers[0]) or _stage_sequence(shown, layers)
     as_mesh(X[0], F, shown)
     meta = _plain(dict(custom.get("deftransfer", {})))
     names = [str(s) for s in meta.pop("frameNames", [])]
@@ -419,10 +532,10 @@ def _read_sequence(shown: str):
     return X, F, names, info
 
 
-def _stage_sequence(shown: str):
+def _stage_sequence(shown: str, layers: list):
     """The sequence as the composed stage has it: frames, faces, time samples, fps, customLayerData."""
     _, _, Usd, _, _, _ = _pxr()
-    stage = _open_stage(shown)
+    stage = _open_stage(shown, layers)
     mesh = _find_mesh(stage, shown, "sequence")
     F = _mesh_faces(mesh, shown)
     attr = mesh.GetPointsAttr()
@@ -472,16 +585,11 @@ def _spec_values(layer, attr) -> list:
     return vals + [layer.QueryTimeSample(attr.path, t) for t in layer.ListTimeSamplesForPath(attr.path)]
 
 
-def _layer_sequence(shown: str):
+def _layer_sequence(layer):
     """What :func:`_stage_sequence` returns, read from the layer's specs without a stage (no schema
     registry, no composition; ``Usd`` is not imported) when the file is one plain layer with one
     animated triangle mesh whose values are all well formed; None otherwise, and then the stage
     reads the file (and words any error)."""
-    Sdf, Tf, _ = _sdf()
-    try:
-        layer = Sdf.Layer.FindOrOpen(shown)
-    except Tf.ErrorException:
-        return None
     meshes = None if layer is None else _plain_meshes(layer)
     if not meshes:
         return None
