@@ -810,3 +810,21 @@ def test_a_chain_of_too_many_layers_and_a_cycle(tmp_path):
     (tmp_path / "c300.usda").write_text("#usda 1.0\n")
     with pytest.raises(InputError, match=r"c0\.usda: it brings in more than 256 layers"):
         read_usd_sequence(tmp_path / "c0.usda")
+
+
+def test_a_usd_set_listing_too_many_blend_shapes(tmp_path):
+    V, F, D = _set(1)
+    write_blendshapes(tmp_path / "s.usda", BlendshapeSet(V, F, D, ["a"]))
+    S = 70_000
+    text = (tmp_path / "s.usda").read_text()
+    names = ", ".join(f'"s{k}"' for k in range(S))
+    targets = ", ".join(f"</Root/Target/s{k}>" for k in range(S))
+    text = re.sub(
+        r"uniform token\[\] skel:blendShapes = \[[^\]]*\]",
+        f"uniform token[] skel:blendShapes = [{names}]",
+        text,
+    )
+    text = re.sub(r"rel skel:blendShapeTargets = [^\n]*", f"rel skel:blendShapeTargets = [{targets}]", text)
+    (tmp_path / "s.usda").write_text(text)
+    with pytest.raises(InputError, match=r"has 70000 blend shapes, more than the 65536 deftransfer reads"):
+        read_usd_blendshapes(tmp_path / "s.usda")

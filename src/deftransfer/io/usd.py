@@ -40,7 +40,7 @@ import numpy as np
 from .._checks import as_mesh, check_float32_range, check_set_float32_range
 from ..errors import InputError, MissingDependencyError
 from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
-from ._input import MAX_INPUT_BYTES, open_regular
+from ._input import MAX_INPUT_BYTES, MAX_SHAPES, check_allocation, open_regular
 from .npzseq import SequenceHeader, check_names, check_timing, default_names
 
 __all__ = [
@@ -776,6 +776,12 @@ def _read_blendshapes(shown: str):
             f"cannot read {shown}: mesh {mesh.GetPath()} names {len(names)} blend shapes "
             f"but has {len(targets)} blend shape targets"
         )
+    if len(names) > MAX_SHAPES:
+        raise InputError(
+            f"cannot read {shown}: mesh {mesh.GetPath()} has {len(names)} blend shapes, more than the "
+            f"{MAX_SHAPES} deftransfer reads from one set"
+        )
+    check_allocation((len(names), V.shape[0], 3), 8, f"cannot read {shown}", f"{len(names)} blend shapes")
     names = check_names(names, len(names), shown, "shape")
     D = np.stack([_shape_deltas(stage, t, V.shape[0], shown) for t in targets])
     meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
