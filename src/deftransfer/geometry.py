@@ -34,6 +34,8 @@ __all__ = [
     "frames",
     "deformation_gradients",
     "face_normals",
+    "vertex_normals",
+    "FALLBACK_NORMAL",
     "double_areas",
     "degenerate_faces",
     "inverse_frames",
@@ -221,6 +223,85 @@ def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     out = np.zeros_like(c)
     np.divide(c, norm, out=out, where=norm > 0)
     return out
+
+
+#: The normal a vertex gets when no face of nonzero area around it says otherwise (an isolated
+#: vertex, one on degenerate faces only, or one whose faces' normals cancel).
+FALLBACK_NORMAL = np.array([0.0, 0.0, 1.0])
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Smooth unit normals per vertex, each the angle-weighted mean of its faces' normals.
+
+    Parameters
+    ----------
+    V : (n, 3) or (T, n, 3) float
+        One mesh, or a stack of poses of it.
+    F : (m, 3) int
+        Triangles.
+
+    Returns
+    -------
+    (n, 3) or (T, n, 3) float64
+        Unit vectors; never NaN: a vertex without a non-degenerate face around it (isolated, on
+        degenerate faces only) or whose weighted face normals cancel gets :data:`FALLBACK_NORMAL`.
+
+    Notes
+    -----
+    With the unit face normal n̂_f = (v2 − v1) × (v3 − v1) / |(v2 − v1) × (v3 − v1)| and the corner
+    angle θ_fi of face f at vertex i,
+
+        n_i = Σ_{f ∋ i} θ_fi n̂_f / |Σ_{f ∋ i} θ_fi n̂_f|
+
+    (Thürmer and Wüthrich 1998; Blender weights by corner angle too). Angle weights make the normal
+    independent of how the surface around the vertex is cut into triangles, unlike area weights. The
+    angle at a corner between edges a and b is atan2(|a × b|, a · b), where |a × b| is the face's double
+    area, the same at its three corners. A degenerate face (:func:`degenerate_faces`: zero area, or
+    collinear corners, whose "normal" would be rounding noise weighted by an angle near π)
+    contributes nothing. The result is
+    invariant under uniform scaling of ``V`` and turns with it under a rotation; a stack is done pose
+    by pose.
+
+    References
+    ----------
+    .. [1] G. Thürmer and C. A. Wüthrich, "Computing Vertex Normals from Polygonal Facets",
+       Journal of Graphics Tools 3(1), 1998.
+
+    Examples
+    --------
+    >>> V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> vertex_normals(V, np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1]]))[0].round(4).tolist()
+    [0.5774, 0.5774, 0.5774]
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    if V.ndim == 3:
+        return np.stack([vertex_normals(Vt, F) for Vt in V]) if V.shape[0] else np.zeros(V.shape)
+    n = V.shape[0]
+    big = float(np.abs(V).max()) if V.size else 0.0
+    if big > 0:  # scaled by a power of two (exactly): no product overflows or underflows
+        V = V * 2.0 ** -np.ceil(np.log2(big))
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    ab, bc, ca = b - a, c - b, a - c
+    cr = cross_rows(ab, -ca)
+    dbl = np.sqrt(np.einsum("ij,ij->i", cr, cr))
+    nhat = np.zeros_like(cr)
+    np.divide(cr, dbl[:, None], out=nhat, where=dbl[:, None] > 0)
+    dots = np.stack(  # corner k: the edge leaving it against the edge arriving, reversed
+        [-np.einsum("ij,ij->i", ab, ca), -np.einsum("ij,ij->i", bc, ab), -np.einsum("ij,ij->i", ca, bc)],
+        axis=1,
+    )
+    theta = np.arctan2(np.broadcast_to(dbl[:, None], dots.shape), dots)
+    longest = np.maximum.reduce([np.einsum("ij,ij->i", e, e) for e in (ab, bc, ca)])
+    theta[~(dbl > DEGENERATE_TOL * longest)] = 0.0  # as degenerate_faces: no normal to speak of
+    W = theta[:, :, None] * nhat[:, None, :]
+    idx = F.ravel()
+    N = np.stack([np.bincount(idx, W[:, :, k].ravel(), minlength=n) for k in range(3)], axis=1)
+    length = np.linalg.norm(N, axis=1)
+    ok = length > 1e-12  # the weights are angles (scale-free): a sum below this has cancelled
+    N[ok] /= length[ok, None]
+    N[~ok] = FALLBACK_NORMAL
+    return N
 
 
 def degenerate_faces(V: np.ndarray, F: np.ndarray, tol: float = DEGENERATE_TOL) -> np.ndarray:

@@ -48,7 +48,9 @@ Adding a mesh format is one new module and one registry line. The module (say ``
   ``"refuse"`` (pass it to ``_faces._assemble_faces``); return validated float64 / int64 arrays or raise
   :class:`~deftransfer._checks.InputError`;
 - ``write_gltf(shown: str, V, F) -> None``: ``V``, ``F`` are already validated; write through
-  :func:`atomic_write`;
+  :func:`atomic_write`; a format that stores vertex normals takes them as a fourth argument
+  ``N`` ((n, 3) unit vectors, or None when the caller asked for none) and is registered with
+  ``normals=True``;
 
 and ``_dispatch._FORMATS`` gets the line ``".gltf": _MeshFormat(gltf.read_gltf, gltf.write_gltf),``.
 :data:`MESH_EXTENSIONS` and the messages naming the accepted extensions follow from the registry. Non-mesh files (poses in one archive, say) get their own module

@@ -21,14 +21,17 @@ class _MeshFormat:
     """How to read and write one mesh format (see the package docstring for the two signatures)."""
 
     read: Callable[[bytes, str, str], tuple[np.ndarray, np.ndarray]]
-    write: Callable[[str, np.ndarray, np.ndarray], None]
+    write: Callable[..., None]
+    #: Whether the format stores vertex normals: its writer then takes them as a fourth argument,
+    #: (n, 3) unit vectors or None.
+    normals: bool = False
 
 
 #: The mesh formats by lower-case extension, in the order messages list them.
 _FORMATS: dict[str, _MeshFormat] = {
-    ".obj": _MeshFormat(obj.read_obj, obj.write_obj),
+    ".obj": _MeshFormat(obj.read_obj, obj.write_obj, normals=True),
     ".off": _MeshFormat(off.read_off, off.write_off),
-    ".ply": _MeshFormat(ply.read_ply, ply.write_ply),
+    ".ply": _MeshFormat(ply.read_ply, ply.write_ply, normals=True),
 }
 
 #: Mesh file extensions :func:`read_mesh` and :func:`write_mesh` accept (compared case-insensitively).
@@ -92,7 +95,7 @@ def read_mesh(
         ) from None
 
 
-def write_mesh(path: PathLike, V: Any, F: Any) -> None:
+def write_mesh(path: PathLike, V: Any, F: Any, *, normals: bool = True) -> None:
     """Write a triangle mesh as OBJ, OFF or PLY (by extension), atomically and losslessly.
 
     Coordinates are written with 17 significant digits (``%.17g``), so reading the file back gives
@@ -108,6 +111,10 @@ def write_mesh(path: PathLike, V: Any, F: Any) -> None:
         Vertex positions.
     F : array_like (m, 3)
         Triangles, 0-based vertex indices.
+    normals : bool
+        Also write smooth vertex normals (:func:`deftransfer.geometry.vertex_normals`, angle-weighted)
+        where the format holds them: OBJ ``vn`` lines (faces ``f a//a b//b c//c``), PLY ``nx ny nz``.
+        OFF never carries them. Without normals viewers shade the mesh flat (or compute their own).
 
     Raises
     ------
@@ -121,4 +128,10 @@ def write_mesh(path: PathLike, V: Any, F: Any) -> None:
         V, F = as_mesh(V, F)
     except InputError as exc:
         raise InputError(f"cannot write mesh {shown}: {exc}") from None
-    _FORMATS[ext].write(shown, V, F)
+    fmt = _FORMATS[ext]
+    if not fmt.normals:
+        fmt.write(shown, V, F)
+        return
+    from ..geometry import vertex_normals
+
+    fmt.write(shown, V, F, vertex_normals(V, F) if normals else None)

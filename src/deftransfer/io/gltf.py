@@ -82,27 +82,45 @@ def _pygltflib():
     return pygltflib
 
 
-def _float_accessor(g, view: int, A: np.ndarray) -> int:
-    """Append a float32 VEC3 accessor (with the min / max glTF requires) on bufferView ``view``."""
+def _float_accessor(g, view: int, A: np.ndarray, bounds: bool = True) -> int:
+    """Append a float32 VEC3 accessor on bufferView ``view``, with the min / max glTF requires of
+    positions when ``bounds``."""
+    extent = {}
+    if bounds:
+        extent = {"min": A.min(axis=0).tolist(), "max": A.max(axis=0).tolist()}
     g.accessors.append(
         _pygltflib().Accessor(
-            bufferView=view,
-            componentType=_FLOAT,
-            count=int(A.shape[0]),
-            type="VEC3",
-            min=A.min(axis=0).tolist() if A.shape[0] else [0.0] * 3,
-            max=A.max(axis=0).tolist() if A.shape[0] else [0.0] * 3,
+            bufferView=view, componentType=_FLOAT, count=int(A.shape[0]), type="VEC3", **extent
         )
     )
     return len(g.accessors) - 1
 
 
-def _build(neutral: np.ndarray, F: np.ndarray, D: np.ndarray, names: list[str], meta: dict):
-    """The glTF document and its one binary buffer."""
+def _set_normals(V32: np.ndarray, F: np.ndarray, D32: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The neutral's vertex normals and each shape's normal displacement, computed on the positions
+    the file stores (float32 neutral, neutral + float32 delta)."""
+    from ..geometry import vertex_normals
+
+    N0 = vertex_normals(V32.astype(np.float64), F)
+    shapes = V32.astype(np.float64) + D32.astype(np.float64)
+    return N0, vertex_normals(shapes, F) - N0
+
+
+def _build(neutral: np.ndarray, F: np.ndarray, D: np.ndarray, names: list[str], meta: dict, normals: bool):
+    """The glTF document and its one binary buffer: bufferViews in the order of the blobs (neutral
+    positions, indices, [neutral normals], then per target its position deltas [and normal deltas])."""
     from .. import __version__
 
     gl = _pygltflib()
-    blobs = [neutral.astype("<f4"), F.astype("<u4")] + [d.astype("<f4") for d in D]
+    V32, D32 = neutral.astype("<f4"), D.astype("<f4")
+    base = [V32, F.astype("<u4")]
+    per_target: list[list[np.ndarray]] = [[d] for d in D32]
+    if normals:
+        N0, dN = _set_normals(V32, F, D32)
+        base.append(N0.astype("<f4"))
+        for k, d in enumerate(dN):
+            per_target[k].append(d.astype("<f4"))
+    blobs = base + [b for t in per_target for b in t]
     g = gl.GLTF2(
         asset=gl.Asset(version="2.0", generator=f"deftransfer {__version__}", extras={"deftransfer": meta}),
         scenes=[gl.Scene(nodes=[0])],
@@ -116,8 +134,17 @@ def _build(neutral: np.ndarray, F: np.ndarray, D: np.ndarray, names: list[str], 
         offset += b.nbytes
     _float_accessor(g, 0, blobs[0])
     g.accessors.append(gl.Accessor(bufferView=1, componentType=_UINT, count=int(F.size), type="SCALAR"))
-    targets = [gl.Attributes(POSITION=_float_accessor(g, 2 + k, blobs[2 + k])) for k in range(len(D))]
-    prim = gl.Primitive(attributes=gl.Attributes(POSITION=0), indices=1, mode=gl.TRIANGLES, targets=targets)
+    attributes = gl.Attributes(POSITION=0)
+    if normals:
+        attributes.NORMAL = _float_accessor(g, 2, blobs[2], bounds=False)
+    view, targets = len(base), []
+    for t in per_target:
+        a = gl.Attributes(POSITION=_float_accessor(g, view, t[0]))
+        if normals:
+            a.NORMAL = _float_accessor(g, view + 1, t[1], bounds=False)
+        targets.append(a)
+        view += len(t)
+    prim = gl.Primitive(attributes=attributes, indices=1, mode=gl.TRIANGLES, targets=targets)
     g.meshes.append(
         gl.Mesh(name="Target", primitives=[prim], weights=[0.0] * len(D), extras={"targetNames": names})
     )
@@ -125,7 +152,14 @@ def _build(neutral: np.ndarray, F: np.ndarray, D: np.ndarray, names: list[str], 
 
 
 def write_gltf_blendshapes(
-    path: str | os.PathLike, neutral: Any, F: Any, deltas: Any, names: Any, *, meta: dict | None = None
+    path: str | os.PathLike,
+    neutral: Any,
+    F: Any,
+    deltas: Any,
+    names: Any,
+    *,
+    meta: dict | None = None,
+    normals: bool = True,
 ) -> None:
     """Write a blendshape set as a glTF mesh with named morph targets, atomically.
 
@@ -143,6 +177,17 @@ def write_gltf_blendshapes(
         Shape names, stored in ``mesh.extras.targetNames``.
     meta : dict, optional
         JSON-serialisable provenance, stored in ``asset.extras.deftransfer``.
+    normals : bool
+        Store smooth vertex normals: ``NORMAL`` on the primitive (the neutral's unit normals) and on
+        every morph target (the displacement of the normals, as glTF defines a morph target's
+        ``NORMAL``), :func:`deftransfer.geometry.vertex_normals` of the stored positions. Without
+        them glTF viewers shade the mesh flat.
+
+    Notes
+    -----
+    A viewer shows weights w as positions ``P0 + Σ w_k ΔP_k`` and normals
+    ``normalize(N0 + Σ w_k ΔN_k)``; with ``ΔN_k = N(P0 + ΔP_k) − N(P0)`` each shape at weight 1
+    carries its own exact normals.
 
     Examples
     --------
@@ -151,8 +196,8 @@ def write_gltf_blendshapes(
     >>> p = pathlib.Path(tempfile.mkdtemp()) / "set.glb"
     >>> write_gltf_blendshapes(p, V, F, D, ["lift"])
     >>> N, F2, D2, names, info = read_gltf_blendshapes(p)
-    >>> bool((N == V).all() and (D2 == D).all()), names
-    (True, ['lift'])
+    >>> bool((N == V).all() and (D2 == D).all()), names, info["normals"].shape
+    (True, ['lift'], (3, 3))
     """
     shown = os.fspath(path)
     ext = Path(shown).suffix.lower()
@@ -165,7 +210,7 @@ def write_gltf_blendshapes(
     names = check_names(names, D.shape[0], shown, "shape")
     check_set_float32_range(V, D, f"cannot write {shown}")
     meta = json.loads(json.dumps(meta or {}, default=str))
-    g, blob = _build(V, F, D, names, meta)
+    g, blob = _build(V, F, D, names, meta, normals)
     gl = _pygltflib()
     if ext == ".glb":
         g.buffers = [gl.Buffer(byteLength=len(blob))]

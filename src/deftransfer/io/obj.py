@@ -166,13 +166,20 @@ def read_obj(data: bytes, shown: str, polygons: str) -> tuple[np.ndarray, np.nda
     return V, F
 
 
-def write_obj(shown: str, V: np.ndarray, F: np.ndarray) -> None:
-    """Write a validated mesh as OBJ with 17 significant digits (``%.17g``: exact float64), 1-based faces."""
+def write_obj(shown: str, V: np.ndarray, F: np.ndarray, N: np.ndarray | None = None) -> None:
+    """Write a validated mesh as OBJ with 17 significant digits (``%.17g``: exact float64), 1-based
+    faces; with unit vertex normals ``N`` (n, 3), one ``vn`` line per vertex (9 significant digits,
+    float32 precision) and faces ``f a//a b//b c//c`` (vertex and normal share their index)."""
     n, m = V.shape[0], F.shape[0]
-    text = (
-        f"# written by deftransfer: {n} vertices, {m} triangles\n"
-        + _format_rows("v %.17g %.17g %.17g\n", V)
-        + _format_rows("f %d %d %d\n", F + 1)
-    )
+    head = f"# written by deftransfer: {n} vertices, {m} triangles\n"
+    if N is None:
+        text = head + _format_rows("v %.17g %.17g %.17g\n", V) + _format_rows("f %d %d %d\n", F + 1)
+    else:
+        text = (
+            head
+            + _format_rows("v %.17g %.17g %.17g\n", V)
+            + _format_rows("vn %.9g %.9g %.9g\n", N)
+            + _format_rows("f %d//%d %d//%d %d//%d\n", np.repeat(F + 1, 2, axis=1))
+        )
     with atomic_write(shown, "wb") as f:
         f.write(text.encode("ascii"))

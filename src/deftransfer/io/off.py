@@ -103,7 +103,10 @@ def read_off(data: bytes, shown: str, polygons: str) -> tuple[np.ndarray, np.nda
 
 
 def write_off(shown: str, V: np.ndarray, F: np.ndarray) -> None:
-    """Write a validated mesh as text OFF with 17 significant digits (``%.17g``: exact float64)."""
+    """Write a validated mesh as text OFF with 17 significant digits (``%.17g``: exact float64).
+
+    No normals: plain OFF has no place for them, and its NOFF variant is not read by every OFF
+    reader, so an OFF output stays plain (viewers compute normals for it)."""
     n, m = V.shape[0], F.shape[0]
     text = f"OFF\n{n} {m} 0\n" + _format_rows("%.17g %.17g %.17g\n", V) + _format_rows("3 %d %d %d\n", F)
     with atomic_write(shown, "wb") as f:

@@ -298,20 +298,28 @@ def read_ply(data: bytes, shown: str, polygons: str) -> tuple[np.ndarray, np.nda
     return V, F
 
 
-def write_ply(shown: str, V: np.ndarray, F: np.ndarray) -> None:
-    """Write a validated mesh as binary little-endian PLY: double coordinates, int32 indices (exact)."""
+def write_ply(shown: str, V: np.ndarray, F: np.ndarray, N: np.ndarray | None = None) -> None:
+    """Write a validated mesh as binary little-endian PLY: double coordinates, int32 indices (exact);
+    with unit vertex normals ``N`` (n, 3), the vertex element also holds ``nx``, ``ny``, ``nz``
+    (float), the names other tools read normals from."""
     n, m = V.shape[0], F.shape[0]
     if n > np.iinfo(np.int32).max:
         raise InputError(f"cannot write mesh {shown}: {n} vertices is too many for int32 PLY indices")
+    normals = "" if N is None else "property float nx\nproperty float ny\nproperty float nz\n"
     header = (
         "ply\nformat binary_little_endian 1.0\ncomment written by deftransfer\n"
-        f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
+        f"element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n{normals}"
         f"element face {m}\nproperty list uchar int vertex_indices\nend_header\n"
     ).encode("ascii")
     faces = np.empty(m, np.dtype([("n", "u1"), ("i", "<i4", (3,))]))
     faces["n"] = 3
     faces["i"] = F
+    if N is None:
+        vertices = V.astype("<f8", copy=False)
+    else:
+        vertices = np.empty(n, np.dtype([("x", "<f8", (3,)), ("n", "<f4", (3,))]))
+        vertices["x"], vertices["n"] = V, N
     with atomic_write(shown, "wb") as f:
         f.write(header)
-        f.write(V.astype("<f8", copy=False).tobytes())
+        f.write(vertices.tobytes())
         f.write(faces.tobytes())

@@ -329,7 +329,9 @@ def read_blendshapes(path: str | os.PathLike, *, neutral: str = "neutral") -> Bl
     return BlendshapeSet(V, F, D, names, dict(info.get("meta", {})))
 
 
-def _write_folder_set(folder: Path, bset: BlendshapeSet, ext: str, overwrite: bool) -> dict:
+def _write_folder_set(
+    folder: Path, bset: BlendshapeSet, ext: str, overwrite: bool, normals: bool = True
+) -> dict:
     """``folder/neutral.<ext>`` and ``folder/<name>.<ext>``, each atomic; existing files kept unless
     ``overwrite``."""
     names = ["neutral", *bset.names]
@@ -349,7 +351,7 @@ def _write_folder_set(folder: Path, bset: BlendshapeSet, ext: str, overwrite: bo
         if out.exists() and not overwrite:
             skipped += 1
             continue
-        write_mesh(out, V, bset.F)
+        write_mesh(out, V, bset.F, normals=normals)
         written += 1
     return {"n_written": written, "n_skipped": skipped}
 
@@ -361,6 +363,7 @@ def write_blendshapes(
     sparse_tol: float = DEFAULT_SPARSE_TOL,
     ext: str = "obj",
     overwrite: bool = True,
+    normals: bool = True,
 ) -> dict:
     """Write a blendshape set; the path's extension chooses glTF, USD or a folder of meshes.
 
@@ -374,6 +377,13 @@ def write_blendshapes(
         Folder only: the mesh format.
     overwrite : bool
         Folder only: replace files that exist (otherwise they are kept, so a run can resume).
+    normals : bool
+        Store smooth vertex normals where the format holds them: glTF (``NORMAL`` on the neutral and
+        on each morph target), OBJ and PLY files of a folder (:func:`~deftransfer.io.write_mesh`). A
+        USD layer carries none either way: a ``Mesh`` with ``subdivisionScheme = "none"`` and no
+        authored normals is shaded with smooth normals computed from its points by USD's renderers
+        (Hydra) and importers, and authored ones would have to follow every shape as
+        ``normalOffsets`` sharing the offsets' sparse ``pointIndices``.
 
     Returns
     -------
@@ -383,14 +393,16 @@ def write_blendshapes(
     shown = os.fspath(path)
     kind = set_kind(shown)
     if kind == "gltf":
-        write_gltf_blendshapes(shown, bset.neutral, bset.F, bset.deltas, bset.names, meta=bset.meta)
+        write_gltf_blendshapes(
+            shown, bset.neutral, bset.F, bset.deltas, bset.names, meta=bset.meta, normals=normals
+        )
         return {"format": "gltf"}
     if kind == "usd":
         out = write_usd_blendshapes(
             shown, bset.neutral, bset.F, bset.deltas, bset.names, sparse_tol=sparse_tol, meta=bset.meta
         )
         return {"format": "usd", **out}
-    return {"format": ext, **_write_folder_set(Path(shown), bset, ext, overwrite)}
+    return {"format": ext, **_write_folder_set(Path(shown), bset, ext, overwrite, normals)}
 
 
 def read_sequence_header(path: str | os.PathLike) -> SequenceHeader:
