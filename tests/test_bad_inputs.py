@@ -147,7 +147,7 @@ CASES = [
         "mesh.stl",
         "source",
         "unsupported format",
-        r"unknown extension '\.stl' \(accepted: \.obj, \.off, \.ply\)",
+        r"unknown extension '\.stl' \(accepted: \.obj, \.off, \.ply; the mesh of a set or sequence: \.glb",
     ),
     # --- meshes: readable, but the solvers cannot use them ----------------------------------------
     (

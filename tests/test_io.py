@@ -314,7 +314,11 @@ BAD_MESHES = [
         PLY_HEAD.format(n=3, m=1) + "0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
         r"cols.ply: line 10: .*3 values, found 2",
     ),
-    ("mesh.stl", "solid\n", r"mesh.stl: unknown extension '.stl' \(accepted: .obj, .off, .ply\)"),
+    (
+        "mesh.stl",
+        "solid\n",
+        r"mesh.stl: unknown extension '.stl' \(accepted: .obj, .off, .ply; the mesh of a",
+    ),
     ("mesh", "", r"cannot read mesh .*mesh: no extension \(accepted"),
 ]
 

@@ -46,5 +46,7 @@ def test_a_new_format_is_one_registry_entry(monkeypatch, tmp_path):
     write_mesh(tmp_path / "m.xyz", V, F)
     V2, F2 = read_mesh(tmp_path / "m.xyz")
     assert np.array_equal(V2, V) and np.array_equal(F2, F)
-    with pytest.raises(InputError, match=r"\(accepted: \.obj, \.off, \.ply, \.xyz\)$"):
+    with pytest.raises(
+        InputError, match=r"\(accepted: \.obj, \.off, \.ply, \.xyz; the mesh of a set or sequence: "
+    ):
         read_mesh(tmp_path / "m.stl")

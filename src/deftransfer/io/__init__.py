@@ -20,7 +20,8 @@ One module per file format, and private modules for what the formats share:
 ========================  ==========================================================================
 ``obj``, ``off``, ``ply``  one mesh format each: ``read_<fmt>(data, shown, polygons)`` and
                            ``write_<fmt>(shown, V, F)``
-``_dispatch``              the registry of mesh formats by extension; :func:`read_mesh`, :func:`write_mesh`
+``_dispatch``              the registry of mesh formats by extension; :func:`read_mesh` (which also
+                           reads the one mesh of a set or sequence file), :func:`write_mesh`
 ``poses``                  pose sequences (:func:`read_poses`) and pattern expansion (:func:`expand_pose_args`)
 ``corrfile``               the correspondence .npz format (:func:`save_correspondence`, ...)
 ``pairs``                  triangle pairs as text (:func:`read_triangle_pairs`)
@@ -70,7 +71,7 @@ new kind) before any work.
 from __future__ import annotations
 
 from ._atomic import atomic_write, check_destination, check_output_path, check_outputs
-from ._dispatch import MESH_EXTENSIONS, read_mesh, write_mesh
+from ._dispatch import MESH_EXTENSIONS, READ_MESH_EXTENSIONS, read_mesh, write_mesh
 from .corrfile import (
     CORRESPONDENCE_FORMAT,
     CORRESPONDENCE_VERSION,
@@ -97,6 +98,7 @@ from .sequences import (
 
 __all__ = [
     "MESH_EXTENSIONS",
+    "READ_MESH_EXTENSIONS",
     "CORRESPONDENCE_FORMAT",
     "CORRESPONDENCE_VERSION",
     "CorrespondenceFile",

@@ -36,14 +36,35 @@ _FORMATS: dict[str, _MeshFormat] = {
 
 #: Mesh file extensions :func:`read_mesh` and :func:`write_mesh` accept (compared case-insensitively).
 MESH_EXTENSIONS = tuple(_FORMATS)
+#: Files of sets and sequences :func:`read_mesh` also takes, as the one mesh they hold (a set's
+#: neutral, a sequence's rest or first frame): read by path, through their own modules.
+SCENE_EXTENSIONS = (".glb", ".gltf", ".usd", ".usda", ".usdc", ".npz")
+#: Everything :func:`read_mesh` reads.
+READ_MESH_EXTENSIONS = MESH_EXTENSIONS + SCENE_EXTENSIONS
 
 
 def _extension(shown: str, verb: str) -> str:
     ext = Path(shown).suffix.lower()
-    if ext not in _FORMATS:
+    if ext not in _FORMATS and not (verb == "read" and ext in SCENE_EXTENSIONS):
         what = f"unknown extension '{Path(shown).suffix}'" if ext else "no extension"
-        raise InputError(f"cannot {verb} mesh {shown}: {what} (accepted: {', '.join(_FORMATS)})")
+        also = f"; the mesh of a set or sequence: {', '.join(SCENE_EXTENSIONS)}" if verb == "read" else ""
+        raise InputError(f"cannot {verb} mesh {shown}: {what} (accepted: {', '.join(_FORMATS)}{also})")
     return ext
+
+
+def _scene_mesh(shown: str, ext: str) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh a set or sequence file holds (see :func:`read_mesh`)."""
+    if ext in (".glb", ".gltf"):
+        from .gltf import read_gltf_mesh
+
+        return read_gltf_mesh(shown)
+    if ext == ".npz":
+        from .npzseq import read_npz_mesh
+
+        return read_npz_mesh(shown)
+    from .usd import read_usd_mesh
+
+    return read_usd_mesh(shown)
 
 
 def read_mesh(
@@ -57,10 +78,18 @@ def read_mesh(
     optional per-vertex and per-face extras. PLY: ASCII, binary little- and big-endian, with any
     further elements and properties.
 
+    A file that holds a blendshape set or a sequence gives the one mesh it is of, so that it can be
+    used wherever a mesh is taken: glTF (``.glb``, ``.gltf``) the primitive's positions (a set's
+    neutral; morph targets unread); USD (``.usd``, ``.usda``, ``.usdc``) the mesh's default points (a
+    set's neutral, the rest pose a sequence file stores) or, without them, its first time sample;
+    ``.npz`` the first frame of a sequence (the format stores no rest pose), or the reference mesh
+    of a bundled data set. These read as what they are: float32 for glTF and USD.
+
     Parameters
     ----------
     path : str or os.PathLike
-        The file; the format is chosen by the extension (.obj, .off, .ply, any case).
+        The file; the format is chosen by the extension (.obj, .off, .ply, or a set or sequence
+        extension, any case).
     polygons : {"triangulate", "refuse"}
         What to do with faces of more than 3 vertices: split them with a fan around their first
         vertex and emit a :class:`UserWarning` saying how many were split, or raise.
@@ -84,6 +113,8 @@ def read_mesh(
         raise InputError(f"polygons should be 'triangulate' or 'refuse', got {polygons!r}")
     shown = os.fspath(path)
     ext = _extension(shown, "read")
+    if ext in SCENE_EXTENSIONS:
+        return _scene_mesh(shown, ext)
     data, shown = _read_bytes(shown, "mesh")
     if not data.strip():
         raise InputError(f"cannot read mesh {shown}: the file is empty: it has no vertices")

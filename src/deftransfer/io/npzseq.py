@@ -48,6 +48,7 @@ __all__ = [
     "read_npz_sequence",
     "read_npz_header",
     "read_npz_frames",
+    "read_npz_mesh",
     "write_npz_sequence",
     "default_names",
 ]
@@ -482,3 +483,49 @@ def read_npz_frames(path: str | os.PathLike, start: int, stop: int) -> np.ndarra
     the archive stores ``points`` uncompressed (as :func:`write_npz_sequence` does)."""
     shown = os.fspath(path)
     return _npz_open(shown, lambda fh, zf, z: _npz_frames(fh, zf, z, shown, start, stop))
+
+
+def read_npz_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh of an ``.npz`` archive: the first frame of a sequence (which stores no rest pose;
+    only that frame's bytes are read), or the reference mesh of a bundled data set
+    (:mod:`deftransfer.datasets`). A correspondence file holds two meshes and is refused.
+
+    Raises
+    ------
+    InputError
+        The archive's own errors (:func:`read_npz_header`), a correspondence file, or an archive
+        that is neither.
+    """
+    shown = os.fspath(path)
+    prefix = f"cannot read mesh {shown}"
+    fh, zf = _open_archive(shown, by_range=True)
+    with fh, zf:
+        members = {m.removesuffix(".npy") for m in zf.namelist()}
+        fmt = None
+        if "format" in members:
+            with zf.open("format.npy") as f:
+                a = np.lib.format.read_array(f, allow_pickle=False)
+            fmt = str(a) if a.ndim == 0 and a.dtype.kind in "US" else None
+    if {"points", "faces"} <= members:
+        head = read_npz_header(shown)
+        return as_mesh(read_npz_frames(shown, 0, 1)[0], head.F, shown)
+    if fmt == "deftransfer-correspondence":
+        raise InputError(f"{prefix}: it is a correspondence file, which holds two meshes; give the mesh file")
+    from ..datasets import MESH_FORMAT, _decode_coords
+
+    if fmt != MESH_FORMAT:
+        raise InputError(
+            f"{prefix}: an .npz mesh is a sequence (its first frame: 'points' and 'faces' arrays) or a "
+            f"data set archive; it has {sorted(members)}"
+        )
+    fh, zf = _open_archive(shown)
+    with fh, zf:
+        fh.seek(0)
+        try:
+            with np.load(fh, allow_pickle=False) as z:
+                V = _decode_coords(z["V_ref_q"], int(z["decimals"]), z["V_ref_negzero"])
+                return as_mesh(V, z["F"], shown)
+        except (KeyError, ValueError, TypeError) as exc:
+            raise InputError(
+                f"{prefix}: a damaged data set archive ({' '.join(str(exc).split())[:120]})"
+            ) from None

@@ -54,6 +54,7 @@ __all__ = [
     "MAX_CACHED_STAGES",
     "write_usd_blendshapes",
     "read_usd_blendshapes",
+    "read_usd_mesh",
 ]
 
 #: File extensions of USD layers (``.usd`` is written in the binary crate format).
@@ -786,6 +787,41 @@ def _read_blendshapes(shown: str):
     D = np.stack([_shape_deltas(stage, t, V.shape[0], shown) for t in targets])
     meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
     return V, F, D, names, {"meta": meta}
+
+
+def read_usd_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh of a USD file: its mesh with blend shapes (a set), else its animated mesh (a
+    sequence), else its one mesh; the mesh's default points (a set's neutral, the rest pose
+    :func:`write_usd_sequence` stores), or its first time sample where it has no default.
+
+    Raises
+    ------
+    InputError
+        As :func:`read_usd_sequence`: not USD, no mesh or several candidates, polygons, changing
+        topology, non-finite points; layers that the input policy refuses.
+    """
+    return _guard(_read_mesh, os.fspath(path))
+
+
+def _read_mesh(shown: str):
+    Usd = _pxr()[2]
+    UsdSkel = _pxr()[4]
+    stage = _open_stage(shown)
+    meshes = [m for m in _all_meshes(stage)]
+    shaped = [m for m in meshes if UsdSkel.BindingAPI(m.GetPrim()).GetBlendShapesAttr().HasAuthoredValue()]
+    mesh = shaped[0] if len(shaped) == 1 else _find_mesh(stage, shown, "sequence")
+    F = _mesh_faces(mesh, shown)
+    attr = mesh.GetPointsAttr()
+    times = list(attr.GetTimeSamples())
+    has_default = attr.Get(Usd.TimeCode.Default()) is not None
+    code = Usd.TimeCode.Default() if has_default or not times else times[0]
+    V = _points(attr, code, shown, f"mesh {mesh.GetPath()}")
+    return as_mesh(V, F, shown)
+
+
+def _all_meshes(stage) -> list:
+    _, _, Usd, UsdGeom, _, _ = _pxr()
+    return [UsdGeom.Mesh(p) for p in Usd.PrimRange(stage.GetPseudoRoot()) if p.IsA(UsdGeom.Mesh)]
 
 
 def _usd_header(shown: str) -> SequenceHeader:
