@@ -52,6 +52,9 @@ __all__ = [
     "FaceTransforms",
     "face_transforms",
     "transfer_residuals",
+    "AxisMatch",
+    "match_axes",
+    "up_axis_rotation",
 ]
 
 #: A triangle counts as degenerate when twice its area is below this fraction of its longest edge
@@ -929,3 +932,162 @@ def transfer_residuals(
     S = deformation_gradients(V_src, V_src_def, F_src)
     T = deformation_gradients(V_tgt, V_tgt_def, F_tgt)
     return np.linalg.norm(S[pairs[:, 0]] - T[pairs[:, 1]], axis=(-2, -1))
+
+
+# ----------------------------------------------------------------------------------------------------
+# axis conventions: the same mesh with other axes (Y-up / Z-up exports, swapped axes)
+# ----------------------------------------------------------------------------------------------------
+
+_AXES = "xyz"
+
+
+def _signed_permutations() -> list[np.ndarray]:
+    """The 48 matrices with one ±1 in each row and column: the 24 rotations by multiples of 90°
+    that map the coordinate axes onto each other, and the 24 of them composed with a mirror."""
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            R = np.zeros((3, 3))
+            R[range(3), perm] = signs
+            out.append(R)
+    return out
+
+
+#: What a quarter turn about X means for the up axis (Y-up and Z-up are the two conventions of
+#: interchange formats and DCC tools; Blender's glTF exporter turns its Z-up scene Y-up).
+_UP_WORDS = {90: " (Y-up to Z-up)", -90: " (Z-up to Y-up, as Blender's glTF export writes)"}
+
+
+def _axis_words(R: np.ndarray) -> str:
+    """What a signed permutation ``R`` does, in words: "rotated +90° about X (Y-up to Z-up)",
+    "rotated -120° about (1, 1, 1)", "Y and Z swapped", "mirrored ((x, y, z) → (-x, y, z))"."""
+    if np.array_equal(R, np.eye(3)):
+        return "the same axes"
+    if np.linalg.det(R) > 0:
+        angle = round(float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
+        w, U = np.linalg.eig(R)
+        axis = np.real(U[:, np.argmin(np.abs(w - 1))])
+        axis = np.round(axis / np.abs(axis[np.abs(axis) > 1e-9]).min()).astype(int)
+        s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(angle) axis
+        if angle != 180 and s @ axis < 0:
+            angle = -angle  # right-handed about the axis as written
+        if axis[np.flatnonzero(axis)[0]] < 0:
+            axis, angle = -axis, (angle if angle == 180 else -angle)
+        if (axis != 0).sum() == 1:
+            k = int(np.flatnonzero(axis)[0])
+            turn = "180°" if angle == 180 else f"{angle:+d}°"
+            return f"rotated {turn} about {_AXES[k].upper()}" + (_UP_WORDS.get(angle, "") if k == 0 else "")
+        turn = "180°" if angle == 180 else f"{angle:+d}°"
+        return f"rotated {turn} about ({', '.join(str(int(a)) for a in axis)})"
+    if np.array_equal(R, np.abs(R)) and np.trace(R) == 1:  # two axes exchanged, no sign changed
+        a, b = (i for i in range(3) if R[i, i] == 0)
+        return f"{_AXES[a].upper()} and {_AXES[b].upper()} swapped"
+    return f"mirrored ({_axis_mapping(R)})"
+
+
+def _axis_mapping(R: np.ndarray) -> str:
+    """``"(x, y, z) → (x, -z, y)"``: each new coordinate as an old one."""
+    parts = []
+    for row in R:
+        j = int(np.flatnonzero(row)[0])
+        parts.append(("-" if row[j] < 0 else "") + _AXES[j])
+    return f"(x, y, z) → ({', '.join(parts)})"
+
+
+@dataclass(frozen=True)
+class AxisMatch:
+    """Two vertex arrays of one mesh that differ by an exchange of axes (:func:`match_axes`).
+
+    Attributes
+    ----------
+    R : (3, 3) float64
+        The signed permutation with ``V_other ≈ V_ref @ R.T`` (so ``V_other @ R ≈ V_ref``).
+    rotation : bool
+        Whether ``R`` is a rotation (det +1); otherwise it mirrors (an axis swap).
+    words : str
+        ``"rotated -90° about X (Z-up to Y-up, as Blender's glTF export writes)"``, ``"rotated +120°
+        about (1, 1, 1)"``, ``"Y and Z swapped"``, ``"mirrored ((x, y, z) → (-x, y, z))"``, ``"the
+        same axes"`` (right-handed angles about the axis as written).
+    mapping : str
+        ``"(x, y, z) → (x, -z, y)"``: the other array's coordinates in terms of the reference's.
+    error : float
+        ``max_i |V_other_i − R V_ref_i|`` ÷ the reference's bounding-box diagonal.
+    """
+
+    R: np.ndarray
+    rotation: bool
+    words: str
+    mapping: str
+    error: float
+
+
+def match_axes(V_ref, V_other, *, tol: float = 1e-5) -> AxisMatch | None:
+    """Whether ``V_other`` is ``V_ref`` with its axes exchanged: rotated by a multiple of 90° about
+    an axis (the Y-up / Z-up conventions of exporters: Blender's glTF export turns Z-up into Y-up by
+    −90° about X) or with two axes swapped; and which exchange.
+
+    Parameters
+    ----------
+    V_ref, V_other : (n, 3) float
+        The same mesh's vertices, in the same order (a neutral, and what a file gave for it).
+    tol : float
+        Largest distance of a vertex from its place, relative to ``V_ref``'s bounding-box diagonal
+        (default 1e-5: well above float32 rounding, 6e-8, far below any real difference).
+
+    Returns
+    -------
+    AxisMatch or None
+        The best of the 48 signed permutations if it brings every vertex within ``tol``, the
+        identity included (then ``words`` is "the same axes"); None if none does.
+
+    Notes
+    -----
+    For each signed permutation matrix R (one ±1 per row and column: 24 rotations, 24 mirrored),
+    the error is ``max_i |V_other_i − R V_ref_i| / diag(V_ref)``. Rotations about the origin only:
+    a mesh also moved is not matched.
+
+    Examples
+    --------
+    >>> V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 3]])
+    >>> m = match_axes(V, V @ np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]).T)
+    >>> m.words, m.mapping
+    ('rotated +90° about X (Y-up to Z-up)', '(x, y, z) → (x, -z, y)')
+    >>> match_axes(V, 1.1 * V) is None
+    True
+    """
+    A = as_vertices(V_ref, "V_ref")
+    B = as_vertices(V_other, "V_other", n=A.shape[0])
+    diag = bounding_box_diagonal(A)
+    if diag == 0:
+        return None
+    best = None
+    for R in _signed_permutations():
+        err = float(np.abs(B - A @ R.T).max()) / diag
+        if best is None or err < best[0]:
+            best = (err, R)
+    err, R = best
+    if not err <= tol:
+        return None
+    return AxisMatch(R, bool(np.linalg.det(R) > 0), _axis_words(R), _axis_mapping(R), err)
+
+
+def up_axis_rotation(src: str, dst: str) -> np.ndarray:
+    """The rotation (3, 3) taking a mesh whose up axis is ``src`` to one whose up axis is ``dst``
+    (``V_dst = V_src @ R.T``), by 90° about the third axis, as exporters convert.
+
+    >>> up_axis_rotation("Y", "Z").astype(int).tolist()  # (x, y, z) → (x, -z, y)
+    [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
+    """
+    s, d = (_AXES.index(a.lower()) if isinstance(a, str) and a.lower() in _AXES else None for a in (src, dst))
+    if s is None or d is None:
+        raise InputError(f"up axes should be X, Y or Z, got {src!r} and {dst!r}")
+    if s == d:
+        return np.eye(3)
+    k = 3 - s - d  # turn in the (src, dst) plane about the third axis: src → dst, dst → −src
+    R = np.zeros((3, 3))
+    R[k, k] = 1.0
+    R[d, s] = 1.0
+    R[s, d] = -1.0
+    return R
