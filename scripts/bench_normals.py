@@ -62,9 +62,11 @@ def main(argv=None) -> int:
     rows, lines = [], ["| output | with normals (s) | without (s) | ratio |", "|---|---:|---:|---:|"]
     for name in times:
         on, off = statistics.median(times[name][True]), statistics.median(times[name][False])
-        ratio = on / off if off > 1e-6 else None
+        ratio = on / off if name != "vertex_normals (one pose)" else None  # "without" does nothing there
         rows.append({"output": name, "with_s": on, "without_s": off, "ratio": ratio, "times_s": times[name]})
-        lines.append(f"| {name} | {on:.4f} | {off:.4f} | {'–' if ratio is None else f'{ratio:.2f}'} |")
+        lines.append(
+            f"| {name} | {on:.4f} | {'–' if ratio is None else f'{off:.4f}'} | {'–' if ratio is None else f'{ratio:.2f}'} |"
+        )
     text = "\n".join(lines) + "\n"
     print(text, end="")
     doc = {

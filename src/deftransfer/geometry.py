@@ -284,22 +284,23 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     big = float(np.abs(V).max()) if V.size else 0.0
     if big > 0:  # scaled by a power of two (exactly): no product overflows or underflows
         V = V * 2.0 ** -np.ceil(np.log2(big))
-    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    ab, bc, ca = b - a, c - b, a - c
+    P = V[F]
+    ab, bc, ca = P[:, 1] - P[:, 0], P[:, 2] - P[:, 1], P[:, 0] - P[:, 2]
     cr = cross_rows(ab, -ca)
     dbl = np.sqrt(np.einsum("ij,ij->i", cr, cr))
-    nhat = np.zeros_like(cr)
-    np.divide(cr, dbl[:, None], out=nhat, where=dbl[:, None] > 0)
-    dots = np.stack(  # corner k: the edge leaving it against the edge arriving, reversed
-        [-np.einsum("ij,ij->i", ab, ca), -np.einsum("ij,ij->i", bc, ab), -np.einsum("ij,ij->i", ca, bc)],
-        axis=1,
+    sq = np.stack([np.einsum("ij,ij->i", e, e) for e in (ab, bc, ca)], axis=1)
+    # corner k: the edge leaving it against the edge arriving, reversed; |a × b| is dbl at each
+    dots = -np.stack(
+        [np.einsum("ij,ij->i", ab, ca), np.einsum("ij,ij->i", bc, ab), np.einsum("ij,ij->i", ca, bc)], axis=1
     )
     theta = np.arctan2(np.broadcast_to(dbl[:, None], dots.shape), dots)
-    longest = np.maximum.reduce([np.einsum("ij,ij->i", e, e) for e in (ab, bc, ca)])
-    theta[~(dbl > DEGENERATE_TOL * longest)] = 0.0  # as degenerate_faces: no normal to speak of
-    W = theta[:, :, None] * nhat[:, None, :]
+    good = dbl > DEGENERATE_TOL * sq.max(axis=1)  # as degenerate_faces: no normal to speak of
+    theta[~good] = 0.0
+    theta /= np.where(good, dbl, 1.0)[:, None]  # θ n̂ = (θ / |c|) c
     idx = F.ravel()
-    N = np.stack([np.bincount(idx, W[:, :, k].ravel(), minlength=n) for k in range(3)], axis=1)
+    N = np.stack(
+        [np.bincount(idx, (theta * cr[:, k : k + 1]).ravel(), minlength=n) for k in range(3)], axis=1
+    )
     length = np.linalg.norm(N, axis=1)
     ok = length > 1e-12  # the weights are angles (scale-free): a sum below this has cancelled
     N[ok] /= length[ok, None]

@@ -175,11 +175,12 @@ def write_obj(shown: str, V: np.ndarray, F: np.ndarray, N: np.ndarray | None = N
     if N is None:
         text = head + _format_rows("v %.17g %.17g %.17g\n", V) + _format_rows("f %d %d %d\n", F + 1)
     else:
+        corner = np.array([f"{i}//{i}" for i in range(1, n + 1)], dtype=object)  # each vertex's corner
         text = (
             head
             + _format_rows("v %.17g %.17g %.17g\n", V)
             + _format_rows("vn %.9g %.9g %.9g\n", N)
-            + _format_rows("f %d//%d %d//%d %d//%d\n", np.repeat(F + 1, 2, axis=1))
+            + _format_rows("f %s %s %s\n", corner[F])
         )
     with atomic_write(shown, "wb") as f:
         f.write(text.encode("ascii"))
