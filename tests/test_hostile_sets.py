@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from _batchjobs import write_jobs
 from _hostile import (
@@ -38,6 +40,7 @@ from _meshes import bend, icosphere
 from deftransfer.cli import main
 from deftransfer.errors import InputError
 from deftransfer.io import atomic_write, write_json, write_mesh
+from deftransfer.io._input import json_depth
 from deftransfer.io.gltf import read_gltf_blendshapes, write_gltf_blendshapes
 from deftransfer.io.regions import read_index_file, read_scalar_file
 from deftransfer.io.sequences import (
@@ -828,3 +831,32 @@ def test_a_usd_set_listing_too_many_blend_shapes(tmp_path):
     (tmp_path / "s.usda").write_text(text)
     with pytest.raises(InputError, match=r"has 70000 blend shapes, more than the 65536 deftransfer reads"):
         read_usd_blendshapes(tmp_path / "s.usda")
+
+
+# ----------------------------------------------------------------------------------------------------
+# the bounded JSON reader: linear in the text, whatever it holds
+# ----------------------------------------------------------------------------------------------------
+
+_JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.text(alphabet='ab[]{}"\\\n\t é'),
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(st.text(alphabet='k[]{}"\\', max_size=4), inner, max_size=4)
+    ),
+    max_leaves=30,
+)
+
+
+def _depth_by_parsing(v) -> int:
+    if isinstance(v, list):
+        return 1 + max((_depth_by_parsing(x) for x in v), default=0)
+    if isinstance(v, dict):
+        return 1 + max((_depth_by_parsing(x) for x in v.values()), default=0)
+    return 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(value=_JSON_VALUES, chunk=st.sampled_from([1, 2, 3, 5, 64, 1 << 20]), ascii_only=st.booleans())
+def test_json_depth_is_the_depth_of_the_parsed_value(value, chunk, ascii_only):
+    text = json.dumps(value, ensure_ascii=ascii_only)
+    assert json_depth(text, chunk=chunk) == _depth_by_parsing(value)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import re
 import stat
 import zipfile
 from typing import IO, Any
@@ -320,19 +319,48 @@ def load_npy(data: bytes, prefix: str) -> np.ndarray:
     return A.reshape(shape, order="F" if fortran else "C")
 
 
-_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.S)
+#: Bytes of JSON text :func:`json_depth` scans at a time (its working arrays are a few times this).
+_JSON_CHUNK = 1 << 20
 
 
-def json_depth(text: str | bytes) -> int:
+def json_depth(text: str | bytes, *, chunk: int = _JSON_CHUNK) -> int:
     """The deepest nesting of arrays and objects in JSON text (strings skipped), without parsing it.
+
+    Scanned with numpy ``chunk`` bytes at a time (linear time, memory bounded by the chunk, whatever
+    the text holds: millions of short strings cost no more than one long one).
+
+    Notes
+    -----
+    A quote starts or ends a string unless an odd number of backslashes precedes it; a bracket
+    (``[``, ``{`` up, ``]``, ``}`` down) counts only outside strings, where the parity of the
+    unescaped quotes before it is even. The depth is the largest running sum of those steps. Each
+    chunk carries over the depth, whether it ends inside a string and its trailing backslashes.
 
     >>> json_depth('{"a": [1, [2, "]]]"]]}')
     3
     """
     raw = text.encode("utf-8", "surrogatepass") if isinstance(text, str) else text
-    a = np.frombuffer(_JSON_STRING.sub(b'""', raw), np.uint8)
-    step = np.isin(a, (91, 123)).astype(np.int64) - np.isin(a, (93, 125))
-    return int(np.cumsum(step).max(initial=0))
+    depth = best = 0
+    in_string = False
+    backslashes = 0  # backslashes right before the chunk
+    for start in range(0, len(raw), chunk):
+        a = np.frombuffer(raw, np.uint8, min(chunk, len(raw) - start), start)
+        idx = np.arange(a.size, dtype=np.int64)
+        last_other = np.maximum.accumulate(np.where(a != 92, idx, -1))  # last non-backslash at or before
+        before = np.empty(a.size, np.int64)  # backslashes right before each byte
+        before[0] = backslashes
+        before[1:] = idx[:-1] - last_other[:-1]
+        before[1:][last_other[:-1] < 0] += backslashes
+        quote = (a == 34) & (before % 2 == 0)
+        inside = (np.cumsum(quote) + in_string) % 2 == 1  # at a bracket: the quotes before it
+        step = (a == 91).astype(np.int64) + (a == 123) - (a == 93) - (a == 125)
+        step[inside] = 0
+        run = depth + np.cumsum(step)
+        best = max(best, int(run.max()))
+        depth = int(run[-1])
+        in_string = bool((np.count_nonzero(quote) + in_string) % 2)
+        backslashes = int(before[-1]) + 1 if a[-1] == 92 else 0
+    return best
 
 
 def json_loads_bounded(text: str, name: str, *, max_depth: int = MAX_JSON_DEPTH) -> Any:
