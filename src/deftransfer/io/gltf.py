@@ -1,11 +1,12 @@
 """glTF 2.0 blendshape sets: one triangle mesh with named morph targets (``.glb`` or ``.gltf``).
 
-A set is written as one mesh with one primitive: ``POSITION`` (float32, the neutral), ``indices``
-(uint32 triangles) and one morph target per shape whose ``POSITION`` holds the shape's float32
-vertex deltas; the shapes' names are in ``mesh.extras.targetNames`` (the convention Blender and
-three.js use), the default weights are zero, and the provenance is in ``asset.extras.deftransfer``.
-A ``.glb`` carries its data in the binary chunk, a ``.gltf`` as one base64 ``data:`` URI, so each is
-a single file. Writing is atomic.
+A set is written as one mesh with one primitive: ``POSITION`` (float32, the neutral), ``NORMAL`` (its
+smooth vertex normals), ``indices`` (uint32 triangles) and one morph target per shape whose
+``POSITION`` holds the shape's float32 vertex deltas and ``NORMAL`` the displacement of its normals;
+the shapes' names are in ``mesh.extras.targetNames`` (the convention Blender and three.js use), the
+default weights are zero, and the provenance is in ``asset.extras.deftransfer``. A ``.glb`` carries
+its data in the binary chunk, a ``.gltf`` as one base64 ``data:`` URI, so each is a single file.
+Writing is atomic, after the names and the float32 range of every value are checked.
 
 Reading accepts what exporters write for such a set: ``.glb`` or ``.gltf`` (buffers in the binary
 chunk, in ``data:`` URIs or in files next to it), interleaved buffer views (``byteStride``), sparse
@@ -16,7 +17,11 @@ mesh's, a set without morph targets, names that do not match the targets. glTF s
 positions and deltas read back within float32 rounding (relative 2⁻²⁴ ≈ 6e-8). The node hierarchy
 (transforms) is not applied: positions are the mesh's own.
 
-``pygltflib`` is imported on first use only.
+The reader works on the document's plain JSON, through the package's input policy: the file and any
+buffer file are read with ``read_regular`` (a regular file, bounded), the JSON with bounded nesting,
+and every offset, stride and count is checked against the bytes it refers to before an array is made
+(:class:`_Reader`); a buffer URI is a ``data:`` URI or a file inside the glTF's own folder.
+``pygltflib`` (for writing) is imported on first use only.
 """
 
 from __future__ import annotations

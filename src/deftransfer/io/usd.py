@@ -22,8 +22,12 @@ triangles; the mesh's transform is not applied (points are read in the mesh's ow
 A sequence file that is one plain layer (no sublayers, composition arcs, variants or inactive
 prims; one animated triangle mesh, as :func:`write_usd_sequence` writes) is read from its specs
 (``Sdf``), which is what a stage would compose from it; any other file is read through a composed
-``Usd.Stage``. ``pxr`` (the ``usd-core`` wheel) is imported on first use only, and ``pxr.Usd`` only
-when a stage is needed.
+``Usd.Stage``. Either way the layers are opened by the reader first, each checked by the input
+policy (:func:`_open_layers`: sublayers, references, payloads and value clips included), and the
+stage is composed from them. Writers check names, timing and the float32 range before writing; no
+normals are authored (renderers compute smooth ones for a ``subdivisionScheme = "none"`` mesh).
+``pxr`` (the ``usd-core`` wheel) is imported on first use only, and ``pxr.Usd`` only when a stage is
+needed.
 """
 
 from __future__ import annotations
