@@ -860,3 +860,29 @@ def _depth_by_parsing(v) -> int:
 def test_json_depth_is_the_depth_of_the_parsed_value(value, chunk, ascii_only):
     text = json.dumps(value, ensure_ascii=ascii_only)
     assert json_depth(text, chunk=chunk) == _depth_by_parsing(value)
+
+
+def test_more_variants_of_names_uris_and_provenance(tmp_path):
+    V, F, D = _set(2)
+    with pytest.raises(InputError, match=r"its name holds the control character U\+001B"):
+        write_blendshapes(tmp_path / "new\x1b[1m" / "set", BlendshapeSet(V, F, D, ["a", "b"]))
+    assert os.listdir(tmp_path) == []
+    doc, blob = _doc(V, F, D, ["a", "b"])
+    import base64
+
+    doc["buffers"][0]["uri"] = "DATA:application/octet-stream;base64," + base64.b64encode(blob).decode()
+    (tmp_path / "upper.gltf").write_text(json.dumps(doc))
+    assert read_gltf_blendshapes(tmp_path / "upper.gltf")[3] == ["a", "b"]  # schemes ignore case
+    for uri in ("%2Fetc%2Fpasswd", "//server/share/blob.bin", "..\\outside\\blob.bin"):
+        doc["buffers"][0]["uri"] = uri
+        (tmp_path / "u.gltf").write_text(json.dumps(doc))
+        with pytest.raises(InputError, match=r"buffer 0 has the URI .*: an absolute path"):
+            read_gltf_blendshapes(tmp_path / "u.gltf")
+    write_sequence(tmp_path / "s.usda", V + D, F)
+    text = (tmp_path / "s.usda").read_text()
+    text = re.sub(
+        r"dictionary deftransfer = \{.*?\n        \}\n", 'string deftransfer = "by hand"\n', text, flags=re.S
+    )
+    (tmp_path / "s.usda").write_text(text)
+    with pytest.raises(InputError, match=r"customLayerData\['deftransfer'\] should be a dictionary, got str"):
+        read_usd_sequence(tmp_path / "s.usda")

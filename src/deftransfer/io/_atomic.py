@@ -272,14 +272,18 @@ def check_folder_outputs(folder: PathLike, file_names: Sequence[str]) -> list[Pa
     Raises
     ------
     InputError
-        ``folder`` exists and is not a folder; a name holds a path separator or a control character,
+        ``folder`` exists and is not a folder, or a folder still to be made on its path has a name
+        with a control character; a name holds a path separator or a control character,
         is longer (in bytes) than the file system's NAME_MAX, or comes twice; an existing file at a
         name is a link, a folder, a device, a FIFO or a socket (:func:`check_destination`).
     """
     folder = Path(os.fspath(folder))
     if folder.exists() and not folder.is_dir():
         raise InputError(f"cannot write into {folder}: it exists and is not a folder")
-    limit = name_max(next((a for a in (folder, *folder.parents) if a.is_dir()), Path(".")))
+    existing = next((a for a in (folder, *folder.parents) if a.is_dir()), Path("."))
+    for part in folder.relative_to(existing).parts if folder.is_relative_to(existing) else ():
+        check_name_characters(part, os.fspath(folder))  # a folder still to be created
+    limit = name_max(existing)
     outputs, seen = [], set()
     for name in file_names:
         out = folder / name

@@ -305,7 +305,7 @@ class _Reader:
             data = self.blob
         elif not isinstance(uri, str):
             raise self.fail(f"buffer {i} has a uri that is not a string")
-        elif uri.startswith("data:"):
+        elif uri[:5].lower() == "data:":  # schemes are case-insensitive (RFC 3986, 3.1)
             data = self._data_uri(i, uri)
         else:
             data = self._beside(i, uri)

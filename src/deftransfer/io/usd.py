@@ -126,6 +126,16 @@ def _plain(v: Any):
         return str(v)
 
 
+def _layer_meta(custom, shown: str) -> dict:
+    """``customLayerData["deftransfer"]``: the provenance this package writes (a dictionary), or {}."""
+    meta = custom.get("deftransfer", {})
+    if not isinstance(meta, dict):
+        raise InputError(
+            f"cannot read {shown}: customLayerData['deftransfer'] should be a dictionary, got {type(meta).__name__}"
+        )
+    return _plain(dict(meta))
+
+
 def _export_atomic(layer, path: str | os.PathLike) -> None:
     """Write ``layer`` to ``path`` all-or-nothing.
 
@@ -295,6 +305,8 @@ def _guard(read, shown: str):
         return read(shown)
     except InputError:
         raise
+    except RecursionError:
+        raise InputError(f"cannot read {shown}: malformed USD content (nested too deep)") from None
     except (Tf.ErrorException, ValueError, TypeError, AttributeError) as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         raise InputError(
@@ -523,7 +535,7 @@ def _read_sequence(shown: str):
     layers = _open_layers(shown)
     X, F, samples, fps, custom = _layer_sequence(layers[0]) or _stage_sequence(shown, layers)
     as_mesh(X[0], F, shown)
-    meta = _plain(dict(custom.get("deftransfer", {})))
+    meta = _layer_meta(custom, shown)
     names = [str(s) for s in meta.pop("frameNames", [])]
     T = X.shape[0]
     names = check_names(names if len(names) == T else default_names(T), T, shown)
@@ -789,7 +801,7 @@ def _read_blendshapes(shown: str):
     check_allocation((len(names), V.shape[0], 3), 8, f"cannot read {shown}", f"{len(names)} blend shapes")
     names = check_names(names, len(names), shown, "shape")
     D = np.stack([_shape_deltas(stage, t, V.shape[0], shown) for t in targets])
-    meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
+    meta = _layer_meta(stage.GetRootLayer().customLayerData, shown)
     return V, F, D, names, {"meta": meta}
 
 
@@ -836,7 +848,7 @@ def _usd_header(shown: str) -> SequenceHeader:
     attr = mesh.GetPointsAttr()
     times = list(attr.GetTimeSamples())
     first = _points(attr, times[0] if times else Usd.TimeCode.Default(), shown, f"mesh {mesh.GetPath()}")
-    meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
+    meta = _layer_meta(stage.GetRootLayer().customLayerData, shown)
     T = len(times) or 1
     names = [str(s) for s in meta.get("frameNames", [])]
     names = check_names(names if len(names) == T else default_names(T), T, shown)
