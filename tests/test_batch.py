@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -18,6 +19,10 @@ import pytest
 from _batchjobs import clear_worker_cache, wait_for_group_exit, write_jobs
 from _meshes import bend, icosphere
 from deftransfer import batch as db
+from deftransfer.batch import jobs as dbj
+from deftransfer.batch import plan as dbp
+from deftransfer.batch import run as dbr
+from deftransfer.batch import work as dbw
 from deftransfer.cli import main
 from deftransfer.geometry import bounding_box_diagonal
 from deftransfer.io import read_mesh, save_correspondence, write_mesh
@@ -99,16 +104,16 @@ GOOD = {"correspondence": "wide.npz", "poses": "clips/clip-0/*.obj", "output": "
         ([{**GOOD, "output": db.SUMMARY_NAME}], r"is the name of the batch summary"),
         (
             [{**GOOD, "formulation": "magic"}],
-            r"'formulation' should be one of \['gradient', 'paper'\], got 'magic'",
+            r"formulation should be one of 'gradient', 'paper', got 'magic'",
         ),
-        ([{**GOOD, "format": "stl"}], r"'format' should be one of \['obj', 'ply', 'off'\]"),
+        ([{**GOOD, "format": "stl"}], r"format should be one of 'obj', 'ply', 'off'"),
         ([7], r"job 1 should be a mapping"),
     ],
 )
 def test_bad_jobs_are_refused_up_front(tmp_path, capsys, jobs, match):
     make_library(tmp_path, n_clips=2, n_frames=2)
     bad = write_jobs(tmp_path / "bad.json", jobs)
-    with pytest.raises(db.InputError, match=match):
+    with pytest.raises(dbj.InputError, match=match):
         db.read_jobs(bad, tmp_path / "out")
     assert main(["batch", str(bad), "-o", str(tmp_path / "out"), "--workers", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -129,7 +134,7 @@ def test_bad_jobs_are_refused_up_front(tmp_path, capsys, jobs, match):
 )
 def test_bad_jobs_files(tmp_path, name, text, match):
     (tmp_path / name).write_text(text)
-    with pytest.raises(db.InputError, match=match):
+    with pytest.raises(dbj.InputError, match=match):
         db.read_jobs(tmp_path / name, tmp_path / "out")
 
 
@@ -147,8 +152,8 @@ def test_jobs_file_size_is_bounded_and_paths_are_relative_to_it(tmp_path, monkey
         str(tmp_path / "out" / "w" / "f-001.ply"),
         str(tmp_path / "out" / "w" / "f-000.ply"),
     )
-    monkeypatch.setattr(db, "MAX_JOBS_BYTES", 20)
-    with pytest.raises(db.InputError, match=r"jobs.yaml is \d+ bytes; the limit is 20"):
+    monkeypatch.setattr(dbj, "MAX_JOBS_BYTES", 20)
+    with pytest.raises(dbj.InputError, match=r"jobs.yaml: the file is \d+ bytes, more than the 20 bytes"):
         db.read_jobs(yaml_jobs, tmp_path / "out")
 
 
@@ -158,7 +163,7 @@ def test_output_through_a_symlink_out_of_the_folder_is_refused(tmp_path):
     (tmp_path / "elsewhere").mkdir()
     (tmp_path / "out" / "link").symlink_to(tmp_path / "elsewhere")
     bad = write_jobs(jobs, [{**GOOD, "output": "link/w"}])
-    with pytest.raises(db.InputError, match=r"leads out of the output folder \(through a symlink\)"):
+    with pytest.raises(dbj.InputError, match=r"leads out of the output folder \(through a symlink\)"):
         db.read_jobs(bad, tmp_path / "out")
 
 
@@ -174,7 +179,7 @@ def test_serial_batch_equals_transfer_and_resumes(tmp_path, capsys):
     got = outputs(out)
     assert len(got) == 2 * 3 * 5
     # one factorization per correspondence although every job has 3 chunks
-    assert sorted(db._FACTORIZATIONS.values()) == [1, 1]
+    assert sorted(dbw._FACTORIZATIONS.values()) == [1, 1]
     s = summary(out)
     assert s["ok"] and s["totals"] == {"n_poses": 30, "written": 30, "skipped": 0, "failed": 0}
     for name in TARGETS:
@@ -225,7 +230,7 @@ def test_a_correspondence_changed_after_planning_is_refused(tmp_path):
     chunks, skipped = db.plan_chunks(planned)
     assert skipped == [0, 0] and [len(c.poses) for c in chunks] == [2, 2]
     (tmp_path / "wide.npz").write_bytes((tmp_path / "tall.npz").read_bytes())
-    res = db._run_chunk(next(c for c in chunks if c.correspondence.endswith("wide.npz")))
+    res = dbw.run_chunk(next(c for c in chunks if c.correspondence.endswith("wide.npz")))
     assert res["failed"] == 2 and "changed after the batch was planned" in res["errors"][0]
 
 
@@ -242,7 +247,7 @@ def test_stale_temporaries_of_dead_writers_are_removed(tmp_path):
     other = folder / f".notes.txt.{dead.stdout.strip()}-0-q.tmp"
     for p in (stale, live, other):
         p.write_text("half")
-    assert db._remove_stale_temporaries(planned) == 1
+    assert dbp._remove_stale_temporaries(planned) == 1
     assert not stale.exists() and live.exists() and other.exists()
 
 
@@ -379,3 +384,90 @@ def test_bench_subdivided_pairs_point_at_the_children_of_each_target_face():
     child_centroids = V2[F2[sub[:, 1]]].mean(axis=1).reshape(4, len(pairs), 3).mean(axis=0)
     assert np.abs(child_centroids - V[F[pairs[:, 1]]].mean(axis=1)).max() < 1e-12
     assert np.array_equal(sub[:, 0], np.tile(pairs[:, 0], 4))
+
+
+def test_the_cost_model_runs_a_small_library_serially_and_a_large_one_on_a_cluster(tmp_path, monkeypatch):
+    jobs = make_library(tmp_path, n_clips=2, n_frames=3)
+    bad = write_jobs(jobs, [GOOD])
+    planned = db.read_jobs(bad, tmp_path / "out")
+    chunks, _ = db.plan_chunks(planned, 64)
+    n, why = dbr.choose_workers(chunks, cpus=2)
+    assert n == 0 and "serially" in why
+    assert dbr.choose_workers(chunks, cpus=1)[0] == 0
+    monkeypatch.setattr(dbr, "POSE_BYTE_S", 1.0)  # as if every byte took a second: the cluster pays off
+    n, why = dbr.choose_workers(chunks, cpus=2)
+    assert n == 2 and "cluster of 2" in why
+
+
+def test_the_summary_line_says_none_failed(tmp_path, capsys):
+    jobs = make_library(tmp_path, n_clips=1, n_frames=2)
+    assert main(["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out")]) == 0
+    err = capsys.readouterr().err
+    assert "running serially" in err and "none failed (1 jobs)" in err
+
+
+def _peer(behaviour: str):
+    """A TCP server on loopback that accepts one connection and stays silent or sends junk."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    stop = threading.Event()
+
+    def serve():
+        srv.settimeout(0.2)
+        conns = []
+        while not stop.is_set():
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                continue
+            conns.append(c)
+            if behaviour == "junk":
+                c.sendall(b"\xff\x00not dask at all\r\n" * 64)
+        for c in conns:
+            c.close()
+        srv.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return f"tcp://127.0.0.1:{srv.getsockname()[1]}", stop
+
+
+@pytest.mark.parametrize(
+    "address, match",
+    [
+        ("bogus://127.0.0.1:1", "unknown scheme 'bogus'"),
+        ("tcp://127.0.0.1:notaport", "a port 1..65535"),
+        ("tcp://127.0.0.1:0", "a port 1..65535"),
+        ("", "expected an address"),
+    ],
+)
+def test_bad_scheduler_addresses_are_refused_before_any_work(tmp_path, capsys, address, match):
+    jobs = make_library(tmp_path, n_clips=1, n_frames=1)
+    code = main(["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out"), "--scheduler", address])
+    err = capsys.readouterr().err
+    assert code == 2 and re.search(match, err) and err.count("\n") == 1 and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "behaviour, match", [("silent", "did not answer within"), ("junk", "cannot connect")]
+)
+def test_a_peer_that_is_no_scheduler_is_refused_within_the_timeout(
+    tmp_path, capsys, monkeypatch, behaviour, match
+):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(dbr, "CONNECT_TIMEOUT_S", 2.0)
+    address, stop = _peer(behaviour)
+    jobs = make_library(tmp_path, n_clips=1, n_frames=1)
+    t = time.monotonic()
+    try:
+        code = main(
+            ["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out"), "--scheduler", address]
+        )
+    finally:
+        stop.set()
+    err = capsys.readouterr().err
+    assert code == 2 and match in err.strip().splitlines()[-1], err
+    assert time.monotonic() - t < 60

@@ -117,6 +117,70 @@ def test_a_spiky_horse_pose_gives_the_clean_camel():
     assert np.sqrt(np.mean(off**2)) < 5e-4
 
 
+def _spiked(X, F, rng, k=8, amount=0.10, along_normal=True):
+    """X with k random vertices pushed out by ``amount`` of the diagonal (along ± the normal, or in a
+    random direction): a captured pose's spikes."""
+    idx = rng.choice(len(X), k, replace=False)
+    d = (
+        vertex_normals(X, F)[idx] * rng.choice([-1.0, 1.0], size=(k, 1))
+        if along_normal
+        else rng.normal(size=(k, 3))
+    )
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    out = X.copy()
+    out[idx] += amount * geo.bounding_box_diagonal(X) * d
+    return out, idx
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("along_normal", [True, False])
+def test_spiked_horse_poses_give_the_clean_poses_camels(along_normal):
+    """Eight vertices of each of horse-01..10 pushed out by a tenth of the diagonal: the camels are
+    the clean poses' (to 1 % of the diagonal everywhere; 0.1 % apart from a spike in a region the
+    clean pose stretches sixfold) and as close to the paper's camels."""
+    h, c = datasets.load_horse(), datasets.load_camel()
+    dt = DeformationTransfer(h.V, h.F, c.V, c.F, datasets.triangle_pairs_horse_camel())
+    rng = np.random.default_rng(11 + along_normal)
+    X = np.stack([_spiked(x, h.F, rng, along_normal=along_normal)[0] for x in h.poses])
+    clean = dt.transfer(np.array(h.poses))
+    assert not dt.last_replaced.any()
+    Y = dt.transfer(X)
+    assert dt.last_replaced.min() >= 8
+    off = np.linalg.norm(Y - clean, axis=2) / geo.bounding_box_diagonal(c.V)
+    assert off.max() < 1e-2 and np.median(off.max(axis=1)) < 1e-3
+    _, mx_clean = geo.pose_errors(clean, c.poses)
+    _, mx = geo.pose_errors(Y, c.poses)
+    assert mx.mean() <= mx_clean.mean() + 1e-3
+
+
+def test_spike_test_sees_a_lone_vertex_whatever_the_pose_s_rigid_motion_and_scale():
+    from deftransfer import _robust as rb
+    from deftransfer.transfer import _stacked
+
+    V, F = icosphere(3)
+    X = bend(V, 0.4)
+    X[17] += 1.0 * (X[17] - X.mean(axis=0))  # one vertex thrown out of the surface
+    tables = rb.spike_tables(V, F)
+    p = rb.RobustParams()
+    ring = np.flatnonzero((F == 17).any(axis=1))
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    for Y, s in ((X, 1.0), (2.5 * X @ Q.T + 4.0, 2.5), (bend(V, 0.4), 1.0)):
+        XE = _stacked(Y[None], F, np.array(F, np.int64), None)
+        tt = np.zeros(F.shape[0], np.int64)
+        t, v = rb.spike_vertices(XE, tt, np.arange(F.shape[0]), F, tables, p, np.array([s]))
+        if Y is X or s != 1.0:
+            assert 17 in v  # the lone vertex (and perhaps neighbours it drags along) is suspect
+            G = rb._Grad(XE, 0, len(V), F, geo.inverse_frames(V, F), s)
+            faces, S, keep = rb.spike_repairs(G, rb.ring_neighbours(F, len(V)), v, p, tables)
+            assert np.array_equal(faces, ring) and keep.all()  # only the spike is repaired, and kept
+            if s == 1.0:  # repaired: the gradients the bend gives there, to 5 % (the sphere is coarse)
+                clean = geo.deformation_gradients(V, bend(V, 0.4), F)[faces]
+                assert np.abs(S - clean).max() < 0.05 * np.abs(clean).max()
+        else:
+            assert v.size == 0  # the clean bent sphere has no spike
+
+
 # -- weights and masks -------------------------------------------------------------------------------
 def test_all_ones_weights_equal_the_unweighted_transfer():
     Vs, Fs = icosphere(2)
@@ -124,25 +188,29 @@ def test_all_ones_weights_equal_the_unweighted_transfer():
     P = identity_pairs(Fs)
     base = DeformationTransfer(Vs, Fs, Vs, Fs, P).transfer(X)
     for w in (np.ones(Fs.shape[0]), np.ones(Vs.shape[0])):
-        Y = DeformationTransfer(Vs, Fs, Vs, Fs, P, face_weights=w).transfer(X)
+        Y = DeformationTransfer(Vs, Fs, Vs, Fs, P, weights=w).transfer(X)
         assert np.abs(Y - base).max() < 1e-12
 
 
 def test_weights_change_the_balance_and_per_vertex_weights_average_onto_faces():
+    """On two different shapes (where not every term can be met) weights change the result, and a
+    per-vertex map is the per-face map of its triangles' means."""
     V, F = icosphere(2)
+    Vt, _ = icosphere(2, (1.3, 0.7, 0.6))
     X = bend(V, 0.4)
     P = identity_pairs(F)
-    w = np.where(V[:, 0] > 0, 10.0, 1.0)
-    a = DeformationTransfer(V, F, V, F, P, face_weights=w).transfer(X)
-    b = DeformationTransfer(V, F, V, F, P, face_weights=w[F].mean(axis=1)).transfer(X)
+    w = np.where(Vt[:, 0] > 0, 10.0, 1.0)
+    a = DeformationTransfer(V, F, Vt, F, P, weights=w).transfer(X)
+    b = DeformationTransfer(V, F, Vt, F, P, weights=w[F].mean(axis=1)).transfer(X)
     assert np.abs(a - b).max() < 1e-12
+    assert np.abs(a - DeformationTransfer(V, F, Vt, F, P).transfer(X)).max() > 1e-3
 
 
 def test_rest_mask_displacement_is_exactly_zero():
     V, F = icosphere(3)
     P = identity_pairs(F)
     mask = np.flatnonzero(V[:, 0] > 0.5)
-    dt = DeformationTransfer(V, F, V, F, P, rest_vertices=mask)
+    dt = DeformationTransfer(V, F, V, F, P, rest_mask=mask)
     Y = dt.transfer(np.stack([bend(V, 0.4), bend(V, -0.3)]))
     assert np.abs(Y[:, mask] - V[mask]).max() == 0.0
     assert (
@@ -156,10 +224,12 @@ def test_rest_mask_displacement_is_exactly_zero():
     [
         ({"unmatched": "nearest"}, "unmatched should be one of"),
         ({"region_depth": -1.0}, "region_depth should be"),
-        ({"face_weights": np.ones(7)}, "face_weights should have shape"),
-        ({"face_weights": "zeros"}, "face_weights should be numbers"),
-        ({"rest_vertices": [0, 10**6]}, "rest_vertices: index 1000000 out of range"),
-        ({"rest_vertices": [[0, 1]]}, "rest_vertices should be a 1-D integer array"),
+        ({"weights": np.ones(7)}, "regions.weights should have shape"),
+        ({"weights": np.array(["zeros"])}, "weights should be a 1-D array or a file name"),
+        ({"rest_mask": [0, 10**6]}, "regions.rest_mask: index 1000000 out of range"),
+        ({"rest_mask": [[0, 1]]}, "rest_mask should be a 1-D array or a file name"),
+        ({"rest_mask": [0.5, 1.0]}, "rest_mask should hold vertex indices"),
+        ({"shape_weights": [1.0]}, "unknown option.*shape_weights.*Regions has"),
     ],
 )
 def test_bad_region_options_are_refused(kwargs, match):
@@ -172,7 +242,7 @@ def test_zero_or_negative_weights_are_refused():
     V, F = icosphere(1)
     for w in (np.zeros(F.shape[0]), -np.ones(F.shape[0]), np.full(F.shape[0], np.nan)):
         with pytest.raises(InputError, match="finite and > 0"):
-            DeformationTransfer(V, F, V, F, identity_pairs(F), face_weights=w)
+            DeformationTransfer(V, F, V, F, identity_pairs(F), weights=w)
 
 
 def test_border_band_is_empty_on_the_horse_and_rings_a_cut_sphere():
@@ -247,7 +317,7 @@ def test_stabilize_removes_the_source_rigid_motion(rng):
         got = geo.translation_free_errors(dt.transfer(moved), dt.transfer(bend(V, 0.3)))
         assert got.max() < 1e-10  # the same pose, moved rigidly, gives the same result
     assert geo.translation_free_errors(plain, bend(V, 0.3)).max() < 1e-10
-    for bad, match in (("some", "stabilize should be 'all'"), ([0, 1], "at least 3 vertices")):
+    for bad, match in (("some", "stabilize is a file .*read_regions"), ([0, 1], "at least 3 vertices")):
         with pytest.raises(InputError, match=match):
             DeformationTransfer(V, F, V, F, P, stabilize=bad)
 
@@ -267,11 +337,11 @@ def test_rigid_part_moves_rigidly():
     part = np.flatnonzero(V[:, 0] > 0.4)
     X = bend(V, 0.6)
     free = DeformationTransfer(V, F, V, F, P).transfer(X)
-    dt = DeformationTransfer(V, F, V, F, P, rigid_parts=[part])
+    dt = DeformationTransfer(V, F, V, F, P, rigid_masks=[part])
     Y = dt.transfer(np.stack([X, bend(V, -0.4)]))
     assert _procrustes_residual(free[part], V[part]) > 1e-2  # the bend deforms it without the mask
     for y in Y:
         assert _procrustes_residual(y[part], V[part]) < 2e-5  # with it: rigid (3e-6 measured, weight 1e4)
     assert np.abs(dt.transfer(V) - V).max() < 1e-10  # the rest pose stays the rest pose
-    with pytest.raises(InputError, match="rigid part 0: no target triangle"):
-        DeformationTransfer(V, F, V, F, P, rigid_parts=[[0]])
+    with pytest.raises(InputError, match=r"rigid_masks\[0\]: no target triangle"):
+        DeformationTransfer(V, F, V, F, P, rigid_masks=[[0]])

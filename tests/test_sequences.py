@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _data import SHARED_DATA  # noqa: E402
 from _meshes import bend, icosphere
 from deftransfer import geometry as geo
 from deftransfer.cli import main
@@ -30,15 +31,6 @@ from deftransfer.io.sequences import (
 )
 from deftransfer.transfer import DeformationTransfer
 
-# shared/ sits beside the checkout; a worktree one level deeper falls back to the team's copy.
-SHARED_DATA = next(
-    (
-        p
-        for p in (Path(__file__).resolve().parents[2] / "shared" / "data", Path("/work/shared/data"))
-        if p.is_dir()
-    ),
-    Path(__file__).resolve().parents[2] / "shared" / "data",
-)
 F32 = 2.0**-24
 
 
@@ -288,7 +280,7 @@ def test_set_api_matches_transferring_shapes_as_poses(corr):
     d, (Vs, Fs, Vt, Ft, P), X = corr
     s = _source_set(Vs, Fs)
     write_blendshapes(d / "s.usdc", s)
-    from deftransfer.pipeline import blendshapes_files
+    from deftransfer.workflows import blendshapes_files
 
     stats = blendshapes_files(d / "c.npz", d / "s.usdc", d / "t.glb")
     t = read_blendshapes(d / "t.glb")
@@ -408,7 +400,7 @@ def test_pxr_and_pygltflib_are_imported_lazily_and_only_by_their_modules():
     import subprocess
     import sys
 
-    code = "import sys, deftransfer.io, deftransfer.cli, deftransfer.pipeline; print(sorted({'pxr', 'pygltflib'} & set(sys.modules)))"
+    code = "import sys, deftransfer.io, deftransfer.cli, deftransfer.workflows; print(sorted({'pxr', 'pygltflib'} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
     assert out.stdout.strip() == "[]"
     src = Path(__file__).resolve().parents[1] / "src" / "deftransfer"

@@ -13,13 +13,11 @@ from _hostile import one_error
 from _meshes import bend, icosphere, random_rotation
 from deftransfer import geometry as geo
 from deftransfer.cli import main
-from deftransfer.datasets import load_horse
 from deftransfer.errors import InputError
 from deftransfer.io import load_correspondence, read_mesh, write_mesh
 from deftransfer.io.sequences import BlendshapeSet, write_blendshapes, write_sequence
 
 F32 = 2.0**-24
-ASSETS = __import__("pathlib").Path(__file__).resolve().parents[1] / "assets"
 
 
 def _set():
@@ -58,14 +56,11 @@ def test_a_usd_sequence_without_a_rest_reads_as_its_first_sample(tmp_path):
     assert np.array_equal(V2, bset.shapes[0].astype(np.float32))
 
 
-def test_an_npz_sequence_reads_as_its_first_frame_and_a_data_set_as_its_reference(tmp_path):
+def test_an_npz_sequence_reads_as_its_first_frame(tmp_path):
     V, F, bset = _set()
     write_sequence(tmp_path / "q.npz", bset.shapes, F)
     V2, F2 = read_mesh(tmp_path / "q.npz")
     assert np.array_equal(V2, bset.shapes[0]) and np.array_equal(F2, F)  # float64: exact
-    horse = load_horse()
-    V3, F3 = read_mesh(ASSETS / "horse.npz")
-    assert np.array_equal(V3, horse.V) and np.array_equal(F3, horse.F)
 
 
 def test_npz_files_that_hold_no_single_mesh_are_refused(tmp_path):
@@ -77,7 +72,7 @@ def test_npz_files_that_hold_no_single_mesh_are_refused(tmp_path):
     with pytest.raises(InputError, match=r"c\.npz: it is a correspondence file, which holds two meshes"):
         read_mesh(tmp_path / "c.npz")
     np.savez(tmp_path / "x.npz", V=V)
-    with pytest.raises(InputError, match=r"x\.npz: an \.npz mesh is a sequence .* it has \['V'\]"):
+    with pytest.raises(InputError, match=r"x\.npz: an \.npz mesh is a sequence .*; it has \['V'\]"):
         read_mesh(tmp_path / "x.npz")
 
 

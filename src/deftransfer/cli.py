@@ -43,22 +43,29 @@ def _format_iteration(s) -> str:
 def cmd_correspond(args) -> int:
     from ._progress import correspondence_progress
     from .correspondence import CorrespondenceParams
-    from .pipeline import correspond_files
+    from .options import CorrespondOptions
+    from .workflows.correspond import correspond_files
 
+    options = CorrespondOptions(
+        markers=args.markers,
+        triangle_pairs=args.triangle_pairs,
+        auto=args.auto,
+        one_based=args.one_based,
+        up=args.up,
+        forward=args.forward,
+        force=args.force,
+        clean=args.clean,
+        close_holes=args.close_holes,
+        remesh_edge=args.remesh,
+    )
     shown = correspondence_progress(_format_iteration, args.quiet)
     try:
         correspond_files(
             args.source,
             args.target,
             args.output,
-            markers=args.markers,
-            triangle_pairs=args.triangle_pairs,
-            auto={"up": args.up, "forward": args.forward, "force": args.force} if args.auto else None,
-            one_based=args.one_based,
+            options,
             params=CorrespondenceParams(markers="hard") if args.hard_markers else None,
-            clean=args.clean,
-            close_holes=args.close_holes,
-            remesh_edge=args.remesh,
             stats_path=args.stats,
             log=None if args.quiet else shown.write,
             progress=None if args.quiet else shown,
@@ -69,7 +76,7 @@ def cmd_correspond(args) -> int:
 
 
 def cmd_propose_markers(args) -> int:
-    from .pipeline import propose_marker_files
+    from .workflows.correspond import propose_marker_files
 
     propose_marker_files(
         args.source,
@@ -107,39 +114,72 @@ def _add_auto_options(p) -> None:
     p.add_argument("--up", type=_axis, help="up axis hint for the automatic alignment (x, -y, +z or 0,1,0)")
     p.add_argument("--forward", type=_axis, help="forward axis hint for the automatic alignment")
     p.add_argument(
-        "--force", action="store_true", help="use automatic markers even when they are flagged unreliable"
+        "--force",
+        action="store_true",
+        help="go on with markers (automatic or from a file) or a correspondence that the checks flag as unreliable",
+    )
+
+
+def _transfer_options(args):
+    """The :class:`~deftransfer.options.TransferOptions` of ``transfer`` / ``blendshapes``."""
+    from .options import TransferOptions
+
+    return TransferOptions(
+        formulation=args.formulation,
+        weighting=args.weighting,
+        backend=args.backend,
+        unmatched=args.unmatched,
+        region_depth=args.region_depth,
+        hold_regions=not args.no_hold_regions,
+        robust=not args.no_robust,
+    )
+
+
+def _regions(args):
+    """The :class:`~deftransfer.options.Regions` of the region flags (files, read by the workflow)."""
+    from .options import Regions
+
+    return Regions(
+        weights=args.weights,
+        rest_mask=args.rest_mask,
+        rigid_masks=tuple(args.rigid_mask or ()),
+        pin=args.pin,
+        stabilize=args.stabilize,
+    )
+
+
+def _output_options(args):
+    """The :class:`~deftransfer.options.OutputOptions` of the output flags."""
+    from .options import OutputOptions
+
+    return OutputOptions(
+        format=args.format,
+        normals=not args.no_normals,
+        overwrite=args.overwrite,
+        fps=getattr(args, "fps", None),
+        start_frame=getattr(args, "start_frame", 1.0),
+        sparse_tol=getattr(args, "sparse_tol", None),
     )
 
 
 def cmd_transfer(args) -> int:
     from ._progress import transfer_log
-    from .pipeline import transfer_files
+    from .workflows.transfer import transfer_files
 
+    options, regions, output_options = _transfer_options(args), _regions(args), _output_options(args)
     log = transfer_log(args.quiet)
     try:
         transfer_files(
             args.correspondence,
             args.poses,
             args.output,
+            options=options,
+            regions=regions,
+            output_options=output_options,
             source=args.source,
             target=args.target,
             stats_path=args.stats,
             log=None if args.quiet else log,
-            formulation=args.formulation,
-            weighting=args.weighting,
-            backend=args.backend,
-            ext=args.format,
-            overwrite=args.overwrite,
-            unmatched=args.unmatched,
-            robust=not args.no_robust,
-            hold_regions=not args.no_hold_regions,
-            weights=args.weights,
-            rest_mask=args.rest_mask,
-            pin=args.pin,
-            stabilize=args.stabilize,
-            rigid_masks=args.rigid_mask or (),
-            fps=args.fps,
-            start_frame=args.start_frame,
         )
     finally:
         log.close()
@@ -181,19 +221,16 @@ def cmd_batch(args) -> int:
 
 
 def cmd_blendshapes(args) -> int:
-    from .pipeline import blendshapes_files
+    from .workflows.blendshapes import blendshapes_files
 
     blendshapes_files(
         args.correspondence,
         args.source_set,
         args.output,
+        options=_transfer_options(args),
+        regions=_regions(args),
+        output_options=_output_options(args),
         neutral=args.neutral,
-        sparse_tol=args.sparse_tol,
-        formulation=args.formulation,
-        weighting=args.weighting,
-        backend=args.backend,
-        ext=args.format,
-        overwrite=args.overwrite,
         stats_path=args.stats,
         log=None if args.quiet else _say,
     )
@@ -213,7 +250,7 @@ def _add_sequence_options(t) -> None:
     t.add_argument("--start-frame", type=float, default=1.0, help="one-file output: first frame number (1)")
 
 
-def _add_blendshapes_parser(sub, FORMULATIONS, WEIGHTINGS, BACKENDS) -> None:
+def _add_blendshapes_parser(sub) -> None:
     """The ``blendshapes`` subcommand."""
     b = sub.add_parser("blendshapes", help="transfer a named blendshape set (folder, glTF, USD) in one batch")
     b.add_argument("correspondence", type=Path, help="correspondence file from 'deftransfer correspond'")
@@ -237,20 +274,16 @@ def _add_blendshapes_parser(sub, FORMULATIONS, WEIGHTINGS, BACKENDS) -> None:
         metavar="TOL",
         help="USD output: leave out offsets shorter than TOL x the bounding-box diagonal (default 1e-6)",
     )
-    b.add_argument("--formulation", choices=FORMULATIONS, default="gradient")
-    b.add_argument("--weighting", choices=WEIGHTINGS, default="uniform")
-    b.add_argument("--backend", choices=BACKENDS, default=None, help="sparse Cholesky backend")
-    b.add_argument(
-        "--format", choices=("obj", "ply", "off"), default="obj", help="folder output: mesh format"
-    )
-    b.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    _add_solver_options(b)
+    _add_region_options(b)
+    _add_output_options(b, "replace an existing output")
     b.add_argument("--stats", type=Path, help="write timings as JSON")
     b.add_argument("-q", "--quiet", action="store_true")
     b.set_defaults(func=cmd_blendshapes)
 
 
 def cmd_clean(args) -> int:
-    from .pipeline import clean_file
+    from .workflows.clean import clean_file
 
     clean_file(
         args.input,
@@ -265,7 +298,7 @@ def cmd_clean(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .pipeline import run_demo
+    from .workflows.demo import run_demo
 
     run_demo(args.output, log=None if args.quiet else _say)
     return 0
@@ -277,6 +310,11 @@ def cmd_view(args) -> int:
     from .io import expand_pose_args, load_correspondence, read_mesh, read_poses
 
     shot = getattr(args, "screenshot", None)
+    if args.view == "play" and not viz.have_display():
+        raise InputError(
+            "view play opens an interactive window, and there is no display (DISPLAY is not set); to look at "
+            "a transferred pose without one, render it: deftransfer view transforms CORR POSE --screenshot FILE.png"
+        )
     if shot is not None:
         from .io import check_output_path
 
@@ -333,6 +371,12 @@ def cmd_pick(args) -> int:
     from .io import check_output_path, read_mesh
     from .marker_session import MarkerSession
 
+    if not viz.have_display():
+        raise InputError(
+            "pick opens an interactive window, and there is no display (DISPLAY is not set); propose markers "
+            "without one with deftransfer propose-markers SOURCE TARGET -o MARKERS, or render the meshes "
+            "with deftransfer view meshes SOURCE TARGET --markers MARKERS --screenshot FILE.png"
+        )
     check_output_path(args.output, inputs=(args.source, args.target))
     V_s, F_s = read_mesh(args.source)
     V_t, F_t = read_mesh(args.target)
@@ -457,16 +501,27 @@ def _add_correspond_parsers(sub) -> None:
     pm.set_defaults(func=cmd_propose_markers)
 
 
-def _add_region_options(t: argparse.ArgumentParser) -> None:
-    """The transfer's options for unmatched regions, broken source triangles, weights and masks."""
-    from .transfer import UNMATCHED
+def _add_solver_options(t: argparse.ArgumentParser) -> None:
+    """The fields of :class:`~deftransfer.options.TransferOptions` as flags."""
+    from ._choices import BACKENDS, FORMULATIONS, REGION_DEPTH, UNMATCHED, WEIGHTINGS
 
+    t.add_argument("--formulation", choices=FORMULATIONS, default="gradient")
+    t.add_argument("--weighting", choices=WEIGHTINGS, default="uniform")
+    t.add_argument("--backend", choices=BACKENDS, default=None, help="sparse Cholesky backend")
     t.add_argument(
         "--unmatched",
         choices=UNMATCHED,
         default="auto",
         help="unmatched target triangles: small gaps take their neighbours' deformation and large "
-        "regions stay at rest (auto), all take their neighbours' (fill), all stay at rest (identity)",
+        "regions stay at rest (auto), all take their neighbours' (fill), all stay at rest (identity), "
+        "none get a term (none)",
+    )
+    t.add_argument(
+        "--region-depth",
+        type=float,
+        default=REGION_DEPTH,
+        metavar="D",
+        help=f"--unmatched auto: an unmatched set deeper than D x sqrt(target area) stays at rest ({REGION_DEPTH:g})",
     )
     t.add_argument(
         "--no-robust",
@@ -474,17 +529,21 @@ def _add_region_options(t: argparse.ArgumentParser) -> None:
         help="transfer every source gradient as it is (no check for broken source triangles)",
     )
     t.add_argument(
+        "--no-hold-regions",
+        action="store_true",
+        help="do not hold the vertices inside unmatched regions at their rest position",
+    )
+
+
+def _add_region_options(t: argparse.ArgumentParser) -> None:
+    """The fields of :class:`~deftransfer.options.Regions` as flags (files)."""
+    t.add_argument(
         "--stabilize",
         nargs="?",
         const="all",
         metavar="all|FILE",
         help="remove each source pose's rigid motion, fitted on all source vertices (all) or on the "
         "vertices listed in FILE (off by default)",
-    )
-    t.add_argument(
-        "--no-hold-regions",
-        action="store_true",
-        help="do not hold the vertices inside unmatched regions at their rest position",
     )
     t.add_argument(
         "--weights", type=Path, metavar="FILE", help="per-vertex weights of the target (.txt or .npy)"
@@ -507,6 +566,15 @@ def _add_region_options(t: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_output_options(t: argparse.ArgumentParser, overwrite_help: str) -> None:
+    """The fields of :class:`~deftransfer.options.OutputOptions` that every writing command has."""
+    from ._choices import MESH_FORMATS
+
+    t.add_argument("--format", choices=MESH_FORMATS, default="obj", help="folder output: mesh format")
+    t.add_argument("--no-normals", action="store_true", help="write no vertex normals (OBJ vn, glTF NORMAL)")
+    t.add_argument("--overwrite", action="store_true", help=overwrite_help)
+
+
 def _add_batch_parser(sub) -> None:
     """The ``batch`` subcommand."""
     b = sub.add_parser(
@@ -525,7 +593,7 @@ def _add_batch_parser(sub) -> None:
         "--workers",
         type=int,
         metavar="N",
-        help="local worker processes (default: one per core); 0 runs serially, without Dask",
+        help="local worker processes; 0 runs serially, without Dask (default: serially unless a cluster of one worker per core pays off)",
     )
     w.add_argument("--scheduler", metavar="ADDRESS", help="run on this Dask scheduler (tcp://host:8786)")
     b.add_argument("--chunk", type=int, default=64, metavar="K", help="poses per task (default 64)")
@@ -535,9 +603,6 @@ def _add_batch_parser(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .linalg import BACKENDS
-    from .transfer import FORMULATIONS, WEIGHTINGS
-
     p = argparse.ArgumentParser(
         prog="deftransfer",
         description="Deformation transfer for triangle meshes (Sumner & Popović 2004).",
@@ -556,17 +621,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("-o", "--output", type=Path, required=True, help=_TRANSFER_OUTPUT_HELP)
     t.add_argument("--source", type=Path, help="check that this is the correspondence's source mesh")
     t.add_argument("--target", type=Path, help="check that this is the correspondence's target mesh")
-    t.add_argument("--formulation", choices=FORMULATIONS, default="gradient")
-    t.add_argument("--weighting", choices=WEIGHTINGS, default="uniform")
-    t.add_argument("--backend", choices=BACKENDS, default=None, help="sparse Cholesky backend")
-    t.add_argument("--format", choices=("obj", "ply", "off"), default="obj", help="output format")
-    t.add_argument("--overwrite", action="store_true", help="replace poses already in the output folder")
+    _add_solver_options(t)
     _add_region_options(t)
+    _add_output_options(t, "replace poses already in the output folder")
     t.add_argument("--stats", type=Path, help="write timings and per-pose replacement counts as JSON")
     _add_sequence_options(t)
     t.add_argument("-q", "--quiet", action="store_true")
     t.set_defaults(func=cmd_transfer)
-    _add_blendshapes_parser(sub, FORMULATIONS, WEIGHTINGS, BACKENDS)
+    _add_blendshapes_parser(sub)
     _add_batch_parser(sub)
 
     d = sub.add_parser("demo", help="the bundled horse gallop transferred onto the camel")

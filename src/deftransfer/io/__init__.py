@@ -84,7 +84,7 @@ from .corrfile import (
 from .jsonfile import write_json
 from .pairs import read_triangle_pairs
 from .poses import expand_pose_args, read_poses
-from .regions import read_index_file, read_scalar_file
+from .regions import read_index_file, read_regions, read_scalar_file
 from .sequences import (
     SEQUENCE_EXTENSIONS,
     SET_EXTENSIONS,
@@ -117,6 +117,7 @@ __all__ = [
     "read_triangle_pairs",
     "read_index_file",
     "read_scalar_file",
+    "read_regions",
     "write_json",
     "SEQUENCE_EXTENSIONS",
     "SET_EXTENSIONS",

@@ -82,8 +82,8 @@ def read_mesh(
     used wherever a mesh is taken: glTF (``.glb``, ``.gltf``) the primitive's positions (a set's
     neutral; morph targets unread); USD (``.usd``, ``.usda``, ``.usdc``) the mesh's default points (a
     set's neutral, the rest pose a sequence file stores) or, without them, its first time sample;
-    ``.npz`` the first frame of a sequence (the format stores no rest pose), or the reference mesh
-    of a bundled data set. These read as what they are: float32 for glTF and USD.
+    ``.npz`` the first frame of a sequence (the format stores no rest pose). These read as what they
+    are: float32 for glTF and USD.
 
     Parameters
     ----------

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from .._checks import as_mesh, check_set_float32_range
-from ..errors import InputError, MissingDependencyError
+from ..errors import InputError, missing_extra
 from ._atomic import add_output_kind, atomic_write
 from ._input import MAX_SHAPES, check_allocation, json_loads_bounded, read_regular
 from .npzseq import check_names
@@ -80,10 +80,8 @@ def _pygltflib():
     """:mod:`pygltflib`, imported on first use."""
     try:
         import pygltflib
-    except ImportError as exc:
-        raise MissingDependencyError(
-            f"glTF files need the pygltflib package (pip install pygltflib): {exc}"
-        ) from None
+    except ImportError:
+        raise missing_extra("pygltflib", "glTF files") from None
     return pygltflib
 
 

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from .._checks import as_mesh, check_float32_range, check_set_float32_range
-from ..errors import InputError, MissingDependencyError
+from ..errors import InputError, missing_extra
 from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
 from ._input import MAX_INPUT_BYTES, MAX_SHAPES, check_allocation, open_regular
 from .npzseq import SequenceHeader, check_names, check_timing, default_names
@@ -84,10 +84,8 @@ def _pxr():
     """The pxr modules this file uses, imported on first use."""
     try:
         from pxr import Sdf, Tf, Usd, UsdGeom, UsdSkel, Vt
-    except ImportError as exc:
-        raise MissingDependencyError(
-            f"USD files need the usd-core package (pip install usd-core): {exc}"
-        ) from None
+    except ImportError:
+        raise missing_extra("usd-core", "USD files") from None
     return Sdf, Tf, Usd, UsdGeom, UsdSkel, Vt
 
 
@@ -95,10 +93,8 @@ def _sdf():
     """The layer-level pxr modules the writers use (``Usd`` and its schema registry are not needed)."""
     try:
         from pxr import Sdf, Tf, Vt
-    except ImportError as exc:
-        raise MissingDependencyError(
-            f"USD files need the usd-core package (pip install usd-core): {exc}"
-        ) from None
+    except ImportError:
+        raise missing_extra("usd-core", "USD files") from None
     return Sdf, Tf, Vt
 
 
