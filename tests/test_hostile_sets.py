@@ -335,20 +335,24 @@ def test_timing_at_the_edge_of_exact_frame_numbers_is_kept(tmp_path):
 @pytest.mark.parametrize(
     "flag, match",
     [
-        (("--start-frame", "1e17"), "start frame 1e.17 is too large"),
-        (("--fps", "nan"), "fps should be a positive number of frames per second, got nan"),
-        (("--fps", "-3"), "fps .* got -3"),
-        (("--fps", "0"), "fps .* got 0"),
+        (("--start-frame", "1e17"), r"start.frame .*1e\+17"),
+        (("--start-frame=-3e16",), r"start.frame .*-3e\+16"),
+        (("--fps", "nan"), r"fps should be a .*, got nan"),
+        (("--fps", "-3"), r"fps .* got -3"),
+        (("--fps", "0"), r"fps .* got 0"),
+        (("--fps", "inf"), r"fps .* got inf"),
     ],
 )
 @pytest.mark.parametrize("ext", ["usdc", "npz"])
 def test_transfer_refuses_bad_timing_and_writes_nothing(cd, capsys, flag, match, ext):
+    """Checked where the options are made (the command line's output options) or, at the latest,
+    by the writer before its first byte: one line, nothing written."""
     d, _ = cd
     before = tree(d)
     code, err = run(
         capsys, "transfer", d / "c.npz", d / "pose-1.obj", d / "pose-2.obj", "-o", d / f"o.{ext}", *flag
     )
-    assert code == 2 and re.search(rf"o\.{ext}: {match}", one_error(err)), err
+    assert code == 2 and re.search(match, one_error(err)), err
     assert tree(d) == before
 
 
