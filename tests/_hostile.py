@@ -330,6 +330,7 @@ GLTF_ATTACKS = {
     # counts that would allocate what the file does not hold
     "phantom positions": lambda doc, b: _phantom_position(doc, b, 10**10),
     "a million targets": lambda doc, b: _many_targets(doc, b, 10**6),
+    "70,000 targets": lambda doc, b: _many_targets(doc, b, 70_000),
     # JSON nested deep; provenance of the wrong type
     "deep JSON": lambda doc, b: _deep(doc, b, 200_000),
     "meta a list": lambda doc, b: doc["asset"].update(extras={"deftransfer": [1, 2]}),

@@ -669,13 +669,14 @@ _GLTF_MATCH = {
     "uri data not base64": r"buffer 0 has a data URI that is not base64",
     "phantom positions": r"POSITION would take 240000000000 bytes \(10000000000 × 3 × 8\), more than the",
     "a million targets": r"it has 1000000 morph targets, more than the 65536 deftransfer reads from one set",
+    "70,000 targets": r"it has 70000 morph targets, more than the 65536",
     "deep JSON": r"not valid JSON: nested 200003 deep, more than the 64 levels",
     "meta a list": r"asset\.extras\.deftransfer should be a JSON object, got list",
     "meta a string": r"asset\.extras\.deftransfer should be a JSON object, got str",
 }
 
 
-@pytest.mark.parametrize("how", sorted(GLTF_ATTACKS))
+@pytest.mark.parametrize("how", sorted(set(GLTF_ATTACKS) - {"a million targets"}))  # that one: below
 def test_hostile_gltf_sets_are_refused_naming_file_and_field(cd, capsys, how):
     d, (Vs, Fs, *_) = cd
     D = np.stack([bend(Vs, 0.2) - Vs, bend(Vs, -0.2) - Vs])

@@ -29,6 +29,24 @@ def read_off(data: bytes, shown: str, polygons: str) -> tuple[np.ndarray, np.nda
     ne = np.flatnonzero(T.ntok > 0)
     if ne.size == 0:
         raise InputError(f"{prefix}: the file is empty: it has no vertices")
+    k, nv, nf = _off_counts(T, ne, prefix)
+    vl, fl = ne[k : k + nv], ne[k + nv : k + nv + nf]
+    if vl.size < nv:
+        raise InputError(f"{prefix}: the file is truncated: it ends after {vl.size} of {nv} vertices")
+    if fl.size < nf:
+        raise InputError(f"{prefix}: the file is truncated: it ends after {fl.size} of {nf} faces")
+    if ne.size > k + nv + nf:
+        raise T.fail(
+            ne[k + nv + nf], f"unexpected content after the {nf} faces the header announces (wrong counts?)"
+        )
+    V = _off_vertices(T, vl, prefix)
+    counts, idx = _off_faces(T, fl, prefix)
+    return V, _assemble_faces(counts, idx, nv, polygons, lambda i, m: T.fail(fl[i], m), shown)
+
+
+def _off_counts(T: _Text, ne: np.ndarray, prefix: str) -> tuple[int, int, int]:
+    """The header: how many of the non-empty lines ``ne`` it takes (the keyword line, the counts
+    line), and the vertex and face counts."""
     toks = T.line(ne[0]).split()
     k = 1
     if toks[0].upper().endswith(b"OFF"):
@@ -54,18 +72,13 @@ def read_off(data: bytes, shown: str, polygons: str) -> tuple[np.ndarray, np.nda
         raise InputError(f"{prefix}: it has no vertices (the header says 0)")
     if nf == 0:
         raise InputError(f"{prefix}: it has no faces (the header says 0), only {nv} vertices")
-    vl, fl = ne[k : k + nv], ne[k + nv : k + nv + nf]
-    if vl.size < nv:
-        raise InputError(f"{prefix}: the file is truncated: it ends after {vl.size} of {nv} vertices")
-    if fl.size < nf:
-        raise InputError(f"{prefix}: the file is truncated: it ends after {fl.size} of {nf} faces")
-    if ne.size > k + nv + nf:
-        raise T.fail(
-            ne[k + nv + nf], f"unexpected content after the {nf} faces the header announces (wrong counts?)"
-        )
+    return k, nv, nf
 
+
+def _off_vertices(T: _Text, vl: np.ndarray, prefix: str) -> np.ndarray:
+    """The (n, 3) positions on lines ``vl`` (per-vertex extras after the three coordinates ignored)."""
     blk = T.block(vl, 0)
-    _, counts = _tokens_per_line(blk, nv)
+    _, counts = _tokens_per_line(blk, vl.size)
     vals = _numbers(blk, np.float64, int(counts.sum()))
     if vals is None or (counts < 3).any():
         for line, chunk in zip(vl.tolist(), T.chunks(vl, 0), strict=True):
@@ -78,9 +91,14 @@ def read_off(data: bytes, shown: str, polygons: str) -> tuple[np.ndarray, np.nda
         raise InputError(f"{prefix}: could not parse the vertex coordinates")  # pragma: no cover
     V = np.ascontiguousarray(vals[(np.cumsum(counts) - counts)[:, None] + np.arange(3)])
     _check_finite(V, lambda i, m: T.fail(vl[i], f"vertex {i} {m}"))
+    return V
 
+
+def _off_faces(T: _Text, fl: np.ndarray, prefix: str) -> tuple[np.ndarray, np.ndarray]:
+    """The faces on lines ``fl``, "n i1 ... in" (optional face colours after them ignored): each
+    face's corner count and all corners' vertex indices, concatenated."""
     blk = T.block(fl, 0)
-    _, counts = _tokens_per_line(blk, nf)
+    _, counts = _tokens_per_line(blk, fl.size)
     vals = _numbers(blk, np.int64, int(counts.sum()))
     if vals is None:  # optional face colours may be floats
         vals = _numbers(blk, np.float64, int(counts.sum()))
@@ -97,9 +115,7 @@ def read_off(data: bytes, shown: str, polygons: str) -> tuple[np.ndarray, np.nda
         )
     kk = kk.astype(np.int64)
     idx = _ragged_take(vals, off + 1, kk)
-    idx = _integral(idx, kk, lambda i, m: T.fail(fl[i], m))
-    F = _assemble_faces(kk, idx, nv, polygons, lambda i, m: T.fail(fl[i], m), shown)
-    return V, F
+    return kk, _integral(idx, kk, lambda i, m: T.fail(fl[i], m))
 
 
 def write_off(shown: str, V: np.ndarray, F: np.ndarray) -> None:

@@ -81,73 +81,87 @@ def _ply_header(data: bytes, prefix: str) -> tuple[str, list[_PlyElement], int, 
     return fmt, elements, m.end(), len(lines) + 1
 
 
+def _ply_need(data: bytes, pos: int, nbytes: int, el: _PlyElement, prefix: str) -> None:
+    """Refuse a binary PLY that ends before ``nbytes`` more bytes at ``pos``."""
+    if pos + nbytes > len(data):
+        raise InputError(
+            f"{prefix}: the file is truncated: it ends inside the {el.count} '{el.name}' elements "
+            "the header announces"
+        )
+
+
 def _ply_binary_element(
     data: bytes, pos: int, el: _PlyElement, end: str, prefix: str
 ) -> tuple[dict[str, Any], int]:
     """Read one element of a binary PLY; scalars as arrays, lists as (counts, flat values)."""
-    out: dict[str, Any] = {}
     if el.count == 0:
         return {p[0]: (np.zeros(0, np.int64), np.zeros(0)) if p[2] else np.zeros(0) for p in el.props}, pos
-
-    def need(nbytes: int) -> None:
-        if pos + nbytes > len(data):
-            raise InputError(
-                f"{prefix}: the file is truncated: it ends inside the {el.count} '{el.name}' elements "
-                "the header announces"
-            )
-
-    need(el.count * sum(np.dtype(p[1]).itemsize for p in el.props))  # every record's smallest size
+    _ply_need(data, pos, el.count * sum(np.dtype(p[1]).itemsize for p in el.props), el, prefix)  # smallest
     if not el.has_list:
         dt = np.dtype([(f"p{i}", end + p[1]) for i, p in enumerate(el.props)])
-        need(el.count * dt.itemsize)
+        _ply_need(data, pos, el.count * dt.itemsize, el, prefix)
         arr = np.frombuffer(data, dt, el.count, pos)
-        for i, p in enumerate(el.props):
-            out[p[0]] = arr[f"p{i}"]
-        return out, pos + el.count * dt.itemsize
+        return {p[0]: arr[f"p{i}"] for i, p in enumerate(el.props)}, pos + el.count * dt.itemsize
     lists = [i for i, p in enumerate(el.props) if p[2] is not None]
-    if len(lists) == 1:  # fast path: every record has the same list length
-        li = lists[0]
-        pre = sum(np.dtype(p[1]).itemsize for p in el.props[:li])
-        need(pre + np.dtype(el.props[li][1]).itemsize)
-        k0 = max(int(np.frombuffer(data, end + el.props[li][1], 1, pos + pre)[0]), 0)
-        record = sum(np.dtype(p[1]).itemsize for p in el.props) + k0 * np.dtype(el.props[li][2]).itemsize
-        if pos + el.count * record > len(data):
-            k0 = 0  # no room for every record to be this long: the general case reports where it ends
-        fields = []
-        for i, p in enumerate(el.props):
-            fields.append((f"p{i}", end + p[1]))
-            if i == li:
-                fields.append(("items", end + p[2], (k0,)))
-        dt = np.dtype(fields)
-        if pos + el.count * dt.itemsize <= len(data):
-            arr = np.frombuffer(data, dt, el.count, pos)
-            if (arr[f"p{li}"] == k0).all():
-                for i, p in enumerate(el.props):
-                    if i == li:
-                        out[p[0]] = (np.full(el.count, k0, np.int64), arr["items"].reshape(-1))
-                    else:
-                        out[p[0]] = arr[f"p{i}"]
-                return out, pos + el.count * dt.itemsize
-    # general case (mixed list lengths): one record at a time
+    if len(lists) == 1:
+        got = _ply_binary_uniform(data, pos, el, end, lists[0], prefix)
+        if got is not None:
+            return got
+    return _ply_binary_records(data, pos, el, end, prefix)
+
+
+def _ply_binary_uniform(
+    data: bytes, pos: int, el: _PlyElement, end: str, li: int, prefix: str
+) -> tuple[dict[str, Any], int] | None:
+    """The fast path of one list property (``li``) whose records all have the first record's list
+    length, read as one structured array; None when they do not (or would not fit)."""
+    pre = sum(np.dtype(p[1]).itemsize for p in el.props[:li])
+    _ply_need(data, pos, pre + np.dtype(el.props[li][1]).itemsize, el, prefix)
+    k0 = max(int(np.frombuffer(data, end + el.props[li][1], 1, pos + pre)[0]), 0)
+    record = sum(np.dtype(p[1]).itemsize for p in el.props) + k0 * np.dtype(el.props[li][2]).itemsize
+    if pos + el.count * record > len(data):
+        k0 = 0  # no room for every record to be this long: the general case reports where it ends
+    fields = []
+    for i, p in enumerate(el.props):
+        fields.append((f"p{i}", end + p[1]))
+        if i == li:
+            fields.append(("items", end + p[2], (k0,)))
+    dt = np.dtype(fields)
+    if pos + el.count * dt.itemsize > len(data):
+        return None
+    arr = np.frombuffer(data, dt, el.count, pos)
+    if not (arr[f"p{li}"] == k0).all():
+        return None
+    out: dict[str, Any] = {}
+    for i, p in enumerate(el.props):
+        out[p[0]] = (np.full(el.count, k0, np.int64), arr["items"].reshape(-1)) if i == li else arr[f"p{i}"]
+    return out, pos + el.count * dt.itemsize
+
+
+def _ply_binary_records(
+    data: bytes, pos: int, el: _PlyElement, end: str, prefix: str
+) -> tuple[dict[str, Any], int]:
+    """The general case of a binary element with lists (mixed list lengths): one record at a time."""
     cols: list[list] = [[] for _ in el.props]
     for _ in range(el.count):
         for i, (_, typ, item) in enumerate(el.props):
             size = np.dtype(typ).itemsize
-            need(size)
+            _ply_need(data, pos, size, el, prefix)
             (v,) = struct.unpack_from(end + np.dtype(typ).char, data, pos)
             pos += size
             if item is None:
                 cols[i].append(v)
-            else:
-                if v < 0:
-                    raise InputError(
-                        f"{prefix}: '{el.name}' element {len(cols[i])} has a list of {v} items "
-                        "(a count cannot be negative)"
-                    )
-                isize = np.dtype(item).itemsize
-                need(v * isize)
-                cols[i].append(np.frombuffer(data, end + item, v, pos))
-                pos += v * isize
+                continue
+            if v < 0:
+                raise InputError(
+                    f"{prefix}: '{el.name}' element {len(cols[i])} has a list of {v} items "
+                    "(a count cannot be negative)"
+                )
+            isize = np.dtype(item).itemsize
+            _ply_need(data, pos, v * isize, el, prefix)
+            cols[i].append(np.frombuffer(data, end + item, v, pos))
+            pos += v * isize
+    out: dict[str, Any] = {}
     for i, p in enumerate(el.props):
         if p[2] is None:
             out[p[0]] = np.asarray(cols[i])
@@ -174,7 +188,6 @@ def _ply_ascii_element(
         raise T.bad_token(lines, _is_float, "a number") or InputError(
             f"{prefix}: could not parse the '{el.name}' elements"
         )
-    out: dict[str, Any] = {}
     n_props = len(el.props)
     lists = [i for i, p in enumerate(el.props) if p[2] is not None]
     if not lists:
@@ -183,29 +196,40 @@ def _ply_ascii_element(
             i = int(np.argmax(bad))
             raise T.fail(lines[i], f"a '{el.name}' element has {n_props} values, found {int(counts[i])}")
         arr = vals.reshape(-1, n_props)
-        for i, p in enumerate(el.props):
-            out[p[0]] = arr[:, i]
-        return out, lines, at + el.count
+        return {p[0]: arr[:, i] for i, p in enumerate(el.props)}, lines, at + el.count
     if len(lists) == 1:
-        li = lists[0]
-        off = np.cumsum(counts) - counts
-        k = vals[np.minimum(off + li, max(vals.size - 1, 0))]
-        whole = whole_numbers(k)
-        expected = n_props + np.where((k >= 0) & whole, k, 0)
-        bad = (counts <= li) | (k < 0) | ~whole | (counts != expected)
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise T.fail(lines[i], f"malformed '{el.name}' element {_snippet(T.line(lines[i]))!r}")
-        k = k.astype(np.int64)
-        for i, p in enumerate(el.props):
-            if i < li:
-                out[p[0]] = vals[off + i]
-            elif i == li:
-                out[p[0]] = (k, _ragged_take(vals, off + li + 1, k))
-            else:
-                out[p[0]] = vals[off + k + i]
-        return out, lines, at + el.count
-    cols: list[list] = [[] for _ in el.props]  # several lists per record: one line at a time
+        return _ply_ascii_one_list(T, lines, el, vals, counts, lists[0]), lines, at + el.count
+    return _ply_ascii_records(T, lines, el), lines, at + el.count
+
+
+def _ply_ascii_one_list(
+    T: _Text, lines: np.ndarray, el: _PlyElement, vals: np.ndarray, counts: np.ndarray, li: int
+) -> dict[str, Any]:
+    """An ASCII element with one list property (``li``), all records at once."""
+    n_props = len(el.props)
+    off = np.cumsum(counts) - counts
+    k = vals[np.minimum(off + li, max(vals.size - 1, 0))]
+    whole = whole_numbers(k)
+    expected = n_props + np.where((k >= 0) & whole, k, 0)
+    bad = (counts <= li) | (k < 0) | ~whole | (counts != expected)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise T.fail(lines[i], f"malformed '{el.name}' element {_snippet(T.line(lines[i]))!r}")
+    k = k.astype(np.int64)
+    out: dict[str, Any] = {}
+    for i, p in enumerate(el.props):
+        if i < li:
+            out[p[0]] = vals[off + i]
+        elif i == li:
+            out[p[0]] = (k, _ragged_take(vals, off + li + 1, k))
+        else:
+            out[p[0]] = vals[off + k + i]
+    return out
+
+
+def _ply_ascii_records(T: _Text, lines: np.ndarray, el: _PlyElement) -> dict[str, Any]:
+    """An ASCII element with several lists per record: one line at a time."""
+    cols: list[list] = [[] for _ in el.props]
     for line, chunk in zip(lines.tolist(), T.chunks(lines, 0), strict=True):
         v = [float(t) for t in chunk.split()]
         j = 0
@@ -223,6 +247,7 @@ def _ply_ascii_element(
                 j += 1 + n
         if j != len(v):
             raise T.fail(line, f"malformed '{el.name}' element")
+    out: dict[str, Any] = {}
     for i, p in enumerate(el.props):
         if p[2] is None:
             out[p[0]] = np.asarray(cols[i])
@@ -231,7 +256,7 @@ def _ply_ascii_element(
                 np.array([len(c) for c in cols[i]], np.int64),
                 np.array([x for c in cols[i] for x in c]),
             )
-    return out, lines, at + el.count
+    return out
 
 
 def read_ply(data: bytes, shown: str, polygons: str) -> tuple[np.ndarray, np.ndarray]:
