@@ -314,7 +314,11 @@ BAD_MESHES = [
         PLY_HEAD.format(n=3, m=1) + "0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
         r"cols.ply: line 10: .*3 values, found 2",
     ),
-    ("mesh.stl", "solid\n", r"mesh.stl: unknown extension '.stl' \(accepted: .obj, .off, .ply\)"),
+    (
+        "mesh.stl",
+        "solid\n",
+        r"mesh.stl: unknown extension '.stl' \(accepted: .obj, .off, .ply; the mesh of a",
+    ),
     ("mesh", "", r"cannot read mesh .*mesh: no extension \(accepted"),
 ]
 
@@ -433,10 +437,10 @@ def test_atomic_write_failure_leaves_no_file_and_keeps_the_old_one(tmp_path, mon
     for ext in (".obj", ".ply"):
         old = tmp_path / f"old{ext}"
         old.write_text("old content")
-        with pytest.raises(OSError, match="disk on fire"):
+        with pytest.raises(InputError, match=rf"^cannot write {old}: disk on fire$"):
             write_mesh(old, V, F)
         assert old.read_text() == "old content"
-    with pytest.raises(OSError, match="disk on fire"):
+    with pytest.raises(InputError, match=rf"^cannot write {target}: disk on fire$"):
         with atomic_write(target) as f:
             f.write("new content")
     assert target.read_text() == "old content"

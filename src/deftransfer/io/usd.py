@@ -22,13 +22,18 @@ triangles; the mesh's transform is not applied (points are read in the mesh's ow
 A sequence file that is one plain layer (no sublayers, composition arcs, variants or inactive
 prims; one animated triangle mesh, as :func:`write_usd_sequence` writes) is read from its specs
 (``Sdf``), which is what a stage would compose from it; any other file is read through a composed
-``Usd.Stage``. ``pxr`` (the ``usd-core`` wheel) is imported on first use only, and ``pxr.Usd`` only
-when a stage is needed.
+``Usd.Stage``. Either way the layers are opened by the reader first, each checked by the input
+policy (:func:`_open_layers`: sublayers, references, payloads and value clips included), and the
+stage is composed from them. Writers check names, timing and the float32 range before writing; no
+normals are authored (renderers compute smooth ones for a ``subdivisionScheme = "none"`` mesh).
+``pxr`` (the ``usd-core`` wheel) is imported on first use only, and ``pxr.Usd`` only when a stage is
+needed.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from collections import OrderedDict
 from pathlib import Path
@@ -36,10 +41,11 @@ from typing import Any
 
 import numpy as np
 
-from .._checks import as_mesh
+from .._checks import as_mesh, check_float32_range, check_set_float32_range
 from ..errors import InputError, missing_extra
 from ._atomic import add_output_kind, atomic_path, atomic_write, check_output_path
-from .npzseq import SequenceHeader, check_names, default_names
+from ._input import MAX_INPUT_BYTES, MAX_SHAPES, check_allocation, open_regular
+from .npzseq import SequenceHeader, check_names, check_timing, default_names
 
 __all__ = [
     "USD_EXTENSIONS",
@@ -52,6 +58,7 @@ __all__ = [
     "MAX_CACHED_STAGES",
     "write_usd_blendshapes",
     "read_usd_blendshapes",
+    "read_usd_mesh",
 ]
 
 #: File extensions of USD layers (``.usd`` is written in the binary crate format).
@@ -115,6 +122,16 @@ def _plain(v: Any):
         return str(v)
 
 
+def _layer_meta(custom, shown: str) -> dict:
+    """``customLayerData["deftransfer"]``: the provenance this package writes (a dictionary), or {}."""
+    meta = custom.get("deftransfer", {})
+    if not isinstance(meta, dict):
+        raise InputError(
+            f"cannot read {shown}: customLayerData['deftransfer'] should be a dictionary, got {type(meta).__name__}"
+        )
+    return _plain(dict(meta))
+
+
 def _export_atomic(layer, path: str | os.PathLike) -> None:
     """Write ``layer`` to ``path`` all-or-nothing.
 
@@ -123,6 +140,7 @@ def _export_atomic(layer, path: str | os.PathLike) -> None:
     of :func:`~deftransfer.io._atomic.atomic_path` (named with the destination's extension, which
     chooses USD's format), which is then fsync'ed and renamed onto ``path``.
     """
+    _, Tf, _ = _sdf()
     shown = os.fspath(path)
     check_output_path(shown)
     ext = Path(shown).suffix.lower()
@@ -132,8 +150,26 @@ def _export_atomic(layer, path: str | os.PathLike) -> None:
             f.write(data)
         return
     with atomic_path(shown, suffix=ext) as tmp:
-        if not layer.Export(tmp):
+        try:
+            done = layer.Export(tmp)
+        except Tf.ErrorException as exc:
+            raise InputError(f"cannot write {shown}: {_export_reason(exc)}") from None
+        if not done:
             raise InputError(f"cannot write {shown}: USD could not export the layer")
+
+
+#: The reason in USD's message when writing a file fails: the system's words (``strerror``).
+_WRITE_REASON = re.compile(r"Error occurred writing file: ([^'\n]+)")
+
+
+def _export_reason(exc: Exception) -> str:
+    """The system's reason a crate export failed ("No space left on device"), else USD's first message."""
+    text = str(exc)
+    found = _WRITE_REASON.search(text)
+    if found:
+        return found.group(1).strip()
+    first = re.search(r": '([^']+)'", text)
+    return f"USD could not export the layer ({first.group(1) if first else ' '.join(text.split())[:200]})"
 
 
 def _new_layer(root_type: str, meta: dict | None):
@@ -237,19 +273,25 @@ def write_usd_sequence(
     if V0.shape != X.shape[1:]:
         raise InputError(f"{shown}: the rest pose has {V0.shape[0]} vertices, the frames {X.shape[1]}")
     names = check_names(default_names(X.shape[0]) if names is None else names, X.shape[0], shown)
+    fps, codes = check_timing(fps, start_frame, X.shape[0], f"cannot write {shown}")
+    check_float32_range(V0, f"cannot write {shown}: the rest pose")
+    check_float32_range(X, f"cannot write {shown}")
     layer, root = _new_layer("Xform", {**(meta or {}), "frameNames": names})
     _, pts, ext = _define_mesh(root, mesh_name, V0, F)
     X32 = X.astype(np.float32)
     box = _extents(X32)
-    for t in range(X.shape[0]):
-        code = float(start_frame) + t
+    for t, code in enumerate(codes.tolist()):
         layer.SetTimeSample(pts.path, code, Vt.Vec3fArray.FromNumpy(X32[t]))
         layer.SetTimeSample(ext.path, code, _vec3f(Vt, box[t]))
-    layer.startTimeCode = float(start_frame)
-    layer.endTimeCode = float(start_frame) + X.shape[0] - 1
-    layer.timeCodesPerSecond = float(fps)
-    layer.framesPerSecond = float(fps)
+    layer.startTimeCode = float(codes[0])
+    layer.endTimeCode = float(codes[-1])
+    layer.timeCodesPerSecond = fps
+    layer.framesPerSecond = fps
     _export_atomic(layer, shown)
+
+
+#: What a USD layer calls the frame rate and the first frame, for messages.
+_USD_TIMING = ("timeCodesPerSecond", "the first time code")
 
 
 def _guard(read, shown: str):
@@ -259,6 +301,8 @@ def _guard(read, shown: str):
         return read(shown)
     except InputError:
         raise
+    except RecursionError:
+        raise InputError(f"cannot read {shown}: malformed USD content (nested too deep)") from None
     except (Tf.ErrorException, ValueError, TypeError, AttributeError) as exc:
         msg = " ".join(str(exc).split()) or type(exc).__name__
         raise InputError(
@@ -266,13 +310,126 @@ def _guard(read, shown: str):
         ) from None
 
 
-def _open_stage(shown: str):
-    """The stage of a USD file, or an InputError saying why it cannot be opened."""
-    _, Tf, Usd, _, _, _ = _pxr()
-    if not os.path.isfile(shown):
-        raise InputError(f"cannot read {shown}: no such file")
+#: Most layers one USD file may bring in: itself, its sublayers, references, payloads and clips.
+MAX_USD_LAYERS = 256
+
+
+def _open_layers(shown: str) -> list:
+    """Every layer a stage of ``shown`` would open, each one checked by the input policy before USD
+    opens it: the file and, recursively, every sublayer, reference, payload and value clip its layers
+    name. Returns the opened layers (the root first); while they are held, a stage opened on the root
+    finds them in USD's layer registry and opens no file itself.
+
+    The policy (:func:`~._input.open_regular`): a regular file (never a FIFO, which would hang USD's
+    open, or a device), at most :data:`~._input.MAX_INPUT_BYTES` in all, at most
+    :data:`MAX_USD_LAYERS` layers. A layer named but missing is refused (USD would go on without it).
+    A file swapped for a FIFO between the check and USD's open is not caught: USD opens files by
+    path.
+    """
+    Sdf, Tf, _ = _sdf()
+    todo: list[tuple[str, str | None]] = [(os.path.abspath(shown), None)]
+    seen: set[str] = set()
+    layers, total = [], 0
+    while todo:
+        path, kind = todo.pop()
+        key = os.path.realpath(path)
+        if key in seen:
+            continue
+        seen.add(key)
+        where = f"cannot read {shown}" if kind is None else f"cannot read {shown}: its {kind} {path}"
+        if len(seen) > MAX_USD_LAYERS:
+            raise InputError(f"cannot read {shown}: it brings in more than {MAX_USD_LAYERS} layers")
+        total += _policy_size(path, where)
+        if total > MAX_INPUT_BYTES:
+            raise InputError(
+                f"cannot read {shown}: its layers hold more than the {MAX_INPUT_BYTES} bytes deftransfer reads"
+            )
+        try:
+            layer = Sdf.Layer.FindOrOpen(path)
+        except Tf.ErrorException as exc:
+            first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unreadable"
+            raise InputError(f"{where}: not a USD layer ({' '.join(first.split())[:200]})") from None
+        if layer is None:
+            raise InputError(f"{where}: not a USD layer")
+        layers.append(layer)
+        for what, asset in _layer_assets(layer, where):
+            todo.append((layer.ComputeAbsolutePath(asset), what))
+    return layers
+
+
+def _policy_size(path: str, where: str) -> int:
+    """The size of the regular file ``path``, checked by :func:`~._input.open_regular` (then closed)."""
     try:
-        stage = Usd.Stage.Open(shown, Usd.Stage.LoadAll)
+        with open_regular(path, where) as fh:
+            return os.fstat(fh.fileno()).st_size
+    except FileNotFoundError:
+        raise InputError(f"{where}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{where}: it is a folder") from None
+    except OSError as exc:
+        raise InputError(f"{where}: {exc.strerror or exc}") from None
+
+
+def _list_items(list_op) -> list:
+    """Every item a list op names (explicit, added, prepended, appended, ordered; not deleted)."""
+    return [
+        *list_op.explicitItems,
+        *list_op.addedItems,
+        *list_op.prependedItems,
+        *list_op.appendedItems,
+        *list_op.orderedItems,
+    ]
+
+
+def _layer_assets(layer, where: str) -> list[tuple[str, str]]:
+    """(kind, asset path) of every other layer that composing ``layer`` opens: its sublayers, and
+    the references, payloads and value clips of its prims (inside variants too)."""
+    Sdf, _, _ = _sdf()
+    found = [("sublayer", str(p)) for p in layer.subLayerPaths]
+    specs = []
+    layer.Traverse(
+        Sdf.Path.absoluteRootPath,
+        lambda path: specs.append(path) if path.IsPrimPath() or path.IsPrimVariantSelectionPath() else None,
+    )
+    for path in specs:
+        spec = layer.GetPrimAtPath(path)
+        if spec is None:
+            continue
+        for kind, list_op in (("reference", spec.referenceList), ("payload", spec.payloadList)):
+            found += [(kind, item.assetPath) for item in _list_items(list_op) if item.assetPath]
+        found += [("value clip", a) for a in _clip_assets(spec, where)]
+    return found
+
+
+def _clip_assets(spec, where: str) -> list[str]:
+    """The asset paths of a prim's value clips (``clips``, and the older ``clip*`` metadata where this
+    USD still knows it); clips named by a template are refused (the files a template names are known
+    only when USD resolves values)."""
+    keys = set(spec.ListInfoKeys())
+    groups = []
+    if "clips" in keys and isinstance(spec.GetInfo("clips"), dict):
+        groups += [dict(g) for g in spec.GetInfo("clips").values() if isinstance(g, dict)]
+    old = {"clipAssetPaths": "assetPaths", "clipManifestAssetPath": "manifestAssetPath"}
+    old["clipTemplateAssetPath"] = "templateAssetPath"
+    if keys & set(old):
+        groups.append({new: spec.GetInfo(k) for k, new in old.items() if k in keys})
+    out = []
+    for g in groups:
+        if g.get("templateAssetPath"):
+            raise InputError(f"{where}: it names value clips by a template, which deftransfer does not read")
+        out += [a.path for a in g.get("assetPaths") or []]
+        if g.get("manifestAssetPath"):
+            out.append(g["manifestAssetPath"].path)
+    return [a for a in out if a]
+
+
+def _open_stage(shown: str, layers: list | None = None):
+    """The stage of a USD file, its layers opened through :func:`_open_layers` first, or an
+    InputError saying why it cannot be opened."""
+    _, Tf, Usd, _, _, _ = _pxr()
+    layers = _open_layers(shown) if layers is None else layers
+    try:
+        stage = Usd.Stage.Open(layers[0], Usd.Stage.LoadAll)
     except Tf.ErrorException as exc:
         first = str(exc).strip().splitlines()[-1] if str(exc).strip() else "unreadable"
         raise InputError(f"cannot read {shown}: not a USD layer ({first.strip()})") from None
@@ -371,14 +528,14 @@ def read_usd_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, 
 def _read_sequence(shown: str):
     """:func:`read_usd_sequence` on a path: a plain layer through :func:`_layer_sequence`, anything
     else (or anything that layer reading does not accept) through the stage."""
-    if not os.path.isfile(shown):
-        raise InputError(f"cannot read {shown}: no such file")
-    X, F, samples, fps, custom = _layer_sequence(shown) or _stage_sequence(shown)
+    layers = _open_layers(shown)
+    X, F, samples, fps, custom = _layer_sequence(layers[0]) or _stage_sequence(shown, layers)
     as_mesh(X[0], F, shown)
-    meta = _plain(dict(custom.get("deftransfer", {})))
+    meta = _layer_meta(custom, shown)
     names = [str(s) for s in meta.pop("frameNames", [])]
     T = X.shape[0]
     names = check_names(names if len(names) == T else default_names(T), T, shown)
+    check_timing(fps, samples[0] if samples else 1.0, 1, f"cannot read {shown}", names=_USD_TIMING)
     info = {
         "fps": float(fps),
         "start_frame": float(samples[0]) if samples else 1.0,
@@ -388,10 +545,10 @@ def _read_sequence(shown: str):
     return X, F, names, info
 
 
-def _stage_sequence(shown: str):
+def _stage_sequence(shown: str, layers: list):
     """The sequence as the composed stage has it: frames, faces, time samples, fps, customLayerData."""
     _, _, Usd, _, _, _ = _pxr()
-    stage = _open_stage(shown)
+    stage = _open_stage(shown, layers)
     mesh = _find_mesh(stage, shown, "sequence")
     F = _mesh_faces(mesh, shown)
     attr = mesh.GetPointsAttr()
@@ -441,16 +598,11 @@ def _spec_values(layer, attr) -> list:
     return vals + [layer.QueryTimeSample(attr.path, t) for t in layer.ListTimeSamplesForPath(attr.path)]
 
 
-def _layer_sequence(shown: str):
+def _layer_sequence(layer):
     """What :func:`_stage_sequence` returns, read from the layer's specs without a stage (no schema
     registry, no composition; ``Usd`` is not imported) when the file is one plain layer with one
     animated triangle mesh whose values are all well formed; None otherwise, and then the stage
     reads the file (and words any error)."""
-    Sdf, Tf, _ = _sdf()
-    try:
-        layer = Sdf.Layer.FindOrOpen(shown)
-    except Tf.ErrorException:
-        return None
     meshes = None if layer is None else _plain_meshes(layer)
     if not meshes:
         return None
@@ -534,6 +686,7 @@ def write_usd_blendshapes(
     names = check_names(names, D.shape[0], shown, "shape")
     if not sparse_tol >= 0:
         raise InputError(f"sparse_tol should be ≥ 0, got {sparse_tol}")
+    check_set_float32_range(V, D, f"cannot write {shown}")
     tol = sparse_tol * float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
     layer, root = _new_layer("SkelRoot", meta)
     mesh, _, _ = _define_mesh(root, mesh_name, V, F)
@@ -636,10 +789,51 @@ def _read_blendshapes(shown: str):
             f"cannot read {shown}: mesh {mesh.GetPath()} names {len(names)} blend shapes "
             f"but has {len(targets)} blend shape targets"
         )
+    if len(names) > MAX_SHAPES:
+        raise InputError(
+            f"cannot read {shown}: mesh {mesh.GetPath()} has {len(names)} blend shapes, more than the "
+            f"{MAX_SHAPES} deftransfer reads from one set"
+        )
+    check_allocation((len(names), V.shape[0], 3), 8, f"cannot read {shown}", f"{len(names)} blend shapes")
     names = check_names(names, len(names), shown, "shape")
     D = np.stack([_shape_deltas(stage, t, V.shape[0], shown) for t in targets])
-    meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
+    meta = _layer_meta(stage.GetRootLayer().customLayerData, shown)
     return V, F, D, names, {"meta": meta}
+
+
+def read_usd_mesh(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh of a USD file: its mesh with blend shapes (a set), else its animated mesh (a
+    sequence), else its one mesh; the mesh's default points (a set's neutral, the rest pose
+    :func:`write_usd_sequence` stores), or its first time sample where it has no default.
+
+    Raises
+    ------
+    InputError
+        As :func:`read_usd_sequence`: not USD, no mesh or several candidates, polygons, changing
+        topology, non-finite points; layers that the input policy refuses.
+    """
+    return _guard(_read_mesh, os.fspath(path))
+
+
+def _read_mesh(shown: str):
+    Usd = _pxr()[2]
+    UsdSkel = _pxr()[4]
+    stage = _open_stage(shown)
+    meshes = [m for m in _all_meshes(stage)]
+    shaped = [m for m in meshes if UsdSkel.BindingAPI(m.GetPrim()).GetBlendShapesAttr().HasAuthoredValue()]
+    mesh = shaped[0] if len(shaped) == 1 else _find_mesh(stage, shown, "sequence")
+    F = _mesh_faces(mesh, shown)
+    attr = mesh.GetPointsAttr()
+    times = list(attr.GetTimeSamples())
+    has_default = attr.Get(Usd.TimeCode.Default()) is not None
+    code = Usd.TimeCode.Default() if has_default or not times else times[0]
+    V = _points(attr, code, shown, f"mesh {mesh.GetPath()}")
+    return as_mesh(V, F, shown)
+
+
+def _all_meshes(stage) -> list:
+    _, _, Usd, UsdGeom, _, _ = _pxr()
+    return [UsdGeom.Mesh(p) for p in Usd.PrimRange(stage.GetPseudoRoot()) if p.IsA(UsdGeom.Mesh)]
 
 
 def _usd_header(shown: str) -> SequenceHeader:
@@ -650,11 +844,12 @@ def _usd_header(shown: str) -> SequenceHeader:
     attr = mesh.GetPointsAttr()
     times = list(attr.GetTimeSamples())
     first = _points(attr, times[0] if times else Usd.TimeCode.Default(), shown, f"mesh {mesh.GetPath()}")
-    meta = _plain(dict(stage.GetRootLayer().customLayerData.get("deftransfer", {})))
+    meta = _layer_meta(stage.GetRootLayer().customLayerData, shown)
     T = len(times) or 1
     names = [str(s) for s in meta.get("frameNames", [])]
     names = check_names(names if len(names) == T else default_names(T), T, shown)
-    return SequenceHeader(T, first.shape[0], F, names, float(stage.GetTimeCodesPerSecond()))
+    fps, _ = check_timing(stage.GetTimeCodesPerSecond(), 1.0, 1, f"cannot read {shown}", names=_USD_TIMING)
+    return SequenceHeader(T, first.shape[0], F, names, fps)
 
 
 #: USD stages this process opened for tasks: (path, size, mtime) → (stage, mesh, time codes). A text
