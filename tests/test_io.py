@@ -517,6 +517,21 @@ def test_expand_pose_args(tmp_path):
         expand_pose_args([str(tmp_path / "frame-2.obj"), str(tmp_path / "frame-?.obj")])
     with pytest.raises(InputError, match=r"gone\.obj: no such file"):
         expand_pose_args([str(tmp_path / "gone.obj")])
+    # a folder: its mesh files (not other files, not sub-folders), as its pattern would give them
+    (tmp_path / "notes.txt").write_text("")
+    (tmp_path / "sub.obj").mkdir()
+    folder = expand_pose_args([tmp_path])
+    assert set(folder) == set(expand_pose_args([str(tmp_path / "*.obj")]))
+    assert [p.name for p in folder] == [
+        "b[1].obj",
+        "frame-1.obj",
+        "frame-2.obj",
+        "frame-10.obj",
+        "frame-11.obj",
+    ]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match=r"pose folder .*empty holds no mesh files \(\.obj"):
+        expand_pose_args([tmp_path / "empty"])
     with pytest.raises(InputError, match="no pose files given"):
         expand_pose_args([])
 

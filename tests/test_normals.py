@@ -255,3 +255,64 @@ def test_usd_outputs_author_no_normals(tmp_path, rng):
     assert not mesh.GetNormalsAttr().HasAuthoredValue()
     assert mesh.GetSubdivisionSchemeAttr().Get() == "none"
     assert re.search(r"normalOffsets", (tmp_path / "s.usda").read_text()) is None
+
+
+# ----------------------------------------------------------------------------------------------------
+# the commands pass the choice on
+# ----------------------------------------------------------------------------------------------------
+
+
+def test_commands_write_normals_unless_told_not_to(tmp_path, rng):
+    """transfer (one batch and several), blendshapes and batch write OBJ ``vn`` / glTF ``NORMAL`` of
+    the pose they write, and none with ``--no-normals`` / ``normals: false``."""
+    from deftransfer.cli import main
+
+    V, F = icosphere(2, (1.0, 0.8, 0.6))
+    write_mesh(tmp_path / "src.obj", V, F, normals=False)
+    write_mesh(tmp_path / "tgt.obj", V * [1.2, 0.9, 1.0], F, normals=False)
+    (tmp_path / "pairs.txt").write_text("".join(f"{i} {i}\n" for i in range(len(F))))
+    c = tmp_path / "c.npz"
+    argv = [
+        "correspond",
+        tmp_path / "src.obj",
+        tmp_path / "tgt.obj",
+        "--triangle-pairs",
+        tmp_path / "pairs.txt",
+    ]
+    assert main([str(a) for a in [*argv, "-o", c, "-q"]]) == 0
+    (tmp_path / "poses").mkdir()
+    for k in range(3):
+        write_mesh(tmp_path / "poses" / f"p{k}.obj", bend(V, 0.2 * (k + 1)), F, normals=False)
+    poses = sorted((tmp_path / "poses").glob("*.obj"))
+
+    def has_normals(path):
+        vn, _ = _obj_normals(path)
+        if vn.size:
+            Y, F2 = read_mesh(path)
+            assert np.abs(vn - geo.vertex_normals(Y, F2)).max() < 1e-8, path
+        return bool(vn.size)
+
+    for extra, want in (([], True), (["--no-normals"], False)):
+        out = tmp_path / f"t{want}"
+        assert main([str(a) for a in ["transfer", c, *poses, "-o", out, "-q", *extra]]) == 0
+        assert [has_normals(out / p.name) for p in poses] == [want] * 3, extra
+        from deftransfer.io.sequences import write_sequence  # a sequence in, a folder of meshes out
+
+        write_sequence(tmp_path / "seq.npz", np.stack([read_mesh(p)[0] for p in poses]), F)
+        out = tmp_path / f"s{want}"
+        assert main([str(a) for a in ["transfer", c, tmp_path / "seq.npz", "-o", out, "-q", *extra]]) == 0
+        assert [has_normals(p) for p in sorted(out.glob("*.obj"))] == [want] * 3, extra
+    write_blendshapes(tmp_path / "set.glb", BlendshapeSet.from_shapes(V, F, bend(V, 0.3)[None], ["b"]))
+    for extra, want in (([], True), (["--no-normals"], False)):
+        out = tmp_path / f"set-{want}.glb"
+        assert main([str(a) for a in ["blendshapes", c, tmp_path / "set.glb", "-o", out, "-q", *extra]]) == 0
+        info = read_gltf_blendshapes(out)[4]
+        assert (info.get("normals") is not None) == want
+    for flag, want in (("", True), ("    normals: false\n", False)):
+        jobs = tmp_path / f"jobs{want}.yaml"
+        jobs.write_text(
+            f"jobs:\n  - correspondence: {c}\n    poses: {tmp_path / 'poses'}\n    output: w\n{flag}"
+        )
+        out = tmp_path / f"b{want}"
+        assert main([str(a) for a in ["batch", jobs, "-o", out, "--workers", "0", "-q"]]) == 0
+        assert [has_normals(out / "w" / p.name) for p in poses] == [want] * 3

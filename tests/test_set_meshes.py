@@ -182,3 +182,46 @@ def test_up_axis_rotations(rng):
             assert np.allclose(geo.up_axis_rotation(dst, src) @ R, np.eye(3))
     with pytest.raises(InputError, match="up axes should be X, Y or Z"):
         geo.up_axis_rotation("W", "Y")
+
+
+def test_a_set_in_other_axes_is_named_and_converted_by_axes(rng, tmp_path, capsys):
+    """A set exported Y-up from a Z-up correspondence (Blender's glTF convention) is refused naming
+    the turn and ``--axes auto``; with ``--axes auto`` or ``--axes Y:Z`` the result is the plain set's result
+    turned into the set's axes (equivariance), within float32 rounding."""
+    V, F = _asymmetric_mesh(rng)
+    shapes = np.stack([bend(V, 0.2), bend(V, -0.3)])
+    write_mesh(tmp_path / "src.obj", V, F)
+    write_mesh(tmp_path / "tgt.obj", V * [1.2, 0.9, 1.0], F)
+    (tmp_path / "pairs.txt").write_text("".join(f"{i} {i}\n" for i in range(len(F))))
+    argv = [
+        "correspond",
+        tmp_path / "src.obj",
+        tmp_path / "tgt.obj",
+        "--triangle-pairs",
+        tmp_path / "pairs.txt",
+    ]
+    assert main([str(a) for a in [*argv, "-o", tmp_path / "c.npz", "-q"]]) == 0
+    R = geo.up_axis_rotation("Z", "Y")  # Z-up → Y-up
+    write_blendshapes(tmp_path / "plain.glb", BlendshapeSet.from_shapes(V, F, shapes, ["a", "b"]))
+    write_blendshapes(tmp_path / "yup.glb", BlendshapeSet.from_shapes(V @ R.T, F, shapes @ R.T, ["a", "b"]))
+    run = ["blendshapes", tmp_path / "c.npz"]
+    assert main([str(a) for a in [*run, tmp_path / "yup.glb", "-o", tmp_path / "refused.glb"]]) == 2
+    err = one_error(capsys.readouterr().err)
+    assert "rotated -90° about X (Z-up to Y-up" in err and "--axes auto" in err, err
+    assert not (tmp_path / "refused.glb").exists()
+    assert main([str(a) for a in [*run, tmp_path / "plain.glb", "-o", tmp_path / "plain-out.glb", "-q"]]) == 0
+    from deftransfer.io.sequences import read_blendshapes
+
+    ref = read_blendshapes(tmp_path / "plain-out.glb")
+    for up in ("auto", "Y:Z"):
+        out = tmp_path / f"out-{up[0]}.glb"
+        assert main([str(a) for a in [*run, tmp_path / "yup.glb", "-o", out, "--axes", up, "-q"]]) == 0
+        got = read_blendshapes(out)
+        scale = np.abs(ref.shapes).max()
+        assert got.names == ref.names
+        assert np.abs(got.neutral - ref.neutral @ R.T).max() <= 4 * F32 * scale
+        assert np.abs(got.shapes - ref.shapes @ R.T).max() <= 1e-5 * scale  # float32 inputs, one solve
+    assert (
+        main([str(a) for a in [*run, tmp_path / "yup.glb", "-o", tmp_path / "x.glb", "--axes", "X:Z"]]) == 2
+    )
+    assert "the neutral is" in one_error(capsys.readouterr().err)

@@ -231,6 +231,7 @@ def cmd_blendshapes(args) -> int:
         regions=_regions(args),
         output_options=_output_options(args),
         neutral=args.neutral,
+        axes=args.axes,
         stats_path=args.stats,
         log=None if args.quiet else _say,
     )
@@ -273,6 +274,13 @@ def _add_blendshapes_parser(sub) -> None:
         default=None,
         metavar="TOL",
         help="USD output: leave out offsets shorter than TOL x the bounding-box diagonal (default 1e-6)",
+    )
+    b.add_argument(
+        "--axes",
+        metavar="auto|A:B",
+        default=None,
+        help="a set in other axes than the correspondence (e.g. exported Y-up): 'auto' finds the exchange "
+        "of axes, 'Y:Z' converts a Y-up set to a Z-up correspondence; the output keeps the set's axes",
     )
     _add_solver_options(b)
     _add_region_options(b)
@@ -616,7 +624,9 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("transfer", help="transfer source poses onto the target")
     t.add_argument("correspondence", type=Path, help="correspondence file from 'deftransfer correspond'")
     t.add_argument(
-        "poses", nargs="+", help="source pose files (globs are expanded) or sequences (.npz, .usd*)"
+        "poses",
+        nargs="+",
+        help="source pose files (globs are expanded, a folder gives its meshes) or sequences (.npz, .usd*)",
     )
     t.add_argument("-o", "--output", type=Path, required=True, help=_TRANSFER_OUTPUT_HELP)
     t.add_argument("--source", type=Path, help="check that this is the correspondence's source mesh")

@@ -210,16 +210,23 @@ def _write_chunk(chunk: Chunk, kept: list[int], Y: np.ndarray, F: np.ndarray, re
                 np.savez(f, points=Y, key=np.array(_part_key(*_chunk_source(chunk))))
             res["written"] += len(kept)
         except _INPUT_ERRORS as exc:
-            _fail(res, len(kept), f"cannot write {chunk.part}: {' '.join(str(exc).split())}")
+            _fail(res, len(kept), _write_error(chunk.part, exc))
         return
     for i, Yi in zip(kept, Y):
         o = chunk.outputs[i]
         try:
             os.makedirs(os.path.dirname(o), exist_ok=True)
-            write_mesh(o, Yi, F)
+            write_mesh(o, Yi, F, normals=chunk.normals)
             res["written"] += 1
         except _INPUT_ERRORS as exc:
-            _fail(res, 1, f"cannot write {o}: {' '.join(str(exc).split())}")
+            _fail(res, 1, _write_error(o, exc))
+
+
+def _write_error(path, exc: BaseException) -> str:
+    """One line for a failed write: the writers' own "cannot write …" messages as they are, others
+    prefixed with the path."""
+    text = " ".join(str(exc).split())
+    return text if text.startswith("cannot write") else f"cannot write {path}: {text}"
 
 
 def _new_result(chunk: Chunk) -> dict:

@@ -67,6 +67,24 @@ def read_poses(
     return out
 
 
+def _folder_meshes(folder: str) -> list[str]:
+    """The mesh files directly in ``folder`` (by extension), sorted naturally; refused when none."""
+    from ._dispatch import MESH_EXTENSIONS
+
+    try:
+        names = os.listdir(folder)
+    except OSError as exc:
+        raise InputError(f"cannot read pose folder {folder}: {(exc.strerror or str(exc)).lower()}") from None
+    found = [
+        os.path.join(folder, n)
+        for n in names
+        if os.path.splitext(n)[1].lower() in MESH_EXTENSIONS and os.path.isfile(os.path.join(folder, n))
+    ]
+    if not found:
+        raise InputError(f"pose folder {folder} holds no mesh files ({', '.join(MESH_EXTENSIONS)})")
+    return sorted(found, key=_natural_key)
+
+
 def _natural_key(s: str) -> tuple:
     parts = re.split(r"(\d+)", s)
     return tuple((0, int(p), p) if p.isdigit() else (1, 0, p) for p in parts), s
@@ -76,8 +94,10 @@ def expand_pose_args(args: Sequence[PathLike]) -> list[Path]:
     """Expand shell-style patterns in a list of pose arguments (for shells that don't expand them).
 
     An argument that names an existing file is taken as it is, even if it contains ``*``, ``?`` or
-    ``[``; any other argument with such characters is a pattern, expanded with :func:`glob.glob` and
-    sorted naturally (``frame-2`` before ``frame-10``). The order of the arguments is kept.
+    ``[``; a folder stands for the mesh files in it (``.obj``, ``.off``, ``.ply``; not its
+    sub-folders); any other argument with such characters is a pattern, expanded with
+    :func:`glob.glob`. Folders and patterns are sorted naturally (``frame-2`` before ``frame-10``).
+    The order of the arguments is kept.
 
     Parameters
     ----------
@@ -92,8 +112,8 @@ def expand_pose_args(args: Sequence[PathLike]) -> list[Path]:
     Raises
     ------
     InputError
-        If no argument is given, a pattern matches nothing, an explicit path does not exist, or the same
-        file comes twice (directly or through patterns).
+        If no argument is given, a pattern or a folder yields no file, an explicit path does not
+        exist, or the same file comes twice (directly or through patterns and folders).
     """
     if not args:
         raise InputError("no pose files given")
@@ -101,7 +121,9 @@ def expand_pose_args(args: Sequence[PathLike]) -> list[Path]:
     seen: dict[str, str] = {}
     for arg in args:
         s = os.fspath(arg)
-        if os.path.exists(s) or not glob.has_magic(s):
+        if os.path.isdir(s):
+            found = _folder_meshes(s)
+        elif os.path.exists(s) or not glob.has_magic(s):
             if not os.path.exists(s):
                 raise InputError(f"cannot read pose {s}: no such file")
             found = [s]

@@ -40,10 +40,54 @@ def _check_neutral(bset, corr, shown: str) -> None:
     # float32 storage moves a coordinate by up to 2^-24 of its size, however far from the origin it is
     if d.max() > NEUTRAL_TOL * diag + 4 * 2.0**-24 * np.abs(corr.V_src).max():
         i = int(np.argmax(d))
+        m = geo.match_axes(corr.V_src, bset.neutral)
+        if m is not None:
+            raise InputError(
+                f"{shown}: the neutral is {ref} {m.words}, {m.mapping}; pass --axes auto to convert "
+                "(the output set is written in the input set's axes)"
+            )
         raise InputError(
             f"{shown}: the neutral is not {ref}: vertex {i} is {d[i] / diag:.3g} of the diagonal away "
             f"(more than {NEUTRAL_TOL:g})"
         )
+
+
+def _axes_rotation(bset, corr, axes: str | None, shown: str) -> tuple[np.ndarray | None, str]:
+    """``(R, words)``: the signed permutation with ``V_corr = V_set @ R.T`` that ``axes`` asks for, and
+    what it does in words (``(None, "")``: the set is taken as it is).
+
+    ``axes`` is ``"auto"`` (the exchange of axes :func:`deftransfer.geometry.match_axes` finds between
+    the correspondence's source rest pose and the set's neutral; refused when none fits) or
+    ``"A:B"``, the set's up axis and the correspondence's (``"Y:Z"``: a Y-up set, a Z-up
+    correspondence; :func:`deftransfer.geometry.up_axis_rotation`).
+    """
+    if axes is None:
+        return None, ""
+    if axes.strip().lower() == "auto":
+        if bset.neutral.shape != corr.V_src.shape:
+            return None, ""  # _check_neutral names the count
+        m = geo.match_axes(corr.V_src, bset.neutral)
+        if m is None:
+            raise InputError(
+                f"{shown}: --axes auto: the neutral is not the correspondence's source rest pose under "
+                "any exchange of axes (quarter turns, swaps, mirrors)"
+            )
+        return m.R.T, f"the neutral was {m.words} ({m.mapping})"
+    parts = [p.strip() for p in axes.split(":")]
+    if len(parts) != 2:
+        raise InputError(
+            f"--axes: expected 'auto' or the set's and the correspondence's up axes as A:B, got {axes!r}"
+        )
+    return geo.up_axis_rotation(*parts), f"from {parts[0].upper()}-up to {parts[1].upper()}-up"
+
+
+def _in_axes(bset, R: np.ndarray | None):
+    """The set with its neutral and shapes turned by ``V @ R.T`` (R orthogonal; None: unchanged)."""
+    from ..io.sequences import BlendshapeSet
+
+    if R is None:
+        return bset
+    return BlendshapeSet(bset.neutral @ R.T, bset.F, bset.deltas @ R.T, bset.names, bset.meta)
 
 
 def _check_set_output(out: Path, correspondence, source_set, overwrite: bool) -> bool:
@@ -70,6 +114,7 @@ def blendshapes_files(
     regions: Regions | None = None,
     output_options: OutputOptions | None = None,
     neutral: str = "neutral",
+    axes: str | None = None,
     stats_path: str | os.PathLike | None = None,
     log: Log | None = None,
 ) -> dict:
@@ -94,6 +139,11 @@ def blendshapes_files(
         :func:`deftransfer.io.usd.write_usd_blendshapes`).
     neutral : str
         For a source folder: the neutral's file name or stem.
+    axes : str, optional
+        A set whose axes differ from the correspondence's (a set exported with another up axis):
+        ``"auto"`` converts by the exchange of axes that brings its neutral onto the source rest
+        pose, ``"A:B"`` from up axis A (the set's) to B (the correspondence's). The output set is
+        written in the input set's axes. Default: the set is taken as it is.
     stats_path : path, optional
     log : callable, optional
 
@@ -126,7 +176,11 @@ def blendshapes_files(
         return {**stats, "n_shapes": 0, "n_skipped": 1}
     t = time.perf_counter()
     src = read_blendshapes(source_set, neutral=neutral)
+    R, words = _axes_rotation(src, corr, axes, os.fspath(source_set))
+    src = _in_axes(src, R)
     _check_neutral(src, corr, os.fspath(source_set))
+    if R is not None:
+        say(f"{source_set}: converted to the correspondence's axes: {words}; the output keeps the set's axes")
     read_s = time.perf_counter() - t
     dt = solver_for(corr, options, regions, say)
     t = time.perf_counter()
@@ -136,10 +190,14 @@ def blendshapes_files(
     if options.robust and not any(replaced.values()):
         say("robust check: no source gradient replaced")
     meta = sequence_meta(corr, [source_set], options)
-    tgt = BlendshapeSet(corr.V_tgt, corr.F_tgt, Y - corr.V_tgt, src.names, meta)
+    tgt = _in_axes(
+        BlendshapeSet(corr.V_tgt, corr.F_tgt, Y - corr.V_tgt, src.names, meta), None if R is None else R.T
+    )
     t = time.perf_counter()
     tol = DEFAULT_SPARSE_TOL if wo.sparse_tol is None else wo.sparse_tol
-    written = write_blendshapes(out, tgt, sparse_tol=tol, ext=wo.format, overwrite=wo.overwrite)
+    written = write_blendshapes(
+        out, tgt, sparse_tol=tol, ext=wo.format, overwrite=wo.overwrite, normals=wo.normals
+    )
     stats.update(n_shapes=len(src.names), names=src.names, read_s=read_s, factor_s=dt.report.factor_s)
     stats.update(solve_s=solve_s, write_s=time.perf_counter() - t, backend=dt.report.backend)
     stats.update(written=written, replaced=replaced, peak_rss_mib=peak_rss_mib())

@@ -122,13 +122,16 @@ def sequence_meta(corr, pose_paths, options: TransferOptions) -> dict:
     }
 
 
-def write_meshes(out_dir: Path, outputs: list[Path], Y: np.ndarray, F: np.ndarray) -> None:
-    """One mesh file per pose, each atomic, into ``out_dir`` (created if missing)."""
+def write_meshes(
+    out_dir: Path, outputs: list[Path], Y: np.ndarray, F: np.ndarray, normals: bool = True
+) -> None:
+    """One mesh file per pose, each atomic, into ``out_dir`` (created if missing); ``normals``: smooth
+    vertex normals where the format holds them."""
     from ..io import write_mesh
 
     make_folder(out_dir)
     for o, Yi in zip(outputs, Y):
-        write_mesh(o, Yi, F)
+        write_mesh(o, Yi, F, normals=normals)
 
 
 #: The command-line flag of each region input, for messages.

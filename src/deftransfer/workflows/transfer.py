@@ -47,7 +47,7 @@ def _transfer_batches(dt, corr, X, todo, pose_paths, outputs, batch_size, say, r
         Y = dt.transfer(X)
         t2 = time.perf_counter()
         for i, Yi, r in zip(chunk, Y, dt.last_replaced):
-            write_mesh(outputs[i], Yi, corr.F_tgt)
+            write_mesh(outputs[i], Yi, corr.F_tgt, normals=normals)
             replaced[pose_paths[i].name] = say_replaced(say, pose_paths[i].name, int(r))
         read_s, solve_s, write_s = read_s + t1 - t, solve_s + t2 - t1, write_s + time.perf_counter() - t2
         say(f"transferred {start + len(chunk)}/{len(todo)} poses")
@@ -363,7 +363,7 @@ def transfer_sequence(
             out, Y, corr.F_tgt, names, fps=rate, start_frame=wo.start_frame, V_rest=corr.V_tgt, meta=meta
         )
     else:
-        write_meshes(out, [outputs[i] for i in todo], Y, corr.F_tgt)
+        write_meshes(out, [outputs[i] for i in todo], Y, corr.F_tgt, wo.normals)
     stats.update(n_poses=len(todo), n_skipped=len(names) - len(todo), read_s=read_s, solve_s=solve_s)
     stats.update(write_s=time.perf_counter() - t, writer_import_s=writer_import_s, replaced=replaced)
     stats.update(_solver_stats(dt, solve_s, len(todo)))
