@@ -127,6 +127,21 @@ def test_faces_within_holds_every_face_within_the_radius(rng):
     assert near.any() and set(np.flatnonzero(near)) <= set(faces.tolist())
 
 
+@pytest.mark.parametrize("budget", [1, 97, 5000])
+def test_faces_within_in_bounded_groups_gives_the_same_faces(rng, monkeypatch, budget):
+    """Gathered in groups of at most ``budget`` entries (far points reaching most faces) the faces are
+    those of one query; with every face reached the gathering stops early and still returns them all."""
+    V, F = _open_cap()
+    tree = cKDTree(V[F].mean(axis=1))
+    P = rng.normal(size=(300, 3)) * 0.9
+    for radius in (rng.uniform(0.0, 0.3, size=300), np.full(300, 5.0)):
+        one = corr._faces_within(P, radius, V, F, tree)
+        monkeypatch.setattr(corr, "_NEAR_BUDGET", budget)
+        assert np.array_equal(corr._faces_within(P, radius, V, F, tree), one)
+        monkeypatch.undo()
+    assert np.array_equal(one, np.arange(F.shape[0]))  # radius 5: every face
+
+
 def test_projects_on_boundary_restricted_to_near_faces_gives_the_same_answer(rng):
     V, F = _open_cap()
     c = V[F].mean(axis=1)

@@ -611,6 +611,10 @@ def _boundary_edges(F: np.ndarray) -> np.ndarray:
     return np.stack([once // (int(F.max()) + 1), once % (int(F.max()) + 1)], axis=1)
 
 
+#: Most face indices :func:`_faces_within` gathers at once (8 bytes each, with Python's list overhead).
+_NEAR_BUDGET = 1 << 22
+
+
 def _faces_within(
     P: np.ndarray, radius: np.ndarray, V: np.ndarray, F: np.ndarray, centroid_tree
 ) -> np.ndarray:
@@ -622,8 +626,22 @@ def _faces_within(
     """
     g = centroid_tree.data
     r = np.sqrt(max(float(np.max(np.sum((np.take(V, F[:, j], axis=0) - g) ** 2, axis=1))) for j in range(3)))
-    near = centroid_tree.query_ball_point(P, radius + r, workers=-1, return_sorted=False)
-    return geo.unique_ints(np.concatenate([np.asarray(x, dtype=np.int64) for x in near]))
+    reach = radius + r
+    # Far points (shapes far apart) can each reach most faces: the lists are counted first and
+    # gathered in groups of at most _NEAR_BUDGET entries, so memory stays bounded.
+    counts = centroid_tree.query_ball_point(P, reach, workers=-1, return_length=True)
+    if counts.sum() <= _NEAR_BUDGET:
+        near = centroid_tree.query_ball_point(P, reach, workers=-1, return_sorted=False)
+        return geo.unique_ints(np.concatenate([np.asarray(x, dtype=np.int64) for x in near]))
+    hit = np.zeros(F.shape[0], bool)
+    before = np.concatenate([[0], np.cumsum(counts)])  # entries of the points before point i
+    start = 0
+    while start < P.shape[0] and not hit.all():
+        end = max(start + 1, int(np.searchsorted(before, before[start] + _NEAR_BUDGET, side="right")) - 1)
+        near = centroid_tree.query_ball_point(P[start:end], reach[start:end], workers=-1, return_sorted=False)
+        hit[np.concatenate([np.asarray(x, dtype=np.int64) for x in near])] = True
+        start = end
+    return np.flatnonzero(hit)
 
 
 def projects_on_boundary(
