@@ -51,10 +51,10 @@ def test_keyboard_interrupt_inside_a_write(tmp_path, capsys, monkeypatch):
     real_write = dio.write_mesh
     calls = []
 
-    def write_then_interrupt(path, V, F):
+    def write_then_interrupt(path, V, F, **kw):
         calls.append(path)
         if len(calls) <= 4:
-            return real_write(path, V, F)
+            return real_write(path, V, F, **kw)
         with dio.atomic_write(path, "wb") as f:  # Ctrl-C half-way through the fifth file
             f.write(b"# written by deftransfer: half a file\nv 0 0")
             raise KeyboardInterrupt
