@@ -471,9 +471,9 @@ def x_display():
     os.close(w)
     with os.fdopen(r) as f:
         number = f.readline().strip()
-    if not number:
+    if not number:  # the tools are here, so a display that does not come up is a failure, not a skip
         xvfb.kill()
-        pytest.skip("Xvfb did not start")
+        pytest.fail("Xvfb is installed but did not start a display")
     yield f":{number}"
     xvfb.terminate()
     xvfb.wait(10)
@@ -556,8 +556,9 @@ def test_picker_window_picks_the_vertex_under_the_cursor(x_display, tmp_path):
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     log = _LineReader(proc)
     try:
-        if not log.wait_for("pick a vertex on the source or on the target"):  # the first frame is drawn
-            pytest.skip(f"no window under Xvfb: {log.lines}")  # e.g. no OpenGL for GLX
+        # the first frame is drawn; a picker that exits before (a crash, no OpenGL under Xvfb) fails here
+        first_frame = log.wait_for("pick a vertex on the source or on the target")
+        assert first_frame, f"the picker exited before its first frame (exit {proc.wait(20)}): {log.lines}"
         wid = _xdotool(x_display, "search", "--onlyvisible", "--name", "^deftransfer$").split()[0]
         _xdotool(x_display, "windowfocus", "--sync", wid)
         for (x, y), side in ((xy_s, "source"), (xy_t, "target")):
