@@ -42,12 +42,19 @@ $(BLENDER_WHEELS)/.done: scripts/build_blender_extension.py | $(VENV)/.installed
 blender-extension: $(VENV)/.installed-test
 	$(BIN)/python scripts/build_blender_extension.py --wheels $(BLENDER_WHEELS) --out dist/blender
 
-# The Khronos glTF validator (npm) that the glTF tests run with node; installed once, skipped without npm.
+# The Khronos glTF validator (npm) that the glTF tests run with node: the exact version and its hash in
+# tests/node/ (package.json, package-lock.json), installed with `npm ci` into .node/ at set-up, again when
+# the pin changes; the tests never install it. Without npm its tests skip; a failed install stops here.
 NODE_DIR := .node
-$(NODE_DIR)/node_modules/gltf-validator/package.json:
-	@if command -v npm >/dev/null 2>&1; then npm install --silent --prefix $(NODE_DIR) gltf-validator || \
-	  echo "npm install gltf-validator failed: the glTF tests will try again and fail"; \
+NODE_PIN := tests/node/package.json tests/node/package-lock.json
+$(NODE_DIR)/node_modules/gltf-validator/package.json: $(NODE_PIN)
+	@if command -v npm >/dev/null 2>&1; then \
+	  rm -rf $(NODE_DIR) && mkdir -p $(NODE_DIR) && cp $(NODE_PIN) $(NODE_DIR)/ && \
+	  npm ci --loglevel=error --no-audit --no-fund --prefix $(NODE_DIR) && touch $@; \
 	else echo "npm not found: the glTF validator tests will be skipped"; fi
+
+.PHONY: gltf-validator
+gltf-validator: $(NODE_DIR)/node_modules/gltf-validator/package.json
 
 demo: $(VENV)/.installed
 	$(BIN)/deftransfer demo -o $(OUT)

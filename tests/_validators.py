@@ -12,19 +12,25 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 GLTF_VALIDATOR = ROOT / ".node" / "node_modules" / "gltf-validator"
 GLTF_SCRIPT = Path(__file__).with_name("gltf_validate.js")
+NODE_PIN = Path(__file__).with_name("node") / "package.json"
 
 
 def _gltf_validator() -> Path:
-    """The validator's folder; installed with npm on first use if node and npm are there."""
-    if shutil.which("node") is None or shutil.which("npm") is None:
-        pytest.skip("node / npm not installed: the Khronos glTF validator cannot run")
-    if not (GLTF_VALIDATOR / "package.json").is_file():
-        subprocess.run(
-            ["npm", "install", "--silent", "--prefix", str(ROOT / ".node"), "gltf-validator"],
-            check=True,
-            capture_output=True,
-            timeout=300,
+    """The validator's folder, as installed at set-up (``make gltf-validator``, part of ``make test``) at
+    the version pinned in ``tests/node``; nothing is installed or fetched here. Skips only without node or
+    npm; with them, a missing or different validator is a failed set-up and fails the test."""
+    missing = [tool for tool in ("node", "npm") if shutil.which(tool) is None]
+    if missing:
+        pytest.skip(f"{' and '.join(missing)} not installed: the Khronos glTF validator cannot run")
+    pinned = json.loads(NODE_PIN.read_text())["dependencies"]["gltf-validator"]
+    installed = GLTF_VALIDATOR / "package.json"
+    if not installed.is_file():
+        pytest.fail(
+            f"the Khronos glTF validator {pinned} is not installed in .node: run `make gltf-validator`"
         )
+    version = json.loads(installed.read_text())["version"]
+    if version != pinned:
+        pytest.fail(f"the glTF validator in .node is {version}, pinned {pinned}: run `make gltf-validator`")
     return GLTF_VALIDATOR
 
 

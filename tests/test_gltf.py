@@ -29,12 +29,10 @@ def _set(rng):
 
 
 @pytest.mark.parametrize("ext", ["glb", "gltf"])
-def test_round_trip_and_khronos_validator(tmp_path, rng, ext):
+def test_round_trip(tmp_path, rng, ext):
     V, F, D, names = _set(rng)
     p = tmp_path / f"set.{ext}"
     write_gltf_blendshapes(p, V, F, D, names, meta={"source": "face.glb"})
-    (report,) = gltf_reports(p)
-    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
     N, F2, D2, got, info = read_gltf_blendshapes(p)
     assert got == names and np.array_equal(F2, F) and info["meta"] == {"source": "face.glb"}
     assert np.abs(N - V).max() <= 2 * F32 * np.abs(V).max()
@@ -56,16 +54,9 @@ def test_round_trip_and_khronos_validator(tmp_path, rng, ext):
     ],
     ids=["sparse", "interleaved", "uint16", "no-indices"],
 )
-def test_hand_built_variants_validate_and_read(tmp_path, rng, kw):
-    V, F, D, names = _set(rng)
-    D[2, 10:] = 0  # sparse targets with few entries
-    if not kw.get("indices", True):  # unindexed: every triangle its own three vertices
-        V, D = V[F.ravel()], D[:, F.ravel()]
-        F = np.arange(V.shape[0]).reshape(-1, 3)
+def test_hand_built_variants_read_as_built(tmp_path, rng, kw):
     p = tmp_path / "hand.glb"
-    p.write_bytes(_glb(*_doc(V, F, D, names, **kw)))
-    (report,) = gltf_reports(p)
-    assert report["numErrors"] == 0, report["messages"]
+    V, F, D, names = _hand_built(p, rng, kw)
     N, F2, D2, got, _ = read_gltf_blendshapes(p)
     assert got == names and np.array_equal(F2, F)
     assert np.abs(N - V).max() <= 2 * F32 * np.abs(V).max()
@@ -73,18 +64,55 @@ def test_hand_built_variants_validate_and_read(tmp_path, rng, kw):
 
 
 def test_external_buffer_and_data_uri(tmp_path, rng):
-    V, F, D, names = _set(rng)
-    doc, blob = _doc(V, F, D, names, external="set.bin")
-    (tmp_path / "set.bin").write_bytes(blob)
-    (tmp_path / "set.gltf").write_text(json.dumps(doc))
-    doc2 = json.loads(json.dumps(doc))
-    doc2["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
-    (tmp_path / "inline.gltf").write_text(json.dumps(doc2))
-    for r in gltf_reports(tmp_path / "set.gltf", tmp_path / "inline.gltf"):
-        assert r["numErrors"] == 0, r["messages"]
+    D = _external_and_inline(tmp_path, rng)
     a = read_gltf_blendshapes(tmp_path / "set.gltf")
     b = read_gltf_blendshapes(tmp_path / "inline.gltf")
     assert np.array_equal(a[2], b[2]) and np.abs(a[2] - D).max() <= 2 * F32 * np.abs(D).max()
+
+
+def _hand_built(path, rng, kw):
+    """Writes a hand-built variant ``kw`` of :func:`_doc` to ``path`` (.glb); returns what it holds."""
+    V, F, D, names = _set(rng)
+    D[2, 10:] = 0  # sparse targets with few entries
+    if not kw.get("indices", True):  # unindexed: every triangle its own three vertices
+        V, D = V[F.ravel()], D[:, F.ravel()]
+        F = np.arange(V.shape[0]).reshape(-1, 3)
+    path.write_bytes(_glb(*_doc(V, F, D, names, **kw)))
+    return V, F, D, names
+
+
+def _external_and_inline(folder, rng):
+    """Writes ``set.gltf`` with its buffer in ``set.bin`` and ``inline.gltf`` with it as a data URI;
+    returns the offsets they hold."""
+    V, F, D, names = _set(rng)
+    doc, blob = _doc(V, F, D, names, external="set.bin")
+    (folder / "set.bin").write_bytes(blob)
+    (folder / "set.gltf").write_text(json.dumps(doc))
+    doc2 = json.loads(json.dumps(doc))
+    doc2["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+    (folder / "inline.gltf").write_text(json.dumps(doc2))
+    return D
+
+
+def test_khronos_validator_accepts_the_files_read_above(tmp_path, rng):
+    """The files of the read-back tests above, made the same way, pass the Khronos validator (one run of
+    node): no errors, and no warnings either on our writer's. Only this test needs node; the read-back
+    tests run without it."""
+    V, F, D, names = _set(rng)
+    ours = [tmp_path / "set.glb", tmp_path / "set-text.gltf"]
+    for p in ours:
+        write_gltf_blendshapes(p, V, F, D, names, meta={"source": "face.glb"})
+    hand = []
+    for i, kw in enumerate([{"sparse": True}, {"stride": True}, {"index_type": "<u2"}, {"indices": False}]):
+        hand.append(tmp_path / f"hand-{i}.glb")
+        _hand_built(hand[-1], rng, kw)
+    _external_and_inline(tmp_path, rng)
+    hand += [tmp_path / "set.gltf", tmp_path / "inline.gltf"]
+    reports = gltf_reports(*ours, *hand)
+    assert len(reports) == len(ours) + len(hand)
+    for p, r in zip(ours + hand, reports, strict=True):
+        assert r["numErrors"] == 0, (p.name, r["messages"])
+        assert p in hand or r["numWarnings"] == 0, (p.name, r["messages"])
 
 
 # ----------------------------------------------------------------------------------------------------
