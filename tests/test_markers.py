@@ -6,6 +6,7 @@ import json
 import os
 import re
 import tempfile
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from _data import SHARED_DATA as DATA  # noqa: E402
+from _fuzz import assert_reached
 from deftransfer import markers as markers_mod
 from deftransfer._checks import InputError
 from deftransfer.markers import (
@@ -618,35 +620,87 @@ def test_property_canonical_round_trip(A, comment):
 GARBAGE_ALPHABET = "0123456789 \t\n\r,:;#-+.eE[]{}\"'markers!&*|>?%@`\ufeff\x00\x0b\x85\u2028"
 
 
-@settings(derandomize=True, deadline=None, max_examples=300)
-@given(
-    text=st.text() | st.text(alphabet=GARBAGE_ALPHABET),
-    fmt=st.sampled_from([None, "text", "yaml", "json"]),
-    one_based=st.booleans(),
-    n=st.none() | st.integers(1, 100),
-)
-def test_property_garbage_parses_or_raises_input_error(text, fmt, one_based, n):
-    try:
-        A = parse_markers(text, fmt=fmt, one_based=one_based, n_source=n, n_target=n)
-    except InputError as exc:
-        assert str(exc).startswith("<string>: ")
-    else:
-        check_array(A)
-        assert (A >= 0).all()
-        if n is not None:
-            assert (A < n).all()
-        assert len(np.unique(A[:, 0])) == len(A) == len(np.unique(A[:, 1]))
+def _family(kind: str) -> str:
+    """The format a renderer of :data:`RENDERERS` writes: text, YAML or JSON."""
+    return kind.split("-")[0] if kind.startswith(("yaml", "json")) else "text"
 
 
-@settings(derandomize=True, deadline=None, max_examples=40)
-@given(data=st.binary(max_size=200), suffix=st.sampled_from([".txt", ".cons", ".yml", ".json"]))
-def test_property_garbage_files_parse_or_raise_input_error(data, suffix):
-    with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / f"m{suffix}"
-        p.write_bytes(data)
+@st.composite
+def garbage_or_marker_text(draw, offset: int = 0):
+    """``(text, A, family)``: half the time the pair set ``A`` (+ ``offset``) rendered by one of
+    :data:`RENDERERS`; else garbage, with ``A`` and ``family`` None. Both choices are residues of one
+    large integer, which hypothesis spreads evenly (its choices among a few values are not)."""
+    choice = draw(st.integers(0, 2**32 - 1))
+    if choice % 2:
+        return draw(st.text() | st.text(alphabet=GARBAGE_ALPHABET)), None, None
+    A = draw(pair_sets(max_index=60))
+    kind = sorted(RENDERERS)[choice // 2 % len(RENDERERS)]
+    return RENDERERS[kind](A + offset), A, _family(kind)
+
+
+def test_property_garbage_parses_or_raises_input_error():
+    """Garbage or a valid marker text: a valid one in its own format (or sniffed) with its indices in
+    range parses to its pairs, anything refused says where; what parses is a valid marker array."""
+    seen = Counter()
+
+    @settings(derandomize=True, deadline=None, max_examples=300)
+    @given(data=st.data(), choice=st.integers(0, 2**32 - 1), n=st.none() | st.integers(1, 100))
+    def examples(data, choice, n):
+        one_based, fmt = bool(choice % 2), [None, "text", "yaml", "json"][choice // 2 % 4]  # evenly
+        text, A, family = data.draw(garbage_or_marker_text(offset=int(one_based)))
+        valid = A is not None and fmt in (None, family) and (n is None or A.max() < n)
         try:
-            A = read_markers(p)
-        except InputError:
-            pass
+            B = parse_markers(text, fmt=fmt, one_based=one_based, n_source=n, n_target=n)
+        except InputError as exc:
+            seen["refused"] += 1
+            assert str(exc).startswith("<string>: ")
+            assert not valid, f"a valid {family} marker text refused: {exc}"
         else:
-            check_array(A)
+            seen["parsed"] += 1
+            check_array(B)
+            assert (B >= 0).all()
+            if n is not None:
+                assert (B < n).all()
+            assert len(np.unique(B[:, 0])) == len(B) == len(np.unique(B[:, 1]))
+            if valid:
+                seen["valid, parsed back"] += 1
+                np.testing.assert_array_equal(B, A)
+
+    examples()
+    assert_reached(seen, {"parsed": 50, "valid, parsed back": 50, "refused": 150})  # of 300
+
+
+def test_property_garbage_files_parse_or_raise_input_error():
+    """Random bytes or a valid marker file (UTF-8, with or without a byte-order mark): a valid one
+    whose suffix does not name another format reads as its pairs."""
+    seen = Counter()
+
+    @settings(derandomize=True, deadline=None, max_examples=80)
+    @given(
+        case=st.one_of(st.binary(max_size=200).map(lambda b: (b, None, None)), garbage_or_marker_text()),
+        bom=st.booleans(),
+        suffix=st.sampled_from([".txt", ".cons", ".yml", ".json"]),
+    )
+    def examples(case, bom, suffix):
+        data, A, family = case
+        if isinstance(data, str):
+            data = ("\ufeff" if bom else "").encode() + data.encode("utf-8", "surrogatepass")
+        named = {".yml": "yaml", ".json": "json"}.get(suffix)
+        valid = A is not None and named in (None, family)
+        with tempfile.TemporaryDirectory() as d:
+            p = Path(d) / f"m{suffix}"
+            p.write_bytes(data)
+            try:
+                B = read_markers(p)
+            except InputError as exc:
+                seen["refused"] += 1
+                assert not valid, f"a valid {family} marker file {suffix} refused: {exc}"
+            else:
+                seen["parsed"] += 1
+                check_array(B)
+                if valid:
+                    seen["valid, parsed back"] += 1
+                    np.testing.assert_array_equal(B, A)
+
+    examples()
+    assert_reached(seen, {"parsed": 20, "valid, parsed back": 20, "refused": 30})  # of 80
