@@ -255,9 +255,43 @@ def test_border_band_is_empty_on_the_horse_and_rings_a_cut_sphere():
     open_ = V[F].mean(axis=1)[:, 2] < 0.3  # a cap cut off: one long loop
     Fo = F[open_]
     band = rb.border_band(V, Fo, p)
-    assert 0 < band.size < Fo.shape[0]
-    z = V[Fo[band]].mean(axis=1)[:, 2]
-    assert z.min() > 0.3 - 4 * 0.2  # within a few rings of the cut
+    cut = _boundary_vertices(Fo)
+    assert np.array_equal(band, _faces_near(Fo, cut, p.rings - 1))
+    assert 0.2 < band.size / Fo.shape[0] < 0.35  # three rows of faces of 960, not the whole mesh
+    c = V[Fo].mean(axis=1)
+    Fh = np.delete(Fo, np.argmin(np.linalg.norm(c - [0, 0, -1], axis=1)), axis=0)  # and a small hole
+    assert np.array_equal(rb.border_band(V, Fh, p), _faces_near(Fh, cut, p.rings - 1))  # not around it
+
+
+def _boundary_vertices(F) -> set[int]:
+    """Vertices of the edges on one face only, counted in plain Python."""
+    from collections import Counter
+
+    edges = Counter(tuple(sorted((int(f[k]), int(f[(k + 1) % 3])))) for f in F for k in range(3))
+    return {v for e, c in edges.items() if c == 1 for v in e}
+
+
+def _faces_near(F, start: set[int], hops: int) -> np.ndarray:
+    """Faces (sorted) with a vertex at most ``hops`` edges from a vertex of ``start``, by a
+    breadth-first search in plain Python: the band's definition, computed apart from the vectorized
+    one."""
+    from collections import defaultdict, deque
+
+    nbrs = defaultdict(set)
+    for f in F:
+        for k in range(3):
+            a, b = int(f[k]), int(f[(k + 1) % 3])
+            nbrs[a].add(b)
+            nbrs[b].add(a)
+    dist = dict.fromkeys(start, 0)
+    todo = deque(dist)
+    while todo:
+        v = todo.popleft()
+        for w in nbrs[v]:
+            if w not in dist:
+                dist[w] = dist[v] + 1
+                todo.append(w)
+    return np.array([i for i, f in enumerate(F) if min(dist.get(int(v), hops + 1) for v in f) <= hops])
 
 
 def test_border_patch_takes_the_identity_and_inner_patches_do_not():
