@@ -8,11 +8,13 @@ small non-manifold fin and a one-triangle hole.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import igl
 import numpy as np
@@ -721,8 +723,10 @@ def test_remesh_refuses_an_edge_far_below_the_mesh_s_own(ellipsoid):
 @pytest.mark.slow
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_long_remesh_ends_at_once_on_a_signal(tmp_path, sig, code):
-    """pymeshlab's remeshing runs in a child process: Ctrl-C or SIGTERM end the command within a
-    couple of seconds (a 0.003 remesh of the horse takes about a minute), leaving no output."""
+    """pymeshlab's remeshing runs in a forked worker process: Ctrl-C or SIGTERM sent while the worker
+    runs (a 0.0025 remesh of the horse takes about 20 CPU seconds) end the command with the signal's
+    exit code, leave no output and no worker behind, and the worker does next to no work after the
+    signal (its CPU time, read from /proc): the remesh is cut short, not waited for."""
     from deftransfer import datasets
 
     horse, camel = datasets.load_horse(), datasets.load_camel()
@@ -737,19 +741,83 @@ def test_a_long_remesh_ends_at_once_on_a_signal(tmp_path, sig, code):
         str(tmp_path / "h.obj"),
         str(tmp_path / "c.obj"),
     ]
-    cmd += ["--markers", str(marker_file), "--remesh", "0.003", "-o", str(tmp_path / "out.npz"), "-q"]
+    cmd += ["--markers", str(marker_file), "--remesh", "0.0025", "-o", str(tmp_path / "out.npz"), "-q"]
     proc = subprocess.Popen(  # SIGINT's default restored: a background job's children would ignore it
         cmd,
         stderr=subprocess.PIPE,
         text=True,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
-    time.sleep(6.0)  # past start-up and cleaning, inside the remeshing
-    assert proc.poll() is None
-    t0 = time.perf_counter()
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=30)
-    assert time.perf_counter() - t0 < 3.0
-    assert proc.returncode == code, err
+    worker = started = None
+    try:
+        worker = _wait_for_worker(proc)  # past start-up and cleaning: inside the remeshing
+        started, cpu_at_signal = _cpu_seconds(worker)
+        proc.send_signal(sig)
+        cpu, deadline = cpu_at_signal, time.monotonic() + 120  # a hang guard
+        while time.monotonic() < deadline:  # follow the worker's work until it is gone
+            now = _cpu_seconds(worker)
+            if now is None or now[0] != started:
+                break
+            cpu = now[1]
+            time.sleep(0.005)  # a polling interval
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == code, err
+        assert not _running(worker, started), "the remesh worker was left running"
+        # The work done after the signal: the remesh had about 20 CPU seconds to go (16 at 0.003).
+        assert cpu - cpu_at_signal < 5.0, f"the remesh worker went on for {cpu - cpu_at_signal} CPU s"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if worker is not None and _running(worker, started):
+            os.kill(worker, signal.SIGKILL)
     assert not (tmp_path / "out.npz").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.obj", "h.obj"]
+
+
+def _forked_children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` and that run its own command line (forked copies: the
+    resampling worker), read from /proc."""
+    try:
+        own = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        own = None
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if ppid == pid and (own is None or (d / "cmdline").read_bytes() == own):
+                found.append(int(d.name))
+        except (OSError, ValueError, IndexError):
+            continue  # ended meanwhile
+    return found
+
+
+def _cpu_seconds(pid: int) -> tuple[int, float] | None:
+    """``(start time, CPU seconds used)`` of the process ``pid`` from /proc (the start time tells it
+    from a later process given the same pid), None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return int(fields[19]), (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _running(pid: int, started: int) -> bool:
+    now = _cpu_seconds(pid)
+    return now is not None and now[0] == started
+
+
+def _wait_for_worker(proc, timeout: float = 300.0) -> int:
+    """The pid of the command's resampling worker, once it runs; fails if the command ends first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"the command ended (exit {proc.returncode}) before its remesh worker started")
+        workers = _forked_children(proc.pid)
+        if workers:
+            return workers[0]
+        time.sleep(0.05)  # a polling interval
+    pytest.fail(f"no remesh worker within {timeout} s")
