@@ -32,3 +32,31 @@ def wait_for_group_exit(pgid: int, timeout: float = 10.0) -> None:
         except ProcessLookupError:
             return
         time.sleep(0.05)
+
+
+def signal_after_progress(
+    proc, progress, enough: int, sig: int, *, group: bool = False, timeout: float = 600.0
+):
+    """Send ``sig`` to the running ``proc`` (to its process group if ``group``) as soon as
+    ``progress()`` (outputs or parts on disk, counted) reaches ``enough``: the signal then lands in
+    the middle of the run, after evidence that work was done. Fails, without signalling, if the
+    process ends first (the run would not be interrupted at all) or shows no such progress within
+    ``timeout`` seconds (generous: the machine may be loaded). Returns the count seen."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if proc.poll() is not None:
+            raise AssertionError(
+                f"the run ended (exit {proc.returncode}) after {progress()} outputs, before the signal: "
+                "it must still be running to be interrupted"
+            )
+        n = progress()
+        if n >= enough:
+            break
+        if time.monotonic() > deadline:
+            raise AssertionError(f"only {n} of {enough} outputs after {timeout} s: no signal sent")
+        time.sleep(0.005)  # a polling interval
+    if group:
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
+    return n

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _batchjobs import clear_worker_cache, wait_for_group_exit, write_jobs
+from _batchjobs import clear_worker_cache, signal_after_progress, wait_for_group_exit, write_jobs
 from _meshes import bend, icosphere
 from deftransfer import batch as db
 from deftransfer.batch import cluster as dbc
@@ -276,18 +276,8 @@ def test_two_dask_workers_give_the_serial_bits_and_factor_once_each(tmp_path):
     assert {k for w in workers.values() for k in w} == {j.solver_key for j in db.read_jobs(jobs, tmp_path)}
 
 
-def _wait_then_signal(proc, out: Path, sig: int, at_least: int) -> None:
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        n = (
-            sum(len([f for f in fs if f.endswith(".obj")]) for _, _, fs in os.walk(out))
-            if out.is_dir()
-            else 0
-        )
-        if n >= at_least:
-            break
-        time.sleep(0.01)
-    os.killpg(proc.pid, sig)
+def _n_outputs(out: Path) -> int:
+    return sum(len([f for f in fs if f.endswith(".obj")]) for _, _, fs in os.walk(out)) if out.is_dir() else 0
 
 
 @pytest.mark.slow
@@ -306,8 +296,8 @@ def test_killed_batch_resumes_with_nothing_lost_or_redone(tmp_path, sig, code):
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
-        _wait_then_signal(proc, out, sig, at_least=20)
-        _, err = proc.communicate(timeout=120)
+        signal_after_progress(proc, lambda: _n_outputs(out), 20, sig, group=True)
+        _, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)

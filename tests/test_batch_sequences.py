@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _batchjobs import clear_worker_cache, wait_for_group_exit, write_jobs
+from _batchjobs import clear_worker_cache, signal_after_progress, wait_for_group_exit, write_jobs
 from deftransfer import batch as db
 from deftransfer import datasets
 from deftransfer.batch import jobs as dbj
@@ -324,7 +324,6 @@ def test_a_killed_batch_of_sequence_outputs_resumes_from_its_parts(tmp_path):
     import signal
     import subprocess
     import sys
-    import time
 
     from _meshes import bend, icosphere
 
@@ -347,13 +346,10 @@ def test_a_killed_batch_of_sequence_outputs_resumes_from_its_parts(tmp_path):
     cmd = [sys.executable, "-m", "deftransfer.cli", "batch", str(jobs_file), "-o", str(out), "--chunk", "3"]
     proc = subprocess.Popen([*cmd, "--workers", "2"], stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        deadline = time.monotonic() + 120
-        while (
-            time.monotonic() < deadline and proc.poll() is None and len(list(out.rglob("frames-*.npz"))) < 6
-        ):
-            time.sleep(0.01)
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=60)
+        signal_after_progress(
+            proc, lambda: len(list(out.rglob("frames-*.npz"))), 6, signal.SIGKILL, group=True
+        )
+        proc.wait(timeout=120)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)

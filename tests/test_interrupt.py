@@ -7,12 +7,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from _batchjobs import signal_after_progress
 from _meshes import bend, icosphere
 from deftransfer import io as dio
 from deftransfer.cli import main
@@ -118,13 +118,8 @@ def test_real_signal_to_a_running_batch(tmp_path, capsys, sig, code, word):
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and proc.poll() is None:
-            if out.is_dir() and len(os.listdir(out)) >= 3:
-                break
-            time.sleep(0.002)
-        proc.send_signal(sig)
-        _, err = proc.communicate(timeout=60)
+        signal_after_progress(proc, lambda: len(list(out.glob("p-*.obj"))), 3, sig)  # complete outputs
+        _, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
