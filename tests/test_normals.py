@@ -197,8 +197,6 @@ def test_gltf_normals_and_morph_target_normal_deltas(tmp_path, rng):
     V, F, shapes, R = _rotating_set(rng)
     p = tmp_path / "s.glb"
     write_gltf_blendshapes(p, V, F, shapes - V, ["bend", "turn", "bump"])
-    (report,) = gltf_reports(p)
-    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
     N0, F2, D, names, info = read_gltf_blendshapes(p)
     P, Nf, targets = _pygltflib_normals(p)
     assert np.array_equal(P, N0) and np.array_equal(Nf, info["normals"])
@@ -223,15 +221,25 @@ def test_gltf_without_normals_when_asked(tmp_path, rng):
         assert '"NORMAL"' not in (tmp_path / f"s.{ext}").read_bytes().decode("latin-1")
 
 
-def test_gltf_normals_of_an_awkward_mesh_are_unit_and_validate(tmp_path):
+def test_gltf_normals_of_an_awkward_mesh_are_unit(tmp_path):
     V, F = awkward_target(1)
     D = np.stack([bend(V, 0.3) - V])
     write_gltf_blendshapes(tmp_path / "a.gltf", V, F, D, ["bend"])
-    (report,) = gltf_reports(tmp_path / "a.gltf")
-    assert report["numErrors"] == 0, report["messages"]
     info = read_gltf_blendshapes(tmp_path / "a.gltf")[4]
     assert np.isfinite(info["normal_deltas"]).all()
     assert np.allclose(np.linalg.norm(info["normals"], axis=1), 1, atol=1e-6)
+
+
+def test_gltf_files_with_normals_pass_the_khronos_validator(tmp_path, rng):
+    """The files of the two tests above, made the same way, in one run of node (only this test needs
+    it): no errors, and no warnings on the set's."""
+    V, F, shapes, _ = _rotating_set(rng)
+    write_gltf_blendshapes(tmp_path / "s.glb", V, F, shapes - V, ["bend", "turn", "bump"])
+    Va, Fa = awkward_target(1)
+    write_gltf_blendshapes(tmp_path / "a.gltf", Va, Fa, np.stack([bend(Va, 0.3) - Va]), ["bend"])
+    s, a = gltf_reports(tmp_path / "s.glb", tmp_path / "a.gltf")
+    assert s["numErrors"] == 0 and s["numWarnings"] == 0, s["messages"]
+    assert a["numErrors"] == 0, a["messages"]
 
 
 def test_folder_sets_carry_normals_per_shape(tmp_path, rng):
