@@ -1,7 +1,7 @@
 """Automatic markers between characters that share a layout but not proportions: the horse onto itself
 with its head and legs rescaled, on the same and on a coarser triangulation.
 
-    python scripts/validate_proportions.py [DATA_DIR] [--out DIR] [--only NAME,NAME]
+    python scripts/validate_proportions.py [DATA_DIR] [--out DIR] [--only NAME,NAME] [--family body]
 
 The targets are built from the horse (the bundled one, or ``DATA_DIR/sumner-horse-poses/``)
 deterministically, by a smooth map of its rest pose: the legs (below the belly, 45 % of the height)
@@ -9,6 +9,10 @@ shortened or lengthened vertically by a factor, and the head grown or shrunk on 
 each blended in smoothly so that nothing folds
 (:func:`reshape`). ``coarse`` copies are the same targets decimated to 40 % of the triangles
 (:func:`deftransfer.preprocess.remesh`, quadric edge collapse).
+
+``--family body``: a procedural human instead (``scripts/_bodies.py``, no data read): the adult, its ten
+poses by skinning, onto a child (0.62 of the height, the head a fifth of it) and a baby (a third of the
+height, the head a quarter of it, short limbs), made by a smooth map of the adult.
 
 Ground truth. On the same triangulation, the paper's transfer of horse-01..10 through the exact
 identity correspondence (triangle i with triangle i): what the method gives with a perfect
@@ -33,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+import _bodies
 from _carry import carry, closest_barycentrics
 from _report import write_report
 from deftransfer import geometry as geo
@@ -106,14 +111,21 @@ def _horse(data: Path | None):
     return V, F, X
 
 
-def targets(V, F, X, names):
-    """Each target: (name, V_t, F_t, truth poses) on the same and on the coarse triangulation."""
+def _body():
+    """The procedural adult's rest mesh and its ten poses (``scripts/_bodies.py``)."""
+    V, F = _bodies.adult()
+    return V, F, _bodies.poses(V)
+
+
+def targets(V, F, X, names, make=None):
+    """Each target: (name, V_t, F_t, truth poses) on the same and on the coarse triangulation;
+    ``make(name)`` the target's rest vertices (default: the reshaped horse of ``CASES``)."""
     from deftransfer.preprocess import remesh
     from deftransfer.transfer import DeformationTransfer
 
     identity = np.c_[np.arange(len(F)), np.arange(len(F))]
     for name in names:
-        Vt = reshape(V, F, *CASES[name])
+        Vt = reshape(V, F, *CASES[name]) if make is None else make(name)
         G = DeformationTransfer(V, F, Vt, F, identity).transfer(X)
         yield name, Vt, F, G
         area = 0.5 * geo.double_areas(Vt, F).sum()
@@ -123,12 +135,12 @@ def targets(V, F, X, names):
         yield f"{name}, coarse", r.V, r.F, carry(G, F, face, bary)
 
 
-def run(V, F, X, names) -> list[dict]:
+def run(V, F, X, names, make=None) -> list[dict]:
     from deftransfer.landmarks import correspond_auto
     from deftransfer.transfer import DeformationTransfer
 
     rows = []
-    for name, Vt, Ft, G in targets(V, F, X, names):
+    for name, Vt, Ft, G in targets(V, F, X, names, make):
         t = time.perf_counter()
         row = {"target": name, "vertices": int(len(Vt)), "triangles": int(len(Ft))}
         rest = np.broadcast_to(Vt, G.shape)
@@ -180,11 +192,13 @@ def main(argv=None) -> int:
     ap.add_argument("data_dir", type=Path, nargs="?", help="default: the bundled horse")
     ap.add_argument("--out", type=Path, default=Path("out"))
     ap.add_argument("--only", help="comma-separated case names (default: all)")
+    ap.add_argument("--family", choices=("horse", "body"), default="horse", help="default: horse")
     args = ap.parse_args(argv)
-    names = tuple(CASES) if not args.only else tuple(n.strip() for n in args.only.split(","))
-    unknown = [n for n in names if n not in CASES]
+    cases = CASES if args.family == "horse" else _bodies.SHAPES
+    names = tuple(cases) if not args.only else tuple(n.strip() for n in args.only.split(","))
+    unknown = [n for n in names if n not in cases]
     if unknown:
-        print(f"error: --only: unknown case {unknown[0]!r} (known: {', '.join(CASES)})", file=sys.stderr)
+        print(f"error: --only: unknown case {unknown[0]!r} (known: {', '.join(cases)})", file=sys.stderr)
         return 2
     head = [
         "# Automatic markers between unlike proportions (scripts/validate_proportions.py)",
@@ -196,13 +210,23 @@ def main(argv=None) -> int:
         "| moving | do-nothing moving |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
+    make = None
     try:
-        V, F, X = _horse(args.data_dir)
+        V, F, X = _horse(args.data_dir) if args.family == "horse" else _body()
     except DeftransferError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if args.family == "body":
+        head[2] = (
+            "The procedural adult's ten poses onto its reshaped copies"
+            + head[2][head[2].index(", no marker") :]
+        )
+
+        def make(name):
+            return _bodies.reshape(V, _bodies.SHAPES[name])
+
     print("\n".join(head), flush=True)
-    rows = run(V, F, X, names)
+    rows = run(V, F, X, names, make)
     acc = [r for r in rows if r["accepted"]]
     summary = []
     for label, sel in (
@@ -217,7 +241,8 @@ def main(argv=None) -> int:
     summary.append(f"{len(rows) - len(acc)} of {len(rows)} targets refused")
     print("\n".join([""] + summary))
     text = "\n".join(head + [_row(r) for r in rows] + [""] + summary) + "\n"
-    write_report(args.out, "validate_proportions", text, {"cases": CASES, "coarse": COARSE, "rows": rows})
+    stem = "validate_proportions" + ("" if args.family == "horse" else "_body")
+    write_report(args.out, stem, text, {"cases": cases, "coarse": COARSE, "rows": rows})
     return 0
 
 

@@ -14,13 +14,19 @@ import pytest
 from _meshes import icosphere, random_rotation
 from deftransfer import datasets
 from deftransfer import geometry as geo
+from deftransfer.alignment import edge_graph
 from deftransfer.errors import InputError
 from deftransfer.landmarks import (
     FeaturePoints,
-    _edge_graph,
+    _branch_fractions,
+    _branch_points,
     _geodesic_discrepancy,
+    _knot_map,
     _path_point,
+    _proportional_proposal,
     _tip_distances,
+    _tree_discrepancy,
+    _whole_proposal,
     align_meshes,
     correspond_auto,
     feature_points,
@@ -202,7 +208,7 @@ def test_match_features_follows_a_permutation(rng):
 def test_path_point_walks_the_shortest_path():
     """On a straight strip of unit edges the point at fraction f of the path 0 → 10 is vertex 10 f."""
     V, F = _strip()
-    _, pred = _tip_distances(_edge_graph(V, F), np.array([0]))
+    _, pred = _tip_distances(edge_graph(V, F), np.array([0]))
     assert [_path_point(V, pred[0], 0, 10, f) for f in (0.0, 0.3, 0.5, 1.0)] == [0, 3, 5, 10]
 
 
@@ -231,6 +237,105 @@ def _strip():
     V = np.r_[np.c_[x, np.zeros(11), np.zeros(11)], np.c_[x, np.ones(11), np.zeros(11)]]
     F = np.array([[i, i + 1, 11 + i] for i in range(10)] + [[i + 1, 12 + i, 11 + i] for i in range(10)])
     return V, F
+
+
+def _tee(left: float = 1.0):
+    """A flat T of unit squares: a bar x ∈ [0, 20], y ∈ [0, 1], and a stem x ∈ [8, 9] up to y = 6; the
+    bar left of the stem (x < 8) scaled along x by ``left``. Returns V, F and the vertex of each
+    integer (x, y) of the unscaled T (the same on every scaled copy)."""
+    ids, V, F = {}, [], []
+
+    def vid(x, y):
+        if (x, y) not in ids:
+            ids[(x, y)] = len(V)
+            V.append((left * min(x, 8) + max(x - 8, 0), y, 0.0))
+        return ids[(x, y)]
+
+    for x, y in [(i, 0) for i in range(20)] + [(8, j) for j in range(1, 6)]:
+        a, b, c, d = vid(x, y), vid(x + 1, y), vid(x + 1, y + 1), vid(x, y + 1)
+        F += [(a, b, c), (a, c, d)]
+    return np.array(V), np.array(F), ids
+
+
+def test_branch_points_follow_a_part_scaled_on_its_own():
+    """The bar's left arm halved (8 → 4 long): the stem branches off the path from end to end at
+    8/20 of it on the source and 4/16 on the target, and path points placed piece by piece between
+    the branch points land on the same places of the T (within one edge), while equal fractions of
+    the whole path do not (up to 3 edges off)."""
+    Vs, F, ids = _tee()
+    Vt, _, _ = _tee(0.5)
+    tips = np.array([ids[(0, 0)], ids[(20, 0)], ids[(8, 6)]])
+    Ds, ps = _tip_distances(edge_graph(Vs, F), tips)
+    Dt, pt = _tip_distances(edge_graph(Vt, F), tips)
+    x, y = _knot_map(_branch_points(Ds[:, tips], 0, 1), _branch_points(Dt[:, tips], 0, 1))
+    # within one edge of the path (the stem is one edge wide, the edge graph's diagonals cut corners)
+    np.testing.assert_allclose(x, [0.0, 0.4, 1.0], atol=1 / 20)
+    np.testing.assert_allclose(y, [0.0, 0.25, 1.0], atol=1 / 16)
+    fs, ft = _branch_fractions(x, y, (0.25, 0.5, 0.75))
+    assert len(fs) == 7
+    here = [Vs[_path_point(Vs, ps[0], tips[0], tips[1], f), 0] for f in fs]
+    there = [Vs[_path_point(Vt, pt[0], tips[0], tips[1], f), 0] for f in ft]
+    naive = [Vs[_path_point(Vt, pt[0], tips[0], tips[1], f), 0] for f in fs]
+    assert np.abs(np.subtract(here, there)).max() <= 1.0
+    assert np.abs(np.subtract(here, naive)).max() >= 2.0
+
+
+def _tree_metric(attach, limbs):
+    """Distances between the tips of limbs of lengths ``limbs`` hung on a straight trunk at ``attach``."""
+    return limbs[:, None] + limbs[None, :] + np.abs(attach[:, None] - attach[None, :]) - 2 * np.diag(limbs)
+
+
+def test_tree_discrepancy_absorbs_limbs_scaled_on_their_own():
+    """Tips on a tree (limbs on a trunk): the trunk scaled by 0.4 and each limb by its own factor
+    (0.3-2) leaves the tree discrepancy at zero, where comparing the distances ÷ their mean (the
+    rigid proposal's check) sees 20 % and more. Two tips hung at opposite ends of the trunk swapped
+    (limbs unscaled) are still seen, though more weakly than by the common scale."""
+    rng = np.random.default_rng(5)
+    attach, limbs = np.array([0.0, 0.1, 0.5, 0.9, 1.0, 0.45, 0.2]), rng.uniform(0.3, 0.6, 7)
+    gs = _tree_metric(attach, limbs)
+    gt = _tree_metric(0.4 * attach, rng.uniform(0.3, 2.0, 7) * limbs)
+    np.testing.assert_allclose(_tree_discrepancy(gs, gt), 0.0, atol=1e-9)
+    off = ~np.eye(7, dtype=bool)
+    a, b = gs / gs[off].mean(), gt / gt[off].mean()
+    common = np.nanmedian(np.where(off, np.abs(a - b) / (0.5 * (a + b) + 1e-12), np.nan), axis=1)
+    assert common.max() > 0.2
+    swap = np.arange(7)
+    swap[[0, 3]] = [3, 0]
+    gt = _tree_metric(0.4 * attach, limbs)[np.ix_(swap, swap)]
+    tree = _tree_discrepancy(gs, gt)[[0, 3]]
+    a, b = gs / gs[off].mean(), gt / gt[off].mean()
+    common = np.nanmedian(np.where(off, np.abs(a - b) / (0.5 * (a + b) + 1e-12), np.nan), axis=1)[[0, 3]]
+    assert tree.min() > 0.03 and np.all(tree < common)
+
+
+def _short_legged(V: np.ndarray, k: float) -> np.ndarray:
+    """The horse with everything below its belly (45 % of the height) squashed vertically by k: a
+    smooth-enough map, so that vertex i of the copy is vertex i of the horse."""
+    W = np.array(V)
+    y_b = V[:, 1].min() + 0.45 * np.ptp(V[:, 1])
+    low = W[:, 1] < y_b
+    W[low, 1] = y_b - k * (y_b - W[low, 1])
+    return W
+
+
+@pytest.mark.slow
+def test_proportional_proposal_pairs_the_same_places_on_short_legs():
+    """The horse onto itself with legs half and a third as long (vertex i ↔ vertex i): the
+    proportion-aware proposal is reliable, its pairs join places on average within 1 % of the extent
+    of their true partners, and no further than the rigid proposal's (measured: 0.0030 and 0.0043
+    against 0.0044 and 0.0067, with about twice as many pairs)."""
+    h = datasets.load_horse()
+    V, F = np.array(h.V), np.array(h.F)
+    for k in (0.5, 0.35):
+        Vt = _short_legged(V, k)
+        diag = geo.bounding_box_diagonal(Vt)
+        al = align_meshes(V, F, Vt, F)
+        err = []
+        for propose in (_proportional_proposal, _whole_proposal):
+            p = propose(V, F, Vt, F, al, (0.25, 0.5, 0.75), 0.3, 2)
+            assert p.reliable, p.reason
+            err.append(np.mean(np.linalg.norm(Vt[p.markers[:, 1]] - Vt[p.markers[:, 0]], axis=1)) / diag)
+        assert err[0] < 0.01 and err[0] <= err[1]
 
 
 def test_too_few_extremities_is_unreliable_and_cannot_be_forced():

@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.ndimage import distance_transform_edt, map_coordinates
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.linalg import spsolve
 from scipy.spatial import cKDTree
 
 from . import geometry as geo
@@ -71,12 +72,15 @@ class Alignment:
     residuals : (c,) float64
         The residuals of the distinct candidates refined (at most 4, rotations more than 30° apart),
         best first; ``residuals[0] == residual``.
+    candidates : tuple of Similarity
+        Those candidates, in the same order (``candidates[0] == similarity``).
     """
 
     similarity: Similarity
     residual: float
     ambiguity: float
     residuals: np.ndarray
+    candidates: tuple = ()
 
 
 def vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -240,7 +244,9 @@ def align_meshes(
         raise InputError("no candidate alignment keeps the given up/forward axes within 45°")
     sims, res = [sims[i] for i in ok], res[ok] / extent(V_tgt, F_tgt)
     amb = float(res[0] / res[1]) if len(res) > 1 and res[1] > 0 else 0.0
-    return Alignment(similarity=sims[0], residual=float(res[0]), ambiguity=amb, residuals=res)
+    return Alignment(
+        similarity=sims[0], residual=float(res[0]), ambiguity=amb, residuals=res, candidates=tuple(sims)
+    )
 
 
 def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -251,6 +257,226 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     )
     norm = np.linalg.norm(out, axis=1, keepdims=True)
     return np.divide(out, norm, out=np.zeros_like(out), where=norm > 0)
+
+
+# ----------------------------------------------------------------------------------------------------
+# A smooth non-rigid map of one whole shape onto another (embedded deformation)
+# ----------------------------------------------------------------------------------------------------
+
+#: Nodes of the deformation graph, the nodes each point hangs on, and the samples of each surface
+#: in the fit.
+_NODES, _NODE_NEIGHBOURS, _DEFORM_SAMPLES = 64, 4, 1500
+#: Stiffness of the deformation at each closest-point iteration: from a nearly affine map down to a
+#: soft one.
+_STIFFNESS = tuple(float(x) for x in np.geomspace(10.0, 0.001, 11))
+#: Weight of the affines' smoothness ‖A_j − A_l‖² beside the nodes' agreement.
+_AFFINE_SMOOTHNESS = 0.1
+
+
+@dataclass(frozen=True)
+class Deformation:
+    """A smooth non-rigid map of the source onto the target, found without markers.
+
+    Attributes
+    ----------
+    V : (n_s, 3) float64
+        The source's vertices mapped into the target's coordinates.
+    similarity : Similarity
+        The similarity the map started from.
+    residual : float
+        Symmetric RMS closest-point distance of the mapped samples ÷ the target's extent.
+    """
+
+    V: np.ndarray
+    similarity: Similarity
+    residual: float
+
+
+def edge_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
+    """Symmetric sparse (n, n) matrix of edge lengths (the mesh's edge graph)."""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    E = geo.unique_pairs(E[E[:, 0] != E[:, 1]], V.shape[0])
+    w = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
+    n = V.shape[0]
+    G = sp.coo_matrix((np.r_[w, w], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n))
+    return G.tocsr()
+
+
+def geodesic_samples(G: sp.csr_matrix, start: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Geodesic farthest-point sampling on the edge graph: k vertices and their (k, n) distances."""
+    idx = [start]
+    D = [dijkstra(G, indices=start)]
+    d = D[0].copy()
+    for _ in range(1, k):
+        nxt = int(np.argmax(np.where(np.isfinite(d), d, -1.0)))
+        idx.append(nxt)
+        D.append(dijkstra(G, indices=nxt))
+        np.minimum(d, D[-1], out=d)
+    return np.asarray(idx, np.int64), np.asarray(D)
+
+
+def central_vertex(V: np.ndarray, F: np.ndarray) -> int:
+    """The vertex nearest the surface's area centroid."""
+    w = vertex_areas(V, F)
+    return int(np.argmin(np.linalg.norm(V - w @ V / w.sum(), axis=1)))
+
+
+def _node_weights(D: np.ndarray, nn: int) -> tuple[np.ndarray, np.ndarray]:
+    """The nn nearest nodes (n, nn) of every vertex and their weights ``(1 − d/d_{nn+1})²``,
+    normalised (n, nn), from the (k, n) node distances ``D`` (inf: unreachable)."""
+    nn = min(nn, len(D) - 1)
+    D = np.where(np.isfinite(D), D, np.nanmax(np.where(np.isfinite(D), D, np.nan)) * 10.0)
+    order = np.argsort(D, axis=0, kind="stable")[: nn + 1]
+    d = np.take_along_axis(D, order, axis=0)
+    w = np.clip(1.0 - d[:nn] / np.maximum(d[nn], 1e-300), 0.0, None) ** 2
+    w[0] += 1e-12  # a vertex at equal distance from all its nodes hangs on the nearest
+    return order[:nn].T, (w / w.sum(axis=0)).T
+
+
+def _embedding(
+    X: np.ndarray, g: np.ndarray, idx: np.ndarray, w: np.ndarray
+) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The linear map ``u ↦ x`` of the embedded deformation at points X (p, 3): (3p, 12k) and the
+    offset (3p,), with ``x_i = Σ_c w_ic (A_j (X_i − g_j) + g_j + t_j)``, j = idx[i, c] and the
+    unknowns of node j at ``u[12j:12j+12] = (A_j row by row, t_j)``."""
+    p, nn = idx.shape
+    rows, cols, vals = [], [], []
+    for c in range(nn):
+        j, dx = idx[:, c], X - g[idx[:, c]]
+        for a in range(3):
+            r = 3 * np.arange(p) + a
+            for b in range(3):
+                rows.append(r), cols.append(12 * j + 3 * a + b), vals.append(w[:, c] * dx[:, b])
+            rows.append(r), cols.append(12 * j + 9 + a), vals.append(w[:, c])
+    M = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * p, 12 * len(g))
+    )
+    off = np.einsum("pc,pcd->pd", w, g[idx])
+    return M, off.ravel()
+
+
+def _regulariser(g: np.ndarray, edges: np.ndarray) -> tuple[sp.csr_matrix, np.ndarray, sp.csr_matrix]:
+    """Rows of the nodes' agreement ``A_j (g_l − g_j) + g_j + t_j − (g_l + t_l)`` (3e, 12k) with their
+    right-hand side (3e,), and of the affines' smoothness ``A_j − A_l`` (9e, 12k)."""
+    e, k = len(edges), len(g)
+    j, l = edges[:, 0], edges[:, 1]
+    dx = g[l] - g[j]
+    rows, cols, vals = [], [], []
+    for a in range(3):
+        r = 3 * np.arange(e) + a
+        for b in range(3):
+            rows.append(r), cols.append(12 * j + 3 * a + b), vals.append(dx[:, b])
+        rows += [r, r]
+        cols += [12 * j + 9 + a, 12 * l + 9 + a]
+        vals += [np.ones(e), -np.ones(e)]
+    S = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * e, 12 * k)
+    )
+    r = np.repeat(9 * np.arange(e), 9) + np.tile(np.arange(9), e)
+    q = np.tile(np.arange(9), e)
+    A = sp.csr_matrix(
+        (
+            np.r_[np.ones(9 * e), -np.ones(9 * e)],
+            (np.r_[r, r], np.r_[12 * np.repeat(j, 9) + q, 12 * np.repeat(l, 9) + q]),
+        ),
+        shape=(9 * e, 12 * k),
+    )
+    return S, dx.ravel(), A
+
+
+class EmbeddedDeformation:
+    """The deformation graph of a source mesh, reused for fits onto a target from several starts.
+
+    Parameters
+    ----------
+    V, F : (n, 3) float64, (m, 3) int64
+        The source mesh.
+    nodes : int
+        Nodes of the graph: geodesic farthest-point samples (:func:`geodesic_samples`).
+    samples : int
+        Source points in the fit (Euclidean farthest-point samples).
+
+    Notes
+    -----
+    Each vertex v hangs on its 4 geodesically nearest nodes j with weights ``w_j ∝ (1 − d_j/d_5)²``
+    (d_5 the distance to the fifth) and is mapped to ``Σ_j w_j (A_j (v − g_j) + g_j + t_j)``, an
+    affine map ``(A_j, t_j)`` per node at its position ``g_j`` (Sumner, Schmid and Pauly 2007); two
+    nodes are neighbours when a vertex hangs on both.
+    """
+
+    def __init__(self, V: np.ndarray, F: np.ndarray, *, nodes: int = _NODES, samples: int = _DEFORM_SAMPLES):
+        V, F = as_mesh(V, F, "source")
+        self.V = V
+        self.nodes, D = geodesic_samples(edge_graph(V, F), central_vertex(V, F), min(nodes, len(V)))
+        self.idx, self.w = _node_weights(D, _NODE_NEIGHBOURS)
+        self.samples = _farthest_points(V, samples)
+        nn = self.idx.shape[1]
+        pairs = np.concatenate(
+            [np.sort(self.idx[:, [a, b]], axis=1) for a, b in itertools.combinations(range(nn), 2)]
+        )
+        self.edges = np.unique(pairs[pairs[:, 0] != pairs[:, 1]], axis=0)
+
+    def fit(self, V_tgt, F_tgt, sim: Similarity, pairs=None, stiffness=_STIFFNESS) -> Deformation:
+        """The embedded deformation of the source onto the target, from the similarity ``sim``.
+
+        Notes
+        -----
+        At each stiffness λ, with the closest target sample ``c_i`` of every mapped source sample and
+        the closest mapped source sample ``x_{i(q)}`` of every target sample q (Besl & McKay's closest
+        points, both ways), the node affines minimise
+
+            (1/p) Σ_i |x_i − c_i|² + (1/q) Σ_q |x_{i(q)} − q|²
+            + λ (1/e) Σ_{j~l} (|A_j (g_l − g_j) + g_j + t_j − g_l − t_l|² + 0.1 ℓ² ‖A_j − A_l‖²_F)
+            + (1/l) Σ_{(u,v) ∈ pairs} |x_u − y_v|²,
+
+        a linear least-squares problem (ℓ the median distance between neighbouring nodes, which
+        also divides every length). λ falls from 10 (the map is nearly one affine) to 0.001.
+        ``pairs`` (l, 2), optional, are (source vertex, target vertex) pairs the map should join.
+        """
+        Vt, Ft = as_mesh(V_tgt, F_tgt, "target")
+        Q = Vt[_farthest_points(Vt, len(self.samples))]
+        g, X = sim.apply(self.V[self.nodes]), sim.apply(self.V[self.samples])
+        M, off = _embedding(X, g, self.idx[self.samples], self.w[self.samples])
+        S, rhs, A = _regulariser(g, self.edges)
+        ell = float(np.median(np.linalg.norm(g[self.edges[:, 0]] - g[self.edges[:, 1]], axis=1)))
+        u = np.tile(np.r_[np.eye(3).ravel(), np.zeros(3)], len(g))
+        tree_Q, p, q, e = cKDTree(Q), len(X), len(Q), max(len(self.edges), 1)
+        R = sp.vstack([S, _AFFINE_SMOOTHNESS**0.5 * ell * A]).tocsr()
+        R_rhs = np.r_[rhs, np.zeros(A.shape[0])]
+        P, P_rhs = sp.csr_matrix((0, M.shape[1])), np.zeros(0)
+        if pairs is not None and len(pairs):
+            pu, pv = np.asarray(pairs, np.int64).T
+            P, off_p = _embedding(sim.apply(self.V[pu]), g, self.idx[pu], self.w[pu])
+            P, P_rhs = P / np.sqrt(len(pu)), (Vt[pv].ravel() - off_p) / np.sqrt(len(pu))
+        for lam in stiffness:
+            Y = (M @ u + off).reshape(-1, 3)
+            _, j = tree_Q.query(Y)
+            _, i = cKDTree(Y).query(Q)
+            Mi = M[(3 * i[:, None] + np.arange(3)).ravel()]
+            L = sp.vstack([M / np.sqrt(p), Mi / np.sqrt(q), R * np.sqrt(lam / e), P]).tocsr()
+            b = np.r_[
+                (Q[j].ravel() - off) / np.sqrt(p), (Q.ravel() - off.reshape(-1, 3)[i].ravel()) / np.sqrt(q)
+            ]
+            b = np.r_[b, R_rhs * np.sqrt(lam / e), P_rhs]
+            H = (L.T @ L + 1e-9 * ell**2 * sp.identity(L.shape[1])).tocsc()
+            u = spsolve(H, L.T @ b)
+        Y = (M @ u + off).reshape(-1, 3)
+        d1, _ = tree_Q.query(Y)
+        d2, _ = cKDTree(Y).query(Q)
+        res = float(np.sqrt(0.5 * (np.mean(d1**2) + np.mean(d2**2)))) / extent(Vt, Ft)
+        return Deformation(V=self.apply(u, sim), similarity=sim, residual=res)
+
+    def apply(self, u: np.ndarray, sim: Similarity) -> np.ndarray:
+        """Every source vertex mapped by the node unknowns u (12k,) after the similarity."""
+        g = sim.apply(self.V[self.nodes])
+        M, off = _embedding(sim.apply(self.V), g, self.idx, self.w)
+        return (M @ u + off).reshape(-1, 3)
+
+
+def deform_onto(V_src, F_src, V_tgt, F_tgt, sim: Similarity) -> Deformation:
+    """A smooth non-rigid map of the source onto the target from a similarity (one call of
+    :class:`EmbeddedDeformation`); see its ``fit``."""
+    return EmbeddedDeformation(V_src, F_src).fit(V_tgt, F_tgt, sim)
 
 
 # ----------------------------------------------------------------------------------------------------

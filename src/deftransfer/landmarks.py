@@ -12,7 +12,13 @@ Two whole shapes, in three steps, each a function of its own:
    between neighbouring matched extremities (checked the same way against the extremities around
    them, and by their normals), and gives each pair a confidence in [0, 1] and the proposal a verdict.
 
-When that fails and one mesh has a rim, it may be a part of the other (a face mask on a full head):
+When that proposal is unreliable (a body whose front and back fit alike, a head much larger than the
+source's), a second one is tried: the alignment refined by a non-rigid map
+(:class:`~deftransfer.alignment.EmbeddedDeformation`), extremities matched under it and checked by
+geodesic distances that allow each limb its own length, path points placed part by part between the
+places where the other extremities branch off.
+
+When that fails too and one mesh has a rim, it may be a part of the other (a face mask on a full head):
 :func:`~deftransfer.alignment.align_partial` places it, :func:`surface_landmarks` finds where it is
 distinctive (bumps and pits of its surface at a scale, :func:`surface_heights`), and those places
 and the ends of its holes are paired with the whole; the proposal names the part.
@@ -54,11 +60,16 @@ from . import geometry as geo
 from ._checks import InputError, as_mesh
 from .alignment import (
     Alignment,
+    Deformation,
+    EmbeddedDeformation,
     PartialAlignment,
     align_meshes,
     align_partial,
+    central_vertex,
     could_be_part,
+    edge_graph,
     extent,
+    geodesic_samples,
     inverse,
     vertex_areas,
     vertex_normals,
@@ -119,6 +130,14 @@ MIN_LANDMARK_SHARE = 0.5
 MIN_PAIR_CONFIDENCE = 0.3
 #: Largest distance (÷ the target's extent) of two matched extremities under the alignment.
 _TIP_MAX_DIST = 0.15
+#: Branch points of a path closer than this share of its length are one.
+_KNOT_MERGE = 0.05
+#: Proposed pairs keep this far apart (÷ each mesh's bounding-box diagonal).
+_MARKER_SPACING = 0.02
+#: Pairs at least this confident guide the refit of the deformation that scores them all.
+_REFIT_CONFIDENCE = 0.5
+#: Radius (÷ √area) of the ball about an extremity whose centroid gives the protrusion's axis.
+_TIP_AXIS_RADIUS = 0.1
 #: Scales of the confidence factors: aligned distance (÷ extent), geodesic discrepancy, AGD disagreement.
 _SIGMA_DIST, _SIGMA_GEO, _SIGMA_AGD = 0.1, 0.25, 0.25
 #: ... and of the normals' disagreement ``1 − cos`` (0.5: normals 60° apart).
@@ -247,29 +266,6 @@ class AutoCorrespondence:
         return self.result.pairs
 
 
-def _edge_graph(V: np.ndarray, F: np.ndarray) -> sp.csr_matrix:
-    """Symmetric sparse (n, n) matrix of edge lengths (the mesh's edge graph)."""
-    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    E = geo.unique_pairs(E[E[:, 0] != E[:, 1]], V.shape[0])
-    w = np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1)
-    n = V.shape[0]
-    G = sp.coo_matrix((np.r_[w, w], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n))
-    return G.tocsr()
-
-
-def _geodesic_samples(G: sp.csr_matrix, start: int, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Geodesic farthest-point sampling on the edge graph: k vertices and their (k, n) distances."""
-    idx = [start]
-    D = [dijkstra(G, indices=start)]
-    d = D[0].copy()
-    for _ in range(1, k):
-        nxt = int(np.argmax(np.where(np.isfinite(d), d, -1.0)))
-        idx.append(nxt)
-        D.append(dijkstra(G, indices=nxt))
-        np.minimum(d, D[-1], out=d)
-    return np.asarray(idx, np.int64), np.asarray(D)
-
-
 def feature_points(V, F, *, samples: int = 24, radius: float = 0.1, min_agd: float = 0.3) -> FeaturePoints:
     """Extremities of a mesh: the local maxima of its average geodesic distance.
 
@@ -295,11 +291,9 @@ def feature_points(V, F, *, samples: int = 24, radius: float = 0.1, min_agd: flo
     ÷ √area, so the result does not depend on position, orientation, scale or face order.
     """
     V, F = as_mesh(V, F, "mesh")
-    G = _edge_graph(V, F)
+    G = edge_graph(V, F)
     unit = float(np.sqrt(0.5 * geo.double_areas(V, F).sum()))
-    w = vertex_areas(V, F)
-    start = int(np.argmin(np.linalg.norm(V - w @ V / w.sum(), axis=1)))
-    _, D = _geodesic_samples(G, start, samples)
+    _, D = geodesic_samples(G, central_vertex(V, F), samples)
     finite = np.all(np.isfinite(D), axis=0)
     agd = np.where(finite, D.mean(axis=0), -np.inf) / unit
     lo, hi = agd[finite].min(), agd[finite].max()
@@ -417,6 +411,51 @@ def match_features(fs: FeaturePoints, ft: FeaturePoints, X: np.ndarray, Y: np.nd
     return i.astype(np.int64), j.astype(np.int64), _confidence(D[i, j], geo_disc, agd_disc)
 
 
+def _tree_discrepancy(gs: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Per matched tip, the median relative disagreement of its geodesic distances to the others once
+    every tip's own limb may have changed length.
+
+    ``gs``, ``gt`` (K, K): distances between the matched tips on the source and on the target. On a
+    tree whose trunk keeps its shape up to a scale c and whose limbs each grow or shrink on their own,
+    ``g_t(i, k) = c g_s(i, k) + β_i + β_k`` exactly (β_i the change of tip i's limb); c and β are
+    fitted by least squares over the K(K − 1)/2 pairs, and the discrepancy of tip i is the median over
+    k of ``|r_ik| / g_t(i, k)``, r the residual. A tip matched to the wrong extremity is far from
+    the others in the wrong way, which no β_i absorbs. With fewer than 4 tips (no more pairs than
+    unknowns) the distances ÷ their mean are compared as in :func:`match_features`.
+    """
+    K = len(gs)
+    off = ~np.eye(K, dtype=bool)
+    if K < 2:
+        return np.zeros(K)
+    if K < 4:
+        a, b = gs / gs[off].mean(), gt / gt[off].mean()
+        rel = np.where(off, np.abs(a - b) / np.maximum(0.5 * (a + b), 1e-12), np.nan)
+        return np.nanmedian(rel, axis=1)
+    r, k = np.triu_indices(K, 1)
+    A = np.zeros((len(r), K + 1))
+    A[:, 0] = gs[r, k]
+    A[np.arange(len(r)), 1 + r] = 1.0
+    A[np.arange(len(r)), 1 + k] = 1.0
+    x, *_ = np.linalg.lstsq(A, gt[r, k], rcond=None)
+    R = np.full((K, K), np.nan)
+    R[r, k] = R[k, r] = np.abs(gt[r, k] - A @ x) / np.maximum(gt[r, k], 1e-12)
+    return np.nanmedian(R, axis=1)
+
+
+def _match_tips(fs: FeaturePoints, ft: FeaturePoints, X: np.ndarray, Y: np.ndarray, diag: float):
+    """Extremities matched as in :func:`match_features` (mutual nearest, ``X`` the source's mapped into
+    the target's coordinates), scored ``exp(−(d/σ_d)² − (δ/σ_g)²)`` with δ the :func:`_tree_discrepancy`:
+    no average-geodesic-distance term, which moves with the length of the tip's own limb."""
+    if len(X) == 0 or len(Y) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    D = np.linalg.norm(X[:, None, :] - Y[None, :, :], axis=2) / diag
+    i2j, j2i = D.argmin(axis=1), D.argmin(axis=0)
+    i = np.flatnonzero((j2i[i2j] == np.arange(len(X))) & (D.min(axis=1) <= _TIP_MAX_DIST))
+    j = i2j[i]
+    delta = _tree_discrepancy(fs.geodesic[np.ix_(i, i)], ft.geodesic[np.ix_(j, j)])
+    return i.astype(np.int64), j.astype(np.int64), _confidence(D[i, j], delta)
+
+
 def _nearest_tips(D: np.ndarray, k: int | None) -> np.ndarray:
     """(K, K) bool: whether tip b is among the k geodesically nearest other tips of a, or a of b
     (``D`` the distances between the tips); every pair when k is None."""
@@ -442,8 +481,8 @@ def _path_markers(
     and their nearest; all tips when ``neighbours`` is None) and the geometric mean of its two tips'
     confidences.
     """
-    Ds, ps = _tip_distances(_edge_graph(V_src, F_src), tips[:, 0])
-    Dt, pt = _tip_distances(_edge_graph(V_tgt, F_tgt), tips[:, 1])
+    Ds, ps = _tip_distances(edge_graph(V_src, F_src), tips[:, 0])
+    Dt, pt = _tip_distances(edge_graph(V_tgt, F_tgt), tips[:, 1])
     K = len(tips)
     off = ~np.eye(K, dtype=bool)
     Ds = Ds / Ds[:, tips[:, 0]][off].mean()
@@ -490,6 +529,167 @@ def _path_confidence(V_src, V_tgt, Ds, Dt, N_s, N_t, tips, around, pair, diag) -
     g = _geodesic_discrepancy(ds, dt, np.array([u]), np.array([v]))[0]
     n_disc = 1.0 - float((N_s[u] @ sim.R.T) @ N_t[v])
     return float(_confidence(dist, g, normal_disc=n_disc))
+
+
+def _path(V: np.ndarray, pred: np.ndarray, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
+    """The shortest edge path from a (the root of ``pred``) to b: its vertices and their arc lengths."""
+    p = [b]
+    while p[-1] != a and p[-1] >= 0:
+        p.append(int(pred[p[-1]]))
+    p = np.asarray(p[::-1])
+    return p, np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(V[p], axis=0), axis=1))]
+
+
+def _branch_points(D: np.ndarray, a: int, b: int) -> np.ndarray:
+    """Where each other tip c branches off the path from tip a to tip b: fractions of its length (one
+    per c ≠ a, b, in order).
+
+    ``D`` (K, K) are the geodesic distances between the tips. On a tree the path to c leaves the path
+    a → b at distance ``(d_ab + d_ac − d_bc) / 2`` from a (the Gromov product): three distances
+    between tips, so the place does not hang on where a thick body's surface happens to pass nearest c.
+    """
+    others = [c for c in range(len(D)) if c not in (a, b)]
+    d_ab = max(float(D[a, b]), 1e-300)
+    return np.array([0.5 * (d_ab + D[a, c] - D[b, c]) / d_ab for c in others])
+
+
+def _knot_map(xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Matching knots (x, y), both rising from 0 to 1, from the branch points of one path on the source
+    (``xs``) and on the target (``ys``), one per other tip: knots closer than 0.05 on the source
+    are merged, and the target's are made non-decreasing in the source's order."""
+    x, y = np.clip(np.asarray(xs, float), 0, 1), np.clip(np.asarray(ys, float), 0, 1)
+    order = np.argsort(x, kind="stable")
+    x, y = x[order], np.maximum.accumulate(y[order]) if len(y) else y
+    keep_x, keep_y = [0.0], [0.0]
+    for group in np.split(np.arange(len(x)), np.flatnonzero(np.diff(x) > _KNOT_MERGE) + 1):
+        if len(group) and _KNOT_MERGE < x[group].mean() < 1 - _KNOT_MERGE:
+            keep_x.append(float(x[group].mean()))
+            keep_y.append(float(np.clip(y[group].mean(), keep_y[-1], 1.0)))
+    return np.r_[keep_x, 1.0], np.r_[keep_y, 1.0]
+
+
+def _branch_fractions(x: np.ndarray, y: np.ndarray, fractions) -> tuple[np.ndarray, np.ndarray]:
+    """Matching fractions of a path on the source and the target: the inner knots (the branch points)
+    and ``fractions`` of every piece between two knots, the target's by the piecewise-linear map
+    through the knots (the arm, the shoulders, the torso and the leg each keep their own share)."""
+    f = [x[1:-1]] + [x[k] + np.asarray(fractions) * (x[k + 1] - x[k]) for k in range(len(x) - 1)]
+    f = np.unique(np.concatenate(f))
+    return f, np.interp(f, x, y)
+
+
+def _spread(M: np.ndarray, conf: np.ndarray, V_src, V_tgt, spacing: float):
+    """Keep, by decreasing confidence, pairs whose source and target vertices both lie at least
+    ``spacing`` (÷ each mesh's extent) from those kept."""
+    order = np.argsort(-conf, kind="stable")
+    es, et = geo.bounding_box_diagonal(V_src), geo.bounding_box_diagonal(V_tgt)
+    keep: list[int] = []
+    for i in order:
+        if keep:
+            ds = np.linalg.norm(V_src[M[keep, 0]] - V_src[M[i, 0]], axis=1).min() / es
+            dt = np.linalg.norm(V_tgt[M[keep, 1]] - V_tgt[M[i, 1]], axis=1).min() / et
+            if min(ds, dt) < spacing:
+                continue
+        keep.append(int(i))
+    keep = np.asarray(keep, np.int64)
+    return M[keep].reshape(-1, 2), conf[keep]
+
+
+def _branch_markers(V_src, F_src, V_tgt, F_tgt, tips, tip_conf, dm: Deformation, fractions, neighbours=None):
+    """Marker candidates along the shortest paths between matched extremities that are among each
+    other's ``neighbours`` geodesically nearest on both meshes (every two if None), placed by the
+    branch points of the paths (:func:`_knot_map`, :func:`_branch_fractions`), with confidences
+    ``√(c_a c_b) exp(−(d/σ_d)² − (δ_n/σ_n)²)``: c_a, c_b the two tips', d the distance of the target
+    vertex from the deformed source vertex (÷ extent) and δ_n = 1 − cos of their normals' angle."""
+    Ds, ps = _tip_distances(edge_graph(V_src, F_src), tips[:, 0])
+    Dt, pt = _tip_distances(edge_graph(V_tgt, F_tgt), tips[:, 1])
+    D_s, D_t = Ds[:, tips[:, 0]], Dt[:, tips[:, 1]]
+    rows, base = [tips], [tip_conf]
+    near = _nearest_tips(D_s, neighbours) & _nearest_tips(D_t, neighbours)
+    for a, b in itertools.combinations(range(len(tips)), 2):
+        if not near[a, b]:
+            continue
+        x, y = _knot_map(
+            _branch_points(D_s, a, b),
+            _branch_points(D_t, a, b),
+        )
+        for fs_, ft_ in zip(*_branch_fractions(x, y, fractions)):
+            u = _path_point(V_src, ps[a], tips[a, 0], tips[b, 0], fs_)
+            v = _path_point(V_tgt, pt[a], tips[a, 1], tips[b, 1], ft_)
+            rows.append(np.array([[u, v]]))
+            base.append(np.array([np.sqrt(tip_conf[a] * tip_conf[b])]))
+    M, c0 = np.concatenate(rows).astype(np.int64), np.concatenate(base)
+    N_s = vertex_normals(V_src, F_src)[M[:, 0]] @ dm.similarity.R.T
+    n_disc = 1.0 - np.sum(N_s * vertex_normals(V_tgt, F_tgt)[M[:, 1]], axis=1)
+    conf = c0 * np.exp(-((n_disc / _SIGMA_NORMAL) ** 2))
+    conf[: len(tips)] = tip_conf
+    return M, conf
+
+
+def _tip_balls(V, F, tips: np.ndarray, radius: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each tip's geodesic ball: its vertices within ``radius`` (edge graph) and their areas."""
+    D = dijkstra(edge_graph(V, F), indices=tips, limit=radius)
+    w = vertex_areas(V, F)
+    return [(np.flatnonzero(np.isfinite(d)), w[np.isfinite(d)]) for d in np.atleast_2d(D)]
+
+
+def _tip_axes(X: np.ndarray, tips: np.ndarray, balls) -> np.ndarray:
+    """Unit axes (K, 3) of the protrusions: from each tip to the area centroid of its ball, with the
+    vertices at X (a mesh's own positions, or the source's mapped by a deformation)."""
+    A = np.array([w @ X[b] / w.sum() - X[t] for t, (b, w) in zip(tips, balls)]).reshape(-1, 3)
+    n = np.linalg.norm(A, axis=1, keepdims=True)
+    return np.divide(A, n, out=np.zeros_like(A), where=n > 0)
+
+
+def _mutual_nearest(X: np.ndarray, Y: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j) of points X and Y that are each other's nearest, at most ``limit`` apart."""
+    if len(X) == 0 or len(Y) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    D = np.linalg.norm(X[:, None, :] - Y[None, :, :], axis=2)
+    i2j, j2i = D.argmin(axis=1), D.argmin(axis=0)
+    i = np.flatnonzero((j2i[i2j] == np.arange(len(X))) & (D.min(axis=1) <= limit))
+    return i.astype(np.int64), i2j[i].astype(np.int64)
+
+
+def _orient(
+    V_src, F_src, V_tgt, F_tgt, fs, ft, al: Alignment
+) -> tuple[EmbeddedDeformation, Deformation, Alignment]:
+    """The candidate alignment whose non-rigid refinement fits best, with its deformation.
+
+    Every candidate of ``al`` whose residual is within a factor 2 of the best is refined by
+    :class:`~deftransfer.alignment.EmbeddedDeformation` and scored by ``r / a``: r the deformation's
+    residual, a the agreement of the extremities' protrusions, ``Σ max(0, cos θ_i)² / max(K_s, K_t)``
+    over the extremities matched under the deformation (mutual nearest, :data:`_TIP_MAX_DIST` apart),
+    θ_i the angle between the axes of the two protrusions (:func:`_tip_axes`, balls of radius
+    :data:`_TIP_AXIS_RADIUS` √area; 1 without extremities). A shape nearly symmetric under a turn (a
+    body, front and back) fits both ways about as well; its feet, pointing forward, do not. The
+    alignment's ``ambiguity`` becomes the best score ÷ the second's, unless the best is another
+    candidate than the rigid fit's best: the refinement is not trusted to overturn the rigid fit, and
+    the larger of the two ambiguities is kept (the horse onto a camel in another pose, its turned
+    candidate fitting best non-rigidly, stays ambiguous).
+    """
+    ed = EmbeddedDeformation(V_src, F_src)
+    diag = extent(V_tgt, F_tgt)
+    r_s = _TIP_AXIS_RADIUS * np.sqrt(0.5 * geo.double_areas(V_src, F_src).sum())
+    r_t = _TIP_AXIS_RADIUS * np.sqrt(0.5 * geo.double_areas(V_tgt, F_tgt).sum())
+    balls_s = _tip_balls(V_src, F_src, fs.vertices, r_s)
+    axes_t = _tip_axes(V_tgt, ft.vertices, _tip_balls(V_tgt, F_tgt, ft.vertices, r_t))
+    scored = []
+    for k, sim in enumerate(al.candidates or (al.similarity,)):
+        if k and al.residuals[0] < 0.5 * al.residuals[k]:
+            break
+        dm = ed.fit(V_tgt, F_tgt, sim)
+        i, j = _mutual_nearest(dm.V[fs.vertices], V_tgt[ft.vertices], _TIP_MAX_DIST * diag)
+        cos = np.sum(_tip_axes(dm.V, fs.vertices, balls_s)[i] * axes_t[j], axis=1)
+        n = max(len(fs.vertices), len(ft.vertices))
+        agree = float(np.sum(np.clip(cos, 0, None) ** 2) / n) if n else 1.0
+        scored.append((dm.residual / max(agree, 1e-3), k, dm))
+    scored.sort(key=lambda x: x[0])
+    best, k, dm = scored[0]
+    amb = best / scored[1][0] if len(scored) > 1 else al.ambiguity
+    if k != 0:  # the refinement overturns the rigid fit's choice: it is not trusted over it
+        amb = max(amb, al.ambiguity)
+    res = float(al.residuals[k]) if len(al.residuals) else al.residual
+    return ed, dm, replace(al, similarity=dm.similarity, residual=res, ambiguity=float(amb))
 
 
 def _verdict(al: Alignment, n_tips: int, conf: np.ndarray) -> str:
@@ -560,7 +760,9 @@ def propose_markers(
     given fractions of the shortest path on each mesh make further candidates (a knee between hoof
     and hoof, the chest between the front legs), scored against the extremities around the path by
     their distance under the similarity fitted to those and by the agreement of their geodesic
-    distances to them. If that proposal is unreliable and either mesh
+    distances to them. If that proposal is unreliable, the proportion-aware one
+    (:func:`_proportional_proposal`: extremities matched under a non-rigid map, path points placed
+    between branch points) takes its place when it is reliable. If neither is and either mesh
     :func:`~deftransfer.alignment.could_be_part`, :func:`~deftransfer.alignment.align_partial`
     places one on the other; when a part fits (residual at most :data:`MAX_PART_RESIDUAL` of its size,
     unambiguous, covering less than :data:`MAX_PART_COVERAGE` of the whole), its
@@ -573,6 +775,11 @@ def propose_markers(
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     al = align_meshes(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
     prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours)
+    if not prop.reliable:
+        alt = _proportional_proposal(
+            V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours
+        )
+        prop = alt if alt.reliable else prop
     if not prop.reliable and (could_be_part(V_src, F_src) or could_be_part(V_tgt, F_tgt)):
         pa = align_partial(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
         why = _why_not_part(pa)
@@ -599,6 +806,49 @@ def _whole_proposal(
         M, conf = _path_markers(V_src, F_src, V_tgt, F_tgt, tips, agd_c, fractions, diag, neighbours)
         keep = conf >= min_pair_confidence
         M, conf = _dedupe(M[keep], conf[keep])
+    else:
+        M, conf = tips, tip_conf
+    reason = _verdict(al, len(tips), conf)
+    return MarkerProposal(
+        markers=M,
+        confidence=conf,
+        alignment=al,
+        reliable=not reason,
+        reason=reason,
+        source_features=fs,
+        target_features=ft,
+    )
+
+
+def _proportional_proposal(
+    V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours
+) -> MarkerProposal:
+    """Extremities and path points matched under a non-rigid map of the source onto the target, for
+    shapes that share a layout but not proportions (an adult onto a child: a larger head, shorter limbs).
+
+    :func:`_orient` refines the candidate alignments of ``al`` by an embedded deformation and keeps the
+    one that fits best (and, when the rigid fit's best, with the refinement's ambiguity); the
+    extremities are matched under that deformation (:func:`_match_tips`: no check that a limb's
+    length changes), path points are placed piece by piece between the branch points of each path
+    (:func:`_branch_markers`), the deformation is refitted through the confident pairs and every pair's
+    confidence multiplied by ``exp(−(d/σ_d)²)``, d its distance under the refitted map (÷ the target's
+    extent); pairs closer than :data:`_MARKER_SPACING` to a more confident one are dropped (:func:`_spread`).
+    """
+    fs, ft = feature_points(V_src, F_src), feature_points(V_tgt, F_tgt)
+    diag = extent(V_tgt, F_tgt)
+    ed, dm, al = _orient(V_src, F_src, V_tgt, F_tgt, fs, ft, al)
+    i, j, c = _match_tips(fs, ft, dm.V[fs.vertices], V_tgt[ft.vertices], diag)
+    ok = c >= min_pair_confidence
+    i, j, tip_conf = i[ok], j[ok], c[ok]
+    tips = np.c_[fs.vertices[i], ft.vertices[j]].astype(np.int64)
+    if len(tips) >= 3:
+        M, conf = _branch_markers(V_src, F_src, V_tgt, F_tgt, tips, tip_conf, dm, fractions, neighbours)
+        # The deformation refitted through the confident pairs scores every pair by its distance.
+        dm = ed.fit(V_tgt, F_tgt, dm.similarity, pairs=M[conf >= _REFIT_CONFIDENCE])
+        d = np.linalg.norm(dm.V[M[:, 0]] - V_tgt[M[:, 1]], axis=1) / diag
+        conf = conf * np.exp(-((d / _SIGMA_DIST) ** 2))
+        keep = conf >= min_pair_confidence
+        M, conf = _spread(M[keep], conf[keep], V_src, V_tgt, _MARKER_SPACING)
     else:
         M, conf = tips, tip_conf
     reason = _verdict(al, len(tips), conf)
