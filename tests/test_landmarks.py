@@ -22,8 +22,10 @@ from deftransfer.landmarks import (
     _branch_points,
     _geodesic_discrepancy,
     _knot_map,
+    _nearest_tips,
     _path_point,
     _proportional_proposal,
+    _spanning_tips,
     _tip_distances,
     _tree_discrepancy,
     _whole_proposal,
@@ -308,6 +310,20 @@ def test_tree_discrepancy_absorbs_limbs_scaled_on_their_own():
     assert tree.min() > 0.03 and np.all(tree < common)
 
 
+def test_spanning_tips_link_clusters_that_nearest_neighbours_leave_apart():
+    """Two clusters of three tips on a line, 10 apart: each tip's 2 nearest lie in its own cluster,
+    the spanning tree has K − 1 = 5 edges, links the clusters once, through their closest tips, and
+    is the same with either mesh's distances scaled."""
+    x = np.array([0.0, 1.0, 2.0, 12.0, 13.0, 14.0])
+    D = np.abs(x[:, None] - x[None, :])
+    near = _nearest_tips(D, 2)
+    assert not near[:3, 3:].any()
+    T = _spanning_tips(D, 3.0 * D)
+    assert T.sum() == 2 * 5 and np.array_equal(T, T.T)
+    assert np.argwhere(T[:3, 3:]).tolist() == [[2, 0]]
+    assert np.array_equal(_spanning_tips(D, D), T)
+
+
 def _short_legged(V: np.ndarray, k: float) -> np.ndarray:
     """The horse with everything below its belly (45 % of the height) squashed vertically by k: a
     smooth-enough map, so that vertex i of the copy is vertex i of the horse."""
@@ -336,6 +352,30 @@ def test_proportional_proposal_pairs_the_same_places_on_short_legs():
             assert p.reliable, p.reason
             err.append(np.mean(np.linalg.norm(Vt[p.markers[:, 1]] - Vt[p.markers[:, 0]], axis=1)) / diag)
         assert err[0] < 0.01 and err[0] <= err[1]
+
+
+@pytest.mark.slow
+def test_the_kept_proposal_fits_closer_and_its_correspondence_is_reused():
+    """Horse onto the short-legged horse: both proposals are reliable; the kept one's correspondence
+    deforms the source at least as close onto the target as the other's (the note says which), and
+    correspond_auto's triangle pairs are those of the paper's correspondence from the kept markers."""
+    from deftransfer.correspondence import compute_correspondence
+    from deftransfer.landmarks import _fit_distance
+
+    h = datasets.load_horse()
+    V, F = np.array(h.V), np.array(h.F)
+    Vt = _short_legged(V, 0.5)
+    auto = correspond_auto(V, F, Vt, F)
+    p = auto.proposal
+    assert p.reliable and p.note.startswith("of two reliable proposals")
+    al = align_meshes(V, F, Vt, F)
+    others = [
+        f(V, F, Vt, F, al, (0.25, 0.5, 0.75), 0.3, 2) for f in (_whole_proposal, _proportional_proposal)
+    ]
+    d = [_fit_distance(V, F, Vt, F, q.markers)[0] for q in others]
+    assert _fit_distance(V, F, Vt, F, p.markers)[0] == pytest.approx(min(d))
+    ref = compute_correspondence(V, F, Vt, F, p.markers)
+    assert np.array_equal(auto.pairs, ref.pairs)
 
 
 def test_too_few_extremities_is_unreliable_and_cannot_be_forced():

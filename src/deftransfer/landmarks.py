@@ -12,8 +12,9 @@ Two whole shapes, in three steps, each a function of its own:
    between neighbouring matched extremities (checked the same way against the extremities around
    them, and by their normals), and gives each pair a confidence in [0, 1] and the proposal a verdict.
 
-When that proposal is unreliable (a body whose front and back fit alike, a head much larger than the
-source's), a second one is tried: the alignment refined by a non-rigid map
+A second proposal is made for shapes of unlike proportions (a body whose front and back fit alike
+rigidly, a head much larger than the source's, short legs), taken when the first is unreliable, or
+when both are reliable and its correspondence fits the target closer: the alignment refined by a non-rigid map
 (:class:`~deftransfer.alignment.EmbeddedDeformation`), extremities matched under it and checked by
 geodesic distances that allow each limb its own length, path points placed part by part between the
 places where the other extremities branch off.
@@ -53,7 +54,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import dijkstra, minimum_spanning_tree
 from scipy.spatial import cKDTree
 
 from . import geometry as geo
@@ -125,6 +126,9 @@ MAX_PART_COVERAGE = 0.9
 #: ... and if at least this share of the part's landmarks find a partner on the whole: a part that lies on
 #: the whole has most of its distinctive places there too.
 MIN_LANDMARK_SHARE = 0.5
+
+#: The meshes' and the markers' names in the correspondence's messages.
+_NAMES = ("source", "target", "proposed markers")
 
 #: Pairs below this confidence are not proposed.
 MIN_PAIR_CONFIDENCE = 0.3
@@ -208,6 +212,11 @@ class MarkerProposal:
     part : {None, "source", "target"}
         Which mesh was taken as a part of the other (then ``alignment`` is a
         :class:`~deftransfer.alignment.PartialAlignment`); None for two whole shapes.
+    note : str
+        When the rigid and the proportion-aware proposals were both reliable: which was kept and why.
+    correspondence : CorrespondenceResult or None
+        The correspondence (default parameters) that choice computed from these markers, if any:
+        :func:`correspond_auto` reuses it.
     """
 
     markers: np.ndarray
@@ -219,11 +228,14 @@ class MarkerProposal:
     target_features: FeaturePoints | SurfaceLandmarks
     time_s: float = 0.0
     part: str | None = None
+    note: str = ""
+    correspondence: CorrespondenceResult | None = None
 
     def describe(self) -> list[str]:
-        """Lines for a log: which mesh was taken as a part of the other and how much of it it covers."""
+        """Lines for a log: which of two reliable proposals was kept and why, which mesh was taken as a
+        part of the other and how much of it it covers."""
         if self.part is None:
-            return []
+            return [self.note] if self.note else []
         other = "target" if self.part == "source" else "source"
         return [
             f"the {self.part} was taken as a part of the {other}: it covers "
@@ -248,6 +260,7 @@ class MarkerProposal:
                 int(len(self.target_features.vertices)),
             ],
             "part": self.part,
+            "note": self.note,
             "part_covers": None if self.part is None else self.alignment.coverage_whole,
             "time_s": self.time_s,
         }
@@ -531,6 +544,19 @@ def _path_confidence(V_src, V_tgt, Ds, Dt, N_s, N_t, tips, around, pair, diag) -
     return float(_confidence(dist, g, normal_disc=n_disc))
 
 
+def _spanning_tips(D_s: np.ndarray, D_t: np.ndarray) -> np.ndarray:
+    """(K, K) bool: the edges of the minimum spanning tree of the tips, their distances on each mesh
+    ÷ that mesh's mean and averaged. Nearest neighbours alone can leave clusters of tips unlinked (a
+    horse's ears and nose apart from its hooves), and the neck between them without path points."""
+    K = len(D_s)
+    off = ~np.eye(K, dtype=bool)
+    if K < 2:
+        return np.zeros((K, K), dtype=bool)
+    W = 0.5 * (D_s / D_s[off].mean() + D_t / D_t[off].mean())
+    T = minimum_spanning_tree(np.where(off, np.maximum(W, 1e-12), 0.0)).toarray() > 0
+    return T | T.T
+
+
 def _path(V: np.ndarray, pred: np.ndarray, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
     """The shortest edge path from a (the root of ``pred``) to b: its vertices and their arc lengths."""
     p = [b]
@@ -604,7 +630,7 @@ def _branch_markers(V_src, F_src, V_tgt, F_tgt, tips, tip_conf, dm: Deformation,
     Dt, pt = _tip_distances(edge_graph(V_tgt, F_tgt), tips[:, 1])
     D_s, D_t = Ds[:, tips[:, 0]], Dt[:, tips[:, 1]]
     rows, base = [tips], [tip_conf]
-    near = _nearest_tips(D_s, neighbours) & _nearest_tips(D_t, neighbours)
+    near = (_nearest_tips(D_s, neighbours) & _nearest_tips(D_t, neighbours)) | _spanning_tips(D_s, D_t)
     for a, b in itertools.combinations(range(len(tips)), 2):
         if not near[a, b]:
             continue
@@ -760,9 +786,11 @@ def propose_markers(
     given fractions of the shortest path on each mesh make further candidates (a knee between hoof
     and hoof, the chest between the front legs), scored against the extremities around the path by
     their distance under the similarity fitted to those and by the agreement of their geodesic
-    distances to them. If that proposal is unreliable, the proportion-aware one
-    (:func:`_proportional_proposal`: extremities matched under a non-rigid map, path points placed
-    between branch points) takes its place when it is reliable. If neither is and either mesh
+    distances to them. The proportion-aware proposal (:func:`_proportional_proposal`: extremities
+    matched under a non-rigid map, path points placed between branch points) takes its place when it
+    is reliable and the rigid one is not; when both are, the one whose correspondence deforms the
+    source closer onto the target is kept (:func:`_closer_fit`; the correspondence it computed goes
+    with it, ``note`` says which). If neither is reliable and either mesh
     :func:`~deftransfer.alignment.could_be_part`, :func:`~deftransfer.alignment.align_partial`
     places one on the other; when a part fits (residual at most :data:`MAX_PART_RESIDUAL` of its size,
     unambiguous, covering less than :data:`MAX_PART_COVERAGE` of the whole), its
@@ -775,11 +803,11 @@ def propose_markers(
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     al = align_meshes(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
     prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours)
-    if not prop.reliable:
-        alt = _proportional_proposal(
-            V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours
-        )
-        prop = alt if alt.reliable else prop
+    alt = _proportional_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours)
+    if alt.reliable and not prop.reliable:
+        prop = alt
+    elif alt.reliable:
+        prop = _closer_fit(V_src, F_src, V_tgt, F_tgt, prop, alt)
     if not prop.reliable and (could_be_part(V_src, F_src) or could_be_part(V_tgt, F_tgt)):
         pa = align_partial(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
         why = _why_not_part(pa)
@@ -788,6 +816,32 @@ def propose_markers(
         else:
             prop = replace(prop, reason=f"{prop.reason}; {why}")
     return replace(prop, time_s=time.perf_counter() - t0)
+
+
+def _fit_distance(V_src, F_src, V_tgt, F_tgt, markers) -> tuple[float, CorrespondenceResult | None]:
+    """How close the paper's correspondence from ``markers`` (default parameters) deforms the source
+    onto the target: the symmetric RMS distance between the deformed source's vertices and the
+    target's, each to the other's nearest, ÷ the target's extent (inf if it finds no pairs)."""
+    try:
+        res = compute_correspondence(V_src, F_src, V_tgt, F_tgt, markers, names=_NAMES)
+    except InputError:
+        return float("inf"), None
+    d1, _ = cKDTree(V_tgt).query(res.V_src_deformed)
+    d2, _ = cKDTree(res.V_src_deformed).query(V_tgt)
+    return float(np.sqrt(0.5 * (np.mean(d1**2) + np.mean(d2**2)))) / extent(V_tgt, F_tgt), res
+
+
+def _closer_fit(V_src, F_src, V_tgt, F_tgt, prop: MarkerProposal, alt: MarkerProposal) -> MarkerProposal:
+    """Of two reliable proposals, the one whose correspondence fits the target closer
+    (:func:`_fit_distance`), with that correspondence and a line saying so."""
+    d_p, r_p = _fit_distance(V_src, F_src, V_tgt, F_tgt, prop.markers)
+    d_a, r_a = _fit_distance(V_src, F_src, V_tgt, F_tgt, alt.markers)
+    best, res, kind = (alt, r_a, "proportion-aware") if d_a < d_p else (prop, r_p, "rigid")
+    note = (
+        f"of two reliable proposals the {kind} one was kept: its correspondence fits the target closer "
+        f"({min(d_p, d_a):.4f} against {max(d_p, d_a):.4f} of its extent)"
+    )
+    return replace(best, correspondence=res, note=note)
 
 
 def _whole_proposal(
@@ -958,9 +1012,10 @@ def correspond_auto(
         raise InputError(f"automatic markers are unreliable: {prop.reason}")
     if len(prop.markers) < 3:
         raise InputError(f"automatic markers: only {len(prop.markers)} pairs, the correspondence needs 3")
-    res = compute_correspondence(
-        V_src, F_src, V_tgt, F_tgt, prop.markers, params, names=("source", "target", "proposed markers")
-    )
+    if params is None and prop.correspondence is not None:
+        res = prop.correspondence
+    else:
+        res = compute_correspondence(V_src, F_src, V_tgt, F_tgt, prop.markers, params, names=_NAMES)
     return AutoCorrespondence(proposal=prop, result=res)
 
 
