@@ -78,6 +78,12 @@ SHAPES = {
     "child": dict(head=1.45, torso=1.0, width=1.0, arms=0.9, legs=0.85, limbs=1.05, ends=0.95, height=0.62),
     "baby": dict(head=1.75, torso=1.05, width=1.25, arms=0.62, legs=0.5, limbs=1.4, ends=0.85, height=1 / 3),
     "stylised": dict(head=1.8, torso=1.0, width=1.0, arms=1.0, legs=1.0, limbs=1.0, ends=1.0, height=1.0),
+    # checks added after the development above, not tuned on: in between and beyond
+    "toddler": dict(
+        head=1.6, torso=1.05, width=1.15, arms=0.75, legs=0.65, limbs=1.25, ends=0.9, height=0.45
+    ),
+    "teen": dict(head=1.15, torso=1.0, width=0.95, arms=0.97, legs=1.0, limbs=0.95, ends=1.0, height=0.9),
+    "infant": dict(head=2.0, torso=1.1, width=1.35, arms=0.55, legs=0.42, limbs=1.5, ends=0.8, height=0.28),
 }
 
 _TAU = 0.02

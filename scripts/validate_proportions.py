@@ -11,8 +11,9 @@ each blended in smoothly so that nothing folds
 (:func:`deftransfer.preprocess.remesh`, quadric edge collapse).
 
 ``--family body``: a procedural human instead (``scripts/_bodies.py``, no data read): the adult, its ten
-poses by skinning, onto a child (0.62 of the height, the head a fifth of it) and a baby (a third of the
-height, the head a quarter of it, short limbs), made by a smooth map of the adult.
+poses by skinning, onto a child (0.62 of the height, the head a fifth of it), a baby (a third of the
+height, the head a quarter of it, short limbs) and a big-headed adult (the development cases), and a
+toddler, a teen and an infant (added afterwards as checks), each made by a smooth map of the adult.
 
 Ground truth. On the same triangulation, the paper's transfer of horse-01..10 through the exact
 identity correspondence (triangle i with triangle i): what the method gives with a perfect

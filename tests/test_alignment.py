@@ -8,6 +8,7 @@ import pytest
 
 from _meshes import icosphere, random_rotation
 from deftransfer.alignment import (
+    EmbeddedDeformation,
     _DistanceField,
     _holes,
     _rotation_angle_deg,
@@ -141,3 +142,30 @@ def test_the_rim_is_the_longest_boundary_and_holes_are_the_rest():
     assert len(pieces) == 3
     assert np.allclose(V[pieces[0], 2], V[pieces[0], 2].min(), atol=0.1)  # the rim runs along z ≈ 0.3
     assert set(_holes(V, Fk).tolist()) == set(np.r_[pieces[1], pieces[2]].tolist())
+
+
+def _identity() -> Similarity:
+    return Similarity(R=np.eye(3), s=1.0, t=np.zeros(3))
+
+
+def test_embedded_deformation_of_a_mesh_onto_itself_is_the_identity():
+    """From the identity, the closest points both ways are the points themselves at every stiffness:
+    the map stays the identity (up to the solve's damping, 1e-9 ℓ², which pulls the unknowns to 0)."""
+    V, F, _ = spiky(3)
+    d = EmbeddedDeformation(V, F).fit(V, F, _identity())
+    assert d.residual < 1e-6
+    np.testing.assert_allclose(d.V, V, atol=1e-6 * np.ptp(V))
+
+
+def test_embedded_deformation_follows_an_affine_stretch():
+    """The spiky sphere stretched by 1.1 along x and squashed by 0.95 along y (not a similarity): the
+    fit from the identity lands every vertex within 0.1 % of the extent of its image, where the
+    identity leaves some 3.8 % off. (Stretched by 1.3 and 0.8, some vertices end 0.11 off: closest
+    points find a local fit.)"""
+    V, F, _ = spiky(3)
+    Vt = V * [1.1, 0.95, 1.0]
+    d = EmbeddedDeformation(V, F).fit(Vt, F, _identity())
+    ext = np.linalg.norm(np.ptp(Vt, axis=0))
+    err = np.linalg.norm(d.V - Vt, axis=1) / ext
+    assert err.max() < 0.001
+    assert np.linalg.norm(V - Vt, axis=1).max() / ext > 0.03

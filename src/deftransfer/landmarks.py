@@ -557,15 +557,6 @@ def _spanning_tips(D_s: np.ndarray, D_t: np.ndarray) -> np.ndarray:
     return T | T.T
 
 
-def _path(V: np.ndarray, pred: np.ndarray, a: int, b: int) -> tuple[np.ndarray, np.ndarray]:
-    """The shortest edge path from a (the root of ``pred``) to b: its vertices and their arc lengths."""
-    p = [b]
-    while p[-1] != a and p[-1] >= 0:
-        p.append(int(pred[p[-1]]))
-    p = np.asarray(p[::-1])
-    return p, np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(V[p], axis=0), axis=1))]
-
-
 def _branch_points(D: np.ndarray, a: int, b: int) -> np.ndarray:
     """Where each other tip c branches off the path from tip a to tip b: fractions of its length (one
     per c ≠ a, b, in order).
