@@ -11,15 +11,12 @@ and the scatter, placement and output (``_finish``), each as wall clock and as C
 thread (summed over the chunks, which run on two threads), and the process's minor page faults per
 batch (first touch of fresh memory). Variants, each in its own processes:
 
-* ``cold``: the set-up's warm-up switched off (:func:`deftransfer._kernels.warm_up`: the allocator's
-  mmap threshold raised, the thread pool started; :func:`deftransfer._kernels.warm_chunk_threads`:
-  the chunk threads' arenas grown and faulted in; the ring table is still built beside the set-up);
 * ``plain``: the library as it is, nothing else before the first batch;
 * ``warm-solve``: as ``plain``, and one solve of zeros with a chunk's number of columns first (the
   back-substitution's workspace allocated and faulted in);
 * ``tables``: as ``plain``, and the tables that a batch builds on first use built first, on the
-  calling thread (the robust check's ring of neighbour faces, which the set-up has started in the
-  background, and ``AᵀW`` on the free rows: the gallop has poses with faces the check flags).
+  calling thread (the robust check's ring of neighbour faces and ``AᵀW`` on the free rows: the
+  gallop has poses with faces the check flags).
 
 Writes ``first_batch.json`` and ``first_batch.md`` (medians over ``--runs`` processes).
 """
@@ -60,15 +57,12 @@ def _wrap(obj, name, log, key=None):
 def worker(backend: str, variant: str) -> dict:
     """One process: set up, optionally warm up, transfer the gallop three times, return the timings."""
     t0 = time.perf_counter()
-    from deftransfer import _kernels, datasets, transfer
+    from deftransfer import datasets, transfer
     from deftransfer.transfer import DeformationTransfer
 
     h, c = datasets.load_horse(), datasets.load_camel()
     X = np.array(h.gallop)
     t_import = time.perf_counter() - t0
-    if variant == "cold":
-        _kernels._WARMED = True  # as if done already: warm_up returns at once
-        _kernels._CHUNKS_WARMED = 1 << 62  # and so does warm_chunk_threads
     dt = DeformationTransfer(h.V, h.F, c.V, c.F, datasets.triangle_pairs_horse_camel(), backend=backend)
     fac = dt._factor_for(np.zeros(0, np.int64)).fac
     if variant == "warm-solve":
@@ -156,7 +150,7 @@ def main(argv=None) -> int:
     if a.runs < 1:
         print(f"error: --runs should be at least 1, got {a.runs}")
         return 2
-    variants = ("cold", "plain", "warm-solve", "tables")
+    variants = ("plain", "warm-solve", "tables")
     configs = [(b, v) for b in a.backends.split(",") for v in variants]
     raw: dict = {}
     for _ in range(a.runs):  # interleaved: every configuration once per round

@@ -239,25 +239,3 @@ def test_coordinate_major_offsets_bit_identical_to_vertex_major(rng, monkeypatch
     assert F.shape[0] > 64 and np.array_equal(out, ref, equal_nan=True)
     assert np.isnan(ref).any() and (ref[1, :, 0] == 0.0).all()
 
-
-def test_chunk_threads_are_warmed_once_each_and_only_for_a_larger_block(monkeypatch):
-    """``warm_chunk_threads``: one block per thread of the chunk pool (two threads give their
-    idents, though one idle thread was there to take both), the block capped below the mmap
-    threshold, nothing submitted again for a block no larger than one done (a shut-down pool would
-    refuse it)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    pool = ThreadPoolExecutor(max_workers=2)
-    monkeypatch.setattr(kn, "_SPAN_POOL", pool)
-    monkeypatch.setattr(kn, "_CHUNKS_WARMED", 0)
-    pool.submit(int).result()  # one thread started and idle: it could take both blocks but for the barrier
-    done = kn.warm_chunk_threads(1 << 20)
-    assert len({f.result() for f in done}) == 2 and kn._CHUNKS_WARMED == 1 << 20
-    pool.shutdown(wait=True)
-    assert kn.warm_chunk_threads(1 << 19) == []  # smaller: nothing submitted (it would raise)
-    with pytest.raises(RuntimeError):
-        kn.warm_chunk_threads(1 << 21)
-    monkeypatch.setattr(kn, "_SPAN_POOL", ThreadPoolExecutor(max_workers=1))
-    kn.warm_chunk_threads(1 << 40)
-    kn._SPAN_POOL.shutdown(wait=True)
-    assert kn._CHUNKS_WARMED < kn._MMAP_MAX

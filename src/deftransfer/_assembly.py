@@ -23,9 +23,6 @@ from . import geometry as geo
 from ._checks import InputError
 from .linalg import CholeskyFactor, NotPositiveDefiniteError
 
-#: The set-up faults in the pages of an output array of this many poses (the CLI's batch).
-_WARM_OUTPUT_POSES = 64
-
 
 @dataclass(frozen=True)
 class TransferSystem:
@@ -163,26 +160,6 @@ class FreeRows:
 
 
 # -- setup, step by step ---------------------------------------------------------------------------
-def warm_first_batch(
-    V_src, F_src, V_tgt, F_tgt, formulation: str, max_unknowns: int, chunk_poses: int
-) -> None:
-    """Let the first batch of the process cost what later ones do (docs/performance-solver.md,
-    "What the first batch pays for"): the allocator's mmap threshold raised and the thread pool
-    started (:func:`_kernels.warm_up`), and, where the compiled kernels run whole chunks on threads
-    (systems of at most ``max_unknowns``), each chunk thread's arena grown by about a chunk's work
-    arrays (``chunk_poses`` poses of the stacked source
-    and of the right-hand side, a quarter more for the rest; with one usable CPU the chunks run on
-    the calling thread, and this is skipped) and the pages of an output array of
-    :data:`_WARM_OUTPUT_POSES` poses faulted in, in the background while the set-up goes on."""
-    kn.warm_up()
-    n = V_tgt.shape[0] + (F_tgt.shape[0] if formulation == "paper" else 0)  # about the unknowns
-    if n <= max_unknowns and _native.enabled():
-        if kn.span_pool()._max_workers > 1:  # else the chunks run on the calling thread
-            rows = V_src.shape[0] + F_src.shape[0] + n
-            kn.warm_chunk_threads(10 * 3 * chunk_poses * rows)  # 8 bytes a double, a quarter more
-        kn.warm_output(8 * 3 * _WARM_OUTPUT_POSES * V_tgt.shape[0])
-
-
 def usable_pairs(V_src, F_src, V_tgt, F_tgt, pairs):
     """The unique pairs whose triangles are both non-degenerate, sorted: ``(P, deg_s, deg_t,
     n_dropped)`` with the degenerate-face masks of both meshes."""

@@ -13,7 +13,6 @@ matrix the sparse products and the back-substitution work on is a free reshape, 
 from __future__ import annotations
 
 import os
-import threading
 
 import numpy as np
 
@@ -31,15 +30,8 @@ _CM_VALUES = 16384
 #: |c|² below this (or not finite) and the fourth vertex is recomputed on rescaled edges.
 _TINY = 2.0**-900
 
-#: The block that raises glibc's dynamic mmap threshold to nearly its maximum (32 MiB, chunk header
-#: included) when it is freed.
-_MMAP_MAX = 32 * 2**20 - 2**16
-
 _POOL = None
 _SPAN_POOL = None
-_WARMED = False
-_CHUNKS_WARMED = 0  # bytes each chunk thread has written and freed so far
-_OUTPUT_WARMED = 0  # bytes of the calling thread's arena faulted in so far
 
 
 def pool():
@@ -72,70 +64,6 @@ def span_pool():
             max_workers=max(1, min(8, usable_cpus())), thread_name_prefix="deftransfer-chunk"
         )
     return _SPAN_POOL
-
-
-def warm_up() -> None:
-    """Make the first batch of a process find the allocator and the threads as later batches do;
-    once per process.
-
-    glibc serves a large block by mmap until the first free of such a block raises its mmap
-    threshold (dynamically, up to 32 MiB): until then every work array of a batch is fresh memory,
-    which the kernel faults in and zeroes on first touch, and freed at once. One 32 MiB block
-    allocated and freed, never touched, raises the threshold now; the work arrays of the first batch
-    then come from the heap and are reused from chunk to chunk, as in later batches. The module's
-    thread pool is started too. With another allocator the block costs nothing either.
-    """
-    global _WARMED
-    if _WARMED:
-        return
-    _WARMED = True
-    np.empty(_MMAP_MAX // 8)  # mmapped, never touched, freed at once: the threshold rises
-    list(pool().map(int, range(pool()._max_workers)))
-
-
-def warm_chunk_threads(nbytes: int) -> list:
-    """In the background, each thread of :func:`span_pool` writes and frees a block of ``nbytes``
-    (at most just under the mmap threshold that :func:`warm_up` raises, which must have run): the
-    allocator arena of that thread grows and its pages are faulted in, so that the work arrays of
-    the first batch's chunks there reuse them, as those of later batches do. Returns at once (a
-    set-up goes on meanwhile on the calling thread) the futures of the blocks (each gives its
-    thread's ident), none if a block at least as large was done already."""
-    global _CHUNKS_WARMED
-    nbytes = min(int(nbytes), _MMAP_MAX - 2**20)
-    if nbytes <= _CHUNKS_WARMED:
-        return []
-    _CHUNKS_WARMED = nbytes
-    threads = span_pool()._max_workers
-    meet = threading.Barrier(threads, timeout=5.0)  # one block per thread, not two on one
-
-    def touch():
-        try:
-            meet.wait()
-        except threading.BrokenBarrierError:  # pragma: no cover - a thread of the pool is busy
-            pass
-        np.ones(nbytes // 8)
-        return threading.get_ident()
-
-    return [span_pool().submit(touch) for _ in range(threads)]
-
-
-def warm_output(nbytes: int) -> None:
-    """A block of ``nbytes`` (capped as in :func:`warm_chunk_threads`) allocated from the calling
-    thread's arena, where a batch's output array comes from, and written and freed on a thread of
-    :func:`span_pool` in the background (after the blocks of :func:`warm_chunk_threads`): its pages
-    are faulted in for the first batch's output. Returns at once; done again only for a larger
-    block."""
-    global _OUTPUT_WARMED
-    nbytes = min(int(nbytes), _MMAP_MAX - 2**20)
-    if nbytes <= _OUTPUT_WARMED:
-        return
-    _OUTPUT_WARMED = nbytes
-    block = [np.empty(nbytes // 8)]  # not touched here
-
-    def touch():
-        block.pop().fill(1.0)  # the last reference: freed there, back to this thread's arena
-
-    span_pool().submit(touch)
 
 
 def vertex_major(X: np.ndarray) -> np.ndarray:

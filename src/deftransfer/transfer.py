@@ -256,16 +256,6 @@ class DeformationTransfer:
         t0 = time.perf_counter()
         self.options, self.regions = _split_changes(options, regions, changes)
         given = self._set_meshes(V_src, F_src, V_tgt, F_tgt, pairs)
-        opts = self.options
-        asm.warm_first_batch(
-            self.V_src,
-            self.F_src,
-            self.V_tgt,
-            self.F_tgt,
-            opts.formulation,
-            _PIPELINE_MAX_UNKNOWNS,
-            _NATIVE_POSES,
-        )
         P, deg_s, deg_t, n_dropped = asm.usable_pairs(self.V_src, self.F_src, self.V_tgt, self.F_tgt, given)
         extra = self._set_up_regions(P, deg_t)
         Vinv_src = geo.inverse_frames(self.V_src, self.F_src, deg_s)  # for the assembly and the robust check
