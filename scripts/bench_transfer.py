@@ -147,12 +147,6 @@ def _write_robust(args, r: dict) -> int:
     return 0
 
 
-def _plain_chunks(spans, prepare, solve, finish):
-    for span in spans:
-        state, R = prepare(span)
-        finish(span, state, solve(R))
-
-
 def kernels(pairs_file: str, repeats: int) -> list[dict]:
     """Each kernel against its plain counterpart on the 48-frame gallop onto the camel."""
     from deftransfer import _kernels as kn
@@ -196,9 +190,6 @@ def kernels(pairs_file: str, repeats: int) -> list[dict]:
         out[...] = Xt.reshape(n_t, 3, T).transpose(2, 0, 1)
         return bool(np.isfinite(Xt).all())
 
-    spans = [(a, min(a + 16, T)) for a in range(0, T, 16)]
-    prep = lambda span: (None, dt.rhs(X[span[0] : span[1]]))  # noqa: E731
-    fin = lambda span, state, Yc: Yc.sum()  # noqa: E731
     cases = [
         (
             "fourth vertices + vertex-major [X; E]",
@@ -234,13 +225,6 @@ def kernels(pairs_file: str, repeats: int) -> list[dict]:
             pose_plain,
             "256-row blocks",
             lambda: kn.pose_major(Xt, out),
-        ),
-        (
-            "3 chunks of 16: right-hand side, solve",
-            "one after the other",
-            lambda: _plain_chunks(spans, prep, dt.solve, fin),
-            "solve overlapped with the next right-hand side",
-            lambda: kn.pipelined(spans, prep, dt.solve, fin),
         ),
     ]
     cases += _native_cases(dt, X, P)

@@ -120,25 +120,6 @@ def test_pose_major_runs_equals_scatter_shift_transpose(rng):
     assert not kn.pose_major_runs(Y[:0], np.zeros((0, 3), np.int64), shift, got)
 
 
-def test_pipelined_equals_the_plain_loop(rng):
-    M = sp.random(40, 40, density=0.2, random_state=1) + sp.eye(40)
-    spans = [(0, 3), (3, 5), (5, 9)]
-    X = rng.normal(size=(9, 40))
-
-    def prepare(span):
-        return span, X[span[0] : span[1]].T.copy()
-
-    def solve(R):
-        return M @ R
-
-    got, ref = {}, {}
-    kn.pipelined(spans, prepare, solve, lambda s, st, Y: got.__setitem__(s, Y))
-    for s in spans:
-        st, R = prepare(s)
-        ref[s] = solve(R)
-    assert all(np.array_equal(got[s], ref[s]) for s in spans)
-
-
 def _product_form(dt):
     """The normal matrix and right-hand-side operators as chains of sparse products of the energy's
     operators (geometry.gradient_operator / frame_operator): the reference for the lean assembly."""

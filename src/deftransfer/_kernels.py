@@ -242,22 +242,3 @@ def pose_major_runs(Y: np.ndarray, rn: np.ndarray, shift: np.ndarray, out: np.nd
             return False
         out[:, rest, :] = blk.reshape(rest.size, 3, T).transpose(2, 0, 1)
     return True
-
-
-def pipelined(spans, prepare, solve, finish) -> None:
-    """``for s in spans: finish(s, prepare(s), solve(prepare(s)))`` with each solve on a thread.
-
-    ``prepare(span)`` returns ``(state, R)``; ``solve(R)`` runs on the module's pool while the next
-    span is prepared and the previous one finished, and ``finish(span, state, Y)`` consumes its
-    result. The same calls with the same arguments as the plain loop, so the results are
-    bit-identical.
-    """
-    done = None  # (span, state, future) of the span being solved
-    for span in list(spans) + [None]:
-        nxt = prepare(span) if span is not None else None  # overlaps the solve in flight
-        if done is not None:
-            s, state, fut = done
-            finish(s, state, fut.result())
-        if nxt is not None:
-            state, R = nxt
-            done = (span, state, pool().submit(solve, R))

@@ -9,7 +9,7 @@ value, the per-region inputs one :class:`~deftransfer.options.Regions` value.
 The set-up's steps live in :mod:`deftransfer._assembly` (the energy's pairs, the normal matrix, the
 placement, the factor) and :mod:`deftransfer._terms` (weights, rest masks, rigid parts,
 stabilisation, constraints, robust source gradients); the loops that make a batch fast
-(vertex-major layout, threaded fourth vertices, overlapped chunks, run-length scatter, blocked
+(vertex-major layout, threaded fourth vertices, chunks on threads, run-length scatter, blocked
 transposition) in :mod:`deftransfer._kernels` and the compiled :mod:`deftransfer._native`.
 
 References
@@ -57,9 +57,9 @@ __all__ = [
 _FACTOR_CACHE_SIZE = 4
 #: Bytes of right-hand sides per chunk of poses in :meth:`DeformationTransfer.transfer`.
 _CHUNK_BYTES = 64 * 2**20
-#: Poses per chunk when a batch is split to overlap back-substitution and right-hand side.
+#: Poses per chunk, at most, of a batch of more poses than this that is solved chunk after chunk.
 _PIPELINE_POSES = 16
-#: Overlap chunks only on systems up to this many unknowns (maintainers/performance.md).
+#: Chunks on threads only on systems up to this many unknowns (maintainers/design.md).
 _PIPELINE_MAX_UNKNOWNS = 50_000
 #: One pass for the scatter, placement shift and transposition of a batch where that applies.
 _FUSED_FINISH = True
@@ -415,9 +415,8 @@ class DeformationTransfer:
         then the scatter to the target's vertices and the placement of each component. Chunks keep
         the right-hand sides within ~64 MB. On small systems, with the compiled kernels, the batch is
         cut into chunks of at most 16 poses, as many as a multiple of the usable CPUs, each chunk's
-        whole pipeline on one thread; without them, one chunk's back-substitution beside the next
-        one's right-hand side (:func:`_kernels.pipelined`). With a simplicial factor a pose's result
-        does not depend on its chunk, bit for bit.
+        whole pipeline on one thread; otherwise the chunks run one after the other. With a
+        simplicial factor a pose's result does not depend on its chunk, bit for bit.
         """
         t0 = time.perf_counter()
         X, single = as_poses(V_src_def, self.V_src.shape[0], "V_src_def")
@@ -527,9 +526,6 @@ def _run_chunks(T: int, n_t: int, n_unknowns: int, prepare, f, finish, parts: li
         else:
             for span in spans:
                 run(span)
-    elif len(spans) > 1 and small:
-        # Both cores are busy already (a chunk's solve beside the next one's right-hand side).
-        kn.pipelined(spans, prepare, solve1, finish)
     else:
         for span in spans:
             state, R = prepare(span)
