@@ -460,8 +460,6 @@ def placement(V_src, F_src, V_tgt, F_tgt, P, label, n_comp) -> Placement:
         vals = np.r_[vals, glob_vals]
         colsv = np.r_[colsv, F_src[sr].ravel()]
     Ms = _summed(rows, colsv, vals, (C, n_s))
-    if C == 1 and sr.size:  # one component with real pairs: its mean is the global one, entry for entry
-        return Placement(Ms, Mt, Ms, Ms @ V_src, Mt @ V_tgt, Ms @ V_src)
     Mg = _summed(np.zeros(3 * sr.size, np.int64), F_src[sr].ravel(), glob_vals, (1, n_s))
     return Placement(Ms, Mt, Mg, Ms @ V_src, Mt @ V_tgt, Mg @ V_src)
 
