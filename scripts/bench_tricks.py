@@ -58,23 +58,10 @@ TRICKS = {
         "native",
         "transfer",
         "_run_chunks",
-        [
-            ("if nat is not None and T > 1 and small:", "if False:"),
-            ("elif len(spans) > 1 and small:", "elif False:"),
-        ],
+        [("if nat is not None and T > 1 and small:", "if False:")],
     ),
-    "pipelined": Trick(
-        "steady", "numpy", "transfer", "_run_chunks", [("elif len(spans) > 1 and small:", "elif False:")]
-    ),
-    "pipelined_chunks": Trick(
-        "steady",
-        "numpy",
-        "transfer",
-        "_run_chunks",
-        [
-            ("elif len(spans) > 1 and small:", "elif False:"),
-            ("if T > _PIPELINE_POSES:", "if False:"),
-        ],
+    "chunk_poses": Trick(
+        "steady", "numpy", "transfer", "_run_chunks", [("if T > _PIPELINE_POSES:", "if False:")]
     ),
     "fused_finish": Trick(
         "steady", "numpy", "_assembly", "finish", [("if fused and not idx.size", "if False and not idx.size")]
@@ -90,29 +77,6 @@ TRICKS = {
                 "XE[n_s:] = kn.fourth_vertex_offsets_vm(XE[:n_s], F_src)",
             )
         ],
-    ),
-    "warm_first_batch": Trick(
-        "fresh", "native", "_assembly", "warm_first_batch", [("    kn.warm_up()\n", "    return\n")]
-    ),
-    "warm_up": Trick(
-        "fresh", "native", "_assembly", "warm_first_batch", [("    kn.warm_up()\n", "    pass\n")]
-    ),
-    "warm_chunk_threads": Trick(
-        "fresh",
-        "native",
-        "_assembly",
-        "warm_first_batch",
-        [("kn.warm_chunk_threads(10 * 3 * chunk_poses * rows)", "pass")],
-    ),
-    "warm_output": Trick(
-        "fresh",
-        "native",
-        "_assembly",
-        "warm_first_batch",
-        [("kn.warm_output(8 * 3 * _WARM_OUTPUT_POSES * V_tgt.shape[0])", "pass")],
-    ),
-    "placement_one_component": Trick(
-        "fresh", "native", "_assembly", "placement", [("if C == 1 and sr.size:", "if False:")]
     ),
     "correspondence_overlap": Trick(
         "correspondence",

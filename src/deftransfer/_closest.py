@@ -262,16 +262,14 @@ def target_aabb(V: np.ndarray, F: np.ndarray):
     return tree
 
 
-#: Unknowns from which the setup factors on a second thread (:class:`CorrespondenceSolver`) when the
-#: target's tree is libigl's (which holds the GIL while it is built).
+#: Unknowns from which the setup factors on a second thread (:class:`CorrespondenceSolver`).
 _OVERLAP_MIN_UNKNOWNS = 100_000
 
 
 def overlaps(unknowns: int) -> bool:
-    """Whether the setup runs the first factorization on a second thread: always where the compiled
-    tree is built (it releases the GIL; 0.31 against 0.36 s of setup on horse → camel), else from
-    ``_OVERLAP_MIN_UNKNOWNS`` (docs/performance.md)."""
-    return unknowns >= _OVERLAP_MIN_UNKNOWNS or _native.kernels() is not None
+    """Whether the setup runs the first factorization on a second thread: from
+    ``_OVERLAP_MIN_UNKNOWNS`` unknowns (maintainers/design.md, ``correspondence._overlaps``)."""
+    return unknowns >= _OVERLAP_MIN_UNKNOWNS
 
 
 #: Consecutive queries dealt to one thread slice together (:func:`_dealt_order`).

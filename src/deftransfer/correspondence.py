@@ -357,9 +357,9 @@ class CorrespondenceSolver:
             self._b0 = b0[self._free] - self._Kfc @ self._marker_pos
             self._K0 = K0[self._free][:, self._free].tocsc()
         self._K0.sort_indices()
-        # The first factorization and solve (w_C = 0) run on a second thread while this one builds
-        # the target's query structures (CHOLMOD, called through ctypes, does not hold the GIL):
-        # where the compiled tree is built, or on a large system (overlaps).
+        # On a large system (overlaps) the first factorization and solve (w_C = 0) run on a second
+        # thread while this one builds the target's query structures (CHOLMOD, called through
+        # ctypes, does not hold the GIL).
         backend = default_backend(_FACTOR_PREFERENCE)
         overlap = overlaps(self._K0.shape[0])
         with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(1) as ex:
@@ -429,14 +429,8 @@ class CorrespondenceSolver:
         """Run the schedule; return the deformed source vertices (n_s, 3) and the iteration stats.
 
         The energies of the stats are computed only when ``progress`` is given (NaN otherwise).
-
-        BLAS is held to one thread meanwhile: its uses here are small (the acceleration's least
-        squares, and CHOLMOD's dense kernels on supernodes a few columns wide, which gain nothing
-        from a second thread: docs/performance-solver.md), and OpenBLAS's idle threads spin on the
-        cores that libigl's closest-point queries need (docs/performance.md).
         """
-        with threadpool_limits(limits=1, user_api="blas"):
-            return self._solve(progress)
+        return self._solve(progress)
 
     def _closest(self, V: np.ndarray):
         """Closest valid target points of the deformed source vertices V (n_s, 3).
