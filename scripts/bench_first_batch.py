@@ -66,7 +66,7 @@ def worker(backend: str, variant: str) -> dict:
     dt = DeformationTransfer(h.V, h.F, c.V, c.F, datasets.triangle_pairs_horse_camel(), backend=backend)
     fac = dt._factor_for(np.zeros(0, np.int64)).fac
     if variant == "warm-solve":
-        fac.solve(np.zeros((fac.n, 3 * transfer._PIPELINE_POSES)))
+        fac.solve(np.zeros((fac.n, 3 * transfer._NATIVE_POSES)))
     if variant == "tables":
         f = dt._factor_for(np.zeros(0, np.int64))
         dt._robust.nb()

@@ -48,7 +48,6 @@ TRICKS = {
     "threaded_chunks": Trick(
         "native", "transfer", "_run_chunks", [("if nat is not None and T > 1 and small:", "if False:")]
     ),
-    "chunk_poses": Trick("numpy", "transfer", "_run_chunks", [("if T > _PIPELINE_POSES:", "if False:")]),
     "fused_finish": Trick(
         "numpy", "_assembly", "finish", [("if fused and not idx.size", "if False and not idx.size")]
     ),

@@ -219,4 +219,3 @@ def test_coordinate_major_offsets_bit_identical_to_vertex_major(rng, monkeypatch
     kn.fourth_vertex_offsets_cm(X, F, out)
     assert F.shape[0] > 64 and np.array_equal(out, ref, equal_nan=True)
     assert np.isnan(ref).any() and (ref[1, :, 0] == 0.0).all()
-

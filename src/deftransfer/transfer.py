@@ -57,8 +57,6 @@ __all__ = [
 _FACTOR_CACHE_SIZE = 4
 #: Bytes of right-hand sides per chunk of poses in :meth:`DeformationTransfer.transfer`.
 _CHUNK_BYTES = 64 * 2**20
-#: Poses per chunk, at most, of a batch of more poses than this that is solved chunk after chunk.
-_PIPELINE_POSES = 16
 #: Chunks on threads only on systems up to this many unknowns (maintainers/design.md).
 _PIPELINE_MAX_UNKNOWNS = 50_000
 #: One pass for the scatter, placement shift and transposition of a batch where that applies.
@@ -498,8 +496,6 @@ def _make_report(
 def _run_chunks(T: int, n_t: int, n_unknowns: int, prepare, f, finish, parts: list) -> None:
     """Cut the batch into chunks and run each one's right-hand side, solve and finish."""
     chunk = _chunk_poses(n_t, n_unknowns)
-    if T > _PIPELINE_POSES:
-        chunk = min(chunk, _PIPELINE_POSES)
     spans = [(s, min(s + chunk, T)) for s in range(0, T, chunk)]
     workers = kn.span_pool()._max_workers
     small = n_unknowns <= _PIPELINE_MAX_UNKNOWNS
