@@ -365,16 +365,14 @@ def test_an_existing_cluster_runs_the_same_jobs_and_stays_up(tmp_path):
 def test_bench_subdivided_pairs_point_at_the_children_of_each_target_face():
     import importlib.util
 
-    scripts = Path(__file__).resolve().parents[1] / "scripts"
-    sys.path.insert(0, str(scripts))
-    try:
-        spec = importlib.util.spec_from_file_location("bench_batch", scripts / "bench_batch.py")
-        bb = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(bb)
-    finally:
-        sys.path.remove(str(scripts))
+    from deftransfer.devtools import subdivide
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "benchmarks" / "bench_batch.py"
+    spec = importlib.util.spec_from_file_location("bench_batch", script)
+    bb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bb)
     V, F = icosphere(1)
-    V2, F2, _ = bb.subdivide(V, F, 1)
+    V2, F2, _ = subdivide(V, F, 1)
     pairs = np.c_[np.arange(len(F)), np.arange(len(F))[::-1]]
     sub = bb._subdivided_pairs(pairs, len(F))
     assert sub.shape == (4 * len(pairs), 2) and np.array_equal(np.sort(sub[:, 1]), np.arange(len(F2)))

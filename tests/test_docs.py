@@ -6,7 +6,7 @@ in one namespace (a later block may use an earlier block's names), with a fresh 
 the working directory (files an example writes land there). Every ``deftransfer ...`` line of a
 ```sh block is parsed by the command line's own parser. Every relative link of those pages, of
 ``maintainers/*.md`` and of ``assets/README.md`` names a file that exists (and, with ``#anchor``, a
-heading of it). docs/ holds at most 150 KB of Markdown.
+heading of it), and so does every ``scripts/...py`` they name. docs/ holds at most 150 KB of Markdown.
 """
 
 from __future__ import annotations
@@ -30,6 +30,8 @@ _LINK = re.compile(r"(?<!!)\[[^\]]*\]\(([^)\s]+)\)")
 _SH = re.compile(r"^```sh[ \t]*\n(.*?)^```[ \t]*$", re.S | re.M)
 _CODE = re.compile(r"^```.*?^```[ \t]*$", re.S | re.M)
 _NAMED = re.compile(r"`((?:docs|maintainers|assets|scripts)/[\w./-]+\.(?:md|py|txt))`")
+#: A script named anywhere in a page (``python scripts/GROUP/NAME.py ...`` inside a command too).
+_SCRIPT = re.compile(r"(?<![\w/.])(scripts/[a-z0-9_/]+\.py)\b")  # placeholders (NAME) are not names
 
 
 def python_blocks(text: str) -> list[str]:
@@ -57,6 +59,11 @@ def commands(text: str) -> list[str]:
             if line.strip().startswith("deftransfer "):
                 out.append(line.strip())
     return out
+
+
+def test_script_names_are_found_inside_commands():
+    text = "run `python scripts/benchmarks/bench.py --out x` and scripts/a/b.py; not src/scripts/c.py"
+    assert _SCRIPT.findall(text) == ["scripts/benchmarks/bench.py", "scripts/a/b.py"]
 
 
 def test_link_and_command_extraction():
@@ -139,6 +146,9 @@ def test_links_resolve(page):
             broken.append(f"{ref} (no such heading)")
     broken += [
         f"`{ref}` (no such file)" for ref in _NAMED.findall(page.read_text()) if not (ROOT / ref).exists()
+    ]
+    broken += [
+        f"{ref} (no such script)" for ref in _SCRIPT.findall(page.read_text()) if not (ROOT / ref).exists()
     ]
     assert not broken, f"{page.name} links to {broken}"
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -241,20 +240,11 @@ def test_too_few_extremities_is_unreliable_and_cannot_be_forced():
 
 
 def _script(name):
-    """Import scripts/NAME.py (its folder on sys.path, as when it runs)."""
-    if str(SCRIPTS) not in sys.path:
-        sys.path.insert(0, str(SCRIPTS))
-    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    """Import scripts/validation/NAME.py (its figure is run by tests/test_scripts.py)."""
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / "validation" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
-
-
-@pytest.mark.slow
-def test_fig_landmarks_writes_a_png(tmp_path):
-    pytest.importorskip("matplotlib")
-    assert _script("fig_landmarks").main(["--out", str(tmp_path)]) == 0
-    assert (tmp_path / "fig_landmarks.png").stat().st_size > 10_000
 
 
 def test_validate_auto_bad_data_dir(tmp_path, capsys):

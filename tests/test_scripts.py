@@ -1,61 +1,286 @@
-"""The benchmark and figure scripts' arithmetic: growth exponents and the scaling figure.
+"""The scripts under scripts/ run: each benchmark and figure script once on a small input.
 
-Timings are never asserted (they are measured by the scripts, not by tests); what is tested is that
-the fitted exponent of time ∝ faces^k is recovered from exact power laws, and that the scaling figure
-is made from a benchmark JSON and refused without one.
+Nothing else runs them, so without these a change to the package would break them silently. Each
+runs with its ``--smoke`` flag (one round, the paper's size, small images) and must write its table
+and JSON (or its PNGs) with the expected structure; timings are never asserted (the scripts measure
+them, not the tests). Where a script's output holds a mathematical fact it is checked: the
+residuals of the solves, two copies of one package giving the same transfer bit for bit, the exact
+growth exponent of a power law. Scripts that need the full data find it at ``../shared/data``
+beside the checkout and are skipped without it.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+from deftransfer.devtools import growth_exponent, shared_data
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = ROOT / "scripts"
+SRC = ROOT / "src"
+DATA = ROOT.parent / "shared" / "data"
+GROUPS = ("benchmarks", "validation", "figures", "assets")
 
 
-def _load(name):
-    if str(SCRIPTS) not in sys.path:
-        sys.path.insert(0, str(SCRIPTS))
-    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+def _load(group: str, name: str):
+    """scripts/GROUP/NAME.py as a module (nothing put on sys.path: the scripts need no path tricks)."""
+    spec = importlib.util.spec_from_file_location(f"_script_{name}", SCRIPTS / group / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
 
 
+def _run(group: str, name: str, *args, timeout: float = 600) -> subprocess.CompletedProcess:
+    """``python scripts/GROUP/NAME.py ARGS`` in a fresh process, as a user runs it."""
+    cmd = [sys.executable, str(SCRIPTS / group / f"{name}.py"), *map(str, args)]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+
+
+def _report(out: Path, stem: str) -> tuple[str, dict]:
+    """The Markdown table and the JSON a script wrote as ``out/stem.md`` / ``.json``."""
+    text = (out / f"{stem}.md").read_text()
+    assert text.count("|") > 10, f"{stem}.md has no table"
+    return text, json.loads((out / f"{stem}.json").read_text())
+
+
+def test_every_script_is_in_a_group_and_has_a_usage_line():
+    loose = sorted(p.name for p in SCRIPTS.glob("*.py"))
+    assert not loose, f"scripts outside the groups {GROUPS}: {loose}"
+    for p in SCRIPTS.glob("*/*.py"):
+        assert p.parent.name in GROUPS, p
+        assert f"python scripts/{p.parent.name}/{p.name}" in p.read_text(), f"{p}: no usage line"
+        assert "sys.path" not in p.read_text(), f"{p}: a path trick"
+
+
+def test_shared_data_is_found_beside_the_checkout():
+    assert shared_data() == (DATA if DATA.is_dir() else None)
+
+
 @pytest.mark.parametrize("k", [0.5, 1.0, 1.37])
 def test_growth_exponent_of_a_power_law(k):
     x = np.array([4.4e4, 1.75e5, 7.0e5])
-    y = 3e-6 * x**k
-    assert abs(_load("bench")._slope(x, y) - k) < 1e-12
+    assert abs(growth_exponent(x, 3e-6 * x**k) - k) < 1e-12
 
 
-def test_scaling_figure_from_a_benchmark_json(tmp_path):
+# -- benchmarks ------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def bench_smoke(tmp_path_factory):
+    """``bench.py --smoke`` once for the module: its output folder and JSON."""
+    out = tmp_path_factory.mktemp("bench")
+    assert _load("benchmarks", "bench").main(["--smoke", "--out", str(out)]) == 0
+    return out, json.loads((out / "bench.json").read_text())
+
+
+@pytest.mark.slow
+def test_bench_writes_every_table(bench_smoke):
+    out, doc = bench_smoke
+    text, _ = _report(out, "bench")
+    for head in ("## Correspondence", "## Transfer", "## The limit", "## Against the goals", "## Growth"):
+        assert head in text
+    (c,) = doc["correspond"]
+    assert c["faces_tgt"] == 43814 and c["n_solves"] == 3 and 0 < c["closest_s"] < c["time_s"]
+    assert len(doc["transfer"]) == 1 and doc["transfer"][0]["kernels"] in ("native", "numpy")
+    (r,) = doc["transfer"]
+    assert r["n_poses"] == 48 and 20_000 < r["n_unknowns"] <= 21887  # at most every camel vertex
+    assert all(r[f"{s}_per_pose_s"] > 0 for s in ("stack", "rhs", "solve", "finish"))
+    assert doc["naive"][0]["per_pose_s"] > 0 and doc["cli"][0]["per_pose_s"] > 0
+    (lim,) = doc["limit"]
+    assert lim["n"] < r["n_unknowns"] < lim["nnz_L"]  # anchored: fewer unknowns; the factor fills in
+
+
+@pytest.mark.slow
+def test_fig_performance_from_the_benchmark(bench_smoke, tmp_path):
+    out, _ = bench_smoke
+    assert (
+        _run("figures", "fig_performance", "--bench", out / "bench.json", "--out", tmp_path).returncode == 0
+    )
+    assert (tmp_path / "fig_performance.png").stat().st_size > 10_000
+    assert not (tmp_path / "fig_scaling.png").exists()  # one size: no growth to plot
+
+
+def test_fig_performance_scaling_from_a_benchmark_json(tmp_path):
     pytest.importorskip("matplotlib")
     faces = [44000, 176000, 704000]
+    row = {"formulation": "gradient", "backend": "cholmod", "kernels": "native", "setup_s": 0.1}
     doc = {
         "correspond": [{"faces_tgt": f, "time_s": 1e-5 * f**1.1} for f in faces],
         "transfer": [
-            {
-                "faces_tgt": f,
-                "formulation": "gradient",
-                "backend": "cholespy",
-                "assembly_s": 3e-6 * f,
-                "factor_s": 2e-6 * f**1.1,
-                "per_pose_s": 6e-8 * f,
-            }
+            {**row, "faces_tgt": f, "assembly_s": 3e-6 * f, "factor_s": 2e-6 * f**1.1, "per_pose_s": 6e-8 * f}
             for f in faces
         ],
+        "naive": [{"per_pose_s": 0.2}],
     }
     (tmp_path / "bench.json").write_text(json.dumps(doc))
-    fp = _load("fig_performance")
-    assert fp.main(["--scaling", str(tmp_path / "bench.json"), "--out", str(tmp_path)]) == 0
+    fp = _load("figures", "fig_performance")
+    assert fp.main(["--bench", str(tmp_path / "bench.json"), "--out", str(tmp_path)]) == 0
     assert (tmp_path / "fig_scaling.png").stat().st_size > 10_000
+    assert (tmp_path / "fig_performance.png").stat().st_size > 10_000
     assert fp.main(["--out", str(tmp_path / "none")]) == 2
     (tmp_path / "bad.json").write_text(json.dumps({"correspond": []}))
-    assert fp.main(["--scaling", str(tmp_path / "bad.json"), "--out", str(tmp_path / "bad")]) == 2
-    assert not (tmp_path / "bad" / "fig_scaling.png").exists()
+    assert fp.main(["--bench", str(tmp_path / "bad.json"), "--out", str(tmp_path / "bad")]) == 2
+    assert not (tmp_path / "bad").exists()
+
+
+def test_bench_transfer_stages(tmp_path):
+    bt = _load("benchmarks", "bench_transfer")
+    assert bt.main(["--smoke", "--pairs", "bundled", "--out", str(tmp_path)]) == 0
+    text, doc = _report(tmp_path, "bench_transfer")
+    configs = (bt.CONFIGS[0], bt.CONFIGS[3])  # the smoke run's: compiled on all CPUs, numpy on one
+    assert set(doc["median"]) == {name for name, _, _ in configs}
+    for name, native, one_cpu in configs:
+        (run,) = doc["runs"][name]
+        assert name in text and (run["cpus"] == 1) == (one_cpu or len(os.sched_getaffinity(0)) == 1)
+        assert run["kernels"] == "numpy" or native
+        assert all(run[f"{s}_per_pose_s"] > 0 for s in ("stack", "rhs", "solve", "finish"))
+
+
+def test_bench_transfer_robust(tmp_path):
+    bt = _load("benchmarks", "bench_transfer")
+    assert bt.main(["--smoke", "--robust", "--pairs", "bundled", "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "bench_robust")
+    assert len(doc["replaced"]) == doc["n_poses"] == 48 and doc["ratio"] > 0
+
+
+def test_bench_compare_two_copies_give_the_same_transfer(tmp_path):
+    bc = _load("benchmarks", "bench_compare")
+    assert bc.main(["--src", f"a={SRC}", "--src", f"b={SRC}", "--smoke", "--out", str(tmp_path)]) == 0
+    text, doc = _report(tmp_path, "bench_compare")
+    (a,), (b,) = doc["runs"]["a"], doc["runs"]["b"]
+    assert a["result_digest"] == b["result_digest"]  # the same code and inputs: the same transfer
+    assert a["package"] == b["package"] == str(SRC / "deftransfer" / "__init__.py")
+    assert "(1." in text or "(0." in text  # b's ratios to a
+    assert bc.main(["--src", "nope", "--out", str(tmp_path)]) == 2
+
+
+def test_bench_closest(tmp_path):
+    assert _load("benchmarks", "bench_closest").main(["--smoke", "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "bench_closest")
+    for kind in ("compiled", "libigl"):
+        (r,) = doc["rounds"][kind]
+        assert 0 < r["closest_s"] < r["total_s"] and r["pairs"] > 40_000
+
+
+def test_bench_solve_residuals(tmp_path):
+    assert _load("benchmarks", "bench_solve").main(["--smoke", "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "bench_solve")
+    s = doc["systems"]["camel"]
+    assert s["n"] == 21886 and {"cholespy", "scipy"} <= {r["backend"] for r in s["backends"]}
+    for r in s["backends"]:
+        assert r["max_rel_residual"] < 1e-8, r["backend"]  # every backend solves K X = B
+        assert set(r["solve_per_column_s"]) == {"3", "16"}
+
+
+@pytest.mark.slow
+def test_bench_formats(tmp_path):
+    pytest.importorskip("pxr")
+    assert _run("benchmarks", "bench_formats", "--smoke", "--out", tmp_path).returncode == 0
+    text, doc = _report(tmp_path, "bench_formats")
+    assert set(doc["runs"]) == {
+        "OBJ in -> OBJ out",
+        "npz in -> USD out",
+        "USD in -> USD out",
+        "npz in -> npz out",
+    }
+    assert all(len(v) == 1 for v in doc["runs"].values()) and doc["meta"]["n_frames"] == 4
+
+
+@pytest.mark.slow
+def test_bench_batch(tmp_path):
+    pytest.importorskip("distributed")
+    p = _run("benchmarks", "bench_batch", "--smoke", "--out", tmp_path)
+    assert p.returncode == 0, p.stderr
+    _, doc = _report(tmp_path, "bench_batch")
+    assert doc["poses"] == 2 * 4 and [r["workers"] for r in doc["runs"]] == [1, 2]
+    assert set(doc["targets"]) == {"camel", "camel-sub"}
+
+
+@pytest.mark.slow
+def test_bench_batch_read_only(tmp_path):
+    pytest.importorskip("pxr")
+    p = _run("benchmarks", "bench_batch", "--smoke", "--read-only", "--out", tmp_path)
+    assert p.returncode == 0, p.stderr
+    _, doc = _report(tmp_path, "bench_batch_read")
+    assert set(doc["formats"]) == {"npz", "usdc", "usda", "npz (compressed)"}
+
+
+# -- figures ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def egl():
+    """Skip unless polyscope renders headless here (EGL)."""
+    pytest.importorskip("polyscope")
+    pytest.importorskip("matplotlib")
+    code = "from deftransfer import viz; viz.init('openGL3_egl')"
+    if subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120).returncode:
+        pytest.skip("no headless OpenGL (EGL) for polyscope")
+
+
+@pytest.mark.parametrize(
+    "name, pngs",
+    [
+        ("fig_gallop", ["fig_gallop.png"]),
+        ("fig_correspondence", ["fig_correspondence.png"]),
+        ("fig_error", ["fig_error.png"]),
+        ("fig_views", ["view_meshes.png", "view_matches.png", "view_transforms.png"]),
+    ],
+)
+def test_rendered_figure(name, pngs, egl, tmp_path):
+    p = _run("figures", name, "--smoke", "--out", tmp_path)
+    assert p.returncode == 0, p.stderr
+    for png in pngs:
+        assert (tmp_path / png).stat().st_size > 1_000, png
+
+
+@pytest.mark.slow
+def test_fig_landmarks(tmp_path):
+    pytest.importorskip("matplotlib")
+    assert _run("figures", "fig_landmarks", "--smoke", "--out", tmp_path).returncode == 0
+    assert (tmp_path / "fig_landmarks.png").stat().st_size > 10_000
+
+
+# -- with the full data ----------------------------------------------------------------------------
+needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"needs the full data at {DATA}")
+
+
+@pytest.mark.slow
+@needs_data
+def test_fig_faces(egl, tmp_path):
+    p = _run("figures", "fig_faces", "--data", DATA, "--tile", "80", "--out", tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "fig_faces.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+@needs_data
+def test_validate_paper_against_the_paper(tmp_path):
+    assert _load("validation", "validate_paper").main([str(DATA), "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "validate_paper")
+    assert len(doc["rms"]) == 10 and doc["mean_rms"] < 0.0095 and doc["mean_max"] < 0.025
+    assert doc["mean_rms"] < 0.2 * np.mean(doc["baseline_rms"])  # far better than doing nothing
+
+
+@pytest.mark.slow
+@needs_data
+def test_validate_faces_against_the_paper(tmp_path):
+    assert _load("validation", "validate_faces").main([str(DATA), "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "validate_faces")
+    assert doc["expressions"] == ["01-anger", "03-fury", "04-grin", "05-laugh"]
+    assert doc["mean_rms"] < 0.004 and doc["mean_moving"] < 0.25
+    assert doc["mean_moving"] < np.mean(doc["baseline_moving"])
+
+
+def test_validation_refuses_a_missing_data_folder(tmp_path, capsys):
+    for name in ("validate_paper", "validate_faces"):
+        assert (
+            _load("validation", name).main([str(tmp_path / "nothing"), "--out", str(tmp_path / "out")]) == 2
+        )
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:"), err
+    assert not (tmp_path / "out").exists()

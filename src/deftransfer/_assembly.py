@@ -166,8 +166,8 @@ class FreeRows:
 def warm_first_batch(
     V_src, F_src, V_tgt, F_tgt, formulation: str, max_unknowns: int, chunk_poses: int
 ) -> None:
-    """Let the first batch of the process cost what later ones do (docs/performance-solver.md,
-    "What the first batch pays for"): the allocator's mmap threshold raised and the thread pool
+    """Let the first batch of the process cost what later ones do (what each part buys:
+    maintainers/design.md, "First batch of a process"): the allocator's mmap threshold raised and the thread pool
     started (:func:`_kernels.warm_up`), and, where the compiled kernels run whole chunks on threads
     (systems of at most ``max_unknowns``), each chunk thread's arena grown by about a chunk's work
     arrays (``chunk_poses`` poses of the stacked source

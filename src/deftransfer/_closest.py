@@ -23,7 +23,7 @@ def vertex_normals(V: np.ndarray, F: np.ndarray, incidence: sp.csr_matrix | None
     ``incidence`` is the (n, m) vertex-face incidence matrix (see :func:`incidence`), reused when
     the normals of the same mesh are needed many times.
     """
-    # np.take of whole rows gathers several times faster than fancy indexing (docs/performance.md).
+    # np.take of whole rows: faster than fancy indexing (maintainers/design.md, `_vertex_normals`).
     A, B, C = (np.take(V, F[:, j], axis=0) for j in range(3))
     c = geo.cross_rows(B - A, C - A)
     N = (incidence(F, V.shape[0]) if incidence is None else incidence) @ c
@@ -147,8 +147,8 @@ class _SortedAABB:
     """libigl's AABB on a copy of a mesh whose vertices and faces are sorted along a Morton curve,
     answering in the mesh's own face numbers.
 
-    The tree's leaves then reach the vertices and faces they need in nearby memory: on 700k faces
-    the queries take 15 % less CPU (docs/performance.md). :meth:`squared_distance` has the signature
+    The tree's leaves then reach the vertices and faces they need in nearby memory (what that buys:
+    maintainers/design.md, `_SortedAABB`). :meth:`squared_distance` has the signature
     of ``igl.AABB.squared_distance``; its V and F must be the mesh given here (they are not read).
     """
 
@@ -171,8 +171,7 @@ class _SortedAABB:
 
 
 #: Target faces from which the closest-point queries use the Morton-sorted copy (:class:`_SortedAABB`):
-#: at 175k faces its queries take a third less time; at the camel's 43k they gain nothing and
-#: sorting costs more than building the tree (docs/performance-solver.md).
+#: below, sorting costs more than it saves (maintainers/design.md).
 _SORTED_AABB_MIN_FACES = 100_000
 
 
@@ -190,7 +189,7 @@ class HintedTree:
 
     The answer is the closest point of the whole mesh whatever the starting face; a near one (the
     vertex's closest face of the last solve) bounds the search from the start, and most of the tree
-    is never visited (docs/performance-solver.md). The distances are libigl's to round-off (the same
+    is never visited (maintainers/design.md, `_HintedTree`). The distances are libigl's to round-off (the same
     Voronoi-region construction); of equally near faces (a closest point on an edge or a corner they
     share, computed to the same bits from either) the lowest-numbered is reported, where libigl
     reports one or the other.
@@ -269,8 +268,8 @@ _OVERLAP_MIN_UNKNOWNS = 100_000
 
 def overlaps(unknowns: int) -> bool:
     """Whether the setup runs the first factorization on a second thread: always where the compiled
-    tree is built (it releases the GIL; 0.31 against 0.36 s of setup on horse → camel), else from
-    ``_OVERLAP_MIN_UNKNOWNS`` (docs/performance.md)."""
+    tree is built (it releases the GIL), else from ``_OVERLAP_MIN_UNKNOWNS`` (libigl's tree holds the
+    GIL while it is built; what each buys: maintainers/design.md, `_overlaps`)."""
     return unknowns >= _OVERLAP_MIN_UNKNOWNS or _native.kernels() is not None
 
 
@@ -285,7 +284,7 @@ def _dealt_order(k: int, threads: int, block: int = _AABB_BLOCK) -> np.ndarray:
     libigl hands each thread one contiguous slice of the batch; a mesh's vertex order is spatially
     coherent, so contiguous halves can differ in cost (one part of the source further from the
     target than the other). Dealt blocks give each slice a sample of the whole mesh and keep the
-    coherence within a block, on which the tree's traversal relies (docs/performance.md).
+    coherence within a block, on which the tree's traversal relies (maintainers/design.md, `_dealt_order`).
     """
     b = np.arange(k) // block
     return np.argsort(b % max(threads, 1), kind="stable")
@@ -297,7 +296,7 @@ def _aabb_query(tree, V, F, P):
     The queries are dealt to the thread slices in blocks (:func:`_dealt_order`). A batch smaller
     than libigl's parallel threshold is spread evenly over the slices (:func:`_padded_positions`),
     the rows between filled with copies of its first point (dropped again): libigl then shares it
-    between the cores, which is faster than the serial query (docs/performance.md). The answers are
+    between the cores, which is faster than the serial query (maintainers/design.md, `_aabb_query`). The answers are
     those of the plain query, in the order of P.
     """
     if isinstance(tree, HintedTree):  # shares its queries out itself

@@ -1,9 +1,8 @@
 """Performance kernels behind :meth:`deftransfer.transfer.DeformationTransfer.transfer`.
 
 Each kernel computes exactly what a plain numpy expression computes, arranged for speed; the plain
-expression is given in its docstring and tests/test_kernels.py checks that the two agree. Which
-kernels are kept, and what each one saves on the 48-frame gallop onto the camel, is recorded in
-docs/performance.md (measured by ``python scripts/bench_transfer.py --kernels``).
+expression is given in its docstring and tests/test_kernels.py checks that the two agree. Why each
+kernel is kept, with what it saves on the benchmark of record, is in maintainers/design.md.
 
 Layout: a batch of T poses (T, n, 3) is stored *vertex-major*, (n, 3, T), so that the (n, 3T)
 matrix the sparse products and the back-substitution work on is a free reshape, with column

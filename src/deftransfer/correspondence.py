@@ -89,7 +89,7 @@ class CorrespondenceParams:
         Closest-point updates (re-solves) per w_C level, the factor of the level reused. The deformed
         source has to slide along the target to settle; one solve per level leaves it stuck, and the
         high levels need the most. Default: 1, 1, 4, 12, 10 (29 solves in all; on horse → camel 0.0090
-        mean RMS against the paper's results, scripts/validate_paper.py). One solve per level, with
+        mean RMS against the paper's results, scripts/validation/validate_paper.py). One solve per level, with
         hard markers, gives 0.0151.
     markers : {"soft", "hard"}
         Hard markers are eliminated from the system (the paper); soft ones are pulled with weight
@@ -432,8 +432,8 @@ class CorrespondenceSolver:
 
         BLAS is held to one thread meanwhile: its uses here are small (the acceleration's least
         squares, and CHOLMOD's dense kernels on supernodes a few columns wide, which gain nothing
-        from a second thread: docs/performance-solver.md), and OpenBLAS's idle threads spin on the
-        cores that libigl's closest-point queries need (docs/performance.md).
+        from a second thread), and OpenBLAS's idle threads spin on the cores that the closest-point
+        queries need (maintainers/design.md, `CorrespondenceSolver.solve`).
         """
         with threadpool_limits(limits=1, user_api="blas"):
             return self._solve(progress)
@@ -443,7 +443,7 @@ class CorrespondenceSolver:
 
         The vertices are queried in the Morton order of the source's rest pose (``_order``): each
         answer is the same in any order, and nearby queries in a row walk the same part of the
-        target's trees (docs/performance.md). Each query starts from the vertex's closest face of
+        target's trees (maintainers/design.md). Each query starts from the vertex's closest face of
         the last call (:class:`HintedTree`; the first call has none).
         """
         o = self._order
@@ -757,14 +757,14 @@ def match_triangles(
 
     def one_way(cq, nq, tree, nr):
         # Queried in Morton order (the same answers; nearby queries in a row walk the same part of
-        # the tree: docs/performance.md), returned in the order of the query faces.
+        # the tree: maintainers/design.md), returned in the order of the query faces.
         o = morton_order(cq)
         found, j = _nearest_compatible(cq[o], nq[o], tree, nr, threshold, int(candidates))
         i, j = o[found], j[found]
         s = np.argsort(i)
         return i[s], j[s]
 
-    # Unbalanced trees: faster to build, as fast to query (docs/performance.md).
+    # Unbalanced trees: faster to build, as fast to query (maintainers/design.md, centroid tree).
     ia, ja = one_way(ca, na, cKDTree(cb, balanced_tree=False) if tree_b is None else tree_b, nb)
     tree_a = cKDTree(ca, balanced_tree=False)
     ib, jb = one_way(cb, nb, tree_a, na)

@@ -4,7 +4,7 @@ The meshes are compact, lossless copies of the data set of R. W. Sumner and J. P
 "Deformation Transfer for Triangle Meshes", ACM Transactions on Graphics 23(3) (SIGGRAPH 2004).
 They live in the repository's ``assets/`` folder (see ``assets/README.md`` for the file format, the
 provenance and the terms of use: research and test use only, cite the paper wherever the data or
-results from it are shown). ``scripts/make_assets.py`` regenerates the folder from the OBJ files.
+results from it are shown). ``scripts/assets/make_assets.py`` regenerates the folder from the OBJ files.
 
 Every array returned here is cached and flagged read-only; take a copy (``V.copy()``) to modify it.
 
@@ -105,7 +105,7 @@ def assets_dir() -> Path:
         raise FileNotFoundError(
             f"the deftransfer assets folder was not found at {path} (it is expected beside src/ in a "
             f"source checkout); set {ASSETS_ENV_VAR} to its location, or regenerate it with "
-            "`python scripts/make_assets.py ../shared/data --out assets`"
+            "`python scripts/assets/make_assets.py ../shared/data --out assets`"
         )
     return path
 
@@ -115,7 +115,7 @@ def _asset(filename: str) -> Path:
     if not path.is_file():
         raise FileNotFoundError(
             f"bundled data file {path} is missing; regenerate the assets with "
-            "`python scripts/make_assets.py ../shared/data --out assets`"
+            "`python scripts/assets/make_assets.py ../shared/data --out assets`"
         )
     return path
 
@@ -146,7 +146,7 @@ def _decode_coords(q: np.ndarray, decimals: int, negzero: np.ndarray, base: np.n
 
 
 def _read_mesh_npz(path: Path | str) -> Dataset:
-    """Decode one mesh ``.npz`` written by ``scripts/make_assets.py`` (uncached)."""
+    """Decode one mesh ``.npz`` written by ``scripts/assets/make_assets.py`` (uncached)."""
     with np.load(path, allow_pickle=False) as z:
         fmt = str(z["format"])
         if fmt != MESH_FORMAT:

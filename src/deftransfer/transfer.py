@@ -59,7 +59,7 @@ _FACTOR_CACHE_SIZE = 4
 _CHUNK_BYTES = 64 * 2**20
 #: Poses per chunk when a batch is split to overlap back-substitution and right-hand side.
 _PIPELINE_POSES = 16
-#: Overlap chunks only on systems up to this many unknowns (maintainers/performance.md).
+#: Overlap chunks only on systems up to this many unknowns (maintainers/design.md).
 _PIPELINE_MAX_UNKNOWNS = 50_000
 #: One pass for the scatter, placement shift and transposition of a batch where that applies.
 _FUSED_FINISH = True

@@ -1,6 +1,6 @@
 """Facial expression transfer on the paper's data: a scanned face mask onto a full head.
 
-    python scripts/validate_faces.py DATA_DIR [--out DIR] [--markers FILE] [--no-robust]
+    python scripts/validation/validate_faces.py DATA_DIR [--out DIR] [--markers FILE] [--no-robust]
                                               [--unmatched auto|fill|identity] [--no-hold-regions]
 
 DATA_DIR holds ``sumner-face-poses-rescaled/`` (face-reference.obj and face-01-anger, -03-fury,
@@ -11,7 +11,7 @@ settings unless told otherwise) and compared with the paper's heads: RMS and max
 removing the best translation ÷ the head's bounding-box diagonal (:func:`geometry.pose_errors`), and the
 moving-part error (:func:`geometry.moving_part_error`: 0 perfect, 1 no better than the rest pose), each
 with the do-nothing baseline (the head at rest). Writes ``validate_faces.md`` and ``validate_faces.json``
-(atomically) and, with ``--save-poses``, the transferred heads as ``.npy`` for ``scripts/fig_faces.py``.
+(atomically) and, with ``--save-poses``, the transferred heads as ``validate_faces_heads.npy``.
 
 Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 2004 (research use).
 """
@@ -25,26 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import write_report
 from deftransfer import geometry as geo
-from deftransfer._checks import DeftransferError
 from deftransfer.correspondence import compute_correspondence
-from deftransfer.io import read_mesh, read_poses
-from deftransfer.markers import read_markers
+from deftransfer.devtools import EXPRESSIONS, load_faces, write_report
+from deftransfer.errors import DeftransferError
+from deftransfer.io import atomic_write
 from deftransfer.transfer import UNMATCHED, DeformationTransfer
-
-EXPRESSIONS = ("01-anger", "03-fury", "04-grin", "05-laugh")
-
-
-def load(d: Path, markers: Path | None):
-    """Face and head rest meshes, the source expressions, the paper's heads and the markers."""
-    V_s, F_s = read_mesh(d / "sumner-face-poses-rescaled" / "face-reference.obj")
-    V_t, F_t = read_mesh(d / "sumner-head-poses" / "head-reference.obj")
-    X = read_poses([d / "sumner-face-poses-rescaled" / f"face-{e}.obj" for e in EXPRESSIONS], V_s, F_s)
-    G = read_poses([d / "sumner-head-poses" / f"head-{e}.obj" for e in EXPRESSIONS], V_t, F_t)
-    mpath = markers or d / "markers" / "guyafeng" / "face_head_40.txt"
-    M = read_markers(mpath, n_source=V_s.shape[0], n_target=V_t.shape[0])
-    return V_s, F_s, V_t, F_t, X, G, M, mpath
 
 
 def scores(Y, G, V_t):
@@ -90,10 +76,12 @@ def main(argv=None) -> int:
     ap.add_argument("--save-poses", action="store_true", help="also write the transferred heads (.npy)")
     args = ap.parse_args(argv)
     try:
-        V_s, F_s, V_t, F_t, X, G, M, mpath = load(args.data_dir, args.markers)
+        d = load_faces(args.data_dir, args.markers)
     except DeftransferError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    V_s, F_s, V_t, F_t, X, G, M = d.V_src, d.F_src, d.V_tgt, d.F_tgt, d.poses_src, d.poses_tgt, d.markers
+    mpath = d.marker_file
     res_c = compute_correspondence(V_s, F_s, V_t, F_t, M)
     t = time.perf_counter()
     dt = DeformationTransfer(
@@ -123,7 +111,8 @@ def main(argv=None) -> int:
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.save_poses:
-        np.save(args.out / "validate_faces_heads.npy", Y)
+        with atomic_write(args.out / "validate_faces_heads.npy", "wb") as fh:
+            np.save(fh, Y)
     names = ("rms", "max", "moving")
     write_report(
         args.out,

@@ -1,6 +1,6 @@
 """Throughput of ``deftransfer batch``: a synthetic library onto two characters, 1 and 2 local workers.
 
-    python scripts/bench_batch.py [--out DIR] [--clips 50] [--frames 48] [--repeats 2] [--read-only]
+    python scripts/benchmarks/bench_batch.py [--out DIR] [--clips 50] [--frames 48] [--repeats 2] [--read-only]
                                   [--correspondence X.npz] [--format ply|obj|off|npz|usdc|usda] [--work DIR]
 
 The library: the bundled 48-frame horse gallop (written once as binary PLY) repeated as ``--clips``
@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import statistics
 import sys
@@ -44,14 +43,15 @@ from pathlib import Path
 
 import numpy as np
 
-from bench import subdivide
+from deftransfer.devtools import machine, say, subdivide, write_report
 
 #: Formats written as one sequence file per job (the others: one mesh file per pose).
 SEQUENCE_FORMATS = ("npz", "usdc", "usda")
 
 
 def _subdivided_pairs(pairs: np.ndarray, n_faces_tgt: int) -> np.ndarray:
-    """Pairs onto a once-subdivided target: :func:`bench.subdivide` puts face f's children at f + k·m."""
+    """Pairs onto a once-subdivided target: :func:`deftransfer.devtools.subdivide` puts face f's
+    children at f + k·m."""
     return np.concatenate([np.c_[pairs[:, 0], pairs[:, 1] + k * n_faces_tgt] for k in range(4)])
 
 
@@ -254,14 +254,12 @@ def kib(key):
     return int(open("/proc/self/status").read().split(key + ":")[1].split()[0])
 from pxr import Sdf, Usd, UsdGeom, Vt
 import numpy as np
-from deftransfer.batch import _read_frames
-from deftransfer.io.sequences import load_sequence
-path, how, start, stop, n = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
-corr = type("Source", (), {"V_src": np.empty((n, 3))})
+from deftransfer.io.sequences import load_sequence, read_sequence_frames
+path, how, start, stop = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 open("/proc/self/clear_refs", "w").write("5")
 base = kib("VmRSS")
 t = time.perf_counter()
-X = _read_frames(path, start, stop, corr, None) if how == "range" else load_sequence(path)[0]
+X = read_sequence_frames(path, start, stop) if how == "range" else load_sequence(path)[0]
 t = time.perf_counter() - t
 print(t, (kib("VmHWM") - base) / 1024, X.shape[0])
 """
@@ -269,18 +267,16 @@ print(t, (kib("VmHWM") - base) / 1024, X.shape[0])
 
 def sequence_read(path: Path, frames: int, chunk: int = 64, repeats: int = 3) -> dict:
     """Seconds and peak-memory growth of reading the last ``chunk`` frames of a sequence file the way
-    a batch task does, against reading the whole file (:func:`deftransfer.io.sequences.load_sequence`),
+    a batch task does (:func:`deftransfer.io.sequences.read_sequence_frames`), against reading the whole file (:func:`deftransfer.io.sequences.load_sequence`),
     each in a fresh process; medians of ``repeats``."""
     import subprocess
 
-    from deftransfer.batch import _sequence_header
-
-    start, n = max(0, frames - chunk), _sequence_header(path).n_vertices
+    start = max(0, frames - chunk)
     out: dict = {"frames": [start, frames], "repeats": repeats}
     for how in ("range", "whole"):
         rows = []
         for _ in range(repeats):
-            argv = [sys.executable, "-c", _READ_PROBE, str(path), how, str(start), str(frames), str(n)]
+            argv = [sys.executable, "-c", _READ_PROBE, str(path), how, str(start), str(frames)]
             line = subprocess.run(argv, check=True, capture_output=True, text=True).stdout.split()
             rows.append((float(line[0]), float(line[1])))
         out[f"{how}_s"] = statistics.median(r[0] for r in rows)
@@ -288,11 +284,10 @@ def sequence_read(path: Path, frames: int, chunk: int = 64, repeats: int = 3) ->
     return out
 
 
-def read_only(out: Path, frames: int) -> int:
+def read_only(out: Path, frames: int, repeats: int = 3) -> int:
     """``--read-only``: :func:`sequence_read` on the gallop (``frames`` frames) in every sequence format,
     and in a compressed ``.npz`` (which this project never writes)."""
     from deftransfer import datasets
-    from deftransfer.io import write_json
     from deftransfer.io.sequences import write_sequence
 
     h = datasets.load_horse()
@@ -301,14 +296,14 @@ def read_only(out: Path, frames: int) -> int:
     with tempfile.TemporaryDirectory(prefix="bench_batch-read-") as tmp:
         for fmt in SEQUENCE_FORMATS:
             write_sequence(Path(tmp) / f"g.{fmt}", X, h.F)
-            rows[fmt] = sequence_read(Path(tmp) / f"g.{fmt}", frames)
+            rows[fmt] = sequence_read(Path(tmp) / f"g.{fmt}", frames, repeats=repeats)
         np.savez_compressed(Path(tmp) / "c.npz", points=X, faces=h.F)
-        rows["npz (compressed)"] = sequence_read(Path(tmp) / "c.npz", frames)
+        rows["npz (compressed)"] = sequence_read(Path(tmp) / "c.npz", frames, repeats=repeats)
     L = [
         f"# Reading one task's frames of a {frames}-frame horse sequence ({len(h.V)} vertices)",
         "",
         f"Frames {rows['npz']['frames'][0]}–{frames - 1} as a batch task reads them, against the whole file; "
-        "fresh processes, medians of 3; peak resident set above the one before the read.",
+        f"fresh processes, medians of {repeats}; peak resident set above the one before the read.",
         "",
         "| format | chunk ms | chunk peak MiB | whole ms | whole peak MiB |",
         "|---|---|---|---|---|",
@@ -318,10 +313,9 @@ def read_only(out: Path, frames: int) -> int:
             f"| {fmt} | {1000 * r['range_s']:.1f} | {r['range_peak_mib']:.1f} | {1000 * r['whole_s']:.1f} | "
             f"{r['whole_peak_mib']:.1f} |"
         )
-    out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "bench_batch_read.json", {"frames": frames, "n_vertices": len(h.V), "formats": rows})
     text = "\n".join(L) + "\n"
-    (out / "bench_batch_read.md").write_text(text)
+    doc = {"frames": frames, "n_vertices": len(h.V), "formats": rows, "machine": machine()}
+    write_report(out, "bench_batch_read", text, doc)
     print(text)
     return 0
 
@@ -340,14 +334,19 @@ def main(argv=None) -> int:
         action="store_true",
         help="only measure reading one task's frames against the whole file, for every sequence format",
     )
+    ap.add_argument("--smoke", action="store_true", help="1 clip of 4 frames, one repeat: does it run")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.clips, args.frames, args.repeats = 1, 4, 1
+    if min(args.clips, args.frames, args.repeats) < 1:
+        say("error: --clips, --frames and --repeats must be at least 1")
+        return 2
     if args.read_only:
-        return read_only(args.out, args.frames)
+        return read_only(args.out, args.frames, 1 if args.smoke else 3)
     if args.correspondence is not None and not args.correspondence.is_file():
         print(f"error: --correspondence {args.correspondence}: no such file", file=sys.stderr)
         return 2
     from deftransfer.batch import read_jobs
-    from deftransfer.io import write_json
 
     args.out.mkdir(parents=True, exist_ok=True)
     work = args.work or Path(tempfile.mkdtemp(prefix="bench_batch-"))
@@ -357,7 +356,7 @@ def main(argv=None) -> int:
         load_before = [round(x, 2) for x in os.getloadavg()]
         for j in read_jobs(jobs, work / "out"):
             target_keys.setdefault(j.output.split("/")[0], set()).add(j.solver_key)
-        capacity_before = parallel_capacity()
+        capacity_before = parallel_capacity(*((100_000, 1) if args.smoke else ()))
         runs = []
         for r in range(args.repeats):
             for workers in (1, 2):
@@ -369,9 +368,9 @@ def main(argv=None) -> int:
                     file=sys.stderr,
                     flush=True,
                 )
-        capacity_after = parallel_capacity()
+        capacity_after = parallel_capacity(*((100_000, 1) if args.smoke else ()))
         seq_read = (
-            sequence_read(work / f"gallop.{args.format}", args.frames)
+            sequence_read(work / f"gallop.{args.format}", args.frames, repeats=1 if args.smoke else 3)
             if args.format in SEQUENCE_FORMATS
             else None
         )
@@ -395,16 +394,10 @@ def main(argv=None) -> int:
         "overheads": overheads(runs, target_keys),
         "parallel_capacity": [capacity_before, capacity_after],
         "sequence_read": seq_read,
-        "machine": {
-            "machine": platform.machine(),
-            "python": platform.python_version(),
-            "cores": os.cpu_count(),
-            "load_average": load_before,
-        },
+        "machine": {**machine(), "load_average": load_before},
     }
-    write_json(args.out / "bench_batch.json", res)
     text = report(res)
-    (args.out / "bench_batch.md").write_text(text)
+    write_report(args.out, "bench_batch", text, res)
     print(text)
     return 0
 

@@ -1,6 +1,6 @@
 """Run the whole pipeline on the paper's data and compare with the paper's own results.
 
-    python scripts/validate_paper.py DATA_DIR [--out DIR] [--markers FILE] [--hard-markers]
+    python scripts/validation/validate_paper.py DATA_DIR [--out DIR] [--markers FILE] [--hard-markers]
                                               [--triangle-pairs FILE] [--perturb K]
 
 DATA_DIR holds ``sumner-horse-poses/`` (horse-reference.obj, horse-01..10.obj),
@@ -16,20 +16,20 @@ Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 20
 from __future__ import annotations
 
 import argparse
-import resource
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from _report import write_report
 from deftransfer import geometry as geo
-from deftransfer._checks import DeftransferError
 from deftransfer.correspondence import CorrespondenceParams, compute_correspondence
+from deftransfer.devtools import write_report
+from deftransfer.errors import DeftransferError
 from deftransfer.io import read_mesh, read_poses, read_triangle_pairs
 from deftransfer.markers import read_markers
 from deftransfer.transfer import DeformationTransfer
+from deftransfer.utils import peak_rss_mib
 
 
 def perturb_markers(markers, V_tgt, k, seed=0):
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     except DeftransferError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    peak = peak_rss_mib()
     t = time.perf_counter()
     dt = DeformationTransfer(V_s, F_s, V_t, F_t, pairs, formulation=args.formulation)
     out = dt.transfer(X)

@@ -1,6 +1,6 @@
 """Matched-triangle colouring: horse triangles coloured by position, camel triangles like their partners.
 
-    python scripts/fig_correspondence.py [--data DIR] --out DIR
+    python scripts/figures/fig_correspondence.py [--data DIR] --out DIR
 
 The correspondence is computed from the markers ``Golevka/horse_camel.cons``
 (:func:`deftransfer.correspondence.compute_correspondence`, default parameters). Each horse triangle
@@ -19,19 +19,21 @@ import sys
 
 import numpy as np
 
-import _figures as fig
+from deftransfer.devtools import figures as fig
 
 
 def main(argv=None) -> int:
     ap = fig.parser(__doc__)
     ap.add_argument("--tile", type=int, default=480, help="tile width in pixels (default 480)")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.tile = 64
     from deftransfer import viz
 
     args.out.mkdir(parents=True, exist_ok=True)
     data = fig.load(args.data)
     fig.say(f"data: {data.origin}")
-    res = fig.correspondence(data, fig.say)
+    res = fig.correspondence(data, fig.say, args.smoke)
     mc = viz.match_colors(data.V_src, data.F_src, data.F_tgt, res.pairs, len(data.V_tgt))
     fig.say(
         f"unmatched: {(mc.count_source == 0).sum()} horse, {(mc.count_target == 0).sum()} camel triangles; "

@@ -3,7 +3,7 @@
 
 Usage::
 
-    python scripts/make_assets.py ../shared/data --out assets
+    python scripts/assets/make_assets.py ../shared/data --out assets
 
 ``DATA_DIR`` is the folder described by its ``SOURCES.md`` (``sumner-horse-poses/``,
 ``sumner-camel-poses/``, ``sumner-horse-gallop/``, ``markers/``). Written into ``--out``:

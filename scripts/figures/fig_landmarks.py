@@ -1,6 +1,6 @@
 """Automatically proposed markers on the horse and the camel: coloured by pair, sized by confidence.
 
-    python scripts/fig_landmarks.py [--data DIR] --out DIR
+    python scripts/figures/fig_landmarks.py [--data DIR] --out DIR
 
 No marker file is used: :func:`deftransfer.landmarks.propose_markers` aligns the meshes, finds their
 extremities, matches them and adds points along the paths between them. Each pair has one colour on
@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-import _figures as fig
+from deftransfer.devtools import figures as fig
 
 #: Views as (horizontal axis, vertical axis, depth axis, depth sign): the right side, then the front.
 _VIEWS = ((2, 1, 0, 1.0), (0, 1, 2, 1.0))

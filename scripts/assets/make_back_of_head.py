@@ -1,6 +1,6 @@
 """The rest mask of the face → head recipe: the head's vertices that the face mask cannot reach.
 
-    python scripts/make_back_of_head.py DATA_DIR [--out DIR] [--correspondence FILE] [--check]
+    python scripts/assets/make_back_of_head.py DATA_DIR [--out DIR] [--correspondence FILE] [--check]
 
 DATA_DIR holds ``sumner-face-poses-rescaled/``, ``sumner-head-poses/`` and
 ``markers/guyafeng/face_head_40.txt`` (Sumner & Popović 2004, research use: cite the paper). The face
@@ -21,7 +21,7 @@ reads it). The same data and correspondence give the same file.
 
 ``--check`` then transfers the four expressions with ``python -m deftransfer transfer`` with and
 without ``--rest-mask`` (defaults, ``--no-hold-regions``, ``--unmatched fill``) and compares them
-with the paper's heads as ``scripts/validate_faces.py`` does (RMS and max ÷ diagonal after the best
+with the paper's heads as ``scripts/validation/validate_faces.py`` does (RMS and max ÷ diagonal after the best
 translation, moving-part error); writes ``back_of_head_check.md`` and ``.json``.
 """
 
@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import write_report
+from deftransfer.devtools import write_report
 
 EXPRESSIONS = ("01-anger", "03-fury", "04-grin", "05-laugh")
 PER_LINE = 16
@@ -69,7 +69,7 @@ def back_of_head(V: np.ndarray, F: np.ndarray, pairs: np.ndarray) -> np.ndarray:
 def mask_text(idx: np.ndarray, n_vertices: int) -> str:
     head = [
         f"# deftransfer rest mask: {idx.size} of the {n_vertices} vertices of head-reference.obj, 0-based:",
-        "# the skull, ears and neck behind every vertex the face mask covers (scripts/make_back_of_head.py).",
+        "# the skull, ears and neck behind every vertex the face mask covers (scripts/assets/make_back_of_head.py).",
         "# Data: R. W. Sumner and J. Popović, Deformation Transfer for Triangle Meshes, SIGGRAPH 2004;",
         "# research use, cite the paper.",
     ]

@@ -1,6 +1,6 @@
 """The whole ``deftransfer transfer`` process for the 48-frame gallop: one-file binary against OBJ.
 
-    python scripts/bench_formats.py [--out DIR] [--repeats N]
+    python scripts/benchmarks/bench_formats.py [--out DIR] [--repeats N] [--frames N] [--smoke]
 
 The bundled horse gallop (48 frames, 8,431 vertices) onto the bundled camel (21,887 vertices)
 through the bundled markers' correspondence (computed once, kept in ``DIR/work``). Every run is a
@@ -23,6 +23,9 @@ does (``PYTHONPYCACHEPREFIX=DIR/work/pycache``, filled by one untimed warm-up ro
 modules again); and ``os.sync()`` runs before each timed process, so that the disk work one case
 leaves behind (the OBJ case writes about 100 MB) is not timed inside the next one.
 
+``--frames N``: the first N frames of the gallop only; ``--smoke``: 4 frames, the bundled triangle
+pairs, one round and no warm-up round (the test suite's run).
+
 Writes ``bench_formats.json`` and ``bench_formats.md`` to --out. Data: Sumner & Popović 2004.
 """
 
@@ -41,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import write_report
+from deftransfer.devtools import write_report
 
 CASES = {
     "OBJ in -> OBJ out": ("obj", "objs"),
@@ -57,8 +60,9 @@ IMPORTS = {
 }
 
 
-def prepare(work: Path) -> dict:
-    """The correspondence and the gallop as 48 OBJ files, one .npz and one .usdc (kept between runs)."""
+def prepare(work: Path, frames: int = 48, bundled: bool = False) -> dict:
+    """The correspondence (from the markers; with ``bundled``, the bundled triangle pairs) and the
+    gallop (its first ``frames``) as OBJ files, one .npz and one .usdc (kept between runs)."""
     from deftransfer import datasets
     from deftransfer.correspondence import compute_correspondence
     from deftransfer.io import save_correspondence, write_mesh
@@ -69,18 +73,22 @@ def prepare(work: Path) -> dict:
     work.mkdir(parents=True, exist_ok=True)
     horse, camel = datasets.load_horse(), datasets.load_camel()
     corr = work / "horse_camel.npz"
-    if not corr.is_file():
+    if bundled:
+        P = datasets.triangle_pairs_horse_camel()
+        save_correspondence(corr, horse.V, horse.F, camel.V, camel.F, P, {"method": "bundled pairs"})
+    elif not corr.is_file():
         M = read_markers(datasets.marker_path(DEMO_MARKERS), n_source=len(horse.V), n_target=len(camel.V))
         res = compute_correspondence(horse.V, horse.F, camel.V, camel.F, M)
         save_correspondence(corr, horse.V, horse.F, camel.V, camel.F, res.pairs, {"method": "markers"})
-    names = [f"horse-gallop-{i:02d}" for i in range(1, horse.gallop.shape[0] + 1)]
+    gallop = horse.gallop[:frames]
+    names = [f"horse-gallop-{i:02d}" for i in range(1, gallop.shape[0] + 1)]
     objs = work / "gallop-obj"
-    objs.mkdir(exist_ok=True)
-    for name, V in zip(names, horse.gallop):
-        if not (objs / f"{name}.obj").is_file():
-            write_mesh(objs / f"{name}.obj", V, horse.F)
-    write_sequence(work / "gallop.npz", horse.gallop, horse.F, names)
-    write_sequence(work / "gallop.usdc", horse.gallop, horse.F, names, V_rest=horse.V)
+    shutil.rmtree(objs, ignore_errors=True)
+    objs.mkdir()
+    for name, V in zip(names, gallop):
+        write_mesh(objs / f"{name}.obj", V, horse.F)
+    write_sequence(work / "gallop.npz", gallop, horse.F, names)
+    write_sequence(work / "gallop.usdc", gallop, horse.F, names, V_rest=horse.V)
     return {
         "corr": corr,
         "obj": sorted(objs.glob("*.obj")),
@@ -134,7 +142,7 @@ def _median(rows: list[dict], key: str) -> float:
 def table(results: dict, imports: dict, meta: dict) -> str:
     base = _median(results["OBJ in -> OBJ out"], "wall_s")
     lines = [
-        f"48-frame gallop, horse ({meta['n_src']} v) → camel ({meta['n_tgt']} v); medians of {meta['repeats']} "
+        f"{meta['n_frames']}-frame gallop, horse ({meta['n_src']} v) → camel ({meta['n_tgt']} v); medians of {meta['repeats']} "
         "interleaved runs, seconds, whole CLI process (byte-compiled, os.sync() before each run); "
         f"load average {meta['load_average_1min'][0]:.1f} at the start, {meta['load_average_1min'][1]:.1f} at the end",
         "",
@@ -155,16 +163,24 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("out"))
     ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds (median; at least 3)")
+    ap.add_argument("--frames", type=int, default=48, help="the first N frames of the gallop (1..48)")
+    ap.add_argument("--smoke", action="store_true", help="4 frames, one round, no warm-up: does it run")
     args = ap.parse_args(argv)
-    repeats = max(3, args.repeats)
+    if args.smoke:
+        args.frames = 4
+    if not 1 <= args.frames <= 48:
+        print(f"error: --frames should be 1..48, got {args.frames}", file=sys.stderr)
+        return 2
+    repeats = 1 if args.smoke else max(3, args.repeats)
     args.out.mkdir(parents=True, exist_ok=True)
     work = args.out / "work"
-    inputs = prepare(work)
+    inputs = prepare(work, args.frames, bundled=args.smoke)
     env = child_env(work)
     load_before = os.getloadavg()[0]
     results: dict[str, list] = {c: [] for c in CASES}
     imports: dict[str, list] = {k: [] for k in IMPORTS}
-    for r in range(repeats + 1):  # round 0: untimed warm-up (bytecode cache, page cache)
+    first = 1 if args.smoke else 0  # round 0: untimed warm-up (bytecode cache, page cache)
+    for r in range(first, repeats + 1):
         for case, (kind, out) in CASES.items():
             row = run_case(inputs, kind, work / out, work / "stats.json", env)
             if r:
@@ -182,7 +198,7 @@ def main(argv=None) -> int:
         "python": platform.python_version(),
         "machine": platform.machine(),
         "cpus": os.cpu_count(),
-        "bytecode": "cached (PYTHONPYCACHEPREFIX under --out, warm-up round)",
+        "bytecode": "cached (PYTHONPYCACHEPREFIX under --out" + (")" if args.smoke else ", warm-up round)"),
         "sync_before_each_run": True,
         "load_average_1min": [round(load_before, 2), round(os.getloadavg()[0], 2)],
     }

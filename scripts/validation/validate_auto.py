@@ -1,6 +1,6 @@
 """Automatic markers on the paper's data: horse → camel against the paper's camels, face → head held out.
 
-    python scripts/validate_auto.py DATA_DIR [--out DIR] [--variants] [--repeats N]
+    python scripts/validation/validate_auto.py DATA_DIR [--out DIR] [--variants] [--repeats N]
 
 DATA_DIR holds ``sumner-horse-poses/``, ``sumner-camel-poses/``, ``sumner-face-poses-rescaled/``,
 ``sumner-head-poses/`` and ``markers/`` (see its SOURCES.md). No marker file is used to propose or to
@@ -31,10 +31,10 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import spearmanr
 
-from _report import write_report
 from deftransfer import geometry as geo
-from deftransfer._checks import DeftransferError
 from deftransfer.correspondence import compute_correspondence, fit_similarity
+from deftransfer.devtools import write_report
+from deftransfer.errors import DeftransferError
 from deftransfer.io import read_mesh, read_poses
 from deftransfer.landmarks import correspond_auto, propose_markers
 from deftransfer.markers import read_markers
@@ -158,7 +158,7 @@ def face_head(d: Path) -> list[dict]:
 
 def _report(hc: dict, fh: list[dict], variants: dict) -> str:
     lines = [
-        "# Automatic markers on the paper's data (scripts/validate_auto.py)",
+        "# Automatic markers on the paper's data (scripts/validation/validate_auto.py)",
         "",
         "## horse → camel, no marker file",
         "",

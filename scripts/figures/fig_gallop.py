@@ -1,6 +1,6 @@
 """Filmstrip: horse gallop frames above, the camel doing the same below (the paper's first figure).
 
-    python scripts/fig_gallop.py [--data DIR] --out DIR [--frames N]
+    python scripts/figures/fig_gallop.py [--data DIR] --out DIR [--frames N]
 
 The correspondence is computed from the markers ``Golevka/horse_camel.cons`` with
 :func:`deftransfer.correspondence.compute_correspondence` (default parameters), the 48-frame gallop is
@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 
-import _figures as fig
+from deftransfer.devtools import figures as fig
 
 GALLOP_PERIOD = 24
 
@@ -28,12 +28,14 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=8, help="frames in the strip (default 8)")
     ap.add_argument("--tile", type=int, default=240, help="tile width in pixels (default 240)")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.frames, args.tile = 2, 64
     from deftransfer.transfer import DeformationTransfer
 
     args.out.mkdir(parents=True, exist_ok=True)
     data = fig.load(args.data)
     fig.say(f"data: {data.origin}")
-    res = fig.correspondence(data, fig.say)
+    res = fig.correspondence(data, fig.say, args.smoke)
     dt = DeformationTransfer(data.V_src, data.F_src, data.V_tgt, data.F_tgt, res.pairs)
     camel = dt.transfer(data.gallop)
     # The gallop repeats every 24 frames (frame 4 = 28, 12 = 36, ...): show one stride.

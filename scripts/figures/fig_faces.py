@@ -1,6 +1,6 @@
 """Face → head: each captured expression, the paper's head and ours, coloured by the error.
 
-    python scripts/fig_faces.py --data DIR --out DIR [--view X,Y,Z] [--head-view X,Y,Z]
+    python scripts/figures/fig_faces.py --data DIR --out DIR [--view X,Y,Z] [--head-view X,Y,Z]
 
 The 40 markers ``guyafeng/face_head_40.txt`` give the correspondence (default parameters); the four
 expressions (anger, fury, grin, laugh) are transferred with default settings. Per row: the source
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-import _figures as fig
-from validate_faces import EXPRESSIONS, load
+from deftransfer.devtools import EXPRESSIONS, load_faces
+from deftransfer.devtools import figures as fig
 
 
 def _axis(text: str) -> tuple[float, float, float]:
@@ -52,7 +52,8 @@ def main(argv=None) -> int:
     from deftransfer.transfer import DeformationTransfer
 
     args.out.mkdir(parents=True, exist_ok=True)
-    V_s, F_s, V_t, F_t, X, G, M, _ = load(args.data, None)
+    d = load_faces(args.data)
+    V_s, F_s, V_t, F_t, X, G, M = d.V_src, d.F_src, d.V_tgt, d.F_tgt, d.poses_src, d.poses_tgt, d.markers
     pairs = compute_correspondence(V_s, F_s, V_t, F_t, M).pairs
     dt = DeformationTransfer(V_s, F_s, V_t, F_t, pairs)
     Y = dt.transfer(X)

@@ -1,6 +1,6 @@
 """Correspondence on resampled copies versus on the meshes themselves, on the paper's horse and camel.
 
-    python scripts/bench_remesh.py [--out DIR] [--dense] [--edges 0.01,0.015] [--methods isotropic,decimate]
+    python scripts/validation/validate_remesh.py [--out DIR] [--dense] [--edges 0.01,0.015] [--methods isotropic,decimate]
 
 For the meshes as bundled (and, with ``--dense``, for copies subdivided once with ``igl.upsample``:
 the same surfaces with four times the triangles, horse 33,705 and camel 87,532 vertices), the
@@ -8,7 +8,7 @@ correspondence is computed directly and on copies resampled by
 :func:`deftransfer.workflows.correspond_resampled` for every edge length × method × carry-back
 mode; horse-01..10 are then transferred onto the camel (its own topology) and compared with the
 paper's camel-01..10 (:func:`deftransfer.geometry.pose_errors` on the camel's original vertices:
-upsampling keeps them first). Prints a table and writes ``bench_remesh.json`` and ``bench_remesh.md``.
+upsampling keeps them first). Prints a table and writes ``validate_remesh.json`` and ``validate_remesh.md``.
 
 Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 2004 (research use).
 """
@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import write_report
 from deftransfer import datasets
 from deftransfer import geometry as geo
 from deftransfer.correspondence import compute_correspondence
+from deftransfer.devtools import write_report
 from deftransfer.markers import read_markers
 from deftransfer.transfer import DeformationTransfer
 from deftransfer.workflows import correspond_resampled
@@ -128,8 +128,8 @@ def main(argv=None) -> int:
     for data in dict.fromkeys(r["data"] for r in rows):
         lines += ["", f"## {data}", "", *head, *(_fmt(r) for r in rows if r["data"] == data)]
     text = "\n".join(lines) + "\n"
-    write_report(args.out, "bench_remesh", text, rows)
-    print(f"wrote {args.out / 'bench_remesh.md'} and bench_remesh.json")
+    write_report(args.out, "validate_remesh", text, rows)
+    print(f"wrote {args.out / 'validate_remesh.md'} and validate_remesh.json")
     return 0
 
 

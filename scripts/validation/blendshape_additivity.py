@@ -1,6 +1,6 @@
 """How far deformation transfer is from additive, on the paper's face → head data.
 
-    python scripts/blendshape_additivity.py [--out DIR] [--data DIR]
+    python scripts/validation/blendshape_additivity.py [--out DIR] [--data DIR]
 
 Blendshape rigs add deltas: shape a + shape b = neutral + Δa + Δb. Deformation transfer is not
 linear in the source vertices (the fourth vertex v4 = v1 + (v2−v1)×(v3−v1)/sqrt(|(v2−v1)×(v3−v1)|)
@@ -26,16 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import write_report
+from deftransfer.devtools import shared_data, write_report
 
 EXPRESSIONS = ["face-01-anger", "face-03-fury", "face-04-grin", "face-05-laugh"]
-
-
-def _default_data() -> Path:
-    for p in (Path(__file__).resolve().parents[2] / "shared" / "data", Path("/work/shared/data")):
-        if p.is_dir():
-            return p
-    return Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def _gap(Y: np.ndarray, Z: np.ndarray, diag: float) -> dict:
@@ -121,8 +114,11 @@ def table(r: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("out"))
-    ap.add_argument("--data", type=Path, default=_default_data(), help="the real data folder")
+    ap.add_argument(
+        "--data", type=Path, help="the real data folder (default: shared/data beside the checkout)"
+    )
     args = ap.parse_args(argv)
+    args.data = args.data or shared_data() or Path("shared/data")
     if not (args.data / "sumner-face-poses-rescaled").is_dir():
         print(f"error: {args.data} has no sumner-face-poses-rescaled/ (pass --data)", file=sys.stderr)
         return 2

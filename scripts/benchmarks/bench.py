@@ -1,7 +1,9 @@
 """How every stage's cost grows with the mesh size: horse → camel and subdivided copies.
 
-    python scripts/bench.py [--quick] [--out DIR] [--levels 0 1 2] [--repeats N]
-                            [--correspondence-runs N] [--correspondence-only]
+    python scripts/benchmarks/bench.py [--quick | --smoke] [--out DIR] [--levels 0 1 2] [--repeats N]
+                                       [--correspondence-runs N] [--correspondence-only]
+
+The benchmark of record is ``--levels 0 2 --repeats 3`` (maintainers/benchmarks.md).
 
 Sizes: the paper's horse (16,843 faces) and camel (43,814), and copies made by midpoint subdivision
 (each level ×4 faces: camel 175k and 700k). Midpoint subdivision is linear in the vertex positions,
@@ -14,8 +16,9 @@ Every measurement runs in a fresh process, so its peak resident memory is its ow
   the first factorization runs on a second thread during the setup, so setup and factorizations
   overlap;
 - transfer of the 48-frame gallop: assembly, factorization, and per pose (amortized over the batch,
-  on a set-up solver; the first batch of a fresh solver separately) split into right-hand side and
-  back-substitution; peak memory; for every formulation and backend (cholespy, CHOLMOD through cvxopt,
+  on a set-up solver; the first batch of a fresh solver separately) with the solver's own read-out
+  of its stages (``DeformationTransfer.last_timings``: stacking and right-hand side, back-substitution,
+  finish, summed over the chunks, which may run on two threads at once); peak memory; for every formulation and backend (cholespy, CHOLMOD through cvxopt,
   libigl's min_quad_with_fixed, scipy SuperLU) at the smaller sizes, the default (gradient,
   cholmod) at the largest, all with the compiled kernels (``deftransfer._native``), and at every
   size the default once more without them (``DEFTRANSFER_NATIVE=0``): the same-run baseline;
@@ -24,7 +27,9 @@ Every measurement runs in a fresh process, so its peak resident memory is its ow
   time to stream that many bytes from memory once, next to the back-substitution per right-hand side;
 - growth exponents k of time ∝ faces^k (least squares on log-log) per stage.
 
-Writes ``bench.json`` and ``bench.md`` to --out. Medians over --repeats. Data: Sumner & Popović 2004.
+Writes ``bench.json`` and ``bench.md`` to --out. Medians over --repeats. ``--quick``: levels 0 and 1,
+one repeat, the default backend only; ``--smoke``: level 0, one run of each kind, the default backend and
+kernels only, a short correspondence schedule (the test suite's run). Data: Sumner & Popović 2004.
 """
 
 from __future__ import annotations
@@ -32,8 +37,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import resource
 import subprocess
 import sys
 import time
@@ -41,61 +44,25 @@ from pathlib import Path
 
 import numpy as np
 
-from _report import write_report
-
-
-# ---------------------------------------------------------------------------------------------------
-def subdivide(V: np.ndarray, F: np.ndarray, levels: int, poses: np.ndarray | None = None):
-    """Midpoint subdivision ``levels`` times; the same linear operator is applied to the poses."""
-    import scipy.sparse as sp
-
-    for _ in range(levels):
-        n, m = V.shape[0], F.shape[0]
-        E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-        uniq, inv = np.unique(E, axis=0, return_inverse=True)
-        S = sp.vstack(
-            [
-                sp.identity(n, format="csr"),
-                sp.csr_matrix(
-                    (np.full(2 * len(uniq), 0.5), (np.repeat(np.arange(len(uniq)), 2), uniq.ravel())),
-                    shape=(len(uniq), n),
-                ),
-            ]
-        ).tocsr()
-        idx = n + inv.reshape(3, m).T
-        a, b, c = F[:, 0], F[:, 1], F[:, 2]
-        ab, bc, ca = idx[:, 0], idx[:, 1], idx[:, 2]
-        F = np.concatenate([np.c_[a, ab, ca], np.c_[b, bc, ab], np.c_[c, ca, bc], np.c_[ab, bc, ca]])
-        V = S @ V
-        if poses is not None:
-            poses = np.stack([S @ P for P in poses])
-    return np.ascontiguousarray(V), np.ascontiguousarray(F, dtype=np.int64), poses
+from deftransfer.devtools import benchmark_meshes, growth_exponent, machine, say, time_transfer, write_report
+from deftransfer.utils import peak_rss_mib
 
 
 def _data(level: int, with_poses: bool):
-    from deftransfer import datasets
-    from deftransfer.markers import read_markers
-
-    h, c = datasets.load_horse(), datasets.load_camel()
-    Vs, Fs, gallop = subdivide(
-        np.array(h.V), np.array(h.F), level, np.array(h.gallop) if with_poses else None
-    )
-    Vt, Ft, _ = subdivide(np.array(c.V), np.array(c.F), level)
-    M = read_markers(datasets.marker_path("Golevka/horse_camel.cons"))
-    return Vs, Fs, Vt, Ft, M, gallop
+    b = benchmark_meshes(level, with_poses)
+    return b.V_src, b.F_src, b.V_tgt, b.F_tgt, b.markers, b.gallop
 
 
-def _rss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def job_correspond(level: int, out_pairs: str) -> dict:
-    from deftransfer.correspondence import compute_correspondence
+def job_correspond(level: int, out_pairs: str, short: int = 0) -> dict:
+    """One correspondence from the markers (the defaults; with ``short``, two closest-point weights
+    and one solve each, the smoke run's)."""
+    from deftransfer.correspondence import CorrespondenceParams, compute_correspondence
 
     Vs, Fs, Vt, Ft, M, _ = _data(level, False)
-    base = _rss_mib()
+    base = peak_rss_mib()
+    params = CorrespondenceParams(w_C=(1.0, 1000.0), resolves=1) if short else None
     cpu = time.process_time()
-    res = compute_correspondence(Vs, Fs, Vt, Ft, M)
+    res = compute_correspondence(Vs, Fs, Vt, Ft, M, params)
     cpu = time.process_time() - cpu
     np.save(out_pairs, res.pairs)
     it = res.iterations
@@ -112,7 +79,7 @@ def job_correspond(level: int, out_pairs: str) -> dict:
         "match_s": res.timings["match_s"],
         "n_solves": len(it),
         "coverage_target": res.coverage_target,
-        "peak_rss_mib": _rss_mib(),
+        "peak_rss_mib": peak_rss_mib(),
         "data_rss_mib": base,
     }
 
@@ -121,53 +88,13 @@ def job_correspond(level: int, out_pairs: str) -> dict:
 _CORRESPOND_TIMES = ("time_s", "cpu_s", "setup_s", "closest_s", "factor_s", "solve_s", "match_s")
 
 
-def correspond_runs(level: int, out_pairs: str, runs: int) -> dict:
+def correspond_runs(level: int, out_pairs: str, runs: int, short: bool = False) -> dict:
     """:func:`job_correspond` in ``runs`` fresh processes, one after the other: the medians of the
     times, the largest peak memory, and every run's total (``time_all_s``)."""
-    rs = [_child("correspond", level, out_pairs) for _ in range(max(1, runs))]
+    rs = [_child("correspond", level, out_pairs, int(short)) for _ in range(max(1, runs))]
     med = {k: float(np.median([r[k] for r in rs])) for k in _CORRESPOND_TIMES}
     peak = max(r["peak_rss_mib"] for r in rs)
     return {**rs[0], **med, "peak_rss_mib": peak, "runs": len(rs), "time_all_s": [r["time_s"] for r in rs]}
-
-
-def time_transfer(make, X: np.ndarray, repeats: int, batches: int = 3) -> dict:
-    """Time a transfer solver built by ``make()`` on the poses X (T, n_s, 3); medians over runs.
-
-    Per run: the setup (assembly + factorization), the first batch of a freshly built solver (it
-    also pays the first touch of its work arrays), then ``batches`` more batches: the steady state,
-    i.e. the per-pose cost amortized over a batch, reported as ``per_pose_s``; and the same batches
-    split into right-hand side and back-substitution.
-    """
-    setup, first, warm, rhs, solve = [], [], [], [], []
-    T = X.shape[0]
-    for _ in range(repeats):
-        t = time.perf_counter()
-        dt = make()
-        setup.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        dt.transfer(X)
-        first.append((time.perf_counter() - t) / T)
-        for _ in range(batches):
-            t = time.perf_counter()
-            dt.transfer(X)
-            warm.append((time.perf_counter() - t) / T)
-        for _ in range(batches):
-            t = time.perf_counter()
-            R = dt.rhs(X)
-            rhs.append((time.perf_counter() - t) / T)
-            t = time.perf_counter()
-            dt.solve(R)
-            solve.append((time.perf_counter() - t) / T)
-    return {
-        "dt": dt,
-        "setup_s": float(np.median(setup)),
-        "setup_runs_s": setup,
-        "first_batch_per_pose_s": float(np.median(first)),
-        "per_pose_s": float(np.median(warm)),
-        "per_pose_runs_s": warm,
-        "rhs_per_pose_s": float(np.median(rhs)),
-        "solve_per_pose_s": float(np.median(solve)),
-    }
 
 
 def job_transfer(level: int, pairs_file: str, formulation: str, backend: str, repeats: int) -> dict:
@@ -197,7 +124,7 @@ def job_transfer(level: int, pairs_file: str, formulation: str, backend: str, re
         "factor_s": factor_only,
         "assembly_s": r["setup_s"] - factor_only,
         "n_poses": int(X.shape[0]),
-        "peak_rss_mib": _rss_mib(),
+        "peak_rss_mib": peak_rss_mib(),
     }
 
 
@@ -221,7 +148,7 @@ def job_naive(level: int, pairs_file: str, n_poses: int) -> dict:
         "level": level,
         "per_pose_s": float(np.median(times)),
         "runs_s": times,
-        "peak_rss_mib": _rss_mib(),
+        "peak_rss_mib": peak_rss_mib(),
     }
 
 
@@ -261,6 +188,8 @@ def job_limit(level: int, pairs_file: str) -> dict:
     P = np.load(pairs_file, allow_pickle=False)
     dt = DeformationTransfer(Vs, Fs, Vt, Ft, P, backend="cholmod")
     K = dt.system.anchored()
+    # The factor's size has no public read-out yet: the one private read of the benchmarks (it
+    # fails loudly, in tests/test_scripts.py, when the backend changes).
     st = CholeskyFactor(K, "cholmod")._cholmod.structure()
     nnz = st["nnz_L"]
     nbytes = st["stored"] * 12  # a double and an int32 row index per stored entry
@@ -284,6 +213,10 @@ def job_limit(level: int, pairs_file: str) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------------
+#: The environment variable that switches the compiled kernels off (docs/performance.md).
+NATIVE_ENV = "DEFTRANSFER_NATIVE"
+
+
 def _child(*args, env: dict | None = None) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--job", *map(str, args)]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, **(env or {})})
@@ -320,15 +253,11 @@ def _goals(res: dict, default: list) -> list:
     return out
 
 
-def _slope(x, y) -> float:
-    x, y = np.log(np.asarray(x, float)), np.log(np.asarray(y, float))
-    return float(np.polyfit(x, y, 1)[0]) if len(x) > 1 else float("nan")
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("out"))
     ap.add_argument("--quick", action="store_true", help="levels 0 and 1, one repeat, default backends only")
+    ap.add_argument("--smoke", action="store_true", help="level 0, one run of each kind: does it run")
     ap.add_argument("--levels", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--naive-poses", type=int, default=3)
@@ -349,32 +278,35 @@ def main(argv=None) -> int:
         print(json.dumps(fn(*conv)))
         return 0
 
-    from deftransfer import _native
     from deftransfer.linalg import available_backends, default_backend
     from deftransfer.transfer import FORMULATIONS
 
-    levels = [0, 1] if args.quick else args.levels
-    repeats = 1 if args.quick else args.repeats
+    levels = [0] if args.smoke else [0, 1] if args.quick else args.levels
+    repeats = 1 if args.quick or args.smoke else args.repeats
+    if args.smoke:
+        args.correspondence_runs, args.naive_poses = 1, 1
+    if repeats < 1 or args.correspondence_runs < 1 or min(levels) < 0:
+        say("error: --repeats and --correspondence-runs must be at least 1, --levels at least 0")
+        return 2
     args.out.mkdir(parents=True, exist_ok=True)
     res: dict = {"correspond": [], "transfer": [], "naive": [], "limit": [], "cli": []}
-
-    def say(msg):
-        print(msg, file=sys.stderr, flush=True)
 
     for L in levels:
         pf = str(args.out / f"bench_pairs_L{L}.npy")
         say(f"level {L}: correspondence ...")
-        res["correspond"].append(correspond_runs(L, pf, args.correspondence_runs))
+        res["correspond"].append(correspond_runs(L, pf, args.correspondence_runs, args.smoke))
         if args.correspondence_only:
             continue
         configs = [("gradient", default_backend(), "native")]
-        if not args.quick and L < 2:
+        if not (args.quick or args.smoke) and L < 2:
             configs = [(f, b, "native") for f in FORMULATIONS for b in available_backends()]
-        if _native.enabled():  # the same-run baseline: the default without the compiled kernels
-            configs.append(("gradient", default_backend(), "numpy"))
+        if not args.smoke:
+            configs.append(("gradient", default_backend(), "numpy"))  # the same-run baseline
         for f, b, k in configs:
+            if k == "numpy" and not any(r["kernels"] == "native" for r in res["transfer"]):
+                continue  # no compiled kernels: every row above is the numpy path already
             say(f"level {L}: transfer {f} / {b} / {k} kernels ...")
-            env = {_native.ENV: "0"} if k == "numpy" else None
+            env = {NATIVE_ENV: "0"} if k == "numpy" else None
             res["transfer"].append(_child("transfer", L, pf, f, b, repeats, env=env))
         say(f"level {L}: factor size ...")
         res["limit"].append(_child("limit", L, pf))
@@ -393,18 +325,14 @@ def main(argv=None) -> int:
     ]
     faces = [r["faces_tgt"] for r in default]
     res["exponents"] = {
-        "correspondence": _slope(
+        "correspondence": growth_exponent(
             [r["faces_tgt"] for r in res["correspond"]], [r["time_s"] for r in res["correspond"]]
         ),
-        "transfer_setup": _slope(faces, [r["setup_s"] for r in default]),
-        "transfer_factor": _slope(faces, [r["factor_s"] for r in default]),
-        "transfer_per_pose": _slope(faces, [r["per_pose_s"] for r in default]),
+        "transfer_setup": growth_exponent(faces, [r["setup_s"] for r in default]),
+        "transfer_factor": growth_exponent(faces, [r["factor_s"] for r in default]),
+        "transfer_per_pose": growth_exponent(faces, [r["per_pose_s"] for r in default]),
     }
-    res["machine"] = {
-        "machine": platform.machine(),
-        "python": platform.python_version(),
-        "cores": os.cpu_count(),
-    }
+    res["machine"] = machine()
 
     L = ["# Benchmark: horse → camel and subdivided copies", ""]
     L += [
@@ -432,8 +360,11 @@ def main(argv=None) -> int:
         "",
         "## Transfer (48-frame gallop)",
         "",
-        "| target faces | formulation | backend | kernels | unknowns | setup | assembly | factorization | per pose | first batch, per pose | rhs / pose | back-subst. / pose | peak RSS | vs naive |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "Stages per pose: the solver's read-out (`last_timings`), summed over the chunks of a batch, which "
+        "may run on two threads at once (so they may add up to more than the per-pose time).",
+        "",
+        "| target faces | formulation | backend | kernels | unknowns | setup | assembly | factorization | per pose | first batch, per pose | stack + rhs / pose | back-subst. / pose | finish / pose | peak RSS | vs naive |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     naive = res["naive"][0]["per_pose_s"] if res["naive"] else None
     for r in res["transfer"]:
@@ -441,12 +372,13 @@ def main(argv=None) -> int:
         L.append(
             f"| {r['faces_tgt']} | {r['formulation']} | {r['backend']} | {r['kernels']} | {r['n_unknowns']} | {r['setup_s'] * 1000:.0f} ms | {r['assembly_s'] * 1000:.0f} ms | "
             f"{r['factor_s'] * 1000:.0f} ms | {r['per_pose_s'] * 1000:.2f} ms | {r['first_batch_per_pose_s'] * 1000:.2f} ms | "
-            f"{r['rhs_per_pose_s'] * 1000:.2f} ms | "
-            f"{r['solve_per_pose_s'] * 1000:.2f} ms | {r['peak_rss_mib']:.0f} MiB | {ratio} |"
+            f"{(r['stack_per_pose_s'] + r['rhs_per_pose_s']) * 1000:.2f} ms | "
+            f"{r['solve_per_pose_s'] * 1000:.2f} ms | {r['finish_per_pose_s'] * 1000:.2f} ms | "
+            f"{r['peak_rss_mib']:.0f} MiB | {ratio} |"
         )
     if naive:
         L.append(
-            f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | numpy | – | – | – | – | {naive * 1000:.0f} ms | – | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |"
+            f"| {res['transfer'][0]['faces_tgt']} | paper | scipy, rebuild + refactor per pose | numpy | – | – | – | – | {naive * 1000:.0f} ms | – | – | – | – | {res['naive'][0]['peak_rss_mib']:.0f} MiB | 1× |"
         )
     L += [
         "",

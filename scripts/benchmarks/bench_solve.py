@@ -1,6 +1,7 @@
 """Benchmark the sparse Cholesky backends on the two systems the toolkit factors.
 
-    python scripts/bench_solve.py [--out DIR] [--repeats N] [--columns 1,3,16,48,144,192]
+    python scripts/benchmarks/bench_solve.py [--out DIR] [--repeats N] [--columns 1,3,16,48,144,192]
+                                             [--systems camel,horse] [--smoke]
 
 Systems, assembled here through the public geometry functions:
 
@@ -10,14 +11,14 @@ Systems, assembled here through the public geometry functions:
   vertex), 25,274 unknowns (vertices and fourth vertices).
 
 For every available backend of :mod:`deftransfer.linalg`, and for cvxopt's own CHOLMOD interface as a
-reference (``cvxopt-api``: the same library, solved one column at a time by cvxopt), and, where the
-compiled kernels are built, for the ``cholmod`` backend with CHOLMOD's own back-substitution
-(``cholmod-solve2``: the same factor, ``cholmod_solve2`` instead of the compiled solve, simplicial
-or supernodal): the first
+reference (``cvxopt-api``: the same library, solved one column at a time by cvxopt), and for the
+``cholmod`` backend without the compiled kernels (``cholmod-solve2``: every call under
+``DEFTRANSFER_NATIVE=0``, so CHOLMOD's own factorization and ``cholmod_solve2``): the first
 factorization, a refactorization with the same pattern, and the back-substitution per right-hand
 side for blocks of k columns (a fresh factor's first solve of k columns apart from the second), as medians over ``--repeats`` interleaved rounds, wall clock and CPU
 time (all threads), and GFlop/s counted as 4·nnz(L) per column with nnz(L) of CHOLMOD's analysis.
-Writes ``bench_solve.json`` and ``bench_solve.md``.
+Writes ``bench_solve.json`` and ``bench_solve.md``. ``--smoke``: one round, 3 and 16 columns, the
+camel only (the test suite's run).
 
 Data: the bundled horse and camel of Sumner & Popović 2004 (research use; cite the paper).
 """
@@ -25,15 +26,18 @@ Data: the bundled horse and camel of Sumner & Popović 2004 (research use; cite 
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
+
+from deftransfer.devtools import machine, say, write_report
+
+#: The environment variable that switches the compiled kernels off (read on every call).
+NATIVE_ENV = "DEFTRANSFER_NATIVE"
 
 
 def camel_system() -> sp.csc_matrix:
@@ -95,22 +99,33 @@ class _CvxoptApi:
 
 
 class _CholmodSolve2:
-    """The ``cholmod`` backend with CHOLMOD's own back-substitution instead of the compiled one."""
+    """The ``cholmod`` backend without the compiled kernels: CHOLMOD's own factorization and
+    ``cholmod_solve2``, every call made under ``DEFTRANSFER_NATIVE=0``."""
 
     backend = "cholmod-solve2"
 
     def __init__(self, K):
         from deftransfer.linalg import CholeskyFactor
 
-        self._f = CholeskyFactor(K, "cholmod")
-        self._f._cholmod._simplicial = self._f._cholmod._supernodal = None
+        self._f = self._numpy(CholeskyFactor, K, "cholmod")
+
+    @staticmethod
+    def _numpy(fn, *args):
+        saved = os.environ.get(NATIVE_ENV)
+        os.environ[NATIVE_ENV] = "0"
+        try:
+            return fn(*args)
+        finally:
+            if saved is None:
+                os.environ.pop(NATIVE_ENV)
+            else:
+                os.environ[NATIVE_ENV] = saved
 
     def refactor(self, K):
-        self._f.refactor(K)
-        self._f._cholmod._simplicial = self._f._cholmod._supernodal = None
+        self._numpy(self._f.refactor, K)
 
     def solve(self, B):
-        return self._f.solve(B)
+        return self._numpy(self._f.solve, B)
 
 
 def _timed(fn):
@@ -160,8 +175,13 @@ def bench_system(K, backends, columns, repeats, rng) -> list[dict]:
 
 
 def _structure(K) -> dict:
-    from deftransfer.linalg import CholeskyFactor
+    """nnz(L), stored entries and supernodes of the cholmod backend's factor of K. The factor's size
+    has no public read-out yet: this is the one private read of this maintainer's tool (it fails
+    loudly, in tests/test_scripts.py, when the backend changes)."""
+    from deftransfer.linalg import CholeskyFactor, available_backends
 
+    if "cholmod" not in available_backends():
+        return {"nnz_L": 0, "stored": 0, "supernodal": None, "n_supernodes": 0}
     return CholeskyFactor(K, "cholmod")._cholmod.structure()
 
 
@@ -181,7 +201,7 @@ def _markdown(doc) -> str:
             per = [r["solve_per_column_s"][str(k)] for k in cols]
             cpu = [r["solve_per_column_cpu_s"][str(k)] for k in cols]
             cells = [f"{1e3 * p:.3f} ({1e3 * c:.3f})" for p, c in zip(per, cpu)]
-            gf = 4 * s["nnz_L"] / per[-1] / 1e9
+            gf = 4 * s["nnz_L"] / per[-1] / 1e9  # 0 without CHOLMOD's analysis
             out.append(
                 f"| {r['backend']} | {1e3 * r['factor_s']:.1f} ({1e3 * r['factor_cpu_s']:.1f}) | "
                 f"{1e3 * r['refactor_s']:.1f} ({1e3 * r['refactor_cpu_s']:.1f}) | " + " | ".join(cells) + f" | {gf:.1f} |"
@@ -205,43 +225,40 @@ def main(argv=None) -> int:
     from deftransfer.linalg import available_backends
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("bench-out"))
+    ap.add_argument("--out", type=Path, default=Path("out"))
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--columns", default="1,3,16,48,144,192")
     ap.add_argument("--systems", default="camel,horse")
+    ap.add_argument("--smoke", action="store_true", help="one round, 3 and 16 columns, the camel only")
     a = ap.parse_args(argv)
+    build = {"camel": camel_system, "horse": horse_system}
+    if a.smoke:
+        a.repeats, a.columns, a.systems = 1, "3,16", "camel"
     try:
         columns = [int(x) for x in a.columns.split(",")]
-        if a.repeats < 1 or min(columns) < 1:
+        systems = a.systems.split(",")
+        if a.repeats < 1 or min(columns) < 1 or not set(systems) <= set(build):
             raise ValueError
     except ValueError:
-        print(
-            f"error: --columns should be positive whole numbers and --repeats ≥ 1, got {a.columns!r}, {a.repeats}"
+        say(
+            "error: --columns should be positive whole numbers, --repeats ≥ 1 and --systems among "
+            f"{', '.join(build)}; got {a.columns!r}, {a.repeats}, {a.systems!r}"
         )
         return 2
-    from deftransfer import _native
-
-    backends = [b for b in available_backends() if b != "igl"] + ["cvxopt-api"]
-    if "cholmod" in backends and _native.kernels() is not None:
-        backends.append("cholmod-solve2")
+    backends = [b for b in available_backends() if b != "igl"]
+    if "cholmod" in backends:
+        backends += ["cvxopt-api", "cholmod-solve2"]
     if "igl" in available_backends():
         backends.append("igl")
-    build = {"camel": camel_system, "horse": horse_system}
     doc = {"columns": columns, "repeats": a.repeats, "systems": {}}
-    doc["machine"] = {
-        "cpus": os.cpu_count(),
-        "python": sys.version.split()[0],
-        "platform": platform.platform(),
-    }
+    doc["machine"] = {**machine(), "cpus": os.cpu_count()}
     rng = np.random.default_rng(0)
-    for name in a.systems.split(","):
+    for name in systems:
         K = build[name]()
         s = {"n": int(K.shape[0]), "nnz_K": int(K.nnz), **_structure(K)}
         s["backends"] = bench_system(K, backends, columns, a.repeats, rng)
         doc["systems"][name] = s
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "bench_solve.json").write_text(json.dumps(doc, indent=1))
-    (a.out / "bench_solve.md").write_text(_markdown(doc))
+    write_report(a.out, "bench_solve", _markdown(doc), doc)
     print(_markdown(doc))
     return 0
 

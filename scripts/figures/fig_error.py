@@ -1,6 +1,6 @@
 """Error map: the camel poses we transfer, coloured by the distance to the paper's own camel-NN.
 
-    python scripts/fig_error.py [--data DIR] --out DIR
+    python scripts/figures/fig_error.py [--data DIR] --out DIR
 
 The correspondence is computed from the markers ``Golevka/horse_camel.cons`` (default parameters),
 horse-01..10 are transferred onto the camel, and each result is compared with the paper's camel-NN
@@ -19,7 +19,7 @@ import sys
 
 import numpy as np
 
-import _figures as fig
+from deftransfer.devtools import figures as fig
 
 
 def main(argv=None) -> int:
@@ -27,6 +27,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tile", type=int, default=360, help="rendered tile width in pixels (default 360)")
     ap.add_argument("--cmap", default="magma_r", help="matplotlib colour map (default magma_r)")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.tile = 64
     import matplotlib
 
     matplotlib.use("Agg")
@@ -39,7 +41,7 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     data = fig.load(args.data)
     fig.say(f"data: {data.origin}")
-    res = fig.correspondence(data, fig.say)
+    res = fig.correspondence(data, fig.say, args.smoke)
     Y = DeformationTransfer(data.V_src, data.F_src, data.V_tgt, data.F_tgt, res.pairs).transfer(
         data.poses_src
     )

@@ -1,7 +1,7 @@
 """Screenshots of the debug views of :mod:`deftransfer.viz`, as ``deftransfer view ... --screenshot``
 makes them.
 
-    python scripts/fig_views.py [--data DIR] --out DIR [--pose N]
+    python scripts/figures/fig_views.py [--data DIR] --out DIR [--pose N]
 
 Writes ``view_meshes.png`` (horse, camel and the horse deformed onto the camel by the correspondence
 solve, with the markers), ``view_matches.png`` (matched-triangle colours) and ``view_transforms.png``
@@ -19,24 +19,25 @@ import sys
 
 import numpy as np
 
-import _figures as fig
+from deftransfer.devtools import figures as fig
 
 
 def main(argv=None) -> int:
     ap = fig.parser(__doc__)
     ap.add_argument("--pose", type=int, default=1, help="horse pose for the transforms view (default 1)")
     args = ap.parse_args(argv)
+    scale = 8 if args.smoke else 1
     from deftransfer import viz
     from deftransfer.transfer import DeformationTransfer
 
     args.out.mkdir(parents=True, exist_ok=True)
     d = fig.load(args.data)
     fig.say(f"data: {d.origin}")
-    res = fig.correspondence(d, fig.say)
+    res = fig.correspondence(d, fig.say, args.smoke)
     fig.start_renderer()
 
     def shot(name, size):
-        img = viz.render(size=size)[..., :3].copy()
+        img = viz.render(size=(size[0] // scale, size[1] // scale))[..., :3].copy()
         path = fig.save_png(fig.crop_rows(img), args.out / name)
         fig.say(f"wrote {path} ({fig.describe(path)})")
 
@@ -49,7 +50,7 @@ def main(argv=None) -> int:
     viz.clear()
     X = d.poses_src[args.pose - 1]
     Y = DeformationTransfer(d.V_src, d.F_src, d.V_tgt, d.F_tgt, res.pairs).transfer(X)
-    ft = viz.show_transforms(d.V_src, d.F_src, X, d.V_tgt, d.F_tgt, Y, res.pairs, max_vectors=1500)
+    ft = viz.show_transforms(d.V_src, d.F_src, X, d.V_tgt, d.F_tgt, Y, res.pairs, max_vectors=1500 // scale)
     fig.say(
         f"horse-{args.pose:02d}: rotation angle median {np.degrees(np.median(ft.angle)):.1f}°, "
         f"stretch σ in [{ft.stretch.min():.2f}, {ft.stretch.max():.2f}]"

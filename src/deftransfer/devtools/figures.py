@@ -1,7 +1,4 @@
-"""Shared helpers of the figure scripts (``scripts/fig_*.py``): data, rendering, PNG output.
-
-Not a script itself. Python puts the running script's folder first on ``sys.path``, so
-``python scripts/fig_gallop.py`` finds this module without any path tricks.
+"""What the figure scripts (``scripts/figures/``) share: their data, rendering, PNG output.
 
 Data: the bundled horse and camel (:mod:`deftransfer.datasets`) by default, or the full data folder
 (``--data DIR``: ``sumner-horse-poses/``, ``sumner-camel-poses/``, ``sumner-horse-gallop/``,
@@ -12,16 +9,31 @@ from __future__ import annotations
 
 import argparse
 import io
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from deftransfer.viz import SOURCE_COLOR, TARGET_COLOR
+from ..viz import SOURCE_COLOR, TARGET_COLOR
+from . import HORSE_CAMEL_MARKERS as MARKERS
+from . import say
 
-#: Marker file of the figures (the original horse → camel set).
-MARKERS = "Golevka/horse_camel.cons"
+__all__ = [
+    "Data",
+    "parser",
+    "load",
+    "correspondence",
+    "start_renderer",
+    "render_mesh",
+    "union_box",
+    "crop_rows",
+    "crop_common",
+    "save_png",
+    "save_figure",
+    "describe",
+    "say",
+]
+
 #: Colours of the meshes: the views' source and target colours.
 HORSE_COLOR, CAMEL_COLOR = SOURCE_COLOR, TARGET_COLOR
 #: PNGs are kept below this size (bytes) so that they can be committed.
@@ -44,23 +56,25 @@ class Data:
 
 
 def parser(doc: str) -> argparse.ArgumentParser:
-    """The common arguments: ``--data DIR`` and ``--out DIR``."""
+    """The common arguments: ``--data DIR``, ``--out DIR`` and ``--smoke`` (small images and a short
+    correspondence schedule: the test suite's run, which checks that the script runs)."""
     ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--data", type=Path, help="full data folder (default: the bundled assets)")
     ap.add_argument("--out", type=Path, required=True, help="folder for the figure")
+    ap.add_argument("--smoke", action="store_true", help="small images, a short schedule: does it run")
     return ap
 
 
 def load(data_dir: Path | None) -> Data:
     """The bundled data, or the same read from the full data folder."""
-    from deftransfer import datasets
-    from deftransfer.markers import read_markers
+    from .. import datasets
+    from ..markers import read_markers
 
     if data_dir is None:
         h, c = datasets.load_horse(), datasets.load_camel()
         M = read_markers(datasets.marker_path(MARKERS), n_source=len(h.V), n_target=len(c.V))
         return Data(h.V, h.F, c.V, c.F, h.poses, c.poses, h.gallop, M, "bundled assets")
-    from deftransfer.io import read_mesh, read_poses
+    from ..io import read_mesh, read_poses
 
     d = Path(data_dir)
     V_s, F_s = read_mesh(d / "sumner-horse-poses" / "horse-reference.obj")
@@ -73,11 +87,13 @@ def load(data_dir: Path | None) -> Data:
     return Data(V_s, F_s, V_t, F_t, X, Y, G, M, str(d))
 
 
-def correspondence(data: Data, log=None):
-    """The correspondence of the figures: :func:`compute_correspondence` from the markers (defaults)."""
-    from deftransfer.correspondence import compute_correspondence
+def correspondence(data: Data, log=None, smoke: bool = False):
+    """The correspondence of the figures: :func:`compute_correspondence` from the markers (defaults;
+    with ``smoke``, two closest-point weights and one solve each)."""
+    from ..correspondence import CorrespondenceParams, compute_correspondence
 
-    res = compute_correspondence(data.V_src, data.F_src, data.V_tgt, data.F_tgt, data.markers)
+    params = CorrespondenceParams(w_C=(1.0, 1000.0), resolves=1) if smoke else None
+    res = compute_correspondence(data.V_src, data.F_src, data.V_tgt, data.F_tgt, data.markers, params)
     if log:
         log(
             f"correspondence: {len(res.pairs)} triangle pairs in {res.time_s:.1f} s "
@@ -88,7 +104,7 @@ def correspondence(data: Data, log=None):
 
 def start_renderer() -> None:
     """Polyscope, headless (EGL)."""
-    from deftransfer import viz
+    from .. import viz
 
     viz.init("openGL3_egl")
 
@@ -98,7 +114,7 @@ def render_mesh(name, V, F, size, bbox, view_dir=(1.0, 0.0, 0.0), ssaa=2, **colo
 
     ``colors``: ``color=``, ``face_colors=`` or ``vertex_colors=`` of :func:`deftransfer.viz.add_mesh`.
     """
-    from deftransfer import viz
+    from .. import viz
 
     viz.clear()
     viz.add_mesh(name, V, F, **colors)
@@ -157,7 +173,7 @@ def save_png(img: np.ndarray, path: Path, max_bytes: int = MAX_PNG_BYTES) -> Pat
             f *= 0.85
 
     data = next(d for d in candidates() if len(d) <= max_bytes)
-    from deftransfer.io import atomic_write
+    from ..io import atomic_write
 
     with atomic_write(path, "wb") as fh:
         fh.write(data)
@@ -184,7 +200,3 @@ def describe(path: Path) -> str:
 
     with Image.open(path) as im:
         return f"{path.stat().st_size // 1024} KB, {im.width}×{im.height} px"
-
-
-def say(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
