@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -15,9 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _batchjobs import clear_worker_cache, wait_for_group_exit, write_jobs
+from _batchjobs import clear_worker_cache, signal_after_progress, wait_for_group_exit, write_jobs
 from _meshes import bend, icosphere
 from deftransfer import batch as db
+from deftransfer.batch import cluster as dbc
 from deftransfer.batch import jobs as dbj
 from deftransfer.batch import plan as dbp
 from deftransfer.batch import work as dbw
@@ -274,18 +276,8 @@ def test_two_dask_workers_give_the_serial_bits_and_factor_once_each(tmp_path):
     assert {k for w in workers.values() for k in w} == {j.solver_key for j in db.read_jobs(jobs, tmp_path)}
 
 
-def _wait_then_signal(proc, out: Path, sig: int, at_least: int) -> None:
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        n = (
-            sum(len([f for f in fs if f.endswith(".obj")]) for _, _, fs in os.walk(out))
-            if out.is_dir()
-            else 0
-        )
-        if n >= at_least:
-            break
-        time.sleep(0.01)
-    os.killpg(proc.pid, sig)
+def _n_outputs(out: Path) -> int:
+    return sum(len([f for f in fs if f.endswith(".obj")]) for _, _, fs in os.walk(out)) if out.is_dir() else 0
 
 
 @pytest.mark.slow
@@ -304,8 +296,8 @@ def test_killed_batch_resumes_with_nothing_lost_or_redone(tmp_path, sig, code):
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
-        _wait_then_signal(proc, out, sig, at_least=20)
-        _, err = proc.communicate(timeout=120)
+        signal_after_progress(proc, lambda: _n_outputs(out), 20, sig, group=True)
+        _, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -380,3 +372,90 @@ def test_bench_subdivided_pairs_point_at_the_children_of_each_target_face():
     child_centroids = V2[F2[sub[:, 1]]].mean(axis=1).reshape(4, len(pairs), 3).mean(axis=0)
     assert np.abs(child_centroids - V[F[pairs[:, 1]]].mean(axis=1)).max() < 1e-12
     assert np.array_equal(sub[:, 0], np.tile(pairs[:, 0], 4))
+
+
+def test_the_cost_model_runs_a_small_library_serially_and_a_large_one_on_a_cluster(tmp_path, monkeypatch):
+    jobs = make_library(tmp_path, n_clips=2, n_frames=3)
+    bad = write_jobs(jobs, [GOOD])
+    planned = db.read_jobs(bad, tmp_path / "out")
+    chunks, _ = db.plan_chunks(planned, 64)
+    n, why = dbc.choose_workers(chunks, cpus=2)
+    assert n == 0 and "serially" in why
+    assert dbc.choose_workers(chunks, cpus=1)[0] == 0
+    monkeypatch.setattr(dbc, "POSE_BYTE_S", 1.0)  # as if every byte took a second: the cluster pays off
+    n, why = dbc.choose_workers(chunks, cpus=2)
+    assert n == 2 and "cluster of 2" in why
+
+
+def test_the_summary_line_says_none_failed(tmp_path, capsys):
+    jobs = make_library(tmp_path, n_clips=1, n_frames=2)
+    assert main(["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out")]) == 0
+    err = capsys.readouterr().err
+    assert "running serially" in err and "none failed (1 jobs)" in err
+
+
+def _peer(behaviour: str):
+    """A TCP server on loopback that accepts one connection and stays silent or sends junk."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    stop = threading.Event()
+
+    def serve():
+        srv.settimeout(0.2)
+        conns = []
+        while not stop.is_set():
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                continue
+            conns.append(c)
+            if behaviour == "junk":
+                c.sendall(b"\xff\x00not dask at all\r\n" * 64)
+        for c in conns:
+            c.close()
+        srv.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return f"tcp://127.0.0.1:{srv.getsockname()[1]}", stop
+
+
+@pytest.mark.parametrize(
+    "address, match",
+    [
+        ("bogus://127.0.0.1:1", "unknown scheme 'bogus'"),
+        ("tcp://127.0.0.1:notaport", "a port 1..65535"),
+        ("tcp://127.0.0.1:0", "a port 1..65535"),
+        ("", "expected an address"),
+    ],
+)
+def test_bad_scheduler_addresses_are_refused_before_any_work(tmp_path, capsys, address, match):
+    jobs = make_library(tmp_path, n_clips=1, n_frames=1)
+    code = main(["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out"), "--scheduler", address])
+    err = capsys.readouterr().err
+    assert code == 2 and re.search(match, err) and err.count("\n") == 1 and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "behaviour, match", [("silent", "did not answer within"), ("junk", "cannot connect")]
+)
+def test_a_peer_that_is_no_scheduler_is_refused_within_the_timeout(
+    tmp_path, capsys, monkeypatch, behaviour, match
+):
+    pytest.importorskip("distributed")
+    monkeypatch.setattr(dbc, "CONNECT_TIMEOUT_S", 2.0)
+    address, stop = _peer(behaviour)
+    jobs = make_library(tmp_path, n_clips=1, n_frames=1)
+    t = time.monotonic()
+    try:
+        code = main(
+            ["batch", str(write_jobs(jobs, [GOOD])), "-o", str(tmp_path / "out"), "--scheduler", address]
+        )
+    finally:
+        stop.set()
+    err = capsys.readouterr().err
+    assert code == 2 and match in err.strip().splitlines()[-1], err
+    assert time.monotonic() - t < 60

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import base64
 import json
-import struct
 
 import numpy as np
 import pytest
 
 pytest.importorskip("pygltflib")
 
+from _hostile import _doc, _glb  # noqa: E402
 from _meshes import bend, icosphere  # noqa: E402
 from _validators import gltf_reports  # noqa: E402
 from deftransfer.errors import InputError  # noqa: E402
@@ -29,12 +29,10 @@ def _set(rng):
 
 
 @pytest.mark.parametrize("ext", ["glb", "gltf"])
-def test_round_trip_and_khronos_validator(tmp_path, rng, ext):
+def test_round_trip(tmp_path, rng, ext):
     V, F, D, names = _set(rng)
     p = tmp_path / f"set.{ext}"
     write_gltf_blendshapes(p, V, F, D, names, meta={"source": "face.glb"})
-    (report,) = gltf_reports(p)
-    assert report["numErrors"] == 0 and report["numWarnings"] == 0, report["messages"]
     N, F2, D2, got, info = read_gltf_blendshapes(p)
     assert got == names and np.array_equal(F2, F) and info["meta"] == {"source": "face.glb"}
     assert np.abs(N - V).max() <= 2 * F32 * np.abs(V).max()
@@ -44,105 +42,6 @@ def test_round_trip_and_khronos_validator(tmp_path, rng, ext):
 # ----------------------------------------------------------------------------------------------------
 # hand-built files: what other exporters write
 # ----------------------------------------------------------------------------------------------------
-
-
-def _doc(V, F, D, names, *, index_type="<u4", stride=False, sparse=False, indices=True, external=None):
-    """A glTF document (dict) and its buffer, built without the library's writer."""
-    blob, views, accessors = bytearray(), [], []
-
-    def view(data: bytes, target=None, byte_stride=None):
-        while len(blob) % 4:
-            blob.append(0)
-        v = {"buffer": 0, "byteOffset": len(blob), "byteLength": len(data)}
-        if target:
-            v["target"] = target
-        if byte_stride:
-            v["byteStride"] = byte_stride
-        blob.extend(data)
-        views.append(v)
-        return len(views) - 1
-
-    def vec3(A, **extra):
-        A = np.asarray(A, np.float32)
-        acc = {
-            "componentType": 5126,
-            "count": len(A),
-            "type": "VEC3",
-            "min": A.min(0).tolist(),
-            "max": A.max(0).tolist(),
-        }
-        acc.update(extra)
-        accessors.append(acc)
-        return len(accessors) - 1
-
-    if stride:  # positions interleaved with a second (unused) VEC3, stride 24
-        inter = np.hstack([V, -V]).astype("<f4")
-        pos = vec3(V, bufferView=view(inter.tobytes(), 34962, 24))
-    else:
-        pos = vec3(V, bufferView=view(V.astype("<f4").tobytes(), 34962))
-    targets = []
-    for d in D:
-        if sparse:
-            idx = np.flatnonzero(np.abs(d).max(axis=1) > 0).astype("<u4")
-            d32 = d.astype(np.float32)
-            acc = {
-                "componentType": 5126,
-                "count": len(V),
-                "type": "VEC3",
-                "min": d32.min(0).tolist(),
-                "max": d32.max(0).tolist(),
-            }
-            if idx.size:  # an all-zero target is an accessor without data
-                acc["sparse"] = {
-                    "count": int(idx.size),
-                    "indices": {"bufferView": view(idx.tobytes()), "componentType": 5125},
-                    "values": {"bufferView": view(d32[idx].tobytes())},
-                }
-            accessors.append(acc)
-            targets.append({"POSITION": len(accessors) - 1})
-        else:
-            targets.append({"POSITION": vec3(d, bufferView=view(d.astype("<f4").tobytes(), 34962))})
-    prim = {"attributes": {"POSITION": pos}, "mode": 4, "targets": targets}
-    if indices:
-        ctype = {"<u2": 5123, "<u4": 5125}[index_type]
-        accessors.append(
-            {
-                "bufferView": view(F.astype(index_type).tobytes(), 34963),
-                "componentType": ctype,
-                "count": F.size,
-                "type": "SCALAR",
-            }
-        )
-        prim["indices"] = len(accessors) - 1
-    while len(blob) % 4:
-        blob.append(0)
-    buf = {"byteLength": len(blob)}
-    if external:
-        buf["uri"] = external
-    doc = {
-        "asset": {"version": "2.0"},
-        "scene": 0,
-        "scenes": [{"nodes": [0]}],
-        "nodes": [{"mesh": 0}],
-        "meshes": [{"primitives": [prim], "weights": [0.0] * len(D), "extras": {"targetNames": names}}],
-        "buffers": [buf],
-        "bufferViews": views,
-        "accessors": accessors,
-    }
-    return doc, bytes(blob)
-
-
-def _glb(doc, blob) -> bytes:
-    js = json.dumps(doc).encode()
-    js += b" " * (-len(js) % 4)
-    total = 12 + 8 + len(js) + 8 + len(blob)
-    return (
-        struct.pack("<4sII", b"glTF", 2, total)
-        + struct.pack("<II", len(js), 0x4E4F534A)
-        + js
-        + struct.pack("<II", len(blob), 0x004E4942)
-        + blob
-    )
 
 
 @pytest.mark.parametrize(
@@ -155,16 +54,9 @@ def _glb(doc, blob) -> bytes:
     ],
     ids=["sparse", "interleaved", "uint16", "no-indices"],
 )
-def test_hand_built_variants_validate_and_read(tmp_path, rng, kw):
-    V, F, D, names = _set(rng)
-    D[2, 10:] = 0  # sparse targets with few entries
-    if not kw.get("indices", True):  # unindexed: every triangle its own three vertices
-        V, D = V[F.ravel()], D[:, F.ravel()]
-        F = np.arange(V.shape[0]).reshape(-1, 3)
+def test_hand_built_variants_read_as_built(tmp_path, rng, kw):
     p = tmp_path / "hand.glb"
-    p.write_bytes(_glb(*_doc(V, F, D, names, **kw)))
-    (report,) = gltf_reports(p)
-    assert report["numErrors"] == 0, report["messages"]
+    V, F, D, names = _hand_built(p, rng, kw)
     N, F2, D2, got, _ = read_gltf_blendshapes(p)
     assert got == names and np.array_equal(F2, F)
     assert np.abs(N - V).max() <= 2 * F32 * np.abs(V).max()
@@ -172,18 +64,55 @@ def test_hand_built_variants_validate_and_read(tmp_path, rng, kw):
 
 
 def test_external_buffer_and_data_uri(tmp_path, rng):
-    V, F, D, names = _set(rng)
-    doc, blob = _doc(V, F, D, names, external="set.bin")
-    (tmp_path / "set.bin").write_bytes(blob)
-    (tmp_path / "set.gltf").write_text(json.dumps(doc))
-    doc2 = json.loads(json.dumps(doc))
-    doc2["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
-    (tmp_path / "inline.gltf").write_text(json.dumps(doc2))
-    for r in gltf_reports(tmp_path / "set.gltf", tmp_path / "inline.gltf"):
-        assert r["numErrors"] == 0, r["messages"]
+    D = _external_and_inline(tmp_path, rng)
     a = read_gltf_blendshapes(tmp_path / "set.gltf")
     b = read_gltf_blendshapes(tmp_path / "inline.gltf")
     assert np.array_equal(a[2], b[2]) and np.abs(a[2] - D).max() <= 2 * F32 * np.abs(D).max()
+
+
+def _hand_built(path, rng, kw):
+    """Writes a hand-built variant ``kw`` of :func:`_doc` to ``path`` (.glb); returns what it holds."""
+    V, F, D, names = _set(rng)
+    D[2, 10:] = 0  # sparse targets with few entries
+    if not kw.get("indices", True):  # unindexed: every triangle its own three vertices
+        V, D = V[F.ravel()], D[:, F.ravel()]
+        F = np.arange(V.shape[0]).reshape(-1, 3)
+    path.write_bytes(_glb(*_doc(V, F, D, names, **kw)))
+    return V, F, D, names
+
+
+def _external_and_inline(folder, rng):
+    """Writes ``set.gltf`` with its buffer in ``set.bin`` and ``inline.gltf`` with it as a data URI;
+    returns the offsets they hold."""
+    V, F, D, names = _set(rng)
+    doc, blob = _doc(V, F, D, names, external="set.bin")
+    (folder / "set.bin").write_bytes(blob)
+    (folder / "set.gltf").write_text(json.dumps(doc))
+    doc2 = json.loads(json.dumps(doc))
+    doc2["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+    (folder / "inline.gltf").write_text(json.dumps(doc2))
+    return D
+
+
+def test_khronos_validator_accepts_the_files_read_above(tmp_path, rng):
+    """The files of the read-back tests above, made the same way, pass the Khronos validator (one run of
+    node): no errors, and no warnings either on our writer's. Only this test needs node; the read-back
+    tests run without it."""
+    V, F, D, names = _set(rng)
+    ours = [tmp_path / "set.glb", tmp_path / "set-text.gltf"]
+    for p in ours:
+        write_gltf_blendshapes(p, V, F, D, names, meta={"source": "face.glb"})
+    hand = []
+    for i, kw in enumerate([{"sparse": True}, {"stride": True}, {"index_type": "<u2"}, {"indices": False}]):
+        hand.append(tmp_path / f"hand-{i}.glb")
+        _hand_built(hand[-1], rng, kw)
+    _external_and_inline(tmp_path, rng)
+    hand += [tmp_path / "set.gltf", tmp_path / "inline.gltf"]
+    reports = gltf_reports(*ours, *hand)
+    assert len(reports) == len(ours) + len(hand)
+    for p, r in zip(ours + hand, reports, strict=True):
+        assert r["numErrors"] == 0, (p.name, r["messages"])
+        assert p in hand or r["numWarnings"] == 0, (p.name, r["messages"])
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -230,7 +159,7 @@ def _broken(tmp_path, rng, how):
         ("two-primitives", "1 meshes with 2 primitives"),
         ("lines", "mode 1, not triangles"),
         ("truncated", "truncated"),
-        ("structure", "malformed glTF structure"),
+        ("structure", "POSITION has no count"),
     ],
 )
 def test_malformed_gltf_refused(tmp_path, rng, how, match):

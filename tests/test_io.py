@@ -14,6 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from _data import SHARED_DATA as DATA  # noqa: E402
 from deftransfer._checks import InputError
 from deftransfer.io import (
     CorrespondenceFile,
@@ -30,7 +31,6 @@ from deftransfer.io import (
     write_mesh,
 )
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 CAMEL = DATA / "sumner-camel-poses" / "camel-reference.obj"
 PAIRS = DATA / "markers" / "yeduk3" / "correspondence-horse-camel.txt"
 
@@ -314,7 +314,11 @@ BAD_MESHES = [
         PLY_HEAD.format(n=3, m=1) + "0 0\n1 0 0\n0 1 0\n3 0 1 2\n",
         r"cols.ply: line 10: .*3 values, found 2",
     ),
-    ("mesh.stl", "solid\n", r"mesh.stl: unknown extension '.stl' \(accepted: .obj, .off, .ply\)"),
+    (
+        "mesh.stl",
+        "solid\n",
+        r"mesh.stl: unknown extension '.stl' \(accepted: .obj, .off, .ply; the mesh of a",
+    ),
     ("mesh", "", r"cannot read mesh .*mesh: no extension \(accepted"),
 ]
 
@@ -433,10 +437,10 @@ def test_atomic_write_failure_leaves_no_file_and_keeps_the_old_one(tmp_path, mon
     for ext in (".obj", ".ply"):
         old = tmp_path / f"old{ext}"
         old.write_text("old content")
-        with pytest.raises(OSError, match="disk on fire"):
+        with pytest.raises(InputError, match=rf"^cannot write {old}: disk on fire$"):
             write_mesh(old, V, F)
         assert old.read_text() == "old content"
-    with pytest.raises(OSError, match="disk on fire"):
+    with pytest.raises(InputError, match=rf"^cannot write {target}: disk on fire$"):
         with atomic_write(target) as f:
             f.write("new content")
     assert target.read_text() == "old content"
@@ -513,6 +517,21 @@ def test_expand_pose_args(tmp_path):
         expand_pose_args([str(tmp_path / "frame-2.obj"), str(tmp_path / "frame-?.obj")])
     with pytest.raises(InputError, match=r"gone\.obj: no such file"):
         expand_pose_args([str(tmp_path / "gone.obj")])
+    # a folder: its mesh files (not other files, not sub-folders), as its pattern would give them
+    (tmp_path / "notes.txt").write_text("")
+    (tmp_path / "sub.obj").mkdir()
+    folder = expand_pose_args([tmp_path])
+    assert set(folder) == set(expand_pose_args([str(tmp_path / "*.obj")]))
+    assert [p.name for p in folder] == [
+        "b[1].obj",
+        "frame-1.obj",
+        "frame-2.obj",
+        "frame-10.obj",
+        "frame-11.obj",
+    ]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match=r"pose folder .*empty holds no mesh files \(\.obj"):
+        expand_pose_args([tmp_path / "empty"])
     with pytest.raises(InputError, match="no pose files given"):
         expand_pose_args([])
 

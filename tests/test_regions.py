@@ -117,6 +117,70 @@ def test_a_spiky_horse_pose_gives_the_clean_camel():
     assert np.sqrt(np.mean(off**2)) < 5e-4
 
 
+def _spiked(X, F, rng, k=8, amount=0.10, along_normal=True):
+    """X with k random vertices pushed out by ``amount`` of the diagonal (along ± the normal, or in a
+    random direction): a captured pose's spikes."""
+    idx = rng.choice(len(X), k, replace=False)
+    d = (
+        vertex_normals(X, F)[idx] * rng.choice([-1.0, 1.0], size=(k, 1))
+        if along_normal
+        else rng.normal(size=(k, 3))
+    )
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    out = X.copy()
+    out[idx] += amount * geo.bounding_box_diagonal(X) * d
+    return out, idx
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("along_normal", [True, False])
+def test_spiked_horse_poses_give_the_clean_poses_camels(along_normal):
+    """Eight vertices of each of horse-01..10 pushed out by a tenth of the diagonal: the camels are
+    the clean poses' (to 1 % of the diagonal everywhere; 0.1 % apart from a spike in a region the
+    clean pose stretches sixfold) and as close to the paper's camels."""
+    h, c = datasets.load_horse(), datasets.load_camel()
+    dt = DeformationTransfer(h.V, h.F, c.V, c.F, datasets.triangle_pairs_horse_camel())
+    rng = np.random.default_rng(11 + along_normal)
+    X = np.stack([_spiked(x, h.F, rng, along_normal=along_normal)[0] for x in h.poses])
+    clean = dt.transfer(np.array(h.poses))
+    assert not dt.last_replaced.any()
+    Y = dt.transfer(X)
+    assert dt.last_replaced.min() >= 8
+    off = np.linalg.norm(Y - clean, axis=2) / geo.bounding_box_diagonal(c.V)
+    assert off.max() < 1e-2 and np.median(off.max(axis=1)) < 1e-3
+    _, mx_clean = geo.pose_errors(clean, c.poses)
+    _, mx = geo.pose_errors(Y, c.poses)
+    assert mx.mean() <= mx_clean.mean() + 1e-3
+
+
+def test_spike_test_sees_a_lone_vertex_whatever_the_pose_s_rigid_motion_and_scale():
+    from deftransfer import _robust as rb
+    from deftransfer.transfer import _stacked
+
+    V, F = icosphere(3)
+    X = bend(V, 0.4)
+    X[17] += 1.0 * (X[17] - X.mean(axis=0))  # one vertex thrown out of the surface
+    tables = rb.spike_tables(V, F)
+    p = rb.RobustParams()
+    ring = np.flatnonzero((F == 17).any(axis=1))
+    rng = np.random.default_rng(3)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    for Y, s in ((X, 1.0), (2.5 * X @ Q.T + 4.0, 2.5), (bend(V, 0.4), 1.0)):
+        XE = _stacked(Y[None], F, np.array(F, np.int64), None)
+        tt = np.zeros(F.shape[0], np.int64)
+        t, v = rb.spike_vertices(XE, tt, np.arange(F.shape[0]), F, tables, p, np.array([s]))
+        if Y is X or s != 1.0:
+            assert 17 in v  # the lone vertex (and perhaps neighbours it drags along) is suspect
+            G = rb._Grad(XE, 0, len(V), F, geo.inverse_frames(V, F), s)
+            faces, S, keep = rb.spike_repairs(G, rb.ring_neighbours(F, len(V)), v, p, tables)
+            assert np.array_equal(faces, ring) and keep.all()  # only the spike is repaired, and kept
+            if s == 1.0:  # repaired: the gradients the bend gives there, to 5 % (the sphere is coarse)
+                clean = geo.deformation_gradients(V, bend(V, 0.4), F)[faces]
+                assert np.abs(S - clean).max() < 0.05 * np.abs(clean).max()
+        else:
+            assert v.size == 0  # the clean bent sphere has no spike
+
+
 # -- weights and masks -------------------------------------------------------------------------------
 def test_all_ones_weights_equal_the_unweighted_transfer():
     Vs, Fs = icosphere(2)
@@ -129,13 +193,17 @@ def test_all_ones_weights_equal_the_unweighted_transfer():
 
 
 def test_weights_change_the_balance_and_per_vertex_weights_average_onto_faces():
+    """On two different shapes (where not every term can be met) weights change the result, and a
+    per-vertex map is the per-face map of its triangles' means."""
     V, F = icosphere(2)
+    Vt, _ = icosphere(2, (1.3, 0.7, 0.6))
     X = bend(V, 0.4)
     P = identity_pairs(F)
-    w = np.where(V[:, 0] > 0, 10.0, 1.0)
-    a = DeformationTransfer(V, F, V, F, P, weights=w).transfer(X)
-    b = DeformationTransfer(V, F, V, F, P, weights=w[F].mean(axis=1)).transfer(X)
+    w = np.where(Vt[:, 0] > 0, 10.0, 1.0)
+    a = DeformationTransfer(V, F, Vt, F, P, weights=w).transfer(X)
+    b = DeformationTransfer(V, F, Vt, F, P, weights=w[F].mean(axis=1)).transfer(X)
     assert np.abs(a - b).max() < 1e-12
+    assert np.abs(a - DeformationTransfer(V, F, Vt, F, P).transfer(X)).max() > 1e-3
 
 
 def test_rest_mask_displacement_is_exactly_zero():
@@ -187,9 +255,43 @@ def test_border_band_is_empty_on_the_horse_and_rings_a_cut_sphere():
     open_ = V[F].mean(axis=1)[:, 2] < 0.3  # a cap cut off: one long loop
     Fo = F[open_]
     band = rb.border_band(V, Fo, p)
-    assert 0 < band.size < Fo.shape[0]
-    z = V[Fo[band]].mean(axis=1)[:, 2]
-    assert z.min() > 0.3 - 4 * 0.2  # within a few rings of the cut
+    cut = _boundary_vertices(Fo)
+    assert np.array_equal(band, _faces_near(Fo, cut, p.rings - 1))
+    assert 0.2 < band.size / Fo.shape[0] < 0.35  # three rows of faces of 960, not the whole mesh
+    c = V[Fo].mean(axis=1)
+    Fh = np.delete(Fo, np.argmin(np.linalg.norm(c - [0, 0, -1], axis=1)), axis=0)  # and a small hole
+    assert np.array_equal(rb.border_band(V, Fh, p), _faces_near(Fh, cut, p.rings - 1))  # not around it
+
+
+def _boundary_vertices(F) -> set[int]:
+    """Vertices of the edges on one face only, counted in plain Python."""
+    from collections import Counter
+
+    edges = Counter(tuple(sorted((int(f[k]), int(f[(k + 1) % 3])))) for f in F for k in range(3))
+    return {v for e, c in edges.items() if c == 1 for v in e}
+
+
+def _faces_near(F, start: set[int], hops: int) -> np.ndarray:
+    """Faces (sorted) with a vertex at most ``hops`` edges from a vertex of ``start``, by a
+    breadth-first search in plain Python: the band's definition, computed apart from the vectorized
+    one."""
+    from collections import defaultdict, deque
+
+    nbrs = defaultdict(set)
+    for f in F:
+        for k in range(3):
+            a, b = int(f[k]), int(f[(k + 1) % 3])
+            nbrs[a].add(b)
+            nbrs[b].add(a)
+    dist = dict.fromkeys(start, 0)
+    todo = deque(dist)
+    while todo:
+        v = todo.popleft()
+        for w in nbrs[v]:
+            if w not in dist:
+                dist[w] = dist[v] + 1
+                todo.append(w)
+    return np.array([i for i, f in enumerate(F) if min(dist.get(int(v), hops + 1) for v in f) <= hops])
 
 
 def test_border_patch_takes_the_identity_and_inner_patches_do_not():

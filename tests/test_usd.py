@@ -177,7 +177,7 @@ def test_failed_write_leaves_the_old_file_and_no_temporary(tmp_path, rng, monkey
         raise OSError("disk full")
 
     monkeypatch.setattr(os, "replace", boom)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(InputError, match=rf"^cannot write {p}: disk full$"):
         write_usd_sequence(p, 2 * X, F)
     assert p.read_bytes() == before
     assert sorted(os.listdir(tmp_path)) == ["s.usdc"]
@@ -224,7 +224,8 @@ def _both_readers(p):
     """(layer reading, stage reading) of a sequence file, each as (X, F, samples, fps, meta)."""
     from deftransfer.io import usd
 
-    fast, slow = usd._layer_sequence(str(p)), usd._stage_sequence(str(p))
+    layers = usd._open_layers(str(p))
+    fast, slow = usd._layer_sequence(layers[0]), usd._stage_sequence(str(p), layers)
     return fast, slow
 
 

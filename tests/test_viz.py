@@ -184,6 +184,49 @@ def test_show_matches_registers_colours_and_counts(ps):
     assert np.allclose(mc.target[-10:], viz.UNMATCHED_COLOR)
 
 
+def _cap_and_sphere():
+    """A unit sphere and its cap facing +z, the cap moved by a similarity: (V_cap, F_cap, V, F, the
+    cap's vertices in the sphere)."""
+    V, F = icosphere(3, radii=(1.0, 1.0, 1.0))
+    keep = V[:, 2] > 0.5
+    Fc = F[np.all(keep[F], axis=1)]
+    used = np.unique(Fc)
+    new = np.full(len(V), -1)
+    new[used] = np.arange(len(used))
+    a = np.radians(30.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return 0.2 * V[used] @ R.T + [5.0, -1.0, 2.0], new[Fc], V, F, used
+
+
+def test_part_frame_brings_a_part_to_the_wholes_scale_and_faces_it():
+    Vc, Fc, V, F, used = _cap_and_sphere()
+    pf = viz.part_frame(Vc, Fc, V, F, Vc, V[used])
+    assert pf.part == "source" and np.allclose(pf.apply(Vc), V[used], atol=1e-9)
+    assert np.array_equal(pf.view_dir, [0.0, 0.0, -1.0]) and pf.layout_axis == 0  # seen from the front
+    pt = viz.part_frame(V, F, Vc, Fc, V[used], Vc)  # the other way round: the target is the part
+    assert pt.part == "target" and np.allclose(pt.apply(Vc), V[used], atol=1e-9)
+    assert np.array_equal(pt.view_dir, [0.0, 0.0, -1.0])
+    V2, F2, Vt, Ft, _ = _pair()  # two whole shapes: nothing to frame
+    assert viz.part_frame(V2, F2, Vt, Ft, V2, Vt) is None
+
+
+def test_show_meshes_frames_a_part_from_the_front(ps):
+    """The sphere and its cap (the cap as the target): the cap is drawn at the sphere's scale beside it,
+    both moved along the layout axis only (the cap at its height on the sphere), and the camera looks
+    at it; the next scene is seen from the side."""
+    Vc, Fc, V, F, used = _cap_and_sphere()
+    M = np.c_[used[::7], np.arange(0, len(used), 7)]
+    offs = viz.show_meshes(V, F, Vc, Fc, markers=M)
+    assert np.allclose(offs[viz.NAME_TARGET][1:], 0.0) and offs[viz.NAME_TARGET][0] != 0
+    viz.show(frames=1)
+    assert np.allclose(ps.get_view_camera_parameters().get_look_dir(), [0, 0, -1], atol=1e-6)
+    viz.clear()
+    viz.show_transforms(V, F, bend(V))
+    viz.show(frames=1)
+    lo, hi = (np.asarray(b) for b in ps.get_bounding_box())
+    assert np.allclose(ps.get_view_camera_parameters().get_look_dir(), viz._side_view_dir(lo, hi), atol=1e-6)
+
+
 def test_show_transforms_with_and_without_a_target(ps):
     V, F, Vt, Ft, P = _pair()
     X = bend(V)
@@ -428,9 +471,9 @@ def x_display():
     os.close(w)
     with os.fdopen(r) as f:
         number = f.readline().strip()
-    if not number:
+    if not number:  # the tools are here, so a display that does not come up is a failure, not a skip
         xvfb.kill()
-        pytest.skip("Xvfb did not start")
+        pytest.fail("Xvfb is installed but did not start a display")
     yield f":{number}"
     xvfb.terminate()
     xvfb.wait(10)
@@ -513,8 +556,9 @@ def test_picker_window_picks_the_vertex_under_the_cursor(x_display, tmp_path):
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     log = _LineReader(proc)
     try:
-        if not log.wait_for("pick a vertex on the source or on the target"):  # the first frame is drawn
-            pytest.skip(f"no window under Xvfb: {log.lines}")  # e.g. no OpenGL for GLX
+        # the first frame is drawn; a picker that exits before (a crash, no OpenGL under Xvfb) fails here
+        first_frame = log.wait_for("pick a vertex on the source or on the target")
+        assert first_frame, f"the picker exited before its first frame (exit {proc.wait(20)}): {log.lines}"
         wid = _xdotool(x_display, "search", "--onlyvisible", "--name", "^deftransfer$").split()[0]
         _xdotool(x_display, "windowfocus", "--sync", wid)
         for (x, y), side in ((xy_s, "source"), (xy_t, "target")):

@@ -26,13 +26,13 @@ def vertex_normals(V: np.ndarray, F: np.ndarray, incidence: sp.csr_matrix | None
     # np.take of whole rows: faster than fancy indexing (maintainers/design.md, `_vertex_normals`).
     A, B, C = (np.take(V, F[:, j], axis=0) for j in range(3))
     c = geo.cross_rows(B - A, C - A)
-    N = (incidence(F, V.shape[0]) if incidence is None else incidence) @ c
+    N = (vertex_face_incidence(F, V.shape[0]) if incidence is None else incidence) @ c
     norm = np.linalg.norm(N, axis=1, keepdims=True)
     np.divide(N, norm, out=N, where=norm > 0)
     return N
 
 
-def incidence(F: np.ndarray, n: int) -> sp.csr_matrix:
+def vertex_face_incidence(F: np.ndarray, n: int) -> sp.csr_matrix:
     """Vertex-face incidence (n, m): 1 where vertex i is a corner of face j."""
     m = F.shape[0]
     return sp.csr_matrix((np.ones(3 * m), (F.ravel(), np.repeat(np.arange(m), 3))), shape=(n, m))
@@ -236,7 +236,7 @@ class HintedTree:
         self._shared(
             k,
             lambda *blocks: self._k.closest_valid(
-                self._tree, fn, ptr, ind, hint, P, N, k0, k1, _RING_CAP, I, C, face, valid, *blocks
+                self._tree, (fn, ptr, ind), (P, N, hint), (k0, k1, _RING_CAP), (I, C, face, valid), *blocks
             ),
         )
         return C, face, valid, I

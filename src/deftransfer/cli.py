@@ -114,7 +114,9 @@ def _add_auto_options(p) -> None:
     p.add_argument("--up", type=_axis, help="up axis hint for the automatic alignment (x, -y, +z or 0,1,0)")
     p.add_argument("--forward", type=_axis, help="forward axis hint for the automatic alignment")
     p.add_argument(
-        "--force", action="store_true", help="use automatic markers even when they are flagged unreliable"
+        "--force",
+        action="store_true",
+        help="go on with markers (automatic or from a file) or a correspondence that the checks flag as unreliable",
     )
 
 
@@ -229,6 +231,7 @@ def cmd_blendshapes(args) -> int:
         regions=_regions(args),
         output_options=_output_options(args),
         neutral=args.neutral,
+        axes=args.axes,
         stats_path=args.stats,
         log=None if args.quiet else _say,
     )
@@ -272,6 +275,13 @@ def _add_blendshapes_parser(sub) -> None:
         metavar="TOL",
         help="USD output: leave out offsets shorter than TOL x the bounding-box diagonal (default 1e-6)",
     )
+    b.add_argument(
+        "--axes",
+        metavar="auto|A:B",
+        default=None,
+        help="a set in other axes than the correspondence (e.g. exported Y-up): 'auto' finds the exchange "
+        "of axes, 'Y:Z' converts a Y-up set to a Z-up correspondence; the output keeps the set's axes",
+    )
     _add_solver_options(b)
     _add_region_options(b)
     _add_output_options(b, "replace an existing output")
@@ -308,6 +318,11 @@ def cmd_view(args) -> int:
     from .io import expand_pose_args, load_correspondence, read_mesh, read_poses
 
     shot = getattr(args, "screenshot", None)
+    if args.view == "play" and not viz.have_display():
+        raise InputError(
+            "view play opens an interactive window, and there is no display (DISPLAY is not set); to look at "
+            "a transferred pose without one, render it: deftransfer view transforms CORR POSE --screenshot FILE.png"
+        )
     if shot is not None:
         from .io import check_output_path
 
@@ -364,6 +379,12 @@ def cmd_pick(args) -> int:
     from .io import check_output_path, read_mesh
     from .marker_session import MarkerSession
 
+    if not viz.have_display():
+        raise InputError(
+            "pick opens an interactive window, and there is no display (DISPLAY is not set); propose markers "
+            "without one with deftransfer propose-markers SOURCE TARGET -o MARKERS, or render the meshes "
+            "with deftransfer view meshes SOURCE TARGET --markers MARKERS --screenshot FILE.png"
+        )
     check_output_path(args.output, inputs=(args.source, args.target))
     V_s, F_s = read_mesh(args.source)
     V_t, F_t = read_mesh(args.target)
@@ -490,7 +511,7 @@ def _add_correspond_parsers(sub) -> None:
 
 def _add_solver_options(t: argparse.ArgumentParser) -> None:
     """The fields of :class:`~deftransfer.options.TransferOptions` as flags."""
-    from .options import BACKENDS, FORMULATIONS, REGION_DEPTH, UNMATCHED, WEIGHTINGS
+    from ._choices import BACKENDS, FORMULATIONS, REGION_DEPTH, UNMATCHED, WEIGHTINGS
 
     t.add_argument("--formulation", choices=FORMULATIONS, default="gradient")
     t.add_argument("--weighting", choices=WEIGHTINGS, default="uniform")
@@ -555,7 +576,7 @@ def _add_region_options(t: argparse.ArgumentParser) -> None:
 
 def _add_output_options(t: argparse.ArgumentParser, overwrite_help: str) -> None:
     """The fields of :class:`~deftransfer.options.OutputOptions` that every writing command has."""
-    from .options import MESH_FORMATS
+    from ._choices import MESH_FORMATS
 
     t.add_argument("--format", choices=MESH_FORMATS, default="obj", help="folder output: mesh format")
     t.add_argument("--no-normals", action="store_true", help="write no vertex normals (OBJ vn, glTF NORMAL)")
@@ -580,7 +601,7 @@ def _add_batch_parser(sub) -> None:
         "--workers",
         type=int,
         metavar="N",
-        help="local worker processes (default: one per core); 0 runs serially, without Dask",
+        help="local worker processes; 0 runs serially, without Dask (default: serially unless a cluster of one worker per core pays off)",
     )
     w.add_argument("--scheduler", metavar="ADDRESS", help="run on this Dask scheduler (tcp://host:8786)")
     b.add_argument("--chunk", type=int, default=64, metavar="K", help="poses per task (default 64)")
@@ -603,7 +624,9 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("transfer", help="transfer source poses onto the target")
     t.add_argument("correspondence", type=Path, help="correspondence file from 'deftransfer correspond'")
     t.add_argument(
-        "poses", nargs="+", help="source pose files (globs are expanded) or sequences (.npz, .usd*)"
+        "poses",
+        nargs="+",
+        help="source pose files (globs are expanded, a folder gives its meshes) or sequences (.npz, .usd*)",
     )
     t.add_argument("-o", "--output", type=Path, required=True, help=_TRANSFER_OUTPUT_HELP)
     t.add_argument("--source", type=Path, help="check that this is the correspondence's source mesh")

@@ -34,6 +34,8 @@ __all__ = [
     "frames",
     "deformation_gradients",
     "face_normals",
+    "vertex_normals",
+    "FALLBACK_NORMAL",
     "double_areas",
     "degenerate_faces",
     "inverse_frames",
@@ -50,6 +52,9 @@ __all__ = [
     "FaceTransforms",
     "face_transforms",
     "transfer_residuals",
+    "AxisMatch",
+    "match_axes",
+    "up_axis_rotation",
 ]
 
 #: A triangle counts as degenerate when twice its area is below this fraction of its longest edge
@@ -221,6 +226,86 @@ def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     out = np.zeros_like(c)
     np.divide(c, norm, out=out, where=norm > 0)
     return out
+
+
+#: The normal a vertex gets when no face of nonzero area around it says otherwise (an isolated
+#: vertex, one on degenerate faces only, or one whose faces' normals cancel).
+FALLBACK_NORMAL = np.array([0.0, 0.0, 1.0])
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Smooth unit normals per vertex, each the angle-weighted mean of its faces' normals.
+
+    Parameters
+    ----------
+    V : (n, 3) or (T, n, 3) float
+        One mesh, or a stack of poses of it.
+    F : (m, 3) int
+        Triangles.
+
+    Returns
+    -------
+    (n, 3) or (T, n, 3) float64
+        Unit vectors; never NaN: a vertex without a non-degenerate face around it (isolated, on
+        degenerate faces only) or whose weighted face normals cancel gets :data:`FALLBACK_NORMAL`.
+
+    Notes
+    -----
+    With the unit face normal n̂_f = (v2 − v1) × (v3 − v1) / |(v2 − v1) × (v3 − v1)| and the corner
+    angle θ_fi of face f at vertex i,
+
+        n_i = Σ_{f ∋ i} θ_fi n̂_f / |Σ_{f ∋ i} θ_fi n̂_f|
+
+    (Thürmer and Wüthrich 1998; Blender weights by corner angle too). Angle weights make the normal
+    independent of how the surface around the vertex is cut into triangles, unlike area weights. The
+    angle at a corner between edges a and b is atan2(|a × b|, a · b), where |a × b| is the face's double
+    area, the same at its three corners. A degenerate face (:func:`degenerate_faces`: zero area, or
+    collinear corners, whose "normal" would be rounding noise weighted by an angle near π)
+    contributes nothing. The result is
+    invariant under uniform scaling of ``V`` and turns with it under a rotation; a stack is done pose
+    by pose.
+
+    References
+    ----------
+    .. [1] G. Thürmer and C. A. Wüthrich, "Computing Vertex Normals from Polygonal Facets",
+       Journal of Graphics Tools 3(1), 1998.
+
+    Examples
+    --------
+    >>> V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    >>> vertex_normals(V, np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1]]))[0].round(4).tolist()
+    [0.5774, 0.5774, 0.5774]
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    if V.ndim == 3:
+        return np.stack([vertex_normals(Vt, F) for Vt in V]) if V.shape[0] else np.zeros(V.shape)
+    n = V.shape[0]
+    big = float(np.abs(V).max()) if V.size else 0.0
+    if big > 0:  # scaled by a power of two (exactly): no product overflows or underflows
+        V = V * 2.0 ** -np.ceil(np.log2(big))
+    P = V[F]
+    ab, bc, ca = P[:, 1] - P[:, 0], P[:, 2] - P[:, 1], P[:, 0] - P[:, 2]
+    cr = cross_rows(ab, -ca)
+    dbl = np.sqrt(np.einsum("ij,ij->i", cr, cr))
+    sq = np.stack([np.einsum("ij,ij->i", e, e) for e in (ab, bc, ca)], axis=1)
+    # corner k: the edge leaving it against the edge arriving, reversed; |a × b| is dbl at each
+    dots = -np.stack(
+        [np.einsum("ij,ij->i", ab, ca), np.einsum("ij,ij->i", bc, ab), np.einsum("ij,ij->i", ca, bc)], axis=1
+    )
+    theta = np.arctan2(np.broadcast_to(dbl[:, None], dots.shape), dots)
+    good = dbl > DEGENERATE_TOL * sq.max(axis=1)  # as degenerate_faces: no normal to speak of
+    theta[~good] = 0.0
+    theta /= np.where(good, dbl, 1.0)[:, None]  # θ n̂ = (θ / |c|) c
+    idx = F.ravel()
+    N = np.stack(
+        [np.bincount(idx, (theta * cr[:, k : k + 1]).ravel(), minlength=n) for k in range(3)], axis=1
+    )
+    length = np.linalg.norm(N, axis=1)
+    ok = length > 1e-12  # the weights are angles (scale-free): a sum below this has cancelled
+    N[ok] /= length[ok, None]
+    N[~ok] = FALLBACK_NORMAL
+    return N
 
 
 def degenerate_faces(V: np.ndarray, F: np.ndarray, tol: float = DEGENERATE_TOL) -> np.ndarray:
@@ -848,3 +933,162 @@ def transfer_residuals(
     S = deformation_gradients(V_src, V_src_def, F_src)
     T = deformation_gradients(V_tgt, V_tgt_def, F_tgt)
     return np.linalg.norm(S[pairs[:, 0]] - T[pairs[:, 1]], axis=(-2, -1))
+
+
+# ----------------------------------------------------------------------------------------------------
+# axis conventions: the same mesh with other axes (Y-up / Z-up exports, swapped axes)
+# ----------------------------------------------------------------------------------------------------
+
+_AXES = "xyz"
+
+
+def _signed_permutations() -> list[np.ndarray]:
+    """The 48 matrices with one ±1 in each row and column: the 24 rotations by multiples of 90°
+    that map the coordinate axes onto each other, and the 24 of them composed with a mirror."""
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            R = np.zeros((3, 3))
+            R[range(3), perm] = signs
+            out.append(R)
+    return out
+
+
+#: What a quarter turn about X means for the up axis (Y-up and Z-up are the two conventions of
+#: interchange formats and DCC tools; Blender's glTF exporter turns its Z-up scene Y-up).
+_UP_WORDS = {90: " (Y-up to Z-up)", -90: " (Z-up to Y-up, as Blender's glTF export writes)"}
+
+
+def _axis_words(R: np.ndarray) -> str:
+    """What a signed permutation ``R`` does, in words: "rotated +90° about X (Y-up to Z-up)",
+    "rotated -120° about (1, 1, 1)", "Y and Z swapped", "mirrored ((x, y, z) → (-x, y, z))"."""
+    if np.array_equal(R, np.eye(3)):
+        return "the same axes"
+    if np.linalg.det(R) > 0:
+        angle = round(float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))))
+        w, U = np.linalg.eig(R)
+        axis = np.real(U[:, np.argmin(np.abs(w - 1))])
+        axis = np.round(axis / np.abs(axis[np.abs(axis) > 1e-9]).min()).astype(int)
+        s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(angle) axis
+        if angle != 180 and s @ axis < 0:
+            angle = -angle  # right-handed about the axis as written
+        if axis[np.flatnonzero(axis)[0]] < 0:
+            axis, angle = -axis, (angle if angle == 180 else -angle)
+        if (axis != 0).sum() == 1:
+            k = int(np.flatnonzero(axis)[0])
+            turn = "180°" if angle == 180 else f"{angle:+d}°"
+            return f"rotated {turn} about {_AXES[k].upper()}" + (_UP_WORDS.get(angle, "") if k == 0 else "")
+        turn = "180°" if angle == 180 else f"{angle:+d}°"
+        return f"rotated {turn} about ({', '.join(str(int(a)) for a in axis)})"
+    if np.array_equal(R, np.abs(R)) and np.trace(R) == 1:  # two axes exchanged, no sign changed
+        a, b = (i for i in range(3) if R[i, i] == 0)
+        return f"{_AXES[a].upper()} and {_AXES[b].upper()} swapped"
+    return f"mirrored ({_axis_mapping(R)})"
+
+
+def _axis_mapping(R: np.ndarray) -> str:
+    """``"(x, y, z) → (x, -z, y)"``: each new coordinate as an old one."""
+    parts = []
+    for row in R:
+        j = int(np.flatnonzero(row)[0])
+        parts.append(("-" if row[j] < 0 else "") + _AXES[j])
+    return f"(x, y, z) → ({', '.join(parts)})"
+
+
+@dataclass(frozen=True)
+class AxisMatch:
+    """Two vertex arrays of one mesh that differ by an exchange of axes (:func:`match_axes`).
+
+    Attributes
+    ----------
+    R : (3, 3) float64
+        The signed permutation with ``V_other ≈ V_ref @ R.T`` (so ``V_other @ R ≈ V_ref``).
+    rotation : bool
+        Whether ``R`` is a rotation (det +1); otherwise it mirrors (an axis swap).
+    words : str
+        ``"rotated -90° about X (Z-up to Y-up, as Blender's glTF export writes)"``, ``"rotated +120°
+        about (1, 1, 1)"``, ``"Y and Z swapped"``, ``"mirrored ((x, y, z) → (-x, y, z))"``, ``"the
+        same axes"`` (right-handed angles about the axis as written).
+    mapping : str
+        ``"(x, y, z) → (x, -z, y)"``: the other array's coordinates in terms of the reference's.
+    error : float
+        ``max_i |V_other_i − R V_ref_i|`` ÷ the reference's bounding-box diagonal.
+    """
+
+    R: np.ndarray
+    rotation: bool
+    words: str
+    mapping: str
+    error: float
+
+
+def match_axes(V_ref, V_other, *, tol: float = 1e-5) -> AxisMatch | None:
+    """Whether ``V_other`` is ``V_ref`` with its axes exchanged: rotated by a multiple of 90° about
+    an axis (the Y-up / Z-up conventions of exporters: Blender's glTF export turns Z-up into Y-up by
+    −90° about X) or with two axes swapped; and which exchange.
+
+    Parameters
+    ----------
+    V_ref, V_other : (n, 3) float
+        The same mesh's vertices, in the same order (a neutral, and what a file gave for it).
+    tol : float
+        Largest distance of a vertex from its place, relative to ``V_ref``'s bounding-box diagonal
+        (default 1e-5: well above float32 rounding, 6e-8, far below any real difference).
+
+    Returns
+    -------
+    AxisMatch or None
+        The best of the 48 signed permutations if it brings every vertex within ``tol``, the
+        identity included (then ``words`` is "the same axes"); None if none does.
+
+    Notes
+    -----
+    For each signed permutation matrix R (one ±1 per row and column: 24 rotations, 24 mirrored),
+    the error is ``max_i |V_other_i − R V_ref_i| / diag(V_ref)``. Rotations about the origin only:
+    a mesh also moved is not matched.
+
+    Examples
+    --------
+    >>> V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 3]])
+    >>> m = match_axes(V, V @ np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]).T)
+    >>> m.words, m.mapping
+    ('rotated +90° about X (Y-up to Z-up)', '(x, y, z) → (x, -z, y)')
+    >>> match_axes(V, 1.1 * V) is None
+    True
+    """
+    A = as_vertices(V_ref, "V_ref")
+    B = as_vertices(V_other, "V_other", n=A.shape[0])
+    diag = bounding_box_diagonal(A)
+    if diag == 0:
+        return None
+    best = None
+    for R in _signed_permutations():
+        err = float(np.abs(B - A @ R.T).max()) / diag
+        if best is None or err < best[0]:
+            best = (err, R)
+    err, R = best
+    if not err <= tol:
+        return None
+    return AxisMatch(R, bool(np.linalg.det(R) > 0), _axis_words(R), _axis_mapping(R), err)
+
+
+def up_axis_rotation(src: str, dst: str) -> np.ndarray:
+    """The rotation (3, 3) taking a mesh whose up axis is ``src`` to one whose up axis is ``dst``
+    (``V_dst = V_src @ R.T``), by 90° about the third axis, as exporters convert.
+
+    >>> up_axis_rotation("Y", "Z").astype(int).tolist()  # (x, y, z) → (x, -z, y)
+    [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
+    """
+    s, d = (_AXES.index(a.lower()) if isinstance(a, str) and a.lower() in _AXES else None for a in (src, dst))
+    if s is None or d is None:
+        raise InputError(f"up axes should be X, Y or Z, got {src!r} and {dst!r}")
+    if s == d:
+        return np.eye(3)
+    k = 3 - s - d  # turn in the (src, dst) plane about the third axis: src → dst, dst → −src
+    R = np.zeros((3, 3))
+    R[k, k] = 1.0
+    R[d, s] = 1.0
+    R[s, d] = -1.0
+    return R

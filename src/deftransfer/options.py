@@ -37,6 +37,7 @@ import hashlib
 import json
 import math
 import os
+import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,22 +61,7 @@ __all__ = [
     "CorrespondOptions",
 ]
 
-#: ``"gradient"``: vertices only (Botsch et al. 2006), the default (it is the faster one);
-#: ``"paper"``: vertices and the target's fourth vertices as unknowns (Sumner & Popović 2004, eq. 8).
-FORMULATIONS = ("gradient", "paper")
-#: ``"uniform"``: every matched pair weighs the same (the paper's energy, eq. 9);
-#: ``"area"``: each pair weighted by its target triangle's area (the usual Poisson form).
-WEIGHTINGS = ("uniform", "area")
-#: What unmatched target triangles do: ``"auto"`` (small gaps take their neighbours' deformation,
-#: large regions stay at rest), ``"fill"`` (all take their neighbours'), ``"identity"`` (all stay at
-#: rest), ``"none"`` (they get no term: a target vertex on no matched triangle is then an error).
-UNMATCHED = ("auto", "fill", "identity", "none")
-#: The sparse Cholesky backends (:mod:`deftransfer.linalg`).
-BACKENDS = ("cholmod", "cholespy", "igl", "scipy")
-#: Mesh formats of folder outputs.
-MESH_FORMATS = ("obj", "ply", "off")
-#: ``unmatched="auto"``: an unmatched set deeper than this times √(target area) is a region.
-REGION_DEPTH = 0.05
+from ._choices import BACKENDS, FORMULATIONS, MESH_FORMATS, REGION_DEPTH, UNMATCHED, WEIGHTINGS
 
 
 def _fail(where: str, name: str, expected: str, value: Any) -> InputError:
@@ -133,6 +119,13 @@ class RobustParams:
         ... and its patch reaches within this many vertex rings of a long boundary loop ...
     loop : float
         ... at least this times √(source area) long.
+    spike : float
+        A vertex of a candidate face is a spike if its Laplacian grew by more than this many of its
+        mean rest edge lengths (times the pose's scale); its faces are flagged.
+    spike_size : float
+        ... or by more than this times √(source area), whichever is less.
+    spike_grow : float
+        The vertices of faces whose double area grew by more than this are spike-tested too.
     """
 
     tau: float = 10.0
@@ -143,9 +136,12 @@ class RobustParams:
     odd: float = 4.0
     rings: int = 3
     loop: float = 0.5
+    spike: float = 3.5
+    spike_size: float = 0.06
+    spike_grow: float = 3.0
 
     def __post_init__(self):
-        for name in ("tau", "stretch", "grow", "shrink", "odd", "loop"):
+        for name in ("tau", "stretch", "grow", "shrink", "odd", "loop", "spike", "spike_size", "spike_grow"):
             object.__setattr__(self, name, _number("robust_params", name, getattr(self, name), strict=True))
         for name in ("iters", "rings"):
             v = getattr(self, name)
@@ -363,30 +359,39 @@ class Regions:
         def convert(name, value):
             if name == "stabilize" and value == "all":
                 return value
-            items = value if name == "rigid_masks" and isinstance(value, list) else [value]
-            if name != "rigid_masks" and isinstance(value, list):
-                items = [None]
-            if not all(isinstance(i, str) and i for i in items):
-                what = "a list of file names" if name == "rigid_masks" else "a file name"
+            many = name == "rigid_masks"
+            items = value if many and isinstance(value, list) else [value]
+            if not all(isinstance(i, str) and i for i in items) or (not many and isinstance(value, list)):
+                what = "a list of file names" if many else "a file name"
                 raise InputError(f"{where}: '{name}' should be {what}, got {value!r}")
-            paths = [Path(base) / os.path.expanduser(i) for i in items]
-            return tuple(paths) if name == "rigid_masks" else paths[0]
+            paths = tuple(Path(base) / os.path.expanduser(i) for i in items)
+            return paths if many else paths[0]
 
         return _from_mapping(cls, raw, where, convert)
 
 
+#: Largest region file digested for a key (bytes); a larger one digests as its size.
+_MAX_DIGEST_BYTES = 1 << 30
+
+
 def _file_digest(path: Path) -> bytes:
-    """SHA-256 of a region file's bytes (a missing or unreadable file digests as its error)."""
-    h = hashlib.sha256()
+    """SHA-256 of a region file's bytes; a missing, unreadable, oversized file or one that is not a
+    regular file (a FIFO, a device: opened without blocking, judged on the descriptor) digests as
+    what it is, and its reader refuses it later with a message."""
     try:
-        with open(path, "rb") as fh:
-            if not os.path.isfile(path):
-                return b"not a regular file"
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except OSError as exc:
-        return f"{type(exc).__name__}".encode()
-    return h.digest()
+        return type(exc).__name__.encode()
+    with os.fdopen(fd, "rb") as fh:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            return b"not a regular file"
+        if st.st_size > _MAX_DIGEST_BYTES:
+            return f"{st.st_size} bytes".encode()
+        h = hashlib.sha256()
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+        return h.digest()
 
 
 @dataclass(frozen=True)

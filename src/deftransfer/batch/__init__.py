@@ -28,14 +28,16 @@ with the provenance ``deftransfer transfer`` writes) and removes them. Parts lef
 run are reused by the next.
 
 The rooms: :mod:`.jobs` (the jobs file), :mod:`.plan` (chunks and parts), :mod:`.work` (one chunk
-in a worker process), :mod:`.run` (the cluster, the results, the summary).
+in a worker process), :mod:`.cluster` (serial or a cluster, the scheduler's connection), :mod:`.run`
+(the results, sequence outputs joined, the summary).
 """
 
 from __future__ import annotations
 
+from .cluster import default_workers
 from .jobs import JOB_KEYS, MAX_JOBS_BYTES, SUMMARY_NAME, BatchJob, read_jobs
 from .plan import plan_chunks
-from .run import BatchResult, JobResult, default_workers, run_batch
+from .run import BatchResult, JobResult, run_batch
 
 __all__ = [
     "JOB_KEYS",

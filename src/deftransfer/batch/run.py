@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
-import threading
 import time
 import zipfile
 from collections import Counter
@@ -16,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, missing_extra
+from ..errors import InputError
 from ..workflows.common import Log, quiet, sequence_meta
+from .cluster import _run_on_dask, check_scheduler_address, choose_workers, default_workers
 from .jobs import SUMMARY_NAME, BatchJob, read_jobs
 from .plan import (
-    Chunk,
     _existing_parts,
     _job_part_key,
     _part_path,
@@ -30,7 +28,7 @@ from .plan import (
     _tile,
     plan_chunks,
 )
-from .work import _INPUT_ERRORS, _MAX_ERRORS, TIMINGS, _checked_correspondence, _fail, _new_result, run_chunk
+from .work import _INPUT_ERRORS, _MAX_ERRORS, TIMINGS, _checked_correspondence, run_chunk
 
 
 @dataclass(frozen=True)
@@ -281,131 +279,6 @@ def _assemble_job(tally: _Tally, j: int, say: Log) -> None:
         say(f"job {j + 1} ({job.output!r}) failed: {reason}")
 
 
-def default_workers() -> int:
-    """Worker processes for a local cluster: the cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
-def _dask_client(workers: int, scheduler: str | None):
-    """A ``dask.distributed.Client``: to ``scheduler``, or to a new local cluster of processes."""
-    try:
-        import logging
-
-        from dask.distributed import Client, LocalCluster
-    except ImportError:
-        exc = missing_extra("dask.distributed", "batch with workers")
-        raise type(exc)(f"{exc} (or run serially with --workers 0)") from None
-    if scheduler is not None:
-        try:
-            return Client(scheduler, timeout=30)
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"cannot connect to the Dask scheduler {scheduler}: {exc}") from None
-    # Ctrl-C reaches every process of the terminal's group; the worker processes ignore it (they
-    # inherit the ignored SIGINT) and this process, which gets KeyboardInterrupt, closes the cluster.
-    in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
-    try:
-        cluster = LocalCluster(
-            n_workers=workers,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.ERROR,
-        )
-    finally:
-        if in_main:
-            signal.signal(signal.SIGINT, previous)
-    # The embedded scheduler runs in this process: its logs would interleave with the progress
-    # lines, and on an interruption it logs the closed connections with tracebacks. Failed tasks are
-    # reported through their results, job by job.
-    quiet_dask_logs()
-    return Client(cluster)
-
-
-def _pin_to_one_cpu(addresses: list[str], cpus: list[int], dask_worker=None) -> int:
-    """Run on each local worker: confine every thread of this process to one CPU; returns it.
-
-    Worker ``i`` (in the order of ``addresses``) gets ``cpus[i % len(cpus)]``; threads started
-    later inherit it from the thread that starts them.
-    """
-    cpu = cpus[addresses.index(dask_worker.address) % len(cpus)]
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            os.sched_setaffinity(int(tid), {cpu})
-        except OSError:
-            pass
-    return cpu
-
-
-def _pin_local_workers(client) -> None:
-    """One CPU per local worker, so that N workers use N cores (where the platform allows it)."""
-    if not (hasattr(os, "sched_setaffinity") and os.path.isdir("/proc/self/task")):
-        return
-    addresses = sorted(client.scheduler_info()["workers"])
-    client.run(_pin_to_one_cpu, addresses, sorted(os.sched_getaffinity(0)))
-
-
-def quiet_dask_logs() -> None:
-    """Silence the loggers of Dask's scheduler and its event loop in this process: closing a cluster
-    (after an interruption in particular) races the scheduler's last messages, and the "comm closed"
-    errors it then logs, with tracebacks, say nothing about the jobs."""
-    import logging
-
-    roots = ("distributed", "tornado", "asyncio")  # the scheduler and the event loop it runs on
-    names = [n for n in logging.root.manager.loggerDict if n.split(".")[0] in roots]
-    for name in [*roots, *names]:
-        logging.getLogger(name).setLevel(logging.CRITICAL + 1)  # it logs those at CRITICAL
-
-
-def _close_client(client, own_cluster: bool) -> None:
-    quiet_dask_logs()
-    cluster = client.cluster if own_cluster else None
-    client.close()
-    if cluster is not None:
-        cluster.close()
-
-
-def _run_on_dask(chunks: list[Chunk], on_result, workers: int, scheduler: str | None) -> tuple[float, float]:
-    """Every chunk as a task on a Dask cluster; ``on_result(res)`` as each finishes.
-
-    Returns the seconds spent starting (or connecting to) the cluster and the seconds from the first
-    task submitted to the last result.
-    """
-    t0 = time.perf_counter()
-    client = _dask_client(workers, scheduler)
-    try:
-        from dask.distributed import as_completed
-
-        if scheduler is None:
-            client.wait_for_workers(workers, timeout=120)
-            _pin_local_workers(client)
-        t1 = time.perf_counter()
-        futures = {client.submit(run_chunk, c, pure=False): c for c in chunks}
-        try:
-            _collect(futures, as_completed, on_result)
-        except BaseException:
-            client.cancel(list(futures))  # an existing cluster would otherwise run them on
-            raise
-        return t1 - t0, time.perf_counter() - t1
-    finally:
-        _close_client(client, own_cluster=scheduler is None)
-
-
-def _collect(futures: dict, as_completed, on_result) -> None:
-    """Each task's result, as it finishes, to ``on_result``; a task that could not run fails its chunk."""
-    for fut in as_completed(futures):
-        try:
-            res = fut.result()
-        except Exception as exc:  # the task itself could not run (a worker died, ...)
-            res = _new_result(futures[fut])
-            _fail(res, res["n_poses"], f"the task failed on the cluster ({type(exc).__name__}: {exc})")
-        on_result(res)
-        fut.release()
-
-
 def run_batch(
     jobs_file: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -427,8 +300,9 @@ def run_batch(
         Output folder (created if missing); job ``output`` folders go below it, and the summary
         :data:`SUMMARY_NAME` into it.
     workers : int, optional
-        Worker processes of a local Dask cluster (one thread each); default
-        :func:`default_workers`; 0 runs the chunks one after the other in this process, without Dask.
+        Worker processes of a local Dask cluster (one thread each); 0 runs the chunks one after the
+        other in this process, without Dask; by default :func:`choose_workers` decides (serially
+        unless a cluster of :func:`default_workers` pays off).
     scheduler : str, optional
         Address of a running Dask scheduler (``tcp://host:8786``) to run on instead. Its workers
         must have deftransfer installed and see the files under the same paths.
@@ -457,9 +331,10 @@ def run_batch(
 
     say = log or quiet
     t0 = time.perf_counter()
-    n_workers = default_workers() if workers is None else workers
-    if n_workers < 0:
+    if workers is not None and workers < 0:
         raise InputError(f"workers should be 0 (serial) or more, got {workers}")
+    if scheduler is not None:
+        check_scheduler_address(scheduler)
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"output folder {out} exists and is not a folder")
@@ -475,7 +350,19 @@ def run_batch(
     stale = _remove_stale_temporaries(jobs)
     _remove_unusable_parts(jobs, overwrite)
     chunks, skipped = plan_chunks(jobs, chunk_size, overwrite)
+    n_workers = workers
+    if workers is None and scheduler is None:
+        n_workers, why = choose_workers(chunks, default_workers())
+        say(why)
     return _execute(jobs, chunks, skipped, summary, n_workers, scheduler, stale, overwrite, t0, say, progress)
+
+
+def _planned(chunks) -> Counter:
+    """Poses planned per job."""
+    planned = Counter()
+    for c in chunks:
+        planned[c.job] += len(c.poses)
+    return planned
 
 
 def _execute(
@@ -484,9 +371,7 @@ def _execute(
     """Run the planned chunks, fold their results, write the summary (also when interrupted)."""
     from ..io import write_json
 
-    planned = Counter()
-    for c in chunks:
-        planned[c.job] += len(c.poses)
+    planned = _planned(chunks)
     tally = _Tally(jobs, skipped, [planned[j.index] for j in jobs])
     total = sum(len(c.poses) for c in chunks)
     where = f"on {scheduler}" if scheduler else (f"on {n_workers} local workers" if n_workers else "serially")
@@ -535,8 +420,11 @@ def _execute(
         )
         write_json(summary, result.to_json())
     t = result.totals()
-    say(
-        f"wrote {t['written']} poses, skipped {t['skipped']}, {t['failed']} failed "
-        f"({sum(j.status == 'failed' for j in result.jobs)} of {len(jobs)} jobs); summary {summary}"
+    n_failed = sum(j.status == "failed" for j in result.jobs)
+    failed = (
+        f"{t['failed']} failed in {n_failed} of {len(jobs)} jobs"
+        if n_failed
+        else f"none failed ({len(jobs)} jobs)"
     )
+    say(f"wrote {t['written']} poses, skipped {t['skipped']}, {failed}; summary {summary}")
     return result

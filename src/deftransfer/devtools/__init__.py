@@ -31,6 +31,8 @@ __all__ = [
     "HORSE_CAMEL_MARKERS",
     "STAGES",
     "benchmark_meshes",
+    "carry",
+    "closest_barycentrics",
     "growth_exponent",
     "interleaved",
     "load_faces",
@@ -221,13 +223,14 @@ class FaceData:
     F_tgt: np.ndarray
     poses_src: np.ndarray  # (4, n_s, 3): face-01-anger, -03-fury, -04-grin, -05-laugh
     poses_tgt: np.ndarray  # (4, n_t, 3): the paper's head-NN
-    markers: np.ndarray
-    marker_file: Path
+    markers: np.ndarray | None  # None when loaded without markers
+    marker_file: Path | None
 
 
-def load_faces(d: Path, markers: Path | None = None) -> FaceData:
+def load_faces(d: Path, markers: Path | None = None, *, with_markers: bool = True) -> FaceData:
     """:class:`FaceData` from the full data folder d (``sumner-face-poses-rescaled/``,
-    ``sumner-head-poses/``; markers ``markers/guyafeng/face_head_40.txt`` unless given)."""
+    ``sumner-head-poses/``; markers ``markers/guyafeng/face_head_40.txt`` unless given, none read
+    unless ``with_markers``)."""
     from ..io import read_mesh, read_poses
     from ..markers import read_markers
 
@@ -236,6 +239,30 @@ def load_faces(d: Path, markers: Path | None = None) -> FaceData:
     V_t, F_t = read_mesh(d / "sumner-head-poses" / "head-reference.obj")
     X = read_poses([d / "sumner-face-poses-rescaled" / f"face-{e}.obj" for e in EXPRESSIONS], V_s, F_s)
     G = read_poses([d / "sumner-head-poses" / f"head-{e}.obj" for e in EXPRESSIONS], V_t, F_t)
+    if not with_markers:
+        return FaceData(V_s, F_s, V_t, F_t, X, G, None, None)
     mpath = Path(markers) if markers else d / "markers" / "guyafeng" / "face_head_40.txt"
     M = read_markers(mpath, n_source=V_s.shape[0], n_target=V_t.shape[0])
     return FaceData(V_s, F_s, V_t, F_t, X, G, M, mpath)
+
+
+# -- poses carried onto another surface ------------------------------------------------------------
+# A mesh resampled from a rest surface (decimated, remeshed, cropped) has no poses of its own; each of
+# its vertices is given the closest point of the rest surface, as a triangle and barycentric
+# coordinates there, and every pose of the original surface is evaluated at those coordinates. Where
+# the original poses are the ground truth, the carried ones are too, up to the resampling.
+def closest_barycentrics(V: np.ndarray, F: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The closest point of each P on the surface (V, F): its triangle (k,) and barycentric coordinates
+    (k, 3) there (libigl's AABB and ``barycentric_coordinates``)."""
+    import igl
+
+    _, face, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P, np.float64), V, F)
+    A, B, Cc = (np.ascontiguousarray(V[F[face, k]]) for k in range(3))
+    L = np.clip(igl.barycentric_coordinates(np.ascontiguousarray(C), A, B, Cc), 0.0, 1.0)
+    return face.astype(np.int64), L / L.sum(axis=1, keepdims=True)
+
+
+def carry(X: np.ndarray, F: np.ndarray, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Poses X (T, n, 3) of the surface with triangles F, evaluated at ``(face, bary)``: (T, k, 3)."""
+    corners = X[:, F[face]]  # (T, k, 3 corners, 3)
+    return np.einsum("tkcd,kc->tkd", corners, bary)

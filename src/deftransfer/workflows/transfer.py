@@ -47,7 +47,7 @@ def _transfer_batches(dt, corr, X, todo, pose_paths, outputs, batch_size, say, r
         Y = dt.transfer(X)
         t2 = time.perf_counter()
         for i, Yi, r in zip(chunk, Y, dt.last_replaced):
-            write_mesh(outputs[i], Yi, corr.F_tgt)
+            write_mesh(outputs[i], Yi, corr.F_tgt, normals=normals)
             replaced[pose_paths[i].name] = say_replaced(say, pose_paths[i].name, int(r))
         read_s, solve_s, write_s = read_s + t1 - t, solve_s + t2 - t1, write_s + time.perf_counter() - t2
         say(f"transferred {start + len(chunk)}/{len(todo)} poses")
@@ -188,7 +188,7 @@ def transfer_files(
         The statistics of :func:`transfer_pose_files` or :func:`transfer_sequence` plus
         ``load_correspondence_s`` and ``peak_rss_mib``.
     """
-    from ..io import check_mesh_matches, check_output_path, expand_pose_args, load_correspondence, read_mesh
+    from ..io import check_mesh_matches, check_output_path, expand_pose_args, read_mesh
     from ..io.sequences import is_sequence_file
 
     wo = output_options or OutputOptions()
@@ -196,7 +196,7 @@ def transfer_files(
         inputs = (correspondence, source, target, *poses)
         check_output_path(stats_path, inputs=inputs, kind="json", overwrite=wo.overwrite)
     t = time.perf_counter()
-    corr = load_correspondence(correspondence)
+    corr = _load_first(correspondence, poses)
     load_s = time.perf_counter() - t
     for path, role in ((source, "source"), (target, "target")):
         if path is not None:
@@ -213,6 +213,29 @@ def transfer_files(
 
         write_json(stats_path, stats)
     return stats
+
+
+def _load_first(correspondence, poses):
+    """The correspondence file; a mesh given first with the correspondence among the poses is named
+    as the argument-order mistake it is."""
+    from ..io import MESH_EXTENSIONS, load_correspondence
+
+    try:
+        return load_correspondence(correspondence)
+    except InputError:
+        if Path(correspondence).suffix.lower() not in MESH_EXTENSIONS:
+            raise
+        for p in poses:
+            if Path(p).suffix.lower() == ".npz" and os.path.isfile(p):
+                try:
+                    load_correspondence(p)
+                except InputError:
+                    continue
+                raise InputError(
+                    f"{correspondence} is a mesh and {p} a correspondence: the correspondence comes first "
+                    f"(deftransfer transfer {p} POSE [POSE ...] -o OUT)"
+                ) from None
+        raise
 
 
 def _joined(blocks: list[np.ndarray]) -> np.ndarray:
@@ -340,7 +363,7 @@ def transfer_sequence(
             out, Y, corr.F_tgt, names, fps=rate, start_frame=wo.start_frame, V_rest=corr.V_tgt, meta=meta
         )
     else:
-        write_meshes(out, [outputs[i] for i in todo], Y, corr.F_tgt)
+        write_meshes(out, [outputs[i] for i in todo], Y, corr.F_tgt, wo.normals)
     stats.update(n_poses=len(todo), n_skipped=len(names) - len(todo), read_s=read_s, solve_s=solve_s)
     stats.update(write_s=time.perf_counter() - t, writer_import_s=writer_import_s, replaced=replaced)
     stats.update(_solver_stats(dt, solve_s, len(todo)))
