@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
+from deftransfer.errors import InputError
 from deftransfer.linalg import CholeskyFactor, NotPositiveDefiniteError, available_backends
 
 BACKENDS = available_backends()
@@ -109,11 +110,13 @@ def test_cholmod_structure_of_dense_and_diagonal_factors(rng):
     """nnz(L) is n(n+1)/2 for a dense SPD matrix whatever the ordering, and n for a diagonal one."""
     n = 40
     A = rng.normal(size=(n, n))
-    dense = CholeskyFactor(sp.csc_matrix(A @ A.T + n * np.eye(n)), "cholmod")._cholmod.structure()
+    dense = CholeskyFactor(sp.csc_matrix(A @ A.T + n * np.eye(n)), "cholmod").structure()
     assert dense["nnz_L"] == n * (n + 1) // 2
     assert dense["stored"] >= dense["nnz_L"]
-    diag = CholeskyFactor(sp.diags(np.arange(1.0, n + 1)).tocsc(), "cholmod")._cholmod.structure()
+    diag = CholeskyFactor(sp.diags(np.arange(1.0, n + 1)).tocsc(), "cholmod").structure()
     assert diag["nnz_L"] == n
+    with pytest.raises(InputError, match="read from CHOLMOD"):
+        CholeskyFactor(sp.diags(np.arange(1.0, n + 1)).tocsc(), "scipy").structure()
 
 
 @needs_cholmod

@@ -11,6 +11,7 @@ beside the checkout and are skipped without it.
 
 from __future__ import annotations
 
+import ast
 import importlib.util
 import json
 import os
@@ -58,6 +59,45 @@ def test_every_script_is_in_a_group_and_has_a_usage_line():
         assert p.parent.name in GROUPS, p
         assert f"python scripts/{p.parent.name}/{p.name}" in p.read_text(), f"{p}: no usage line"
         assert "sys.path" not in p.read_text(), f"{p}: a path trick"
+
+
+def _private_uses(tree: ast.AST) -> list[str]:
+    """What a script takes of the package's private parts: ``deftransfer._x`` modules, ``_names``
+    imported from deftransfer, and ``._attr`` read off a name bound to one of the package's modules."""
+    found, bound = [], set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and (node.module or "").split(".")[0] == "deftransfer":
+            parts = node.module.split(".")[1:] + [a.name for a in node.names]
+            found += [f"{node.module}: {p}" for p in parts if p.startswith("_")]
+            bound |= {a.asname or a.name for a in node.names}
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.split(".")[0] == "deftransfer":
+                    found += [a.name for p in a.name.split(".") if p.startswith("_")]
+                    bound.add(a.asname or a.name.split(".")[0])
+    for node in ast.walk(tree):
+        if (
+            isinstance(node, ast.Attribute)
+            and node.attr.startswith("_")
+            and not node.attr.startswith("__")
+            and isinstance(node.value, ast.Name)
+            and node.value.id in bound
+        ):
+            found.append(f"{node.value.id}.{node.attr}")
+    return found
+
+
+def test_scripts_use_only_the_public_api():
+    """No script imports a private module or name of the package or reads a private attribute of one
+    of its modules (the scripts are not tested against the package's internals)."""
+    bad = {
+        p.relative_to(SCRIPTS).as_posix(): u
+        for p in sorted(SCRIPTS.glob("*/*.py"))
+        if (u := _private_uses(ast.parse(p.read_text())))
+    }
+    assert not bad, bad
+    sample = "from deftransfer import _native as nat\nfrom deftransfer import datasets\ndatasets._x(nat)\n"
+    assert _private_uses(ast.parse(sample)) == ["deftransfer: _native", "datasets._x"]
 
 
 def test_shared_data_is_found_beside_the_checkout():
@@ -158,6 +198,18 @@ def test_bench_compare_two_copies_give_the_same_transfer(tmp_path):
     assert a["package"] == b["package"] == str(SRC / "deftransfer" / "__init__.py")
     assert "(1." in text or "(0." in text  # b's ratios to a
     assert bc.main(["--src", "nope", "--out", str(tmp_path)]) == 2
+
+
+@pytest.mark.slow
+def test_bench_levels_libraries_give_the_same_poses(tmp_path):
+    p = _run("benchmarks", "bench_levels", "--smoke", "--out", tmp_path)
+    if p.returncode == 2 and "not available" in p.stderr:
+        pytest.skip("no compiled kernels built here")
+    assert p.returncode == 0, p.stderr
+    _, doc = _report(tmp_path, "bench_levels")
+    assert {doc["reference"], "numpy"} <= set(doc["median"])
+    assert all(len(v) == doc["rounds"] == 2 for v in doc["wall_ms"].values())
+    assert max(doc["spread"].values()) <= 1e-12  # every library solves to the same poses
 
 
 def test_bench_closest(tmp_path):

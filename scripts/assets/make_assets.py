@@ -24,6 +24,7 @@ compares every coordinate bit for bit with the OBJ text, and prints the size of 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import shutil
 import sys
@@ -177,7 +178,7 @@ def write_mesh_npz(path: Path, name: str, ref: ObjMesh, sets: dict[str, list[Obj
     np.savez_compressed(path, **fields)
 
     # Verify the written file through the loader the package uses.
-    ds = datasets._read_mesh_npz(path)
+    ds = datasets.read_dataset(path)
     assert ds.name == name
     assert bits_equal(ds.V, ref.x), f"{path}: V_ref does not decode to the OBJ values"
     assert ds.F.dtype == np.int64 and np.array_equal(ds.F, ref.F), f"{path}: F differs"
@@ -225,7 +226,15 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError(f"{src}: triangle index out of range of the horse / camel faces")
     pairs_path = out / "horse_camel_triangle_pairs.npz"
     np.savez_compressed(pairs_path, pairs=pairs, source_file=np.array(f"markers/{PAIRS_FILE}"))
-    assert np.array_equal(datasets._load_pairs_cached.__wrapped__(str(pairs_path)), pairs)
+    saved = os.environ.get(datasets.ASSETS_ENV_VAR)
+    os.environ[datasets.ASSETS_ENV_VAR] = str(out)  # the loader reads the folder just written
+    try:
+        assert np.array_equal(datasets.triangle_pairs_horse_camel(), pairs)
+    finally:
+        if saved is None:
+            del os.environ[datasets.ASSETS_ENV_VAR]
+        else:
+            os.environ[datasets.ASSETS_ENV_VAR] = saved
     print(f"  verified {pairs_path.name}: {pairs.shape} int64")
 
     print("copying marker files and Sumner's README ...")

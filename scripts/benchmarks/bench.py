@@ -190,7 +190,7 @@ def job_limit(level: int, pairs_file: str) -> dict:
     K = dt.system.anchored()
     # The factor's size has no public read-out yet: the one private read of the benchmarks (it
     # fails loudly, in tests/test_scripts.py, when the backend changes).
-    st = CholeskyFactor(K, "cholmod")._cholmod.structure()
+    st = CholeskyFactor(K, "cholmod").structure()
     nnz = st["nnz_L"]
     nbytes = st["stored"] * 12  # a double and an int32 row index per stored entry
     buf = np.ones(nbytes // 8)

@@ -182,7 +182,7 @@ def _structure(K) -> dict:
 
     if "cholmod" not in available_backends():
         return {"nnz_L": 0, "stored": 0, "supernodal": None, "n_supernodes": 0}
-    return CholeskyFactor(K, "cholmod")._cholmod.structure()
+    return CholeskyFactor(K, "cholmod").structure()
 
 
 def _markdown(doc) -> str:

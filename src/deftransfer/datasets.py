@@ -37,6 +37,7 @@ __all__ = [
     "triangle_pairs_horse_camel",
     "marker_path",
     "marker_names",
+    "read_dataset",
 ]
 
 #: Environment variable that, when set, overrides the location of the assets folder.
@@ -147,8 +148,27 @@ def _decode_coords(q: np.ndarray, decimals: int, negzero: np.ndarray, base: np.n
     return x
 
 
-def _read_mesh_npz(path: Path | str) -> Dataset:
-    """Decode one mesh ``.npz`` written by ``scripts/assets/make_assets.py`` (uncached)."""
+def read_dataset(path: Path | str) -> Dataset:
+    """Decode one mesh ``.npz`` of the bundled data, as written by ``scripts/assets/make_assets.py``.
+
+    The coordinates are stored as integers of a fixed number of decimals, the poses as differences
+    from the reference, so that the file is small and decodes to the OBJ values bit for bit.
+
+    Parameters
+    ----------
+    path : path-like
+        A mesh ``.npz`` (``format`` field ``"deftransfer-mesh-v1"``), e.g. ``assets/horse.npz``.
+
+    Returns
+    -------
+    Dataset
+        Read-only arrays, read afresh (:func:`load_horse` and :func:`load_camel` cache theirs).
+
+    Raises
+    ------
+    ValueError
+        If the file's ``format`` is not one this module reads.
+    """
     with np.load(path, allow_pickle=False) as z:
         fmt = str(z["format"])
         if fmt != MESH_FORMAT:
@@ -173,7 +193,7 @@ def _read_mesh_npz(path: Path | str) -> Dataset:
 
 @functools.lru_cache(maxsize=8)
 def _load_mesh_cached(path: str) -> Dataset:
-    return _read_mesh_npz(path)
+    return read_dataset(path)
 
 
 def load_horse() -> Dataset:

@@ -905,6 +905,27 @@ class CholeskyFactor:
             if not np.all(d > 0) or not np.all(np.isfinite(d)):
                 raise NotPositiveDefiniteError("system matrix is not positive definite (non-positive pivot)")
 
+    def structure(self) -> dict:
+        """The factor's shape, read from CHOLMOD (the ``"cholmod"`` backend only).
+
+        Returns
+        -------
+        dict
+            ``nnz_L`` (entries of L: the column counts of the analysis), ``supernodal`` (the kind
+            of factor), ``n_supernodes`` (0 for a simplicial factor) and ``stored`` (entries held:
+            the supernodes' dense blocks with their explicit zeros, or the simplicial columns).
+
+        Raises
+        ------
+        InputError
+            If the factor is not CHOLMOD's (the other backends do not expose their factors).
+        """
+        if self._cholmod is None:
+            raise InputError(
+                f"the factor's structure is read from CHOLMOD, not from backend {self.backend!r}"
+            )
+        return self._cholmod.structure()
+
     def refactor(self, K: sp.spmatrix) -> None:
         """Factor a new matrix with the same sparsity pattern, reusing the symbolic analysis where the
         backend has one (``"cholmod"``); other backends factor from scratch."""
