@@ -35,6 +35,7 @@ def _load(group: str, name: str):
     """scripts/GROUP/NAME.py as a module (nothing put on sys.path: the scripts need no path tricks)."""
     spec = importlib.util.spec_from_file_location(f"_script_{name}", SCRIPTS / group / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up there
     spec.loader.exec_module(mod)
     return mod
 
@@ -382,3 +383,108 @@ def test_validation_scripts_refuse_unknown_cases(tmp_path, capsys):
         assert _load("validation", name).main(argv + ["--out", str(tmp_path / "out")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: --only") and not (tmp_path / "out").exists()
+
+
+# -- the scripts added later: each once on a small input ------------------------------------------
+def test_scripts_find_the_checkout():
+    """The scripts that write into the checkout by default find it two folders up (scripts/GROUP/)."""
+    assert _load("assets", "make_assets").REPO == ROOT
+    assert (_load("assets", "build_blender_extension").ROOT / "pyproject.toml").is_file()
+
+
+def test_bench_normals(tmp_path):
+    assert _load("benchmarks", "bench_normals").main(["--smoke", "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "bench_normals")
+    assert doc["repeats"] == 1 and doc["vertices"] == 21887 and len(doc["rows"]) == 5
+    assert all(r["with_s"] > 0 for r in doc["rows"])
+
+
+@pytest.mark.slow
+def test_bench_backends(tmp_path):
+    pytest.importorskip("cvxopt")
+    assert _load("benchmarks", "bench_backends").main(["--smoke", "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "bench_backends")
+    assert [r["config"] for r in doc["rows"]] == ["cvxopt", "core", "core, cholespy"]
+    assert [r["backend"] for r in doc["rows"]] == ["cholmod", "cholmod", "cholespy"]
+    assert all(r["per_pose_s"] > 0 for r in doc["rows"])
+
+
+@pytest.mark.slow
+def test_blender_scripts(tmp_path):
+    pytest.importorskip("bpy")
+    p = _run("benchmarks", "bench_blender", "--smoke", "--out", tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "blender.md").read_text().count("|") > 10
+    p = _run("figures", "fig_blender", "--smoke", "--out", tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "blender_gallop.png").stat().st_size > 10_000
+
+
+def test_validate_paper_smoke_on_the_bundled_data(tmp_path):
+    assert _load("validation", "validate_paper").main(["--smoke", "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "validate_paper")
+    assert doc["frames"] == ["01", "02"]
+    assert doc["mean_rms"] < 0.5 * np.mean(doc["baseline_rms"])  # a short schedule, still far better
+
+
+def test_validate_spikes_smoke_the_robust_check_holds_the_spikes(tmp_path):
+    assert _load("validation", "validate_spikes").main(["--smoke", "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "validate_spikes")
+    s = doc["sets"]
+    assert s["clean"]["max_from_clean"] == 0 and s["clean"]["replaced"] == 0
+    for name in ("spikes along the normal", "spikes in random directions"):
+        assert s[name]["replaced"] > 0
+        assert s[name]["max_from_clean"] < 0.2 * s[f"{name} (no robust check)"]["max_from_clean"]
+
+
+@pytest.mark.slow
+def test_validate_remesh_smoke(tmp_path):
+    assert _load("validation", "validate_remesh").main(["--smoke", "--out", str(tmp_path)]) == 0
+    rows = json.loads((tmp_path / "validate_remesh.json").read_text())
+    assert [r["name"] for r in rows][0] == "direct" and len(rows) == 2
+    assert rows[0]["mean_rms"] < 0.0095  # the direct correspondence: the paper's level (docs/results.md)
+
+
+@pytest.mark.slow
+def test_validate_proportions_smoke(tmp_path):
+    assert _load("validation", "validate_proportions").main(["--smoke", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "validate_proportions.json").read_text())
+    assert [r["target"] for r in doc["rows"]] == ["child", "child, coarse"]
+
+
+@pytest.mark.slow
+@needs_data
+def test_bundled_horse_and_camel_are_the_data_folders(tmp_path):
+    from deftransfer.devtools import load_horse_camel
+
+    a, b = load_horse_camel(), load_horse_camel(DATA)
+    for k in ("V_src", "F_src", "V_tgt", "F_tgt", "poses_src", "poses_tgt", "markers"):
+        assert np.array_equal(getattr(a, k), getattr(b, k)), k
+
+
+@pytest.mark.slow
+@needs_data
+def test_fig_part_view(egl, tmp_path):
+    p = _run("figures", "fig_part_view", "--data", DATA, "--smoke", "--out", tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "view_part.png").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+@needs_data
+def test_validate_face_variants_smoke(tmp_path):
+    mod = _load("validation", "validate_face_variants")
+    assert mod.main([str(DATA), "--smoke", "--out", str(tmp_path)]) == 0
+    (row,) = json.loads((tmp_path / "validate_face_variants.json").read_text())
+    assert row["variant"] == "as given" and row["mean_moving"] < 0.3  # docs/landmarks.md: 0.214
+
+
+def test_data_scripts_refuse_a_missing_data_folder(tmp_path, capsys):
+    for group, name, argv in (
+        ("validation", "validate_spikes", [str(tmp_path / "nothing")]),
+        ("figures", "fig_part_view", ["--data", str(tmp_path / "nothing")]),
+    ):
+        assert _load(group, name).main(argv + ["--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error:"), err
+    assert not (tmp_path / "out").exists()

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import tomllib
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the checkout
 SRC = ROOT / "src" / "deftransfer"
 
 #: The core dependencies the add-on imports, pinned (scipy for Blender's numpy 1.x).

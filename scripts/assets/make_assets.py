@@ -35,7 +35,7 @@ import numpy as np
 
 from deftransfer import datasets
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]  # the checkout
 
 #: Small marker files copied byte for byte (paths below DATA_DIR/markers/ and OUT/markers/).
 MARKER_FILES = [

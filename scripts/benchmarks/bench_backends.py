@@ -1,7 +1,7 @@
 """With and without cvxopt: the correspondence and the transfer at three sizes, in fresh processes.
 
     python scripts/benchmarks/bench_backends.py [--levels 0 1 2] [--rounds 1] [--repeats 2] [--old-src DIR]
-                                     [--out DIR]
+        [--smoke] [--out DIR]
 
 Whether the cvxopt install (GPL-3; the ``cholmod`` backend's CHOLMOD and BLAS) earns its place, at
 scripts/benchmarks/bench.py's sizes (horse → camel: 16.8k → 43.8k faces; subdivided once, 67k → 175k; twice,
@@ -20,6 +20,8 @@ under each configuration:
 
 The pairs of each size come from the first ``cvxopt`` correspondence and serve every transfer. Rounds
 alternate the configurations' order. Writes ``bench_backends.md`` and ``.json`` to --out (medians).
+``--smoke``: the bundled size, one round, one transfer run, the correspondence of a short schedule
+(the test suite's run).
 Data: the bundled horse and camel of Sumner & Popović 2004 (research use; cite the paper).
 """
 
@@ -56,10 +58,17 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=2, help="transfer runs per job (bench.py's median)")
     ap.add_argument("--old-src", type=Path, help="src folder of a checkout without the cholespy lookup")
+    ap.add_argument("--smoke", action="store_true", help="the bundled size, one short run each: does it run")
     ap.add_argument("--out", type=Path, default=Path("out"))
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.levels, args.rounds, args.repeats = [0], 1, 1
     args.out.mkdir(parents=True, exist_ok=True)
-    stub = Path(tempfile.mkdtemp(prefix="no-cvxopt-"))
+    with tempfile.TemporaryDirectory(prefix="no-cvxopt-") as tmp:
+        return _main(args, Path(tmp))
+
+
+def _main(args, stub: Path) -> int:
     (stub / "cvxopt").mkdir()
     (stub / "cvxopt" / "__init__.py").write_text('raise ImportError("cvxopt is left out of this run")\n')
     configs = [
@@ -79,7 +88,7 @@ def main(argv=None) -> int:
                 row = {"level": level, "config": name, "round": r}
                 if path is not None:
                     scratch = pairs if (name == "cvxopt" and r == 0) else str(args.out / "scratch_pairs.npy")
-                    c = _job(["correspond", level, scratch], where)
+                    c = _job(["correspond", level, scratch, int(args.smoke)], where)
                     row.update({f"corr_{k}": c[k] for k in ("time_s", "factor_s", "solve_s", "setup_s")})
                     row.update(faces_src=c["faces_src"], faces_tgt=c["faces_tgt"])
                 rows.append(row)

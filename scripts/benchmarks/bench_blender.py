@@ -1,7 +1,7 @@
 """Time the add-on's operators on the bundled horse and camel, inside Blender (headless), against
 the Python API's same work measured in the same run.
 
-    python scripts/benchmarks/bench_blender.py --out DIR [--repeats 5]
+    python scripts/benchmarks/bench_blender.py --out DIR [--repeats 5] [--smoke]
 
 The horse gets horse-01..10 as shape keys; one ``deftransfer.correspond`` with the Golevka markers
 (timed once); then, ``--repeats`` times each:
@@ -121,7 +121,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--smoke", action="store_true", help="one repeat: does it run")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.repeats = 1
     try:
         import bpy
     except ImportError:

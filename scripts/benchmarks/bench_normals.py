@@ -1,6 +1,6 @@
 """What writing smooth vertex normals costs: each mesh output with and without them.
 
-    python scripts/benchmarks/bench_normals.py [--out DIR] [--repeats 7]
+    python scripts/benchmarks/bench_normals.py [--out DIR] [--repeats 7] [--smoke]
 
 The bundled camel (21,887 vertices, 43,814 triangles; Sumner & Popović 2004) and its ten poses
 (the paper's transfers of horse-01..10) written as: one OBJ, one PLY, a folder set of 11 OBJ files,
@@ -29,13 +29,13 @@ from deftransfer.io import write_mesh
 from deftransfer.io.sequences import BlendshapeSet, write_blendshapes
 
 
-def _cases(work: Path, V, F, bset):
+def _cases(work: Path, V, F, bset, n: int):
     return {
         "vertex_normals (one pose)": lambda normals: vertex_normals(V, F) if normals else None,
         "OBJ, one pose": lambda normals: write_mesh(work / "m.obj", V, F, normals=normals),
         "PLY, one pose": lambda normals: write_mesh(work / "m.ply", V, F, normals=normals),
-        "folder set, 11 OBJ": lambda normals: write_blendshapes(work / "set", bset, normals=normals),
-        ".glb set, 10 targets": lambda normals: write_blendshapes(work / "s.glb", bset, normals=normals),
+        f"folder set, {n + 1} OBJ": lambda normals: write_blendshapes(work / "set", bset, normals=normals),
+        f".glb set, {n} targets": lambda normals: write_blendshapes(work / "s.glb", bset, normals=normals),
     }
 
 
@@ -43,13 +43,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=".", help="folder for bench_normals.md / .json")
     ap.add_argument("--repeats", type=int, default=7, help="rounds (the median is reported)")
+    ap.add_argument("--smoke", action="store_true", help="one round, sets of two poses: does it run")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.repeats = 1
     camel = load_camel()
     V, F = np.array(camel.V), np.array(camel.F)
-    bset = BlendshapeSet.from_shapes(V, F, np.array(camel.poses), [f"camel-{i:02d}" for i in range(1, 11)])
+    P = np.array(camel.poses)[: 2 if args.smoke else None]
+    bset = BlendshapeSet.from_shapes(V, F, P, [f"camel-{i:02d}" for i in range(1, len(P) + 1)])
     work = Path(tempfile.mkdtemp(prefix="bench_normals-"))
     try:
-        cases = _cases(work, V, F, bset)
+        cases = _cases(work, V, F, bset, len(P))
         times = {name: {True: [], False: []} for name in cases}
         for r in range(args.repeats):
             for name, run in cases.items():

@@ -1,6 +1,6 @@
 """The screenshots of docs/blender.md: the add-on's results rendered headless with Workbench.
 
-    python scripts/figures/fig_blender.py --out docs/figures [--data ../shared/data]
+    python scripts/figures/fig_blender.py --out docs/figures [--data ../shared/data] [--smoke]
 
 - ``blender_gallop.png``: the bundled horse plays its 48-frame gallop from a point cache (a Mesh Cache
   modifier), ``deftransfer.correspond`` with the Golevka markers and ``deftransfer.transfer_animation``
@@ -23,7 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from deftransfer.devtools import shared_data
+
 GALLOP_FRAMES = (1, 9, 17, 25, 33, 41)
 EXPRESSIONS = ("face-01-anger", "face-03-fury", "face-04-grin", "face-05-laugh")
 
@@ -159,7 +160,10 @@ def head(bpy, out: Path, work: Path, data: Path) -> Path:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
+    ap.add_argument(
+        "--data", type=Path, default=shared_data(), help="default: ../shared/data beside the checkout"
+    )
+    ap.add_argument("--smoke", action="store_true", help="the gallop only: does it run")
     args = ap.parse_args(argv)
     try:
         import bpy
@@ -172,7 +176,9 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         print(gallop(bpy, args.out, Path(tmp)))
-        if (args.data / "sumner-head-poses").is_dir():
+        if args.smoke:
+            return 0
+        if args.data is not None and (args.data / "sumner-head-poses").is_dir():
             print(head(bpy, args.out, Path(tmp), args.data))
         else:
             print(f"no face and head data in {args.data}: blender_head.png not made", file=sys.stderr)

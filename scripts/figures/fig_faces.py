@@ -1,6 +1,6 @@
 """Face → head: each captured expression, the paper's head and ours, coloured by the error.
 
-    python scripts/figures/fig_faces.py --data DIR --out DIR [--view X,Y,Z] [--head-view X,Y,Z]
+    python scripts/figures/fig_faces.py --data DIR --out DIR [--view X,Y,Z] [--head-view X,Y,Z] [--smoke]
 
 Two correspondences (default parameters): from the 40 markers ``guyafeng/face_head_40.txt``, and
 from no marker file at all (:func:`deftransfer.landmarks.correspond_auto`, the face found to be a part
@@ -42,7 +42,10 @@ def main(argv=None) -> int:
         "--head-view", type=_axis, default=(0.0, 0.0, -1.0), help="head view direction (default 0,0,-1)"
     )
     ap.add_argument("--tile", type=int, default=300, help="rendered tile width in pixels (default 300)")
+    ap.add_argument("--smoke", action="store_true", help="80-pixel tiles: does it run")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.tile = 80
     import matplotlib
 
     matplotlib.use("Agg")

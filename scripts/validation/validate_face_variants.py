@@ -1,6 +1,6 @@
 """Automatic markers on copies of the face made to differ from the one the method was developed on.
 
-    python scripts/validation/validate_face_variants.py DATA_DIR [--out DIR] [--only NAME,NAME]
+    python scripts/validation/validate_face_variants.py DATA_DIR [--out DIR] [--only NAME,NAME] [--smoke]
 
 The partial-to-whole proposal (:func:`deftransfer.landmarks.correspond_auto`) was developed on the
 paper's face mask onto its head (``scripts/validation/validate_faces.py --auto``). Each variant here is built
@@ -203,7 +203,10 @@ def main(argv=None) -> int:
     ap.add_argument("data_dir", type=Path)
     ap.add_argument("--out", type=Path, default=Path("out"))
     ap.add_argument("--only", help="comma-separated variant names (default: all)")
+    ap.add_argument("--smoke", action="store_true", help="the first variant only: does it run")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.only = args.only or VARIANTS[0]
     names = VARIANTS if not args.only else tuple(n.strip() for n in args.only.split(","))
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:

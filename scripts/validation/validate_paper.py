@@ -1,11 +1,12 @@
 """Run the whole pipeline on the paper's data and compare with the paper's own results.
 
-    python scripts/validation/validate_paper.py DATA_DIR [--out DIR] [--markers FILE] [--hard-markers]
-                                              [--triangle-pairs FILE] [--perturb K]
+    python scripts/validation/validate_paper.py [DATA_DIR] [--out DIR] [--markers FILE] [--hard-markers]
+                                              [--triangle-pairs FILE] [--perturb K] [--smoke]
 
 DATA_DIR holds ``sumner-horse-poses/`` (horse-reference.obj, horse-01..10.obj),
 ``sumner-camel-poses/`` (camel-reference.obj, camel-01..10.obj, the paper's transfers of horse-NN)
-and ``markers/``. The horse rest pose and the markers give the correspondence; horse-01..10 are
+and ``markers/``; without it, the bundled copy of the same (bit for bit). ``--smoke``: two poses
+and a short correspondence schedule (the test suite's run; its errors are not the paper's). The horse rest pose and the markers give the correspondence; horse-01..10 are
 transferred and compared with camel-01..10: per frame, RMS and max vertex distance after removing the
 best translation, ÷ the bounding-box diagonal of that camel-NN. Also printed: the do-nothing baseline (the
 camel rest pose against each camel-NN). Writes ``validate_paper.md`` and ``validate_paper.json``.
@@ -24,10 +25,9 @@ import numpy as np
 
 from deftransfer import geometry as geo
 from deftransfer.correspondence import CorrespondenceParams, compute_correspondence
-from deftransfer.devtools import write_report
+from deftransfer.devtools import load_horse_camel, write_report
 from deftransfer.errors import DeftransferError
-from deftransfer.io import read_mesh, read_poses, read_triangle_pairs
-from deftransfer.markers import read_markers
+from deftransfer.io import read_triangle_pairs
 from deftransfer.transfer import DeformationTransfer
 from deftransfer.utils import peak_rss_mib
 
@@ -46,9 +46,10 @@ def perturb_markers(markers, V_tgt, k, seed=0):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("data_dir", type=Path)
+    ap.add_argument("data_dir", type=Path, nargs="?", help="default: the bundled horse and camel")
     ap.add_argument("--out", type=Path, default=Path("out"))
     ap.add_argument("--markers", type=Path, help="default: DATA_DIR/markers/Golevka/horse_camel.cons")
+    ap.add_argument("--smoke", action="store_true", help="two poses, a short schedule: does it run")
     ap.add_argument("--hard-markers", action="store_true", help="the paper's hard marker constraints")
     ap.add_argument("--triangle-pairs", type=Path, help="use these triangle pairs instead of markers")
     ap.add_argument("--perturb", type=int, default=0, help="move each target marker to one of its K nearest")
@@ -64,24 +65,23 @@ def main(argv=None) -> int:
         "--remesh-method", choices=("isotropic", "decimate"), default="isotropic", help="with --remesh"
     )
     args = ap.parse_args(argv)
-    d = args.data_dir
     try:
-        V_s, F_s = read_mesh(d / "sumner-horse-poses" / "horse-reference.obj")
-        V_t, F_t = read_mesh(d / "sumner-camel-poses" / "camel-reference.obj")
+        hc = load_horse_camel(args.data_dir, args.markers)
+        V_s, F_s, V_t, F_t, X, G = hc.V_src, hc.F_src, hc.V_tgt, hc.F_tgt, hc.poses_src, hc.poses_tgt
         names = [f"{i:02d}" for i in range(1, 11)]
-        X = read_poses([d / "sumner-horse-poses" / f"horse-{n}.obj" for n in names], V_s, F_s)
-        G = read_poses([d / "sumner-camel-poses" / f"camel-{n}.obj" for n in names], V_t, F_t)
+        if args.smoke:
+            names, X, G = names[:2], X[:2], G[:2]
         corr = {}
         if args.triangle_pairs:
             pairs = read_triangle_pairs(args.triangle_pairs)
             corr_s = 0.0
             label = f"triangle pairs {args.triangle_pairs.name}"
         else:
-            mpath = args.markers or d / "markers" / "Golevka" / "horse_camel.cons"
-            markers = read_markers(mpath, n_source=V_s.shape[0], n_target=V_t.shape[0])
+            mpath, markers = hc.marker_file, hc.markers
             if args.perturb:
                 markers = perturb_markers(markers, V_t, args.perturb)
-            params = CorrespondenceParams(markers="hard" if args.hard_markers else "soft")
+            short = {"w_C": (1.0, 1000.0), "resolves": 1} if args.smoke else {}
+            params = CorrespondenceParams(markers="hard" if args.hard_markers else "soft", **short)
             if args.remesh:
                 from deftransfer.workflows import correspond_resampled
 
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
     lines += [
         "",
         f"correspondence {corr_s:.2f} s ({pairs.shape[0]} pairs), peak memory {peak:.0f} MiB; "
-        f"transfer setup + 10 poses {transfer_s:.2f} s ({dt.report.formulation}, {dt.report.backend})",
+        f"transfer setup + {len(X)} poses {transfer_s:.2f} s ({dt.report.formulation}, {dt.report.backend})",
     ]
     if corr:
         lines.append(

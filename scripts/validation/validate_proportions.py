@@ -1,7 +1,7 @@
 """Automatic markers between characters that share a layout but not proportions: the horse onto itself
 with its head and legs rescaled, on the same and on a coarser triangulation.
 
-    python scripts/validation/validate_proportions.py [DATA_DIR] [--out DIR] [--only NAME,NAME]
+    python scripts/validation/validate_proportions.py [DATA_DIR] [--out DIR] [--only NAME,NAME] [--smoke]
 
 The targets are built from the horse (the bundled one, or ``DATA_DIR/sumner-horse-poses/``)
 deterministically, by a smooth map of its rest pose: the legs (below the belly, 45 % of the height)
@@ -19,7 +19,8 @@ For each target: the proposal (``deftransfer.landmarks.correspond_auto``, no mar
 thresholds), the transfer of horse-01..10 through its correspondence, and against the truth the RMS
 and max vertex distance (÷ the target's diagonal, after the best translation) and the moving-part
 error (0 perfect, 1 = the target left at rest). Also the do-nothing baseline (the target at rest).
-Writes ``validate_proportions.md`` and ``.json``.
+Writes ``validate_proportions.md`` and ``.json``. ``--smoke``: the first case (or ``--only``'s) and
+poses 01, 02 (the test suite's run).
 
 Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 2004 (research use).
 """
@@ -179,7 +180,10 @@ def main(argv=None) -> int:
     ap.add_argument("data_dir", type=Path, nargs="?", help="default: the bundled horse")
     ap.add_argument("--out", type=Path, default=Path("out"))
     ap.add_argument("--only", help="comma-separated case names (default: all)")
+    ap.add_argument("--smoke", action="store_true", help="the first case, two poses: does it run")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.only = args.only or next(iter(CASES))
     names = tuple(CASES) if not args.only else tuple(n.strip() for n in args.only.split(","))
     unknown = [n for n in names if n not in CASES]
     if unknown:
@@ -197,6 +201,7 @@ def main(argv=None) -> int:
     ]
     try:
         V, F, X = _horse(args.data_dir)
+        X = X[:2] if args.smoke else X
     except DeftransferError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

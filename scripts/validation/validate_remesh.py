@@ -1,6 +1,7 @@
 """Correspondence on resampled copies versus on the meshes themselves, on the paper's horse and camel.
 
-    python scripts/validation/validate_remesh.py [--out DIR] [--dense] [--edges 0.01,0.015] [--methods isotropic,decimate]
+    python scripts/validation/validate_remesh.py [--out DIR] [--dense] [--edges 0.01,0.015]
+        [--methods isotropic,decimate] [--carries pairs,deformation] [--smoke]
 
 For the meshes as bundled (and, with ``--dense``, for copies subdivided once with ``igl.upsample``:
 the same surfaces with four times the triangles, horse 33,705 and camel 87,532 vertices), the
@@ -9,6 +10,8 @@ correspondence is computed directly and on copies resampled by
 mode; horse-01..10 are then transferred onto the camel (its own topology) and compared with the
 paper's camel-01..10 (:func:`deftransfer.geometry.pose_errors` on the camel's original vertices:
 upsampling keeps them first). Prints a table and writes ``validate_remesh.json`` and ``validate_remesh.md``.
+``--smoke``: the bundled meshes, one edge length (0.015), decimation, pairs carried back (the test
+suite's run).
 
 Data: Sumner & Popović, "Deformation Transfer for Triangle Meshes", SIGGRAPH 2004 (research use).
 """
@@ -112,7 +115,10 @@ def main(argv=None) -> int:
     ap.add_argument("--edges", default="0.01,0.015", help="edge lengths ÷ diagonal, comma separated")
     ap.add_argument("--methods", default="isotropic,decimate")
     ap.add_argument("--carries", default="pairs,deformation")
+    ap.add_argument("--smoke", action="store_true", help="one resampling, the bundled size: does it run")
     args = ap.parse_args(argv)
+    if args.smoke:
+        args.dense, args.edges, args.methods, args.carries = False, "0.015", "decimate", "pairs"
     edges = [float(x) for x in args.edges.split(",")]
     methods, carries = args.methods.split(","), args.carries.split(",")
     head = [

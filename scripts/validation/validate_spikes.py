@@ -1,9 +1,11 @@
 """Captured poses with spikes: horse-01..10 with vertices thrown out of the surface, onto the camel.
 
-    python scripts/validation/validate_spikes.py DATA_DIR [--out DIR] [--spikes 8] [--amount 0.1] [--seed 0]
+    python scripts/validation/validate_spikes.py [DATA_DIR] [--out DIR] [--spikes 8] [--amount 0.1] [--seed 0]
+        [--smoke]
 
 DATA_DIR holds the paper's horse and camel (``sumner-horse-poses/``, ``sumner-camel-poses/``) and
-``markers/Golevka/horse_camel.cons``. The markers give the correspondence (default settings); each of
+``markers/Golevka/horse_camel.cons`` (without it, the bundled copy of the same; ``--smoke``: two
+poses and a short correspondence schedule, the test suite's run). The markers give the correspondence (default settings); each of
 horse-01..10 gets ``--spikes`` random vertices pushed out by ``--amount`` of the bounding-box diagonal
 (seeded), along ± the vertex normal and, in a second set, in a random direction; both sets and the
 clean poses are transferred (default settings, then without the robust check) and compared with the
@@ -23,11 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from deftransfer import geometry as geo
-from deftransfer.correspondence import compute_correspondence
-from deftransfer.devtools import write_report
+from deftransfer.correspondence import CorrespondenceParams, compute_correspondence
+from deftransfer.devtools import load_horse_camel, write_report
 from deftransfer.errors import DeftransferError
-from deftransfer.io import read_mesh, read_poses
-from deftransfer.markers import read_markers
 from deftransfer.transfer import DeformationTransfer
 
 
@@ -45,24 +45,31 @@ def spiked(X: np.ndarray, F: np.ndarray, rng, k: int, amount: float, along_norma
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("data_dir", type=Path)
+    ap.add_argument("data_dir", type=Path, nargs="?", help="default: the bundled horse and camel")
     ap.add_argument("--out", type=Path, default=Path("out"))
+    ap.add_argument("--smoke", action="store_true", help="two poses, a short schedule: does it run")
     ap.add_argument("--spikes", type=int, default=8, help="spiked vertices per pose (8)")
     ap.add_argument("--amount", type=float, default=0.1, help="how far, ÷ the diagonal (0.1)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    d = args.data_dir
     try:
-        V_s, F_s = read_mesh(d / "sumner-horse-poses" / "horse-reference.obj")
-        V_t, F_t = read_mesh(d / "sumner-camel-poses" / "camel-reference.obj")
-        names = [f"{i:02d}" for i in range(1, 11)]
-        X = read_poses([d / "sumner-horse-poses" / f"horse-{n}.obj" for n in names], V_s, F_s)
-        G = read_poses([d / "sumner-camel-poses" / f"camel-{n}.obj" for n in names], V_t, F_t)
-        M = read_markers(d / "markers" / "Golevka" / "horse_camel.cons", n_source=len(V_s), n_target=len(V_t))
+        hc = load_horse_camel(args.data_dir)
     except (DeftransferError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    pairs = compute_correspondence(V_s, F_s, V_t, F_t, M).pairs
+    V_s, F_s, V_t, F_t, X, G, M = (
+        hc.V_src,
+        hc.F_src,
+        hc.V_tgt,
+        hc.F_tgt,
+        hc.poses_src,
+        hc.poses_tgt,
+        hc.markers,
+    )
+    params = None
+    if args.smoke:
+        X, G, params = X[:2], G[:2], CorrespondenceParams(w_C=(1.0, 1000.0), resolves=1)
+    pairs = compute_correspondence(V_s, F_s, V_t, F_t, M, params).pairs
     rng = np.random.default_rng(args.seed)
     sets = {
         "clean": X,
@@ -93,7 +100,7 @@ def main(argv=None) -> int:
         [
             "# Spiked horse poses onto the camel",
             "",
-            f"horse-01..10, {args.spikes} vertices each pushed out by {args.amount:g} of the diagonal (seed "
+            f"horse-01..{len(X):02d}, {args.spikes} vertices each pushed out by {args.amount:g} of the diagonal (seed "
             f"{args.seed}); against the paper's camel-01..10, ÷ the diagonal. Data: Sumner & Popović 2004.",
             "",
             "| poses | mean RMS | mean max | largest distance from the clean pose's camel | gradients replaced |",

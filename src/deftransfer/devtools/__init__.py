@@ -29,6 +29,7 @@ __all__ = [
     "BenchMeshes",
     "FaceData",
     "HORSE_CAMEL_MARKERS",
+    "HorseCamel",
     "STAGES",
     "benchmark_meshes",
     "carry",
@@ -36,6 +37,7 @@ __all__ = [
     "growth_exponent",
     "interleaved",
     "load_faces",
+    "load_horse_camel",
     "machine",
     "say",
     "shared_data",
@@ -210,6 +212,46 @@ def shared_data() -> Path | None:
     checkout: ``CHECKOUT/../shared/data``), or None where there is none."""
     p = Path(__file__).resolve().parents[4] / "shared" / "data"
     return p if p.is_dir() else None
+
+
+@dataclass(frozen=True)
+class HorseCamel:
+    """The paper's horse → camel: both at rest, horse-01..10 (the sources), the paper's camel-01..10
+    (its transfers of them: the ground truth) and the markers."""
+
+    V_src: np.ndarray
+    F_src: np.ndarray
+    V_tgt: np.ndarray
+    F_tgt: np.ndarray
+    poses_src: np.ndarray  # (10, n_s, 3)
+    poses_tgt: np.ndarray  # (10, n_t, 3)
+    markers: np.ndarray
+    marker_file: Path
+
+
+def load_horse_camel(d: Path | None = None, markers: Path | None = None) -> HorseCamel:
+    """:class:`HorseCamel` from the full data folder d (``sumner-horse-poses/``,
+    ``sumner-camel-poses/``, ``markers/``), or with d None from the bundled copy (the same values
+    bit for bit, :mod:`deftransfer.datasets`); markers ``Golevka/horse_camel.cons`` unless given."""
+    from .. import datasets
+    from ..io import read_mesh, read_poses
+    from ..markers import read_markers
+
+    if d is None:
+        h, c = datasets.load_horse(), datasets.load_camel()
+        V_s, F_s, V_t, F_t = (np.array(a) for a in (h.V, h.F, c.V, c.F))
+        X, G = np.array(h.poses), np.array(c.poses)
+        mpath = Path(markers) if markers else datasets.marker_path(HORSE_CAMEL_MARKERS)
+    else:
+        d = Path(d)
+        V_s, F_s = read_mesh(d / "sumner-horse-poses" / "horse-reference.obj")
+        V_t, F_t = read_mesh(d / "sumner-camel-poses" / "camel-reference.obj")
+        names = [f"{i:02d}" for i in range(1, 11)]
+        X = read_poses([d / "sumner-horse-poses" / f"horse-{n}.obj" for n in names], V_s, F_s)
+        G = read_poses([d / "sumner-camel-poses" / f"camel-{n}.obj" for n in names], V_t, F_t)
+        mpath = Path(markers) if markers else d / "markers" / HORSE_CAMEL_MARKERS
+    M = read_markers(mpath, n_source=V_s.shape[0], n_target=V_t.shape[0])
+    return HorseCamel(V_s, F_s, V_t, F_t, X, G, M, mpath)
 
 
 @dataclass(frozen=True)
