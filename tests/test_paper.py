@@ -63,6 +63,20 @@ def test_markers_to_transfer_reproduces_the_paper(horse, camel):
     assert rms0.mean() > 10 * rms.mean()
 
 
+def test_automatic_markers_reproduce_the_paper(horse, camel):
+    """No marker file: the proposed markers' correspondence transfers horse-01..10 as close to the
+    paper's camels as the hand-placed markers are required to (the same one-sided bounds as above)."""
+    from deftransfer.landmarks import correspond_auto
+
+    auto = correspond_auto(horse.V, horse.F, camel.V, camel.F)
+    assert auto.proposal.reliable and auto.proposal.part is None
+    dt = DeformationTransfer(horse.V, horse.F, camel.V, camel.F, auto.pairs)
+    rms, mx = errors(dt.transfer(horse.poses), camel.poses, camel.V)
+    # Acceptance: mean RMS <= 0.010 and mean max <= 0.030 (measured 0.0080 and 0.0205).
+    assert rms.mean() <= 0.010
+    assert mx.mean() <= 0.030
+
+
 def test_rest_pose_and_gallop_are_finite(horse, camel):
     P = datasets.triangle_pairs_horse_camel()
     dt = DeformationTransfer(horse.V, horse.F, camel.V, camel.F, P)
