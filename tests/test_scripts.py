@@ -488,3 +488,49 @@ def test_data_scripts_refuse_a_missing_data_folder(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error:"), err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+@needs_data
+def test_make_back_of_head_remakes_the_bundled_rest_mask(tmp_path):
+    """The shipped assets/back_of_head.txt is what its recipe makes from the data, byte for byte."""
+    assert _load("assets", "make_back_of_head").main([str(DATA), "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "back_of_head.txt").read_bytes() == (ROOT / "assets" / "back_of_head.txt").read_bytes()
+
+
+@pytest.mark.slow
+@needs_data
+def test_blendshape_additivity(tmp_path):
+    """A set (neutral + deltas) transfers as the same expressions given as poses do (the solve is
+    linear in its right-hand side); a sum of two expressions is not the sum of their transfers, but
+    close (the fourth vertex is the only nonlinearity)."""
+    mod = _load("validation", "blendshape_additivity")
+    assert mod.main(["--data", str(DATA), "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "additivity")
+    assert doc["set_vs_poses_max"] < 1e-12
+    assert len(doc["pairs"]) == 6 and all(0 < p["relative"] < 0.5 for p in doc["pairs"])
+
+
+@pytest.mark.slow
+@needs_data
+def test_validate_auto(tmp_path):
+    """Automatic markers: horse → camel within the hand markers' bounds of the paper's camels
+    (tests/test_paper.py), the face taken as the part of the head, unrelated shapes refused."""
+    assert _load("validation", "validate_auto").main([str(DATA), "--out", str(tmp_path)]) == 0
+    _, doc = _report(tmp_path, "validate_auto")
+    hc = doc["horse_camel"]
+    assert hc["reliable"] and hc["mean_rms"] <= 0.010 and hc["mean_max"] <= 0.030
+    assert all(f["reliable"] and f["part"] == "source" for f in doc["face_head"])
+    assert doc["unrelated"] and not any(u["reliable"] for u in doc["unrelated"])
+
+
+def test_every_script_is_run_by_a_test():
+    """Each script is named (quoted) by a test of this file, so none can rot unrun; the names are
+    unique across the groups."""
+    text = Path(__file__).read_text()
+    unrun = [
+        p.relative_to(SCRIPTS).as_posix() for p in sorted(SCRIPTS.glob("*/*.py")) if f'"{p.stem}"' not in text
+    ]
+    stems = [p.stem for p in SCRIPTS.glob("*/*.py")]
+    assert len(stems) == len(set(stems))
+    assert not unrun, f"scripts no test runs: {unrun}"

@@ -45,6 +45,7 @@ def measure(data: Path, work: Path) -> dict:
     from deftransfer import geometry as geo
     from deftransfer.io import load_correspondence, read_poses
     from deftransfer.io.sequences import BlendshapeSet, write_blendshapes
+    from deftransfer.options import CorrespondOptions
     from deftransfer.transfer import DeformationTransfer
     from deftransfer.workflows import correspond_files
 
@@ -55,7 +56,7 @@ def measure(data: Path, work: Path) -> dict:
             face / "face-reference.obj",
             head / "head-reference.obj",
             corr_path,
-            markers=data / "markers" / "guyafeng" / "face_head_40.txt",
+            CorrespondOptions(markers=data / "markers" / "guyafeng" / "face_head_40.txt"),
         )
     c = load_correspondence(corr_path)
     E = read_poses([face / f"{e}.obj" for e in EXPRESSIONS], c.V_src, c.F_src)
