@@ -4,7 +4,7 @@ The meshes are compact, lossless copies of the data set of R. W. Sumner and J. P
 "Deformation Transfer for Triangle Meshes", ACM Transactions on Graphics 23(3) (SIGGRAPH 2004).
 They live in the repository's ``assets/`` folder (see ``assets/README.md`` for the file format, the
 provenance and the terms of use: research and test use only, cite the paper wherever the data or
-results from it are shown). ``scripts/make_assets.py`` regenerates the folder from the OBJ files.
+results from it are shown). ``scripts/assets/make_assets.py`` regenerates the folder from the OBJ files.
 
 Every array returned here is cached and flagged read-only; take a copy (``V.copy()``) to modify it.
 
@@ -37,6 +37,7 @@ __all__ = [
     "triangle_pairs_horse_camel",
     "marker_path",
     "marker_names",
+    "read_dataset",
 ]
 
 #: Environment variable that, when set, overrides the location of the assets folder.
@@ -108,7 +109,7 @@ def assets_dir() -> Path:
     raise FileNotFoundError(
         f"the deftransfer assets folder was not found (at {here.parents[1] / 'assets'} in a source "
         f"checkout, {here / '_assets'} in an installed package); set {ASSETS_ENV_VAR} to its location, "
-        "or regenerate it with `python scripts/make_assets.py ../shared/data --out assets`"
+        "or regenerate it with `python scripts/assets/make_assets.py ../shared/data --out assets`"
     )
 
 
@@ -117,7 +118,7 @@ def _asset(filename: str) -> Path:
     if not path.is_file():
         raise FileNotFoundError(
             f"bundled data file {path} is missing; regenerate the assets with "
-            "`python scripts/make_assets.py ../shared/data --out assets`"
+            "`python scripts/assets/make_assets.py ../shared/data --out assets`"
         )
     return path
 
@@ -147,8 +148,27 @@ def _decode_coords(q: np.ndarray, decimals: int, negzero: np.ndarray, base: np.n
     return x
 
 
-def _read_mesh_npz(path: Path | str) -> Dataset:
-    """Decode one mesh ``.npz`` written by ``scripts/make_assets.py`` (uncached)."""
+def read_dataset(path: Path | str) -> Dataset:
+    """Decode one mesh ``.npz`` of the bundled data, as written by ``scripts/assets/make_assets.py``.
+
+    The coordinates are stored as integers of a fixed number of decimals, the poses as differences
+    from the reference, so that the file is small and decodes to the OBJ values bit for bit.
+
+    Parameters
+    ----------
+    path : path-like
+        A mesh ``.npz`` (``format`` field ``"deftransfer-mesh-v1"``), e.g. ``assets/horse.npz``.
+
+    Returns
+    -------
+    Dataset
+        Read-only arrays, read afresh (:func:`load_horse` and :func:`load_camel` cache theirs).
+
+    Raises
+    ------
+    ValueError
+        If the file's ``format`` is not one this module reads.
+    """
     with np.load(path, allow_pickle=False) as z:
         fmt = str(z["format"])
         if fmt != MESH_FORMAT:
@@ -173,7 +193,7 @@ def _read_mesh_npz(path: Path | str) -> Dataset:
 
 @functools.lru_cache(maxsize=8)
 def _load_mesh_cached(path: str) -> Dataset:
-    return _read_mesh_npz(path)
+    return read_dataset(path)
 
 
 def load_horse() -> Dataset:
