@@ -213,6 +213,27 @@ def test_bench_levels_libraries_give_the_same_poses(tmp_path):
     assert max(doc["spread"].values()) <= 1e-12  # every library solves to the same poses
 
 
+def test_bench_tricks_copies_without_each_trick_give_the_same_poses(tmp_path):
+    p = _run("benchmarks", "bench_tricks", "--smoke", "--out", tmp_path)
+    assert p.returncode == 0, p.stderr
+    _, doc = _report(tmp_path, "bench_tricks")
+    assert set(doc["tricks"]) == set(_load("benchmarks", "bench_tricks").TRICKS)
+    for r in doc["tricks"].values():
+        assert r["max_difference"] == 0.0  # a trick changes the speed, not one bit of the poses
+
+
+def test_bench_tricks_edits_only_its_copy_and_refuses_an_edit_that_no_longer_applies(tmp_path, monkeypatch):
+    bt = _load("benchmarks", "bench_tricks")
+    pkg = SRC / "deftransfer"
+    for name, t in bt.TRICKS.items():
+        text = (bt.edited_copy(name, pkg, tmp_path / name) / "deftransfer" / t.file).read_text()
+        assert all(old not in text and new in text for old, new in t.edits)
+        assert all((pkg / t.file).read_text().count(old) == 1 for old, _ in t.edits)
+    monkeypatch.setitem(bt.TRICKS, "gone", bt.Trick("native", "transfer.py", [("no such line", "")]))
+    with pytest.raises(SystemExit, match="gone: the edit no longer applies"):
+        bt.edited_copy("gone", pkg, tmp_path / "gone")
+
+
 def test_bench_closest(tmp_path):
     assert _load("benchmarks", "bench_closest").main(["--smoke", "--out", str(tmp_path)]) == 0
     _, doc = _report(tmp_path, "bench_closest")
