@@ -24,7 +24,7 @@ _TRANSPOSE_ROWS = 256
 #: More runs than this and the scatter is one fancy-indexed copy instead of a loop of slice copies.
 MAX_RUNS = 64
 #: Values per row block of :func:`fourth_vertex_offsets_cm` (faces per block × poses): fewer numpy
-#: calls than smaller blocks, the arrays still in cache (docs/performance.md).
+#: calls than smaller blocks, the arrays still in cache (maintainers/design.md, `_CM_VALUES`).
 _CM_VALUES = 16384
 #: |c|² below this (or not finite) and the fourth vertex is recomputed on rescaled edges.
 _TINY = 2.0**-900

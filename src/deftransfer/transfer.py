@@ -64,7 +64,7 @@ _FUSED_FINISH = True
 #: With the compiled kernels (:mod:`deftransfer._native`), on systems up to ``_PIPELINE_MAX_UNKNOWNS``
 #: unknowns, a batch is cut into chunks of at most this many poses, as many chunks as a multiple of
 #: the threads of :func:`_kernels.span_pool`, and each chunk runs its whole pipeline (right-hand
-#: side, back-substitution, finish) on one of them (the solve's rate per column grows with the chunk).
+#: side, back-substitution, finish) on one of them (maintainers/design.md, `transfer._NATIVE_POSES`).
 _NATIVE_POSES = 16
 
 
