@@ -32,15 +32,15 @@ $(VENV)/.installed-test: pyproject.toml $(NATIVE) | $(BIN)/python
 # The wheels the Blender extension bundles for this machine's platform, for the packaging test (which
 # never reaches the network); skipped without bpy.
 BLENDER_WHEELS := .blender-wheels
-$(BLENDER_WHEELS)/.done: scripts/build_blender_extension.py | $(VENV)/.installed-test
+$(BLENDER_WHEELS)/.done: scripts/assets/build_blender_extension.py | $(VENV)/.installed-test
 	@if $(BIN)/python -c 'import bpy' >/dev/null 2>&1; then \
-	  $(BIN)/python scripts/build_blender_extension.py --download-only --host --wheels $(BLENDER_WHEELS) && touch $@ || \
+	  $(BIN)/python scripts/assets/build_blender_extension.py --download-only --host --wheels $(BLENDER_WHEELS) && touch $@ || \
 	  echo "could not download the extension's wheels: the packaging test will skip"; \
 	else echo "bpy not installed: the Blender packaging test will be skipped"; fi
 
 # The Blender extension, one zip per platform (downloads the wheels it bundles).
 blender-extension: $(VENV)/.installed-test
-	$(BIN)/python scripts/build_blender_extension.py --wheels $(BLENDER_WHEELS) --out dist/blender
+	$(BIN)/python scripts/assets/build_blender_extension.py --wheels $(BLENDER_WHEELS) --out dist/blender
 
 # The Khronos glTF validator (npm) that the glTF tests run with node: the exact version and its hash in
 # tests/node/ (package.json, package-lock.json), installed with `npm ci` into .node/ at set-up, again when

@@ -10,7 +10,7 @@ the paper's own camel poses.
   the evaluated horse to 1e-5 of the diagonal at every frame, and the paper's camel-k to a mean RMS
   ≤ 0.013.
 
-The time of ten keys is measured by ``scripts/bench_blender.py``, not here.
+The time of ten keys is measured by ``scripts/benchmarks/bench_blender.py``, not here.
 """
 
 from __future__ import annotations

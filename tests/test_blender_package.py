@@ -27,7 +27,7 @@ bpy = pytest.importorskip(
 
 ROOT = Path(__file__).resolve().parents[1]
 WHEELS = ROOT / ".blender-wheels"
-SCRIPT = ROOT / "scripts" / "build_blender_extension.py"
+SCRIPT = ROOT / "scripts" / "assets" / "build_blender_extension.py"
 #: What Blender provides to add-ons besides the standard library: bpy and numpy, and what bpy's wheel
 #: brings for its own use.
 PROVIDED = [

@@ -120,25 +120,6 @@ def test_pose_major_runs_equals_scatter_shift_transpose(rng):
     assert not kn.pose_major_runs(Y[:0], np.zeros((0, 3), np.int64), shift, got)
 
 
-def test_pipelined_equals_the_plain_loop(rng):
-    M = sp.random(40, 40, density=0.2, random_state=1) + sp.eye(40)
-    spans = [(0, 3), (3, 5), (5, 9)]
-    X = rng.normal(size=(9, 40))
-
-    def prepare(span):
-        return span, X[span[0] : span[1]].T.copy()
-
-    def solve(R):
-        return M @ R
-
-    got, ref = {}, {}
-    kn.pipelined(spans, prepare, solve, lambda s, st, Y: got.__setitem__(s, Y))
-    for s in spans:
-        st, R = prepare(s)
-        ref[s] = solve(R)
-    assert all(np.array_equal(got[s], ref[s]) for s in spans)
-
-
 def _product_form(dt):
     """The normal matrix and right-hand-side operators as chains of sparse products of the energy's
     operators (geometry.gradient_operator / frame_operator): the reference for the lean assembly."""
@@ -238,26 +219,3 @@ def test_coordinate_major_offsets_bit_identical_to_vertex_major(rng, monkeypatch
     kn.fourth_vertex_offsets_cm(X, F, out)
     assert F.shape[0] > 64 and np.array_equal(out, ref, equal_nan=True)
     assert np.isnan(ref).any() and (ref[1, :, 0] == 0.0).all()
-
-
-def test_chunk_threads_are_warmed_once_each_and_only_for_a_larger_block(monkeypatch):
-    """``warm_chunk_threads``: one block per thread of the chunk pool (two threads give their
-    idents, though one idle thread was there to take both), the block capped below the mmap
-    threshold, nothing submitted again for a block no larger than one done (a shut-down pool would
-    refuse it)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    pool = ThreadPoolExecutor(max_workers=2)
-    monkeypatch.setattr(kn, "_SPAN_POOL", pool)
-    monkeypatch.setattr(kn, "_CHUNKS_WARMED", 0)
-    pool.submit(int).result()  # one thread started and idle: it could take both blocks but for the barrier
-    done = kn.warm_chunk_threads(1 << 20)
-    assert len({f.result() for f in done}) == 2 and kn._CHUNKS_WARMED == 1 << 20
-    pool.shutdown(wait=True)
-    assert kn.warm_chunk_threads(1 << 19) == []  # smaller: nothing submitted (it would raise)
-    with pytest.raises(RuntimeError):
-        kn.warm_chunk_threads(1 << 21)
-    monkeypatch.setattr(kn, "_SPAN_POOL", ThreadPoolExecutor(max_workers=1))
-    kn.warm_chunk_threads(1 << 40)
-    kn._SPAN_POOL.shutdown(wait=True)
-    assert kn._CHUNKS_WARMED < kn._MMAP_MAX

@@ -9,7 +9,7 @@ value, the per-region inputs one :class:`~deftransfer.options.Regions` value.
 The set-up's steps live in :mod:`deftransfer._assembly` (the energy's pairs, the normal matrix, the
 placement, the factor) and :mod:`deftransfer._terms` (weights, rest masks, rigid parts,
 stabilisation, constraints, robust source gradients); the loops that make a batch fast
-(vertex-major layout, threaded fourth vertices, overlapped chunks, run-length scatter, blocked
+(vertex-major layout, threaded fourth vertices, chunks on threads, run-length scatter, blocked
 transposition) in :mod:`deftransfer._kernels` and the compiled :mod:`deftransfer._native`.
 
 References
@@ -57,16 +57,14 @@ __all__ = [
 _FACTOR_CACHE_SIZE = 4
 #: Bytes of right-hand sides per chunk of poses in :meth:`DeformationTransfer.transfer`.
 _CHUNK_BYTES = 64 * 2**20
-#: Poses per chunk when a batch is split to overlap back-substitution and right-hand side.
-_PIPELINE_POSES = 16
-#: Overlap chunks only on systems up to this many unknowns (maintainers/performance.md).
+#: Chunks on threads only on systems up to this many unknowns (maintainers/design.md).
 _PIPELINE_MAX_UNKNOWNS = 50_000
 #: One pass for the scatter, placement shift and transposition of a batch where that applies.
 _FUSED_FINISH = True
 #: With the compiled kernels (:mod:`deftransfer._native`), on systems up to ``_PIPELINE_MAX_UNKNOWNS``
 #: unknowns, a batch is cut into chunks of at most this many poses, as many chunks as a multiple of
 #: the threads of :func:`_kernels.span_pool`, and each chunk runs its whole pipeline (right-hand
-#: side, back-substitution, finish) on one of them (the solve's rate per column grows with the chunk).
+#: side, back-substitution, finish) on one of them (maintainers/design.md, `transfer._NATIVE_POSES`).
 _NATIVE_POSES = 16
 
 
@@ -256,16 +254,6 @@ class DeformationTransfer:
         t0 = time.perf_counter()
         self.options, self.regions = _split_changes(options, regions, changes)
         given = self._set_meshes(V_src, F_src, V_tgt, F_tgt, pairs)
-        opts = self.options
-        asm.warm_first_batch(
-            self.V_src,
-            self.F_src,
-            self.V_tgt,
-            self.F_tgt,
-            opts.formulation,
-            _PIPELINE_MAX_UNKNOWNS,
-            _NATIVE_POSES,
-        )
         P, deg_s, deg_t, n_dropped = asm.usable_pairs(self.V_src, self.F_src, self.V_tgt, self.F_tgt, given)
         extra = self._set_up_regions(P, deg_t)
         Vinv_src = geo.inverse_frames(self.V_src, self.F_src, deg_s)  # for the assembly and the robust check
@@ -425,9 +413,8 @@ class DeformationTransfer:
         then the scatter to the target's vertices and the placement of each component. Chunks keep
         the right-hand sides within ~64 MB. On small systems, with the compiled kernels, the batch is
         cut into chunks of at most 16 poses, as many as a multiple of the usable CPUs, each chunk's
-        whole pipeline on one thread; without them, one chunk's back-substitution beside the next
-        one's right-hand side (:func:`_kernels.pipelined`). With a simplicial factor a pose's result
-        does not depend on its chunk, bit for bit.
+        whole pipeline on one thread; otherwise the chunks run one after the other. With a
+        simplicial factor a pose's result does not depend on its chunk, bit for bit.
         """
         t0 = time.perf_counter()
         X, single = as_poses(V_src_def, self.V_src.shape[0], "V_src_def")
@@ -509,8 +496,6 @@ def _make_report(
 def _run_chunks(T: int, n_t: int, n_unknowns: int, prepare, f, finish, parts: list) -> None:
     """Cut the batch into chunks and run each one's right-hand side, solve and finish."""
     chunk = _chunk_poses(n_t, n_unknowns)
-    if T > _PIPELINE_POSES:
-        chunk = min(chunk, _PIPELINE_POSES)
     spans = [(s, min(s + chunk, T)) for s in range(0, T, chunk)]
     workers = kn.span_pool()._max_workers
     small = n_unknowns <= _PIPELINE_MAX_UNKNOWNS
@@ -537,9 +522,6 @@ def _run_chunks(T: int, n_t: int, n_unknowns: int, prepare, f, finish, parts: li
         else:
             for span in spans:
                 run(span)
-    elif len(spans) > 1 and small:
-        # Both cores are busy already (a chunk's solve beside the next one's right-hand side).
-        kn.pipelined(spans, prepare, solve1, finish)
     else:
         for span in spans:
             state, R = prepare(span)
