@@ -377,6 +377,29 @@ def test_the_kept_proposal_fits_closer_and_its_correspondence_is_reused():
     assert np.array_equal(auto.pairs, ref.pairs)
 
 
+@pytest.mark.slow
+def test_the_workflow_reuses_the_proposals_correspondence():
+    """``correspond --auto`` (correspond_meshes) takes the correspondence the proposal computed for
+    its choice instead of solving again; its pairs are the paper's correspondence of the proposed
+    markers solved anew. With other parameters it solves again, from the same markers."""
+    from deftransfer.correspondence import CorrespondenceParams, compute_correspondence
+    from deftransfer.options import CorrespondOptions
+    from deftransfer.workflows import correspond_meshes
+
+    h = datasets.load_horse()
+    V, F = np.array(h.V), np.array(h.F)
+    meshes = (V, F, _short_legged(V, 0.5), F)
+    lines = []
+    c = correspond_meshes(meshes, CorrespondOptions(auto=True), log=lines.append)
+    assert any(line.startswith("correspondence: the one the proposal computed") for line in lines)
+    M = np.array(c.stats["proposal"]["markers"], dtype=np.int64)
+    assert np.array_equal(c.pairs, compute_correspondence(*meshes, M).pairs)
+    params, lines = CorrespondenceParams(resolves=1), []
+    c1 = correspond_meshes(meshes, CorrespondOptions(auto=True), params=params, log=lines.append)
+    assert not any(line.startswith("correspondence: the one the proposal") for line in lines)
+    assert np.array_equal(c1.pairs, compute_correspondence(*meshes, M, params).pairs)
+
+
 def test_too_few_extremities_is_unreliable_and_cannot_be_forced():
     V, F = _strip()
     p = propose_markers(V, F, V, F)

@@ -1,5 +1,5 @@
 """For the validation scripts: a procedural human body, its reshaped copies and its poses
-(``scripts/validation/validate_proportions.py --family body``, the tests of :mod:`deftransfer.landmarks`).
+(``scripts/validation/validate_proportions.py --family body``).
 
 The adult (Y up, facing +Z, 1.75 units tall, arms down at about 40°) is the zero set of a smooth
 union of rounded cones and ellipsoids hung on a skeleton of 22 joints (head with a nose, neck, chest,

@@ -81,9 +81,16 @@ def _propose(V_src, F_src, V_tgt, F_tgt, options: dict, log: Log):
     return prop
 
 
-def _pairs_from_markers(names, meshes, markers, opts: CorrespondOptions, params, log, progress) -> _MarkerRun:
-    """The paper's correspondence from marker pairs, on the meshes as read or preprocessed."""
-    from ..correspondence import compute_correspondence
+def _pairs_from_markers(
+    names, meshes, markers, opts: CorrespondOptions, params, log, progress, computed=None
+) -> _MarkerRun:
+    """The paper's correspondence from marker pairs, on the meshes as read or preprocessed.
+
+    ``computed``: the correspondence of these markers on these meshes with default parameters,
+    already made (an automatic proposal's, :attr:`deftransfer.landmarks.MarkerProposal.correspondence`);
+    used instead of solving again when ``params`` are the defaults and the meshes are not preprocessed.
+    """
+    from ..correspondence import CorrespondenceParams, compute_correspondence
 
     V_src, F_src, V_tgt, F_tgt = meshes
     if opts.clean or opts.remesh_edge is not None:
@@ -103,9 +110,13 @@ def _pairs_from_markers(names, meshes, markers, opts: CorrespondOptions, params,
             log(line)
         res, pairs, V_tgt, F_tgt, stats = pre.correspondence, pre.pairs, pre.V_tgt, pre.F_tgt, pre.stats()
     else:
-        res = compute_correspondence(
-            V_src, F_src, V_tgt, F_tgt, markers, params, progress=progress, names=names
-        )
+        if computed is not None and params == CorrespondenceParams():
+            res = computed
+            log("correspondence: the one the proposal computed from these markers")
+        else:
+            res = compute_correspondence(
+                V_src, F_src, V_tgt, F_tgt, markers, params, progress=progress, names=names
+            )
         pairs, stats = res.pairs, res.stats()
     if pairs.shape[0] == 0:
         raise InputError(
@@ -247,8 +258,9 @@ def correspond_meshes(
             pairs, meshes[2], meshes[3], {**file_params, "plausibility": found.measures}, stats
         )
     M, label, proposal, check = _markers_of(options, meshes, names, log)
+    computed = None if proposal is None else proposal.correspondence
     run = _pairs_from_markers(
-        (*names, label), meshes, M, options, params or CorrespondenceParams(), log, progress
+        (*names, label), meshes, M, options, params or CorrespondenceParams(), log, progress, computed
     )
     file_params, stats = run.params, dict(run.stats)
     if proposal is not None:
