@@ -106,12 +106,12 @@ def test_spmm_bit_identical_to_scipy(rng):
 @pytest.mark.skipif(
     "cholmod" not in available_backends(), reason="no CHOLMOD to reach (cvxopt's or cholespy's)"
 )
-@pytest.mark.parametrize("k", [1, 3, 24, 48, 101])
+@pytest.mark.parametrize("k", [1, 3, 24, 36, 48, 101])
 def test_compiled_solve_agrees_with_cholmod_and_with_itself_blocked(k, rng, monkeypatch):
     """Relative 1e-12 against CHOLMOD's own solve of the same factor (round-off of another order of
     operations), residual below 1e-10; each column's arithmetic does not depend on the others, so
     solving the columns in one block, split over two threads, or one at a time (one to four columns
-    have loops of their own) gives the same bits."""
+    and the chunk widths 3 T up to 48 have loops of their own) gives the same bits."""
     V, F = icosphere(3)
     n = V.shape[0]
     E = np.r_[F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]

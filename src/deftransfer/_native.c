@@ -150,8 +150,10 @@ void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, 
 /* Y <- (L L^T)^-1 Y in place, Y (n, k), for a simplicial factor L in packed CSC (column j in
  * Lp[j] .. Lp[j + 1] - 1, its diagonal first): forward L y = b column by column (y_j = b_j / L_jj,
  * then b_i -= L_ij y_j below it), back L^T z = y row by row (z_j = (y_j - sum_i L_ij z_i) / L_jj),
- * each step on a whole row of k columns; one to four columns have loops of their own width. Returns
- * -1 if the work row cannot be allocated. */
+ * each step on a whole row of k columns. One to four columns, and the widths of the transfer's
+ * threaded chunks (3 T for T <= 16 poses, transfer._NATIVE_POSES), have loops of their own width:
+ * unrolled, with no remainder loop, they run 10-25 % faster than the loop of variable width
+ * (maintainers/benchmarks.md). Returns -1 if the work row cannot be allocated. */
 int dt_solve(const int32_t *Lp, const int32_t *Li, const double *Lx, int64_t n, double *Y, int64_t k)
 {
     double small[4];
@@ -163,6 +165,21 @@ int dt_solve(const int32_t *Lp, const int32_t *Li, const double *Lx, int64_t n, 
     case 2: { SOLVE_SWEEPS(2) } break;
     case 3: { SOLVE_SWEEPS(3) } break;
     case 4: { SOLVE_SWEEPS(4) } break;
+    case 6: { SOLVE_SWEEPS(6) } break;
+    case 9: { SOLVE_SWEEPS(9) } break;
+    case 12: { SOLVE_SWEEPS(12) } break;
+    case 15: { SOLVE_SWEEPS(15) } break;
+    case 18: { SOLVE_SWEEPS(18) } break;
+    case 21: { SOLVE_SWEEPS(21) } break;
+    case 24: { SOLVE_SWEEPS(24) } break;
+    case 27: { SOLVE_SWEEPS(27) } break;
+    case 30: { SOLVE_SWEEPS(30) } break;
+    case 33: { SOLVE_SWEEPS(33) } break;
+    case 36: { SOLVE_SWEEPS(36) } break;
+    case 39: { SOLVE_SWEEPS(39) } break;
+    case 42: { SOLVE_SWEEPS(42) } break;
+    case 45: { SOLVE_SWEEPS(45) } break;
+    case 48: { SOLVE_SWEEPS(48) } break;
     default: { SOLVE_SWEEPS(k) } break;
     }
     if (k > 4) free(tj);
