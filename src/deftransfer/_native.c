@@ -16,9 +16,11 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <string.h>
 
 #define TINY 0x1p-900
 #define HUGE_N2 0x1p900
+#define STACK_BLOCK 32
 
 #ifndef DT_BUILD_LEVEL
 #define DT_BUILD_LEVEL 0
@@ -63,6 +65,51 @@ int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, int64_
             for (int64_t t = 0; t < T; t++) dst[t] = X[(t * n + v) * 3 + c];
         }
     int64_t bad = 0;
+#ifdef __AVX2__
+    /* A face's poses in blocks of STACK_BLOCK: the cross products first, then the offsets of the
+     * block in one loop that the compiler vectorises (four square roots and divisions at a time,
+     * correctly rounded like the scalar ones): the select of s is a mask of the bits of 1 / norm
+     * (+0.0 where norm is 0 or NaN, as below), the range test quiet comparisons, so that the loop
+     * has no branch. A quarter faster than the loop below on x86-64-v3 (maintainers/benchmarks.md);
+     * on the baseline's two-lane SSE2 it is slower, so the baseline keeps the loop below. */
+    double cxb[STACK_BLOCK], cyb[STACK_BLOCK], czb[STACK_BLOCK];
+    for (int64_t f = 0; f < m; f++) {
+        const int64_t a = F[3 * f], b = F[3 * f + 1], d = F[3 * f + 2];
+        double *e = XE + (n + f) * 3 * T;
+        for (int64_t t0 = 0; t0 < T; t0 += STACK_BLOCK) {
+            const int64_t nb = T - t0 < STACK_BLOCK ? T - t0 : STACK_BLOCK;
+            for (int64_t j = 0; j < nb; j++) {
+                const double *P = X + (t0 + j) * n * 3;
+                const double ax = P[3 * a], ay = P[3 * a + 1], az = P[3 * a + 2];
+                const double x1 = P[3 * b] - ax, y1 = P[3 * b + 1] - ay, z1 = P[3 * b + 2] - az;
+                const double x2 = P[3 * d] - ax, y2 = P[3 * d + 1] - ay, z2 = P[3 * d + 2] - az;
+                cxb[j] = y1 * z2 - z1 * y2;
+                cyb[j] = z1 * x2 - x1 * z2;
+                czb[j] = x1 * y2 - y1 * x2;
+            }
+            double *restrict ex = e + t0, *restrict ey = e + T + t0, *restrict ez = e + 2 * T + t0;
+            for (int64_t j = 0; j < nb; j++) {
+                const double cx = cxb[j], cy = cyb[j], cz = czb[j];
+                const double n2 = cx * cx + cy * cy + cz * cz;
+                bad += !(isgreaterequal(n2, TINY) & islessequal(n2, HUGE_N2)) &
+                       !((cx == 0.0) & (cy == 0.0) & (cz == 0.0));
+                const double norm = sqrt(sqrt(n2));
+                const double inv = 1.0 / norm;
+                uint64_t bits;
+                memcpy(&bits, &inv, sizeof bits);
+                bits &= -(uint64_t)((norm != 0.0) & (norm == norm)); /* norm > 0, quietly */
+                double s;
+                memcpy(&s, &bits, sizeof s);
+                ex[j] = cx * s;
+                ey[j] = cy * s;
+                ez[j] = cz * s;
+            }
+            if (ratio)
+                for (int64_t j = 0; j < nb; j++)
+                    ratio[(t0 + j) * m + f] = (ex[j] * ex[j] + ey[j] * ey[j] + ez[j] * ez[j]) / da0[f];
+        }
+    }
+#else
     for (int64_t f = 0; f < m; f++) {
         const int64_t a = F[3 * f], b = F[3 * f + 1], d = F[3 * f + 2];
         double *e = XE + (n + f) * 3 * T;
@@ -85,6 +132,7 @@ int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, int64_
             if (ratio) ratio[t * m + f] = (ex * ex + ey * ey + ez * ez) / da0[f];
         }
     }
+#endif
     return bad;
 }
 
