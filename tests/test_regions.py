@@ -153,6 +153,24 @@ def test_spiked_horse_poses_give_the_clean_poses_camels(along_normal):
     assert mx.mean() <= mx_clean.mean() + 1e-3
 
 
+def test_spike_test_row_sums_are_those_of_add_at_bit_for_bit():
+    """The Laplacian's neighbour sums by ``np.bincount`` add the same entries in the same order as
+    ``np.add.at``, so the spike test's growth does not move by a bit (any grouping of the rows,
+    magnitudes over ten decades)."""
+    from deftransfer import _robust as rb
+
+    rng = np.random.default_rng(11)
+    for trial in range(40):
+        k, n = int(rng.integers(1, 200)), int(rng.integers(0, 2000))
+        rows = rng.integers(0, k, n)
+        if trial % 2:
+            rows.sort()  # grouped, as _gather gives them
+        vals = rng.normal(size=(n, 3)) * 10.0 ** rng.integers(-5, 5, (n, 1))
+        ref = np.zeros((k, 3))
+        np.add.at(ref, rows, vals)
+        assert np.array_equal(rb._row_sums(rows, vals, k), ref)
+
+
 def test_spike_test_sees_a_lone_vertex_whatever_the_pose_s_rigid_motion_and_scale():
     from deftransfer import _robust as rb
     from deftransfer.transfer import _stacked

@@ -213,12 +213,21 @@ def _gather(ptr: np.ndarray, idx: np.ndarray, rows: np.ndarray) -> tuple[np.ndar
     return np.repeat(np.arange(rows.size), cnt), idx[start + np.arange(cnt.sum())]
 
 
+def _row_sums(rows: np.ndarray, vals: np.ndarray, k: int) -> np.ndarray:
+    """``out[r] = Σ vals[i]`` over the i with ``rows[i] = r``, (k, 3) for vals (len(rows), 3): the
+    sums of ``np.add.at`` in the same order (``np.bincount`` adds the entries in turn, from 0), a
+    column at a time, several times faster."""
+    out = np.empty((k, 3))
+    for c in range(3):
+        out[:, c] = np.bincount(rows, weights=vals[:, c], minlength=k)
+    return out
+
+
 def _growth(X, v: np.ndarray, tb: SpikeTables, p, scale) -> np.ndarray:
     """``(|L x|_v − |L X|_v) / (s reach_v)`` of vertices v (k,); ``X(idx, rows)`` gives the positions
     of vertices ``idx`` (in the poses of the vertices ``v[rows]``), ``scale`` the pose scale s."""
     rows, nbr = _gather(tb.indptr, tb.indices, v)
-    mean = np.zeros((v.size, 3))
-    np.add.at(mean, rows, X(nbr, rows))
+    mean = _row_sums(rows, X(nbr, rows), v.size)
     Lx = np.linalg.norm(X(v, np.arange(v.size)) - mean / tb.deg[v][:, None], axis=1)
     return (Lx - tb.LX[v]) / (scale * tb.reach(v, p))
 
