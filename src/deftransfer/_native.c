@@ -16,9 +16,11 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <string.h>
 
 #define TINY 0x1p-900
 #define HUGE_N2 0x1p900
+#define STACK_BLOCK 32
 
 #ifndef DT_BUILD_LEVEL
 #define DT_BUILD_LEVEL 0
@@ -63,6 +65,51 @@ int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, int64_
             for (int64_t t = 0; t < T; t++) dst[t] = X[(t * n + v) * 3 + c];
         }
     int64_t bad = 0;
+#ifdef __AVX2__
+    /* A face's poses in blocks of STACK_BLOCK: the cross products first, then the offsets of the
+     * block in one loop that the compiler vectorises (four square roots and divisions at a time,
+     * correctly rounded like the scalar ones): the select of s is a mask of the bits of 1 / norm
+     * (+0.0 where norm is 0 or NaN, as below), the range test quiet comparisons, so that the loop
+     * has no branch. A quarter faster than the loop below on x86-64-v3 (maintainers/benchmarks.md);
+     * on the baseline's two-lane SSE2 it is slower, so the baseline keeps the loop below. */
+    double cxb[STACK_BLOCK], cyb[STACK_BLOCK], czb[STACK_BLOCK];
+    for (int64_t f = 0; f < m; f++) {
+        const int64_t a = F[3 * f], b = F[3 * f + 1], d = F[3 * f + 2];
+        double *e = XE + (n + f) * 3 * T;
+        for (int64_t t0 = 0; t0 < T; t0 += STACK_BLOCK) {
+            const int64_t nb = T - t0 < STACK_BLOCK ? T - t0 : STACK_BLOCK;
+            for (int64_t j = 0; j < nb; j++) {
+                const double *P = X + (t0 + j) * n * 3;
+                const double ax = P[3 * a], ay = P[3 * a + 1], az = P[3 * a + 2];
+                const double x1 = P[3 * b] - ax, y1 = P[3 * b + 1] - ay, z1 = P[3 * b + 2] - az;
+                const double x2 = P[3 * d] - ax, y2 = P[3 * d + 1] - ay, z2 = P[3 * d + 2] - az;
+                cxb[j] = y1 * z2 - z1 * y2;
+                cyb[j] = z1 * x2 - x1 * z2;
+                czb[j] = x1 * y2 - y1 * x2;
+            }
+            double *restrict ex = e + t0, *restrict ey = e + T + t0, *restrict ez = e + 2 * T + t0;
+            for (int64_t j = 0; j < nb; j++) {
+                const double cx = cxb[j], cy = cyb[j], cz = czb[j];
+                const double n2 = cx * cx + cy * cy + cz * cz;
+                bad += !(isgreaterequal(n2, TINY) & islessequal(n2, HUGE_N2)) &
+                       !((cx == 0.0) & (cy == 0.0) & (cz == 0.0));
+                const double norm = sqrt(sqrt(n2));
+                const double inv = 1.0 / norm;
+                uint64_t bits;
+                memcpy(&bits, &inv, sizeof bits);
+                bits &= -(uint64_t)((norm != 0.0) & (norm == norm)); /* norm > 0, quietly */
+                double s;
+                memcpy(&s, &bits, sizeof s);
+                ex[j] = cx * s;
+                ey[j] = cy * s;
+                ez[j] = cz * s;
+            }
+            if (ratio)
+                for (int64_t j = 0; j < nb; j++)
+                    ratio[(t0 + j) * m + f] = (ex[j] * ex[j] + ey[j] * ey[j] + ez[j] * ez[j]) / da0[f];
+        }
+    }
+#else
     for (int64_t f = 0; f < m; f++) {
         const int64_t a = F[3 * f], b = F[3 * f + 1], d = F[3 * f + 2];
         double *e = XE + (n + f) * 3 * T;
@@ -85,6 +132,7 @@ int64_t dt_stack(const double *X, int64_t T, int64_t n, const int64_t *F, int64_
             if (ratio) ratio[t * m + f] = (ex * ex + ey * ey + ez * ez) / da0[f];
         }
     }
+#endif
     return bad;
 }
 
@@ -150,8 +198,10 @@ void dt_spmm(const int64_t *indptr, const int64_t *indices, const double *data, 
 /* Y <- (L L^T)^-1 Y in place, Y (n, k), for a simplicial factor L in packed CSC (column j in
  * Lp[j] .. Lp[j + 1] - 1, its diagonal first): forward L y = b column by column (y_j = b_j / L_jj,
  * then b_i -= L_ij y_j below it), back L^T z = y row by row (z_j = (y_j - sum_i L_ij z_i) / L_jj),
- * each step on a whole row of k columns; one to four columns have loops of their own width. Returns
- * -1 if the work row cannot be allocated. */
+ * each step on a whole row of k columns. One to four columns, and the widths of the transfer's
+ * threaded chunks (3 T for T <= 16 poses, transfer._NATIVE_POSES), have loops of their own width:
+ * unrolled, with no remainder loop, they run 10-25 % faster than the loop of variable width
+ * (maintainers/benchmarks.md). Returns -1 if the work row cannot be allocated. */
 int dt_solve(const int32_t *Lp, const int32_t *Li, const double *Lx, int64_t n, double *Y, int64_t k)
 {
     double small[4];
@@ -163,6 +213,21 @@ int dt_solve(const int32_t *Lp, const int32_t *Li, const double *Lx, int64_t n, 
     case 2: { SOLVE_SWEEPS(2) } break;
     case 3: { SOLVE_SWEEPS(3) } break;
     case 4: { SOLVE_SWEEPS(4) } break;
+    case 6: { SOLVE_SWEEPS(6) } break;
+    case 9: { SOLVE_SWEEPS(9) } break;
+    case 12: { SOLVE_SWEEPS(12) } break;
+    case 15: { SOLVE_SWEEPS(15) } break;
+    case 18: { SOLVE_SWEEPS(18) } break;
+    case 21: { SOLVE_SWEEPS(21) } break;
+    case 24: { SOLVE_SWEEPS(24) } break;
+    case 27: { SOLVE_SWEEPS(27) } break;
+    case 30: { SOLVE_SWEEPS(30) } break;
+    case 33: { SOLVE_SWEEPS(33) } break;
+    case 36: { SOLVE_SWEEPS(36) } break;
+    case 39: { SOLVE_SWEEPS(39) } break;
+    case 42: { SOLVE_SWEEPS(42) } break;
+    case 45: { SOLVE_SWEEPS(45) } break;
+    case 48: { SOLVE_SWEEPS(48) } break;
     default: { SOLVE_SWEEPS(k) } break;
     }
     if (k > 4) free(tj);
