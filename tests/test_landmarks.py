@@ -345,9 +345,10 @@ def test_proportional_proposal_pairs_the_same_places_on_short_legs():
         Vt = _short_legged(V, k)
         diag = geo.bounding_box_diagonal(Vt)
         al = align_meshes(V, F, Vt, F)
+        feats = feature_points(V, F), feature_points(Vt, F)
         err = []
         for propose in (_proportional_proposal, _whole_proposal):
-            p = propose(V, F, Vt, F, al, (0.25, 0.5, 0.75), 0.3, 2)
+            p = propose(V, F, Vt, F, al, feats, (0.25, 0.5, 0.75), 0.3, 2)
             assert p.reliable, p.reason
             err.append(np.mean(np.linalg.norm(Vt[p.markers[:, 1]] - Vt[p.markers[:, 0]], axis=1)) / diag)
         assert err[0] < 0.01 and err[0] <= err[1]
@@ -368,8 +369,10 @@ def test_the_kept_proposal_fits_closer_and_its_correspondence_is_reused():
     p = auto.proposal
     assert p.reliable and p.note.startswith("of two reliable proposals")
     al = align_meshes(V, F, Vt, F)
+    feats = feature_points(V, F), feature_points(Vt, F)
     others = [
-        f(V, F, Vt, F, al, (0.25, 0.5, 0.75), 0.3, 2) for f in (_whole_proposal, _proportional_proposal)
+        f(V, F, Vt, F, al, feats, (0.25, 0.5, 0.75), 0.3, 2)
+        for f in (_whole_proposal, _proportional_proposal)
     ]
     d = [_fit_distance(V, F, Vt, F, q.markers)[0] for q in others]
     assert _fit_distance(V, F, Vt, F, p.markers)[0] == pytest.approx(min(d))

@@ -793,8 +793,10 @@ def propose_markers(
     V_src, F_src = as_mesh(V_src, F_src, "source")
     V_tgt, F_tgt = as_mesh(V_tgt, F_tgt, "target")
     al = align_meshes(V_src, F_src, V_tgt, F_tgt, up=up, forward=forward)
-    prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours)
-    alt = _proportional_proposal(V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours)
+    feats = feature_points(V_src, F_src), feature_points(V_tgt, F_tgt)
+    args = (al, feats, fractions, min_pair_confidence, neighbours)
+    prop = _whole_proposal(V_src, F_src, V_tgt, F_tgt, *args)
+    alt = _proportional_proposal(V_src, F_src, V_tgt, F_tgt, *args)
     if alt.reliable and not prop.reliable:
         prop = alt
     elif alt.reliable:
@@ -835,25 +837,17 @@ def _closer_fit(V_src, F_src, V_tgt, F_tgt, prop: MarkerProposal, alt: MarkerPro
     return replace(best, correspondence=res, note=note)
 
 
-def _whole_proposal(
-    V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours
-) -> MarkerProposal:
-    """Extremities and path points matched under the alignment of two whole shapes."""
-    fs, ft = feature_points(V_src, F_src), feature_points(V_tgt, F_tgt)
-    diag = extent(V_tgt, F_tgt)
-    i, j, c = match_features(fs, ft, al.similarity.apply(V_src[fs.vertices]), V_tgt[ft.vertices], diag)
+def _confident_tips(fs: FeaturePoints, ft: FeaturePoints, i, j, c, min_pair_confidence: float):
+    """Of the matched extremities ``fs.vertices[i]`` ↔ ``ft.vertices[j]`` with confidences c, those at
+    least ``min_pair_confidence``: their indices i, j, the vertex pairs (K, 2) and the confidences."""
     ok = c >= min_pair_confidence
-    i, j, tip_conf = i[ok], j[ok], c[ok]
-    tips = np.c_[fs.vertices[i], ft.vertices[j]].astype(np.int64)
-    if len(tips) >= 3:
-        a_s, a_t = fs.agd[i], ft.agd[j]
-        agd_c = _confidence(0.0, 0.0, np.abs(a_s - a_t) / (0.5 * (a_s + a_t)))
-        M, conf = _path_markers(V_src, F_src, V_tgt, F_tgt, tips, agd_c, fractions, diag, neighbours)
-        keep = conf >= min_pair_confidence
-        M, conf = _dedupe(M[keep], conf[keep])
-    else:
-        M, conf = tips, tip_conf
-    reason = _verdict(al, len(tips), conf)
+    i, j = i[ok], j[ok]
+    return i, j, np.c_[fs.vertices[i], ft.vertices[j]].astype(np.int64), c[ok]
+
+
+def _judged(al: Alignment, n_tips: int, M, conf, fs: FeaturePoints, ft: FeaturePoints) -> MarkerProposal:
+    """The proposal of the pairs M with confidences conf, with the verdict of :func:`_verdict`."""
+    reason = _verdict(al, n_tips, conf)
     return MarkerProposal(
         markers=M,
         confidence=conf,
@@ -865,8 +859,28 @@ def _whole_proposal(
     )
 
 
+def _whole_proposal(
+    V_src, F_src, V_tgt, F_tgt, al, feats, fractions, min_pair_confidence, neighbours
+) -> MarkerProposal:
+    """Extremities and path points matched under the alignment of two whole shapes; ``feats`` the
+    two meshes' :func:`feature_points`."""
+    fs, ft = feats
+    diag = extent(V_tgt, F_tgt)
+    i, j, c = match_features(fs, ft, al.similarity.apply(V_src[fs.vertices]), V_tgt[ft.vertices], diag)
+    i, j, tips, tip_conf = _confident_tips(fs, ft, i, j, c, min_pair_confidence)
+    if len(tips) >= 3:
+        a_s, a_t = fs.agd[i], ft.agd[j]
+        agd_c = _confidence(0.0, 0.0, np.abs(a_s - a_t) / (0.5 * (a_s + a_t)))
+        M, conf = _path_markers(V_src, F_src, V_tgt, F_tgt, tips, agd_c, fractions, diag, neighbours)
+        keep = conf >= min_pair_confidence
+        M, conf = _dedupe(M[keep], conf[keep])
+    else:
+        M, conf = tips, tip_conf
+    return _judged(al, len(tips), M, conf, fs, ft)
+
+
 def _proportional_proposal(
-    V_src, F_src, V_tgt, F_tgt, al, fractions, min_pair_confidence, neighbours
+    V_src, F_src, V_tgt, F_tgt, al, feats, fractions, min_pair_confidence, neighbours
 ) -> MarkerProposal:
     """Extremities and path points matched under a non-rigid map of the source onto the target, for
     shapes that share a layout but not proportions (an adult onto a child: a larger head, shorter limbs).
@@ -878,14 +892,13 @@ def _proportional_proposal(
     (:func:`_branch_markers`), the deformation is refitted through the confident pairs and every pair's
     confidence multiplied by ``exp(−(d/σ_d)²)``, d its distance under the refitted map (÷ the target's
     extent); pairs closer than :data:`_MARKER_SPACING` to a more confident one are dropped (:func:`_spread`).
+    ``feats``: the two meshes' :func:`feature_points`.
     """
-    fs, ft = feature_points(V_src, F_src), feature_points(V_tgt, F_tgt)
+    fs, ft = feats
     diag = extent(V_tgt, F_tgt)
     ed, dm, al = _orient(V_src, F_src, V_tgt, F_tgt, fs, ft, al)
     i, j, c = _match_tips(fs, ft, dm.V[fs.vertices], V_tgt[ft.vertices], diag)
-    ok = c >= min_pair_confidence
-    i, j, tip_conf = i[ok], j[ok], c[ok]
-    tips = np.c_[fs.vertices[i], ft.vertices[j]].astype(np.int64)
+    _, _, tips, tip_conf = _confident_tips(fs, ft, i, j, c, min_pair_confidence)
     if len(tips) >= 3:
         M, conf = _branch_markers(V_src, F_src, V_tgt, F_tgt, tips, tip_conf, dm, fractions, neighbours)
         # The deformation refitted through the confident pairs scores every pair by its distance.
@@ -896,16 +909,7 @@ def _proportional_proposal(
         M, conf = _spread(M[keep], conf[keep], V_src, V_tgt, _MARKER_SPACING)
     else:
         M, conf = tips, tip_conf
-    reason = _verdict(al, len(tips), conf)
-    return MarkerProposal(
-        markers=M,
-        confidence=conf,
-        alignment=al,
-        reliable=not reason,
-        reason=reason,
-        source_features=fs,
-        target_features=ft,
-    )
+    return _judged(al, len(tips), M, conf, fs, ft)
 
 
 def _why_not_part(pa: PartialAlignment) -> str:
