@@ -36,9 +36,9 @@ from scipy.stats import spearmanr
 
 from deftransfer import geometry as geo
 from deftransfer.correspondence import compute_correspondence, fit_similarity
-from deftransfer.devtools import write_report
+from deftransfer.devtools import load_horse_camel, write_report
 from deftransfer.errors import DeftransferError
-from deftransfer.io import read_mesh, read_poses
+from deftransfer.io import read_mesh
 from deftransfer.landmarks import correspond_auto, propose_markers
 from deftransfer.markers import read_markers
 from deftransfer.transfer import DeformationTransfer
@@ -62,11 +62,8 @@ VARIANTS = {
 def horse_camel(d: Path, variant: dict | None = None, repeats: int = 1) -> dict:
     """The acceptance run: no marker file, transfer horse-01..10, compare with the paper's camels.
     The proposal + correspondence is timed ``repeats`` times (the median is reported)."""
-    Vs, Fs = read_mesh(d / "sumner-horse-poses" / "horse-reference.obj")
-    Vt, Ft = read_mesh(d / "sumner-camel-poses" / "camel-reference.obj")
-    names = [f"{i:02d}" for i in range(1, 11)]
-    X = read_poses([d / "sumner-horse-poses" / f"horse-{n}.obj" for n in names], Vs, Fs)
-    G = read_poses([d / "sumner-camel-poses" / f"camel-{n}.obj" for n in names], Vt, Ft)
+    hc = load_horse_camel(d)
+    Vs, Fs, Vt, Ft, X, G = hc.V_src, hc.F_src, hc.V_tgt, hc.F_tgt, hc.poses_src, hc.poses_tgt
     kw = variant or {}
     times = []
     for _ in range(max(repeats, 1)):
@@ -75,8 +72,7 @@ def horse_camel(d: Path, variant: dict | None = None, repeats: int = 1) -> dict:
         times.append(time.perf_counter() - t)
     total_s = float(np.median(times))
     rms, mx = geo.pose_errors(DeformationTransfer(Vs, Fs, Vt, Ft, auto.pairs).transfer(X), G)
-    hand = read_markers(d / "markers" / "Golevka" / "horse_camel.cons", n_source=len(Vs), n_target=len(Vt))
-    ref = compute_correspondence(Vs, Fs, Vt, Ft, hand)
+    ref = compute_correspondence(Vs, Fs, Vt, Ft, hc.markers)
     p = auto.proposal
     err = np.linalg.norm(ref.V_src_deformed[p.markers[:, 0]] - Vt[p.markers[:, 1]], axis=1)
     err /= geo.bounding_box_diagonal(Vt)

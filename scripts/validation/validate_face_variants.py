@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from deftransfer import geometry as geo
-from deftransfer.devtools import carry, closest_barycentrics, load_faces, write_report
+from deftransfer.devtools import carry, closest_barycentrics, load_faces, pose_scores, write_report
 from deftransfer.errors import DeftransferError
 from deftransfer.landmarks import correspond_auto
 from deftransfer.transfer import DeformationTransfer
@@ -133,13 +133,8 @@ def _hand_baseline(V_s, Vc, Fc, Vx, Xx, V_t, F_t, M, G, name) -> dict:
     keep = d <= 0.01 * geo.bounding_box_diagonal(V_s)
     res = compute_correspondence(Vc, Fc, V_t, F_t, np.c_[j[keep], M[keep, 1]])
     Y = DeformationTransfer(Vx, Fc, V_t, F_t, res.pairs).transfer(Xx)
-    rms, mx = geo.pose_errors(Y, G)
-    return {
-        "hand_markers": int(keep.sum()),
-        "hand_mean_rms": float(rms.mean()),
-        "hand_mean_max": float(mx.mean()),
-        "hand_mean_moving": float(np.mean(geo.moving_part_error(Y, G, V_t))),
-    }
+    means = {k: v for k, v in pose_scores(Y, G, V_t).items() if k.startswith("mean_")}
+    return {"hand_markers": int(keep.sum()), **{f"hand_{k}": v for k, v in means.items()}}
 
 
 def run(d: Path, names) -> list[dict]:
@@ -160,8 +155,6 @@ def run(d: Path, names) -> list[dict]:
             continue
         p = auto.proposal
         Y = DeformationTransfer(Vx, Fc, V_t, F_t, auto.pairs).transfer(Xx)
-        rms, mx = geo.pose_errors(Y, G)
-        mov = geo.moving_part_error(Y, G, V_t)
         rows.append(
             {
                 **row,
@@ -172,12 +165,7 @@ def run(d: Path, names) -> list[dict]:
                 "confidence_median": float(np.median(p.confidence)),
                 "residual": p.alignment.residual,
                 "ambiguity": p.alignment.ambiguity,
-                "rms": rms.tolist(),
-                "max": mx.tolist(),
-                "moving": mov.tolist(),
-                "mean_rms": float(rms.mean()),
-                "mean_max": float(mx.mean()),
-                "mean_moving": float(mov.mean()),
+                **pose_scores(Y, G, V_t),
                 "time_s": time.perf_counter() - t,
             }
         )

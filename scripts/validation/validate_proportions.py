@@ -42,7 +42,7 @@ import numpy as np
 
 from deftransfer import geometry as geo
 from deftransfer.devtools import bodies as _bodies
-from deftransfer.devtools import carry, closest_barycentrics, write_report
+from deftransfer.devtools import carry, closest_barycentrics, pose_scores, write_report
 from deftransfer.errors import DeftransferError
 
 #: name → (leg factor, head factor): a foal's short legs and large head, a child's milder ones, a
@@ -155,8 +155,6 @@ def run(V, F, X, names, make=None) -> list[dict]:
             continue
         p = auto.proposal
         Y = DeformationTransfer(V, F, Vt, Ft, auto.pairs).transfer(X)
-        rms, mx = geo.pose_errors(Y, G)
-        mov = geo.moving_part_error(Y, G, Vt)
         rows.append(
             {
                 **row,
@@ -166,12 +164,7 @@ def run(V, F, X, names, make=None) -> list[dict]:
                 "residual": p.alignment.residual,
                 "ambiguity": p.alignment.ambiguity,
                 "part": p.part,
-                "rms": rms.tolist(),
-                "max": mx.tolist(),
-                "moving": mov.tolist(),
-                "mean_rms": float(rms.mean()),
-                "mean_max": float(mx.mean()),
-                "mean_moving": float(mov.mean()),
+                **pose_scores(Y, G, Vt),
                 "time_s": time.perf_counter() - t,
             }
         )

@@ -38,6 +38,7 @@ __all__ = [
     "interleaved",
     "load_faces",
     "load_horse_camel",
+    "pose_scores",
     "machine",
     "say",
     "shared_data",
@@ -252,6 +253,26 @@ def load_horse_camel(d: Path | None = None, markers: Path | None = None) -> Hors
         mpath = Path(markers) if markers else d / "markers" / HORSE_CAMEL_MARKERS
     M = read_markers(mpath, n_source=V_s.shape[0], n_target=V_t.shape[0])
     return HorseCamel(V_s, F_s, V_t, F_t, X, G, M, mpath)
+
+
+def pose_scores(Y: np.ndarray, G: np.ndarray, V_rest: np.ndarray | None = None) -> dict:
+    """Transferred poses Y against the truth G (T, n, 3), for the reports: per pose and the means of
+    :func:`~deftransfer.geometry.pose_errors` (``rms``, ``max``, ``mean_rms``, ``mean_max``) and, given
+    the target's rest pose, of :func:`~deftransfer.geometry.moving_part_error` (``moving``,
+    ``mean_moving``)."""
+    from .. import geometry as geo
+
+    rms, mx = geo.pose_errors(Y, G)
+    out = {
+        "rms": rms.tolist(),
+        "max": mx.tolist(),
+        "mean_rms": float(rms.mean()),
+        "mean_max": float(mx.mean()),
+    }
+    if V_rest is not None:
+        mov = geo.moving_part_error(Y, G, V_rest)
+        out.update(moving=mov.tolist(), mean_moving=float(mov.mean()))
+    return out
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..viz import SOURCE_COLOR, TARGET_COLOR
-from . import HORSE_CAMEL_MARKERS as MARKERS
-from . import say
+from . import load_horse_camel, say
 
 __all__ = [
     "Data",
@@ -66,25 +65,20 @@ def parser(doc: str) -> argparse.ArgumentParser:
 
 
 def load(data_dir: Path | None) -> Data:
-    """The bundled data, or the same read from the full data folder."""
-    from .. import datasets
-    from ..markers import read_markers
-
+    """The bundled data, or the same read from the full data folder (:func:`load_horse_camel`, and
+    the gallop)."""
+    hc = load_horse_camel(data_dir)
     if data_dir is None:
-        h, c = datasets.load_horse(), datasets.load_camel()
-        M = read_markers(datasets.marker_path(MARKERS), n_source=len(h.V), n_target=len(c.V))
-        return Data(h.V, h.F, c.V, c.F, h.poses, c.poses, h.gallop, M, "bundled assets")
-    from ..io import read_mesh, read_poses
+        from .. import datasets
 
-    d = Path(data_dir)
-    V_s, F_s = read_mesh(d / "sumner-horse-poses" / "horse-reference.obj")
-    V_t, F_t = read_mesh(d / "sumner-camel-poses" / "camel-reference.obj")
-    nn = [f"{i:02d}" for i in range(1, 11)]
-    X = read_poses([d / "sumner-horse-poses" / f"horse-{n}.obj" for n in nn], V_s, F_s)
-    Y = read_poses([d / "sumner-camel-poses" / f"camel-{n}.obj" for n in nn], V_t, F_t)
-    G = read_poses([d / "sumner-horse-gallop" / f"horse-gallop-{i:02d}.obj" for i in range(1, 49)], V_s, F_s)
-    M = read_markers(d / "markers" / MARKERS, n_source=len(V_s), n_target=len(V_t))
-    return Data(V_s, F_s, V_t, F_t, X, Y, G, M, str(d))
+        G, origin = datasets.load_horse().gallop, "bundled assets"
+    else:
+        from ..io import read_poses
+
+        d = Path(data_dir)
+        frames = [d / "sumner-horse-gallop" / f"horse-gallop-{i:02d}.obj" for i in range(1, 49)]
+        G, origin = read_poses(frames, hc.V_src, hc.F_src), str(d)
+    return Data(hc.V_src, hc.F_src, hc.V_tgt, hc.F_tgt, hc.poses_src, hc.poses_tgt, G, hc.markers, origin)
 
 
 def correspondence(data: Data, log=None, smoke: bool = False):
