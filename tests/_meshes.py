@@ -85,3 +85,13 @@ def bend(V, amount=0.6):
     a = amount * x
     c, s = np.cos(a), np.sin(a)
     return np.c_[c * x - s * y, s * x + c * y, z + 0.1 * np.sin(2 * y)]
+
+
+def crop(V, F, centre, radius):
+    """The triangles with every corner within ``radius`` of ``centre``, reindexed: (V, F, kept vertices)."""
+    keep = np.linalg.norm(V - centre, axis=1) <= radius
+    Fk = F[np.all(keep[F], axis=1)]
+    used = np.unique(Fk)
+    new = np.full(len(V), -1, np.int64)
+    new[used] = np.arange(len(used))
+    return V[used], new[Fk], used

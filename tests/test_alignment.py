@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from _meshes import icosphere, random_rotation
+from _meshes import crop, icosphere, random_rotation
 from deftransfer.alignment import (
     EmbeddedDeformation,
     _DistanceField,
@@ -20,16 +20,6 @@ from deftransfer.alignment import (
 from deftransfer.correspondence import Similarity
 from deftransfer.errors import InputError
 from test_landmarks import spiky
-
-
-def crop(V, F, centre, radius):
-    """The triangles with every corner within ``radius`` of ``centre``, reindexed: (V, F, kept vertices)."""
-    keep = np.linalg.norm(V - centre, axis=1) <= radius
-    Fk = F[np.all(keep[F], axis=1)]
-    used = np.unique(Fk)
-    new = np.full(len(V), -1, np.int64)
-    new[used] = np.arange(len(used))
-    return V[used], new[Fk], used
 
 
 @pytest.fixture(scope="module")

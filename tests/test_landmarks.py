@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _meshes import icosphere, random_rotation
+from _meshes import crop, icosphere, random_rotation
 from deftransfer import datasets
 from deftransfer import geometry as geo
 from deftransfer.alignment import edge_graph
@@ -459,21 +459,12 @@ def test_surface_landmarks_move_with_the_mesh(rng):
     assert np.all(np.min(np.linalg.norm(V[tips][:, None] - V[bumps][None], axis=2), axis=1) < 0.3)
 
 
-def _crop(V, F, centre, radius):
-    keep = np.linalg.norm(V - centre, axis=1) <= radius
-    Fk = F[np.all(keep[F], axis=1)]
-    used = np.unique(Fk)
-    new = np.full(len(V), -1, np.int64)
-    new[used] = np.arange(len(used))
-    return V[used], new[Fk], used
-
-
 @pytest.fixture(scope="module")
 def horse_head():
     """The bundled horse's head cut off it (a part with a rim), and the vertices it came from."""
     h = datasets.load_horse()
     tip = feature_points(h.V, h.F).vertices[0]
-    Vp, Fp, used = _crop(h.V, h.F, h.V[tip], 0.25 * geo.bounding_box_diagonal(h.V))
+    Vp, Fp, used = crop(h.V, h.F, h.V[tip], 0.25 * geo.bounding_box_diagonal(h.V))
     return h, Vp, Fp, used
 
 
