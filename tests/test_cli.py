@@ -33,6 +33,20 @@ def run(capsys, *argv):
     return code, out, err
 
 
+def correspond_pairs(capsys, d):
+    """``correspond`` of the fixture's meshes from its triangle pairs into ``d / "c.npz"``: (code, out, err)."""
+    return run(
+        capsys,
+        "correspond",
+        d / "src.obj",
+        d / "tgt.ply",
+        "--triangle-pairs",
+        d / "pairs.txt",
+        "-o",
+        d / "c.npz",
+    )
+
+
 def test_correspond_and_transfer_end_to_end(meshes, capsys):
     d, (Vs, Fs, Vt, Ft) = meshes
     code, _, err = run(
@@ -91,16 +105,7 @@ def test_triangle_pairs_correspondence_and_full_precision(meshes, capsys):
 
 def test_resume_skips_existing_and_overwrite_replaces(meshes, capsys):
     d, _ = meshes
-    run(
-        capsys,
-        "correspond",
-        d / "src.obj",
-        d / "tgt.ply",
-        "--triangle-pairs",
-        d / "pairs.txt",
-        "-o",
-        d / "c.npz",
-    )
+    correspond_pairs(capsys, d)
     assert run(capsys, "transfer", d / "c.npz", d / "pose-1.obj", "-o", d / "out")[0] == 0
     before = (d / "out" / "pose-1.obj").stat().st_mtime_ns
     code, _, err = run(capsys, "transfer", d / "c.npz", d / "pose-1.obj", d / "pose-2.obj", "-o", d / "out")
@@ -148,16 +153,7 @@ def test_bad_input_one_line_exit_2_no_output(meshes, capsys, argv, match):
 
 def test_pose_with_other_faces_refused(meshes, capsys):
     d, (Vs, Fs, Vt, Ft) = meshes
-    run(
-        capsys,
-        "correspond",
-        d / "src.obj",
-        d / "tgt.ply",
-        "--triangle-pairs",
-        d / "pairs.txt",
-        "-o",
-        d / "c.npz",
-    )
+    correspond_pairs(capsys, d)
     write_mesh(d / "bad.obj", Vs[:-1], Fs[Fs.max(axis=1) < Vs.shape[0] - 1])
     code, _, err = run(capsys, "transfer", d / "c.npz", d / "bad.obj", "-o", d / "out")
     assert code == 2 and "bad.obj" in err and "vertices" in err
@@ -213,16 +209,7 @@ def _tree(root) -> dict:
 )
 def test_transfer_stats_may_not_be_an_output(meshes, capsys, stats):
     d, _ = meshes
-    run(
-        capsys,
-        "correspond",
-        d / "src.obj",
-        d / "tgt.ply",
-        "--triangle-pairs",
-        d / "pairs.txt",
-        "-o",
-        d / "c.npz",
-    )
+    correspond_pairs(capsys, d)
     before = _tree(d)
     code, _, err = run(
         capsys, "transfer", d / "c.npz", d / "pose-1.obj", "-o", d / "out", "--stats", stats.format(d=d)
@@ -234,16 +221,7 @@ def test_transfer_stats_may_not_be_an_output(meshes, capsys, stats):
 def test_transfer_never_writes_onto_a_checked_mesh_through_a_link(meshes, capsys):
     """An output pose that is a link to the --target mesh is refused, even with --overwrite."""
     d, _ = meshes
-    run(
-        capsys,
-        "correspond",
-        d / "src.obj",
-        d / "tgt.ply",
-        "--triangle-pairs",
-        d / "pairs.txt",
-        "-o",
-        d / "c.npz",
-    )
+    correspond_pairs(capsys, d)
     (d / "out").mkdir()
     (d / "out" / "pose-1.ply").symlink_to(d / "tgt.ply")
     before = _tree(d)
@@ -312,17 +290,7 @@ def test_propose_markers_and_correspond_auto_on_the_horse_and_camel(tmp_path, ca
 
 def test_a_mesh_given_before_the_correspondence_is_named(meshes, capsys):
     d, _ = meshes
-    code, _, _ = run(
-        capsys,
-        "correspond",
-        d / "src.obj",
-        d / "tgt.ply",
-        "--triangle-pairs",
-        d / "pairs.txt",
-        "-o",
-        d / "c.npz",
-    )
-    assert code == 0
+    assert correspond_pairs(capsys, d)[0] == 0
     code, _, err = run(capsys, "transfer", d / "pose-1.obj", d / "c.npz", "-o", d / "out")
     assert code == 2 and "the correspondence comes first" in err and f"transfer {d / 'c.npz'} POSE" in err
     assert not (d / "out").exists()
@@ -332,16 +300,7 @@ def test_interactive_views_without_a_display_say_what_works(meshes, capsys, monk
     d, _ = meshes
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    run(
-        capsys,
-        "correspond",
-        d / "src.obj",
-        d / "tgt.ply",
-        "--triangle-pairs",
-        d / "pairs.txt",
-        "-o",
-        d / "c.npz",
-    )
+    correspond_pairs(capsys, d)
     code, _, err = run(capsys, "view", "play", d / "c.npz", d / "pose-1.obj")
     assert code == 2 and "view transforms CORR POSE --screenshot" in err
     code, _, err = run(capsys, "pick", d / "src.obj", d / "tgt.ply", "-o", d / "m.txt")
