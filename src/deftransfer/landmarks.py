@@ -845,17 +845,18 @@ def _confident_tips(fs: FeaturePoints, ft: FeaturePoints, i, j, c, min_pair_conf
     return i, j, np.c_[fs.vertices[i], ft.vertices[j]].astype(np.int64), c[ok]
 
 
-def _judged(al: Alignment, n_tips: int, M, conf, fs: FeaturePoints, ft: FeaturePoints) -> MarkerProposal:
-    """The proposal of the pairs M with confidences conf, with the verdict of :func:`_verdict`."""
-    reason = _verdict(al, n_tips, conf)
+def _judged(M, conf, al, reason: str, features, part: str | None = None) -> MarkerProposal:
+    """The proposal of the pairs M with confidences conf, reliable unless ``reason`` says why not;
+    ``features`` the source's and the target's."""
     return MarkerProposal(
-        markers=M,
+        markers=np.ascontiguousarray(M),
         confidence=conf,
         alignment=al,
         reliable=not reason,
         reason=reason,
-        source_features=fs,
-        target_features=ft,
+        source_features=features[0],
+        target_features=features[1],
+        part=part,
     )
 
 
@@ -876,7 +877,7 @@ def _whole_proposal(
         M, conf = _dedupe(M[keep], conf[keep])
     else:
         M, conf = tips, tip_conf
-    return _judged(al, len(tips), M, conf, fs, ft)
+    return _judged(M, conf, al, _verdict(al, len(tips), conf), feats)
 
 
 def _proportional_proposal(
@@ -909,7 +910,7 @@ def _proportional_proposal(
         M, conf = _spread(M[keep], conf[keep], V_src, V_tgt, _MARKER_SPACING)
     else:
         M, conf = tips, tip_conf
-    return _judged(al, len(tips), M, conf, fs, ft)
+    return _judged(M, conf, al, _verdict(al, len(tips), conf), feats)
 
 
 def _why_not_part(pa: PartialAlignment) -> str:
@@ -941,17 +942,7 @@ def _part_proposal(V_src, F_src, V_tgt, F_tgt, pa: PartialAlignment, min_pair_co
     keep = conf >= min_pair_confidence
     found = (int(keep.sum()), int(keep.size))
     M, conf = _dedupe(M[keep], conf[keep])
-    reason = _part_verdict(pa, conf, facing, found)
-    return MarkerProposal(
-        markers=np.ascontiguousarray(M),
-        confidence=conf,
-        alignment=pa,
-        reliable=not reason,
-        reason=reason,
-        source_features=lm_s,
-        target_features=lm_t,
-        part=pa.part,
-    )
+    return _judged(M, conf, pa, _part_verdict(pa, conf, facing, found), (lm_s, lm_t), pa.part)
 
 
 def _part_verdict(pa: PartialAlignment, conf: np.ndarray, facing: float = 1.0, found=(1, 1)) -> str:
